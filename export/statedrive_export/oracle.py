@@ -1,0 +1,111 @@
+"""The onnxruntime oracle: run a bundle's parts exactly as the runtime must.
+
+Owns the reference execution of a bundle (one thread, all graph
+optimisations), used by ``statedrive-export verify`` and ``reference`` and so
+by the Rust runtime's parity tests. It chains the parts the way the vehicle
+does: backbone → the commanded branch's stage 1 → its stage 2, and the CCM on
+the proposed controls with the current speed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from .bundle import Bundle
+from .errors import CommandError
+
+
+def session(path: Path) -> ort.InferenceSession:
+    """One single-threaded CPU session with every graph optimisation on."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+class Oracle:
+    """onnxruntime sessions for every part of a bundle."""
+
+    def __init__(self, bundle: Bundle) -> None:
+        self.bundle = bundle
+        m = bundle.manifest
+        self.backbone = session(bundle.path(m["backbone"]))
+        self.ccm = session(bundle.path(m["ccm"]["file"]))
+        self.stage1 = {c["name"]: session(bundle.path(c["stage1"])) for c in m["commands"]}
+        self.stage2 = {c["name"]: session(bundle.path(c["stage2"])) for c in m["commands"]}
+
+    def run_part(self, rel: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run one file of the bundle by its relative path."""
+        m = self.bundle.manifest
+        if rel == m["backbone"]:
+            sess = self.backbone
+        elif rel == m["ccm"]["file"]:
+            sess = self.ccm
+        else:
+            name, stage = rel.split("/")
+            sess = (self.stage1 if stage == "stage1.onnx" else self.stage2)[name]
+        names = [o.name for o in sess.get_outputs()]
+        return dict(zip(names, sess.run(names, inputs)))
+
+    def run(self, image: np.ndarray, state: np.ndarray, command: str) -> dict[str, Any]:
+        """image float32 [3, H, W] (preprocessed), state [speed, steer, throttle, brake]."""
+        if command not in self.stage1:
+            raise CommandError(f"unknown command {command!r}; this bundle has {sorted(self.stage1)}")
+        image = np.ascontiguousarray(image, dtype=np.float32)[None]
+        state = np.asarray(state, dtype=np.float32).reshape(1, 4)
+        (features,) = self.backbone.run(["features"], {"image": image})
+        seq, stop, att1 = self.stage1[command].run(["seq", "stop", "attention"], {"features": features, "state": state})
+        controls, att2 = self.stage2[command].run(["controls", "attention"], {"seq": seq})
+        steer, throttle, brake = (float(v) for v in controls[0])
+        ccm_in = np.array([[steer, throttle, brake, state[0, 0]]], dtype=np.float32)
+        (next_speed,) = self.ccm.run(["next_speed"], {"ccm_input": ccm_in})
+        return {
+            "command": command,
+            "code": self.bundle.command_code(command),
+            "state": [float(v) for v in state[0]],
+            "stop": [float(v) for v in stop[0]],
+            "steer": steer,
+            "throttle": throttle,
+            "brake": brake,
+            "attention1": [float(v) for v in att1[0]],
+            "attention2": [float(v) for v in att2[0]],
+            "ccm_next_speed": float(next_speed[0, 0]),
+            "features": [float(v) for v in features.reshape(-1)],
+            "seq": [float(v) for v in seq.reshape(-1)],
+        }
+
+
+def time_pipeline(oracle: Oracle, image: np.ndarray, state: np.ndarray, command: str, frames: int, warmup: int) -> dict[str, list[float]]:
+    """Per-frame wall time (µs) of backbone, stage 1, stage 2 and their sum.
+
+    The same chain as `Oracle.run`, timed with ``perf_counter_ns`` around each
+    ``InferenceSession.run`` (so it includes onnxruntime's Python binding
+    overhead, a few µs per call).
+    """
+    import time
+
+    if command not in oracle.stage1:
+        raise CommandError(f"unknown command {command!r}; this bundle has {sorted(oracle.stage1)}")
+    image = np.ascontiguousarray(image, dtype=np.float32)[None]
+    state = np.asarray(state, dtype=np.float32).reshape(1, 4)
+    s1, s2 = oracle.stage1[command], oracle.stage2[command]
+    out: dict[str, list[float]] = {"backbone": [], "stage1": [], "stage2": [], "pipeline": []}
+    for i in range(warmup + frames):
+        t0 = time.perf_counter_ns()
+        (features,) = oracle.backbone.run(["features"], {"image": image})
+        t1 = time.perf_counter_ns()
+        seq, _stop, _a1 = s1.run(["seq", "stop", "attention"], {"features": features, "state": state})
+        t2 = time.perf_counter_ns()
+        s2.run(["controls", "attention"], {"seq": seq})
+        t3 = time.perf_counter_ns()
+        if i >= warmup:
+            out["backbone"].append((t1 - t0) / 1e3)
+            out["stage1"].append((t2 - t1) / 1e3)
+            out["stage2"].append((t3 - t2) / 1e3)
+            out["pipeline"].append((t3 - t0) / 1e3)
+    return out

@@ -1,0 +1,96 @@
+"""The model's shapes, parameter counts, attention maps and determinism."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from statedrive_export.config import COMMAND_CODES, COMMAND_NAMES, ConfigError, ModelConfig
+from statedrive_export.model import Agent, build, count_parameters
+
+
+def test_paper_defaults():
+    cfg = ModelConfig()
+    assert (cfg.depth, cfg.heads, cfg.dim, cfg.dim_head, cfg.mlp_dim) == (4, 3, 64, 64, 128)
+    assert COMMAND_CODES == {"follow_lane": 2, "left": 3, "right": 4, "straight": 5}
+    assert cfg.commands == COMMAND_NAMES
+
+
+def test_backbone_gives_64x4x18_and_72_tokens(agent):
+    image = torch.rand(2, 3, 88, 200)
+    fmap = agent.backbone.convs(image)
+    assert tuple(fmap.shape) == (2, 64, 4, 18)
+    tokens = agent.backbone(image)
+    assert tuple(tokens.shape) == (2, 72, 64)
+    # Token i is feature-map cell (i // 18, i % 18).
+    assert torch.equal(tokens[:, 2 * 18 + 7], fmap[:, :, 2, 7])
+
+
+def test_parameter_counts_match_the_formula(agent):
+    cfg = agent.cfg
+    # Hand-derived for the paper's backbone: sum of c_in*c_out*k*k + c_out.
+    assert cfg.backbone_parameters() == 3 * 24 * 25 + 24 + 24 * 36 * 25 + 36 + 36 * 48 * 25 + 48 + 48 * 64 * 9 + 64 + 64 * 64 * 9 + 64
+    assert count_parameters(agent.backbone) == cfg.backbone_parameters()
+    assert count_parameters(agent.ccm) == cfg.ccm_parameters()
+    for name in COMMAND_NAMES:
+        branch = agent.branches[name]
+        assert count_parameters(branch.stage1) == cfg.stage1_parameters()
+        assert count_parameters(branch.stage2) == cfg.stage2_parameters()
+    assert count_parameters(agent) == cfg.total_parameters()
+    # DESIGN.md measured about 2.30 M parameters for this design.
+    assert 2.2e6 < cfg.total_parameters() < 2.4e6
+
+
+@pytest.mark.parametrize("cfg", [ModelConfig(depth=2, heads=2, dim_head=32, mlp_dim=96), ModelConfig(ccm_hidden=16, ccm_layers=4)])
+def test_parameter_formula_holds_for_other_configs(cfg):
+    agent = Agent(cfg)
+    assert count_parameters(agent) == cfg.total_parameters()
+
+
+@pytest.mark.parametrize("command", COMMAND_NAMES)
+def test_attention_maps_are_distributions_over_72_tokens(agent, command):
+    torch.manual_seed(0)
+    with torch.no_grad():
+        out = agent.forward_command(torch.rand(3, 3, 88, 200), torch.rand(3, 4) * torch.tensor([10, 1, 1, 1]), command)
+    for key in ("attention1", "attention2"):
+        a = out[key]
+        assert tuple(a.shape) == (3, 72)
+        assert bool((a >= 0).all())
+        assert torch.allclose(a.sum(-1), torch.ones(3), atol=1e-6)
+    assert bool(((out["stop"] >= 0) & (out["stop"] <= 1)).all())
+    steer, pedals = out["controls"][:, 0], out["controls"][:, 1:]
+    assert bool(((steer >= -1) & (steer <= 1)).all()) and bool(((pedals >= 0) & (pedals <= 1)).all())
+
+
+def test_init_is_deterministic_per_seed():
+    a, b, c = build(ModelConfig(), 3), build(ModelConfig(), 3), build(ModelConfig(), 4)
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_training_forward_routes_each_sample_to_its_branch_and_trains(agent):
+    torch.manual_seed(1)
+    image, state = torch.rand(4, 3, 88, 200), torch.rand(4, 4)
+    index = torch.tensor([0, 3, 3, 1])
+    out = agent(image, state, index)
+    for i, k in enumerate(index.tolist()):
+        one = agent.forward_command(image[i : i + 1], state[i : i + 1], COMMAND_NAMES[k])
+        assert torch.allclose(out["controls"][i], one["controls"][0], atol=1e-6)
+        assert torch.allclose(out["stop"][i], one["stop"][0], atol=1e-6)
+    loss = out["controls"].sum() + out["stop"].sum() + agent.ccm(torch.rand(4, 4)).sum()
+    loss.backward()
+    assert agent.backbone.convs[0].weight.grad is not None
+    assert agent.branches["straight"].stage1.state_lift[0].weight.grad is not None
+    assert agent.branches["right"].stage1.projection.weight.grad is None  # branch not used
+    agent.zero_grad(set_to_none=True)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ConfigError, match="dim"):
+        ModelConfig(dim=66)
+    with pytest.raises(ConfigError, match="unknown command"):
+        ModelConfig(commands=("follow_lane", "u_turn"))
+    with pytest.raises(ConfigError, match="unknown field"):
+        ModelConfig.from_dict({"depht": 4})
+    assert ModelConfig.from_dict(ModelConfig().to_dict()) == ModelConfig()

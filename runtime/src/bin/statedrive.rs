@@ -1,0 +1,340 @@
+//! `statedrive`: the vehicle runtime's command line.
+//!
+//! Owns argument parsing, file I/O at the edges (bundle folder, PNG frames)
+//! and output formatting; the work is in the library. Every failure is one
+//! `error: ...` line on stderr naming the file or field, and a non-zero exit.
+//!
+//! ```text
+//! statedrive check-bundle DIR
+//! statedrive infer --bundle DIR --image PNG --command NAME --speed V --steer S --throttle T --brake B
+//! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N]
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use serde_json::json;
+
+use statedrive::bundle::Bundle;
+use statedrive::contract::Command;
+use statedrive::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use statedrive::preprocess::Frame;
+use statedrive::tract_policy::TractPolicy;
+
+#[derive(Parser)]
+#[command(name = "statedrive", version, about = "statedrive vehicle runtime")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Check a bundle (manifest, hashes, graph I/O, tract planning) and summarise it.
+    CheckBundle {
+        /// The bundle folder.
+        dir: PathBuf,
+    },
+    /// Run one frame through the commanded branch; JSON on stdout.
+    Infer {
+        /// The bundle folder.
+        #[arg(long)]
+        bundle: PathBuf,
+        /// An RGB PNG at any camera size.
+        #[arg(long)]
+        image: PathBuf,
+        /// follow_lane, left, right or straight.
+        #[arg(long)]
+        command: String,
+        /// Vehicle speed, m/s.
+        #[arg(long, allow_negative_numbers = true)]
+        speed: f32,
+        /// Steer applied at the previous tick, [-1, 1].
+        #[arg(long, allow_negative_numbers = true)]
+        steer: f32,
+        /// Throttle applied at the previous tick, [0, 1].
+        #[arg(long, allow_negative_numbers = true)]
+        throttle: f32,
+        /// Brake applied at the previous tick, [0, 1].
+        #[arg(long, allow_negative_numbers = true)]
+        brake: f32,
+    },
+    /// Time preprocessing and each part per frame; JSON samples (µs) on stdout.
+    Bench {
+        /// The bundle folder.
+        #[arg(long)]
+        bundle: PathBuf,
+        /// An RGB PNG (default: a mid-grey 800x600 frame).
+        #[arg(long)]
+        image: Option<PathBuf>,
+        /// The branch to run.
+        #[arg(long, default_value = "follow_lane")]
+        command: String,
+        /// Timed frames.
+        #[arg(long, default_value_t = 500)]
+        frames: usize,
+        /// Untimed frames first.
+        #[arg(long, default_value_t = 50)]
+        warmup: usize,
+    },
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::CheckBundle { dir } => check_bundle(&dir),
+        Cmd::Infer {
+            bundle,
+            image,
+            command,
+            speed,
+            steer,
+            throttle,
+            brake,
+        } => {
+            let state = VehicleState {
+                speed,
+                steer,
+                throttle,
+                brake,
+            };
+            infer(&bundle, &image, &command, state)
+        }
+        Cmd::Bench {
+            bundle,
+            image,
+            command,
+            frames,
+            warmup,
+        } => bench(&bundle, image.as_deref(), &command, frames, warmup),
+    }
+}
+
+fn parse_command(name: &str) -> Result<Command> {
+    Command::from_name(name).with_context(|| {
+        let known: Vec<&str> = Command::ALL.iter().map(|c| c.name()).collect();
+        format!("--command: unknown command {name:?}; known: {known:?}")
+    })
+}
+
+fn check_state(s: VehicleState) -> Result<()> {
+    let fields = [
+        ("--speed", s.speed, 0.0, 100.0),
+        ("--steer", s.steer, -1.0, 1.0),
+        ("--throttle", s.throttle, 0.0, 1.0),
+        ("--brake", s.brake, 0.0, 1.0),
+    ];
+    for (name, v, lo, hi) in fields {
+        if !(v.is_finite() && (lo..=hi).contains(&v)) {
+            bail!("{name}: {v} is outside [{lo}, {hi}]");
+        }
+    }
+    Ok(())
+}
+
+/// An RGB24 image read from a PNG (any colour type is converted).
+struct Image {
+    width: usize,
+    height: usize,
+    rgb: Vec<u8>,
+}
+
+impl Image {
+    fn load(path: &Path) -> Result<Image> {
+        let img = image::open(path)
+            .with_context(|| format!("{}: not a readable image", path.display()))?
+            .to_rgb8();
+        Ok(Image {
+            width: img.width() as usize,
+            height: img.height() as usize,
+            rgb: img.into_raw(),
+        })
+    }
+
+    fn grey(width: usize, height: usize) -> Image {
+        Image {
+            width,
+            height,
+            rgb: vec![128; width * height * 3],
+        }
+    }
+
+    fn frame(&self) -> Frame<'_> {
+        Frame {
+            width: self.width,
+            height: self.height,
+            rgb: &self.rgb,
+        }
+    }
+}
+
+fn load_policy(dir: &Path, width: usize, height: usize) -> Result<(Bundle, TractPolicy)> {
+    let bundle = Bundle::open(dir)?;
+    let plans = bundle.plan()?;
+    let policy = TractPolicy::new(&plans, &bundle.manifest().preprocessing, width, height)?;
+    Ok((bundle, policy))
+}
+
+fn check_bundle(dir: &Path) -> Result<()> {
+    let t0 = Instant::now();
+    let bundle = Bundle::open(dir)?;
+    let t1 = Instant::now();
+    bundle.plan()?;
+    let t2 = Instant::now();
+    let m = bundle.manifest();
+    println!(
+        "bundle {}: format {}, opset {}, {} parts, hashes ok, graph I/O ok, planned with tract",
+        dir.display(),
+        m.format_version,
+        m.opset,
+        m.files.len()
+    );
+    println!(
+        "  {:<24} {:<9} {:>10} {:>10}  {:<16}  io",
+        "part", "role", "params", "stored", "sha256"
+    );
+    let shapes = |specs: &[statedrive::contract::TensorSpec]| {
+        specs
+            .iter()
+            .map(|s| format!("{}{:?}", s.name, s.shape))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let mut total = 0;
+    for p in bundle.parts() {
+        total += p.parameters;
+        println!(
+            "  {:<24} {:<9} {:>10} {:>10}  {:<16}  {} -> {}",
+            p.path,
+            p.role.name(),
+            p.parameters,
+            p.stored_weights,
+            &p.sha256[..16],
+            shapes(p.inputs),
+            shapes(p.outputs)
+        );
+    }
+    println!("  total parameters {total}");
+    println!("  provenance {}", m.provenance);
+    println!(
+        "  checked in {:.0} ms, planned in {:.0} ms",
+        (t1 - t0).as_secs_f64() * 1e3,
+        (t2 - t1).as_secs_f64() * 1e3
+    );
+    Ok(())
+}
+
+fn infer(dir: &Path, image: &Path, command: &str, state: VehicleState) -> Result<()> {
+    let command = parse_command(command)?;
+    check_state(state)?;
+    let img = Image::load(image)?;
+    let (bundle, mut policy) = load_policy(dir, img.width, img.height)?;
+    if !policy.has_branch(command) {
+        bail!("{}: the bundle has no branch for {command}", dir.display());
+    }
+    let mut out = PolicyOutput::default();
+    let input = PolicyInput {
+        frame: img.frame(),
+        state,
+        command,
+    };
+    policy.step(&input, &mut out)?;
+    let t = Instant::now();
+    let next_speed = policy.next_speed(out.steer, out.throttle, out.brake, state.speed)?;
+    let ccm_us = t.elapsed().as_secs_f64() * 1e6;
+    let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
+    let report = json!({
+        "bundle": bundle.root(),
+        "image": image,
+        "command": command.name(),
+        "code": command.code(),
+        "state": state.to_array(),
+        "stop": out.stop,
+        "steer": out.steer,
+        "throttle": out.throttle,
+        "brake": out.brake,
+        "attention1": out.attention1.to_vec(),
+        "attention2": out.attention2.to_vec(),
+        "ccm_next_speed": next_speed,
+        "timings_us": {
+            "preprocess": us(out.timings.preprocess),
+            "backbone": us(out.timings.backbone),
+            "stage1": us(out.timings.stage1),
+            "stage2": us(out.timings.stage2),
+            "ccm": ccm_us,
+            "total": us(out.timings.total()),
+        },
+    });
+    println!("{report}");
+    Ok(())
+}
+
+fn bench(
+    dir: &Path,
+    image: Option<&Path>,
+    command: &str,
+    frames: usize,
+    warmup: usize,
+) -> Result<()> {
+    let command = parse_command(command)?;
+    let img = match image {
+        Some(p) => Image::load(p)?,
+        None => Image::grey(800, 600),
+    };
+    let (_bundle, mut policy) = load_policy(dir, img.width, img.height)?;
+    let input = PolicyInput {
+        frame: img.frame(),
+        state: VehicleState {
+            speed: 5.0,
+            steer: 0.0,
+            throttle: 0.3,
+            brake: 0.0,
+        },
+        command,
+    };
+    let mut out = PolicyOutput::default();
+    let names = [
+        "preprocess",
+        "backbone",
+        "stage1",
+        "stage2",
+        "pipeline",
+        "step",
+    ];
+    let mut samples: Vec<Vec<f64>> = vec![Vec::with_capacity(frames); names.len()];
+    for i in 0..warmup + frames {
+        policy.step(&input, &mut out)?;
+        if i >= warmup {
+            let t = out.timings;
+            let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
+            let parts = [t.preprocess, t.backbone, t.stage1, t.stage2];
+            for (s, d) in samples.iter_mut().zip(parts) {
+                s.push(us(d));
+            }
+            samples[4].push(us(t.backbone + t.stage1 + t.stage2));
+            samples[5].push(us(t.total()));
+        }
+    }
+    let map: serde_json::Map<String, serde_json::Value> = names
+        .iter()
+        .zip(samples)
+        .map(|(n, s)| (n.to_string(), json!(s)))
+        .collect();
+    println!(
+        "{}",
+        json!({"engine": "tract", "unit": "us", "command": command.name(), "samples": map})
+    );
+    Ok(())
+}

@@ -1,0 +1,384 @@
+//! Open a model bundle: manifest, hashes, ONNX graph I/O, then tract plans.
+//!
+//! Owns the start-up checks that decide whether a bundle may drive: the
+//! manifest is parsed and validated ([`crate::manifest`]), every file is read
+//! once, its size and sha256 compared with the manifest, its ONNX graph
+//! parsed and its declared input/output names and shapes compared with the
+//! contract; then each part is typed with its fixed shapes, optimised and
+//! planned once ([`Bundle::plan`]). All of this happens at start and may
+//! allocate; nothing here runs on the tick. Every error names the file and
+//! the field; nothing panics.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use sha2::{Digest, Sha256};
+use tract_onnx::pb;
+use tract_onnx::prelude::*;
+
+use crate::contract::{Command, Role, TensorSpec, part_io};
+use crate::manifest::{Manifest, ManifestError, PartRef};
+
+/// A tract plan ready to spawn states from.
+pub type Plan = Arc<TypedSimplePlan>;
+
+/// A bundle that cannot be used, naming the file and what was wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum BundleError {
+    /// A file could not be read.
+    #[error("{path}: cannot read: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The manifest is malformed or breaks the contract.
+    #[error("{path}: {source}")]
+    Manifest {
+        /// The manifest file.
+        path: PathBuf,
+        /// What is wrong.
+        source: ManifestError,
+    },
+    /// A file's size differs from the manifest's `bytes`.
+    #[error("{path}: {actual} bytes, the manifest's field `bytes` says {expected}")]
+    Size {
+        /// The file.
+        path: PathBuf,
+        /// From the manifest.
+        expected: u64,
+        /// On disk.
+        actual: u64,
+    },
+    /// A file's sha256 differs from the manifest's.
+    #[error("{path}: sha256 {actual} does not match the manifest's field `sha256` {expected}")]
+    Hash {
+        /// The file.
+        path: PathBuf,
+        /// From the manifest.
+        expected: String,
+        /// Of the file.
+        actual: String,
+    },
+    /// Not a readable ONNX model.
+    #[error("{path}: not a readable ONNX model: {message}")]
+    Onnx {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message.
+        message: String,
+    },
+    /// The graph's inputs or outputs differ from the contract.
+    #[error("{path}: graph {kind} are {found}, the manifest and contract say {expected}")]
+    GraphIo {
+        /// The file.
+        path: PathBuf,
+        /// `inputs` or `outputs`.
+        kind: &'static str,
+        /// What the graph declares.
+        found: String,
+        /// What the contract says.
+        expected: String,
+    },
+    /// tract could not type, optimise or plan a part.
+    #[error("{path}: {stage} failed: {message}")]
+    Engine {
+        /// The file.
+        path: PathBuf,
+        /// `loading`, `typing`, `optimising` or `planning`.
+        stage: &'static str,
+        /// tract's message.
+        message: String,
+    },
+}
+
+/// What `check-bundle` reports about one file.
+#[derive(Debug, Clone)]
+pub struct PartInfo {
+    /// Relative path.
+    pub path: String,
+    /// Role.
+    pub role: Role,
+    /// Branch, for stages.
+    pub command: Option<Command>,
+    /// sha256 (checked).
+    pub sha256: String,
+    /// File size.
+    pub bytes: u64,
+    /// Parameters as counted by torch at export (from the manifest).
+    pub parameters: u64,
+    /// Float weights stored in the ONNX initializers (identical tensors are
+    /// stored once, so this can be below `parameters`).
+    pub stored_weights: u64,
+    /// Fixed inputs.
+    pub inputs: &'static [TensorSpec],
+    /// Fixed outputs.
+    pub outputs: &'static [TensorSpec],
+}
+
+/// A bundle whose manifest, hashes and graph I/O have been checked.
+#[derive(Debug)]
+pub struct Bundle {
+    root: PathBuf,
+    manifest: Manifest,
+    parts: Vec<(PartInfo, pb::ModelProto)>,
+}
+
+/// A planned part: its file and its tract plan.
+#[derive(Debug, Clone)]
+pub struct PlannedPart {
+    /// Relative path (for error messages).
+    pub path: String,
+    /// The runnable plan.
+    pub plan: Plan,
+}
+
+/// Every part planned: the backbone, the CCM and each branch's two stages.
+#[derive(Debug, Clone)]
+pub struct Plans {
+    /// `backbone.onnx`.
+    pub backbone: PlannedPart,
+    /// `ccm.onnx`.
+    pub ccm: PlannedPart,
+    /// `(command, stage1, stage2)` per branch, in manifest order.
+    pub branches: Vec<(Command, PlannedPart, PlannedPart)>,
+}
+
+impl Bundle {
+    /// Read and check the bundle in `root` (manifest, sizes, hashes, graph I/O).
+    pub fn open(root: impl AsRef<Path>) -> Result<Bundle, BundleError> {
+        let root = root.as_ref().to_path_buf();
+        let mpath = root.join("manifest.json");
+        let text = std::fs::read_to_string(&mpath).map_err(|source| BundleError::Io {
+            path: mpath.clone(),
+            source,
+        })?;
+        let manifest = Manifest::parse(&text).map_err(|source| BundleError::Manifest {
+            path: mpath.clone(),
+            source,
+        })?;
+        let mut parts = Vec::new();
+        for part in manifest.parts() {
+            parts.push(check_file(&root, &manifest, &part)?);
+        }
+        Ok(Bundle {
+            root,
+            manifest,
+            parts,
+        })
+    }
+
+    /// The bundle's folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The validated manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// Every file, in load order.
+    pub fn parts(&self) -> impl Iterator<Item = &PartInfo> {
+        self.parts.iter().map(|(info, _)| info)
+    }
+
+    /// Type every part with its fixed shapes, optimise it and plan it.
+    pub fn plan(&self) -> Result<Plans, BundleError> {
+        let mut backbone = None;
+        let mut ccm = None;
+        let mut stage1 = Vec::new();
+        let mut branches = Vec::new();
+        for (info, proto) in &self.parts {
+            let planned = PlannedPart {
+                path: info.path.clone(),
+                plan: plan_part(&self.root.join(&info.path), info.inputs, proto)?,
+            };
+            match (info.role, info.command) {
+                (Role::Backbone, _) => backbone = Some(planned),
+                (Role::Ccm, _) => ccm = Some(planned),
+                (Role::Stage1, Some(c)) => stage1.push((c, planned)),
+                (Role::Stage2, Some(c)) => {
+                    if let Some(pos) = stage1.iter().position(|(s, _)| *s == c) {
+                        let (_, s1) = stage1.swap_remove(pos);
+                        branches.push((c, s1, planned));
+                    }
+                }
+                _ => {}
+            }
+        }
+        // The manifest's validation guarantees both single parts exist.
+        let missing = |what: &str| BundleError::Manifest {
+            path: self.root.join("manifest.json"),
+            source: ManifestError::Field {
+                field: what.into(),
+                problem: "missing".into(),
+            },
+        };
+        Ok(Plans {
+            backbone: backbone.ok_or_else(|| missing("backbone"))?,
+            ccm: ccm.ok_or_else(|| missing("ccm.file"))?,
+            branches,
+        })
+    }
+}
+
+fn check_file(
+    root: &Path,
+    manifest: &Manifest,
+    part: &PartRef,
+) -> Result<(PartInfo, pb::ModelProto), BundleError> {
+    let path = root.join(&part.path);
+    // validate() guarantees an entry for every part.
+    let Some(spec) = manifest.files.get(&part.path) else {
+        return Err(BundleError::Manifest {
+            path: root.join("manifest.json"),
+            source: ManifestError::Field {
+                field: format!("files[{:?}]", part.path),
+                problem: "missing".into(),
+            },
+        });
+    };
+    let bytes = std::fs::read(&path).map_err(|source| BundleError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    if bytes.len() as u64 != spec.bytes {
+        return Err(BundleError::Size {
+            path,
+            expected: spec.bytes,
+            actual: bytes.len() as u64,
+        });
+    }
+    let digest = hex::encode(Sha256::digest(&bytes));
+    if digest != spec.sha256 {
+        return Err(BundleError::Hash {
+            path,
+            expected: spec.sha256.clone(),
+            actual: digest,
+        });
+    }
+    let proto = tract_onnx::onnx()
+        .proto_model_for_read(&mut bytes.as_slice())
+        .map_err(|e| BundleError::Onnx {
+            path: path.clone(),
+            message: format!("{e:#}"),
+        })?;
+    let (want_in, want_out) = part_io(part.role);
+    let graph = proto.graph.as_ref().ok_or_else(|| BundleError::Onnx {
+        path: path.clone(),
+        message: "no graph".into(),
+    })?;
+    let inits: Vec<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
+    let inputs: Vec<&pb::ValueInfoProto> = graph
+        .input
+        .iter()
+        .filter(|v| !inits.contains(&v.name.as_str()))
+        .collect();
+    check_graph_io(&path, "inputs", &inputs, want_in)?;
+    let outputs: Vec<&pb::ValueInfoProto> = graph.output.iter().collect();
+    check_graph_io(&path, "outputs", &outputs, want_out)?;
+    let stored_weights = graph
+        .initializer
+        .iter()
+        .filter(|t| t.data_type == pb::tensor_proto::DataType::Float as i32)
+        .map(|t| t.dims.iter().map(|&d| d.max(0) as u64).product::<u64>())
+        .sum();
+    let info = PartInfo {
+        path: part.path.clone(),
+        role: part.role,
+        command: part.command,
+        sha256: digest,
+        bytes: spec.bytes,
+        parameters: spec.parameters,
+        stored_weights,
+        inputs: want_in,
+        outputs: want_out,
+    };
+    Ok((info, proto))
+}
+
+/// `name [d0, d1, ...] dtype` of a graph value, or what makes it unusable.
+fn describe(v: &pb::ValueInfoProto) -> (String, Option<Vec<usize>>, bool) {
+    use pb::tensor_shape_proto::dimension::Value as Dim;
+    use pb::type_proto::Value as Type;
+    let Some(Type::TensorType(t)) = v.r#type.as_ref().and_then(|t| t.value.as_ref()) else {
+        return (format!("{} (not a tensor)", v.name), None, false);
+    };
+    let float = t.elem_type == pb::tensor_proto::DataType::Float as i32;
+    let dims: Option<Vec<usize>> = t.shape.as_ref().and_then(|s| {
+        s.dim
+            .iter()
+            .map(|d| match d.value {
+                Some(Dim::DimValue(n)) if n >= 0 => Some(n as usize),
+                _ => None,
+            })
+            .collect()
+    });
+    let text = match &dims {
+        Some(d) => format!(
+            "{} {:?}{}",
+            v.name,
+            d,
+            if float { "" } else { " (not float32)" }
+        ),
+        None => format!("{} (dynamic shape)", v.name),
+    };
+    (text, dims, float)
+}
+
+fn check_graph_io(
+    path: &Path,
+    kind: &'static str,
+    got: &[&pb::ValueInfoProto],
+    want: &[TensorSpec],
+) -> Result<(), BundleError> {
+    let described: Vec<(String, Option<Vec<usize>>, bool)> =
+        got.iter().map(|v| describe(v)).collect();
+    let ok = got.len() == want.len()
+        && got
+            .iter()
+            .zip(&described)
+            .zip(want)
+            .all(|((v, d), w)| v.name == w.name && d.2 && d.1.as_deref() == Some(w.shape));
+    if ok {
+        return Ok(());
+    }
+    Err(BundleError::GraphIo {
+        path: path.to_path_buf(),
+        kind,
+        found: format!("{:?}", described.iter().map(|d| &d.0).collect::<Vec<_>>()),
+        expected: format!(
+            "{:?}",
+            want.iter()
+                .map(|w| format!("{} {:?}", w.name, w.shape))
+                .collect::<Vec<_>>()
+        ),
+    })
+}
+
+fn plan_part(
+    path: &Path,
+    inputs: &[TensorSpec],
+    proto: &pb::ModelProto,
+) -> Result<Plan, BundleError> {
+    let engine = |stage: &'static str| {
+        move |e: TractError| BundleError::Engine {
+            path: path.to_path_buf(),
+            stage,
+            message: format!("{e:#}"),
+        }
+    };
+    let mut model = tract_onnx::onnx()
+        .model_for_proto_model(proto)
+        .map_err(engine("loading"))?;
+    for (i, spec) in inputs.iter().enumerate() {
+        model
+            .set_input_fact(i, f32::fact(spec.shape).into())
+            .map_err(engine("typing"))?;
+    }
+    let typed = model.into_typed().map_err(engine("typing"))?;
+    let optimized = typed.into_optimized().map_err(engine("optimising"))?;
+    optimized.into_runnable().map_err(engine("planning"))
+}

@@ -1,0 +1,27 @@
+//! statedrive's vehicle runtime: load a model bundle, run the agent of
+//! "Addressing Limitations of State-Aware Imitation Learning for Autonomous
+//! Driving" on CPU at camera rate, in fixed memory.
+//!
+//! The modules, in the order a frame meets them:
+//!
+//! - [`contract`]: the fixed sizes, commands and part I/O shared with the
+//!   exporter (pure data);
+//! - [`manifest`]: `manifest.json` parsed and validated (pure);
+//! - [`bundle`]: files read, hashed, their ONNX I/O checked, tract plans made
+//!   (start-up only);
+//! - [`preprocess`]: camera frame → model input (allocation-free per frame);
+//! - [`policy`]: the [`policy::Policy`] trait and its data types;
+//! - [`tract_policy`]: the tract backend.
+//!
+//! Nothing in this crate panics on bad input: a bundle, frame or engine
+//! failure is an error value that names the file or field. After start-up,
+//! a policy step allocates nothing in this crate's code.
+#![deny(missing_docs)]
+#![forbid(unsafe_code)]
+
+pub mod bundle;
+pub mod contract;
+pub mod manifest;
+pub mod policy;
+pub mod preprocess;
+pub mod tract_policy;

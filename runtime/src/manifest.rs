@@ -1,0 +1,486 @@
+//! `manifest.json`: parse the bundle's manifest and validate it against the
+//! contract, before any file it names is opened.
+//!
+//! Owns the manifest's serde types and every structural rule: the format and
+//! its version, the model sizes the runtime's buffers are built for, the
+//! preprocessing, the state/CCM/stop/control orders, the command list, and,
+//! for every file, its role, hash syntax and declared I/O. Parsing is pure
+//! (`&str` in, validated [`Manifest`] out) so it can be fuzzed; it never
+//! panics, and every error names the field that was wrong.
+
+use std::collections::BTreeMap;
+
+use serde::Deserialize;
+
+use crate::contract::{
+    CCM_INPUT_ORDER, CONTROL_ORDER, Command, FORMAT, FORMAT_VERSION, IMAGE_HEIGHT, IMAGE_WIDTH,
+    Role, STATE_ORDER, STOP_ORDER, part_io,
+};
+
+/// A manifest that cannot be used, with the field that was wrong.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ManifestError {
+    /// Not JSON, or JSON of the wrong shape (serde names the field and line).
+    #[error("not a valid manifest: {0}")]
+    Syntax(String),
+    /// A format this runtime does not read.
+    #[error("field `{field}` is {found}; this runtime reads {expected}")]
+    Unsupported {
+        /// The field.
+        field: &'static str,
+        /// What the manifest says.
+        found: String,
+        /// What this runtime reads.
+        expected: String,
+    },
+    /// A field whose value breaks the contract.
+    #[error("field `{field}`: {problem}")]
+    Field {
+        /// The field, as a path (`files["left/stage1.onnx"].inputs`).
+        field: String,
+        /// What is wrong with it.
+        problem: String,
+    },
+}
+
+fn field(field: impl Into<String>, problem: impl Into<String>) -> ManifestError {
+    ManifestError::Field {
+        field: field.into(),
+        problem: problem.into(),
+    }
+}
+
+/// The model sizes the runtime checks (the rest of the config is kept as JSON).
+#[derive(Debug, Clone, Deserialize)]
+pub struct ModelInfo {
+    /// Model input width (200).
+    pub image_width: usize,
+    /// Model input height (88).
+    pub image_height: usize,
+    /// Transformer width D.
+    pub dim: usize,
+    /// Encoder layers per stage.
+    pub depth: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Width of one head.
+    pub dim_head: usize,
+    /// Encoder MLP width.
+    pub mlp_dim: usize,
+    /// Branches, in order.
+    pub commands: Vec<String>,
+}
+
+/// The resize step of the preprocessing.
+#[derive(Debug, Clone, Deserialize)]
+pub struct ResizeSpec {
+    /// Only `area` is defined.
+    pub method: String,
+    /// Output width.
+    pub width: usize,
+    /// Output height.
+    pub height: usize,
+}
+
+/// How a camera frame becomes the model's input (see `preprocess`).
+#[derive(Debug, Clone, Deserialize)]
+pub struct PreprocessingSpec {
+    /// The frame size the crop box is given for, `[W, H]`.
+    pub reference_size: [u32; 2],
+    /// `[left, top, right, bottom]` in reference pixels, right/bottom exclusive.
+    pub crop_box: [u32; 4],
+    /// Resize method and size.
+    pub resize: ResizeSpec,
+    /// Factor applied to 0–255 values (1/255).
+    pub scale: f32,
+    /// `RGB`.
+    pub channel_order: String,
+    /// `NCHW`.
+    pub layout: String,
+    /// `float32`.
+    pub dtype: String,
+}
+
+/// The state token's description.
+#[derive(Debug, Clone, Deserialize)]
+pub struct StateSpec {
+    /// Scalars in input order.
+    pub order: Vec<String>,
+    /// Their units.
+    pub units: Vec<String>,
+}
+
+/// The CCM's file and input order.
+#[derive(Debug, Clone, Deserialize)]
+pub struct CcmSpec {
+    /// Relative path of the CCM part.
+    pub file: String,
+    /// Its inputs, in order.
+    pub input_order: Vec<String>,
+}
+
+/// One branch: its command and its two stages.
+#[derive(Debug, Clone, Deserialize)]
+pub struct CommandSpec {
+    /// `follow_lane`, `left`, `right` or `straight`.
+    pub name: String,
+    /// CARLA code 2–5.
+    pub code: u8,
+    /// Relative path of stage 1.
+    pub stage1: String,
+    /// Relative path of stage 2.
+    pub stage2: String,
+}
+
+/// A tensor as the manifest declares it.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+pub struct TensorDecl {
+    /// Graph input/output name.
+    pub name: String,
+    /// Fixed shape.
+    pub shape: Vec<usize>,
+    /// `float32`.
+    pub dtype: String,
+}
+
+/// One file of the bundle.
+#[derive(Debug, Clone, Deserialize)]
+pub struct FileSpec {
+    /// `backbone`, `ccm`, `stage1` or `stage2`.
+    pub role: String,
+    /// The branch a stage belongs to.
+    pub command: Option<String>,
+    /// Lowercase hex sha256 of the file's bytes.
+    pub sha256: String,
+    /// File size.
+    pub bytes: u64,
+    /// Scalar parameters of the part (as counted by torch at export).
+    pub parameters: u64,
+    /// Graph inputs.
+    pub inputs: Vec<TensorDecl>,
+    /// Graph outputs.
+    pub outputs: Vec<TensorDecl>,
+}
+
+/// A parsed, validated `manifest.json`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Manifest {
+    /// `statedrive-bundle`.
+    pub format: String,
+    /// 1.
+    pub format_version: u32,
+    /// ONNX opset of every part.
+    pub opset: i64,
+    /// Model sizes.
+    pub model: ModelInfo,
+    /// Image preprocessing.
+    pub preprocessing: PreprocessingSpec,
+    /// State token.
+    pub state: StateSpec,
+    /// CCM.
+    pub ccm: CcmSpec,
+    /// Stop outputs' order.
+    pub stop_order: Vec<String>,
+    /// Control outputs' order.
+    pub control_order: Vec<String>,
+    /// Feature map `[H_f, W_f]`.
+    pub feature_map: [usize; 2],
+    /// Relative path of the backbone.
+    pub backbone: String,
+    /// Branches.
+    pub commands: Vec<CommandSpec>,
+    /// Every file, by relative path.
+    pub files: BTreeMap<String, FileSpec>,
+    /// Where the weights came from (seed or checkpoint, package versions).
+    pub provenance: serde_json::Value,
+}
+
+/// One file the runtime will load: its path, role and branch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PartRef {
+    /// Relative path inside the bundle.
+    pub path: String,
+    /// What it is.
+    pub role: Role,
+    /// The branch, for stages.
+    pub command: Option<Command>,
+}
+
+impl Manifest {
+    /// Parse and validate a manifest's text.
+    pub fn parse(text: &str) -> Result<Manifest, ManifestError> {
+        // Check the format first, so that a future version gets a version
+        // error rather than a confusing schema error.
+        let head: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| ManifestError::Syntax(e.to_string()))?;
+        match head.get("format").and_then(|v| v.as_str()) {
+            Some(FORMAT) => {}
+            other => {
+                return Err(ManifestError::Unsupported {
+                    field: "format",
+                    found: format!("{other:?}"),
+                    expected: format!("{FORMAT:?}"),
+                });
+            }
+        }
+        match head.get("format_version").and_then(|v| v.as_u64()) {
+            Some(v) if v == u64::from(FORMAT_VERSION) => {}
+            _ => {
+                return Err(ManifestError::Unsupported {
+                    field: "format_version",
+                    found: head
+                        .get("format_version")
+                        .map_or("missing".into(), |v| v.to_string()),
+                    expected: FORMAT_VERSION.to_string(),
+                });
+            }
+        }
+        let m: Manifest =
+            serde_json::from_value(head).map_err(|e| ManifestError::Syntax(e.to_string()))?;
+        m.validate()?;
+        Ok(m)
+    }
+
+    /// The branches, in manifest order, as typed commands.
+    pub fn branch_commands(&self) -> impl Iterator<Item = Command> + '_ {
+        self.commands
+            .iter()
+            .filter_map(|c| Command::from_name(&c.name))
+    }
+
+    /// Every file the runtime loads, in load order.
+    pub fn parts(&self) -> Vec<PartRef> {
+        let mut out = vec![
+            PartRef {
+                path: self.backbone.clone(),
+                role: Role::Backbone,
+                command: None,
+            },
+            PartRef {
+                path: self.ccm.file.clone(),
+                role: Role::Ccm,
+                command: None,
+            },
+        ];
+        for c in &self.commands {
+            let command = Command::from_name(&c.name);
+            out.push(PartRef {
+                path: c.stage1.clone(),
+                role: Role::Stage1,
+                command,
+            });
+            out.push(PartRef {
+                path: c.stage2.clone(),
+                role: Role::Stage2,
+                command,
+            });
+        }
+        out
+    }
+
+    fn validate(&self) -> Result<(), ManifestError> {
+        let m = &self.model;
+        if (m.image_width, m.image_height) != (IMAGE_WIDTH, IMAGE_HEIGHT) {
+            return Err(field(
+                "model.image_width/image_height",
+                format!(
+                    "{}x{}; this runtime is built for {IMAGE_WIDTH}x{IMAGE_HEIGHT}",
+                    m.image_width, m.image_height
+                ),
+            ));
+        }
+        if self.feature_map != [4, 18] {
+            return Err(field(
+                "feature_map",
+                format!("{:?}; this runtime is built for [4, 18]", self.feature_map),
+            ));
+        }
+        self.validate_preprocessing()?;
+        check_order("state.order", &self.state.order, &STATE_ORDER)?;
+        check_order("ccm.input_order", &self.ccm.input_order, &CCM_INPUT_ORDER)?;
+        check_order("stop_order", &self.stop_order, &STOP_ORDER)?;
+        check_order("control_order", &self.control_order, &CONTROL_ORDER)?;
+        if self.state.units.first().map(String::as_str) != Some("m/s") {
+            return Err(field("state.units", "speed must be in m/s"));
+        }
+        if self.commands.is_empty() {
+            return Err(field("commands", "no branch"));
+        }
+        let mut seen = Vec::with_capacity(self.commands.len());
+        for (i, c) in self.commands.iter().enumerate() {
+            let Some(command) = Command::from_name(&c.name) else {
+                return Err(field(
+                    format!("commands[{i}].name"),
+                    format!("unknown command {:?}", c.name),
+                ));
+            };
+            if c.code != command.code() {
+                return Err(field(
+                    format!("commands[{i}].code"),
+                    format!("{} for {}, expected {}", c.code, c.name, command.code()),
+                ));
+            }
+            if seen.contains(&command) {
+                return Err(field(
+                    format!("commands[{i}].name"),
+                    format!("{} listed twice", c.name),
+                ));
+            }
+            seen.push(command);
+        }
+        let names: Vec<&str> = self.commands.iter().map(|c| c.name.as_str()).collect();
+        if m.commands
+            .iter()
+            .map(String::as_str)
+            .ne(names.iter().copied())
+        {
+            return Err(field(
+                "model.commands",
+                format!("{:?} differs from `commands` {names:?}", m.commands),
+            ));
+        }
+        let parts = self.parts();
+        for part in &parts {
+            check_relative(&part.path)?;
+        }
+        let expected: Vec<&str> = parts.iter().map(|p| p.path.as_str()).collect();
+        for name in self.files.keys() {
+            if !expected.contains(&name.as_str()) {
+                return Err(field(
+                    format!("files[{name:?}]"),
+                    "not a part of this bundle",
+                ));
+            }
+        }
+        for part in &parts {
+            let where_ = format!("files[{:?}]", part.path);
+            let Some(f) = self.files.get(&part.path) else {
+                return Err(field(where_, "missing"));
+            };
+            if f.role != part.role.name() {
+                return Err(field(
+                    format!("{where_}.role"),
+                    format!("{:?}, expected {:?}", f.role, part.role.name()),
+                ));
+            }
+            let want_cmd = part.command.map(|c| c.name().to_string());
+            if f.command != want_cmd {
+                return Err(field(
+                    format!("{where_}.command"),
+                    format!("{:?}, expected {:?}", f.command, want_cmd),
+                ));
+            }
+            if f.sha256.len() != 64
+                || !f
+                    .sha256
+                    .bytes()
+                    .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+            {
+                return Err(field(
+                    format!("{where_}.sha256"),
+                    "not 64 lowercase hex digits",
+                ));
+            }
+            let (ins, outs) = part_io(part.role);
+            check_decls(&format!("{where_}.inputs"), &f.inputs, ins)?;
+            check_decls(&format!("{where_}.outputs"), &f.outputs, outs)?;
+        }
+        Ok(())
+    }
+
+    fn validate_preprocessing(&self) -> Result<(), ManifestError> {
+        let p = &self.preprocessing;
+        if p.resize.method != "area" {
+            return Err(field(
+                "preprocessing.resize.method",
+                format!("{:?}; only \"area\" is defined", p.resize.method),
+            ));
+        }
+        if (p.resize.width, p.resize.height) != (IMAGE_WIDTH, IMAGE_HEIGHT) {
+            return Err(field(
+                "preprocessing.resize",
+                format!(
+                    "{}x{}, the model takes {IMAGE_WIDTH}x{IMAGE_HEIGHT}",
+                    p.resize.width, p.resize.height
+                ),
+            ));
+        }
+        let [rw, rh] = p.reference_size;
+        let [l, t, r, b] = p.crop_box;
+        if rw == 0 || rh == 0 || l >= r || t >= b || r > rw || b > rh {
+            return Err(field(
+                "preprocessing.crop_box",
+                format!(
+                    "{:?} is empty or outside the reference size {rw}x{rh}",
+                    p.crop_box
+                ),
+            ));
+        }
+        if !(p.scale.is_finite() && p.scale > 0.0) {
+            return Err(field(
+                "preprocessing.scale",
+                format!("{} is not a positive number", p.scale),
+            ));
+        }
+        for (name, got, want) in [
+            ("preprocessing.channel_order", &p.channel_order, "RGB"),
+            ("preprocessing.layout", &p.layout, "NCHW"),
+            ("preprocessing.dtype", &p.dtype, "float32"),
+        ] {
+            if got != want {
+                return Err(field(name, format!("{got:?}, expected {want:?}")));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn check_order(name: &str, got: &[String], want: &[&str]) -> Result<(), ManifestError> {
+    if got.iter().map(String::as_str).ne(want.iter().copied()) {
+        return Err(field(name, format!("{got:?}, expected {want:?}")));
+    }
+    Ok(())
+}
+
+fn check_relative(path: &str) -> Result<(), ManifestError> {
+    let p = std::path::Path::new(path);
+    let ok = !path.is_empty()
+        && p.components()
+            .all(|c| matches!(c, std::path::Component::Normal(_)));
+    if ok {
+        Ok(())
+    } else {
+        Err(field(
+            format!("files[{path:?}]"),
+            "must be a relative path inside the bundle",
+        ))
+    }
+}
+
+fn check_decls(
+    where_: &str,
+    got: &[TensorDecl],
+    want: &[crate::contract::TensorSpec],
+) -> Result<(), ManifestError> {
+    let same = got.len() == want.len()
+        && got
+            .iter()
+            .zip(want)
+            .all(|(g, w)| g.name == w.name && g.shape == w.shape && g.dtype == "float32");
+    if same {
+        Ok(())
+    } else {
+        let want: Vec<String> = want
+            .iter()
+            .map(|w| format!("{} {:?} float32", w.name, w.shape))
+            .collect();
+        let got: Vec<String> = got
+            .iter()
+            .map(|g| format!("{} {:?} {}", g.name, g.shape, g.dtype))
+            .collect();
+        Err(field(
+            where_,
+            format!("{got:?}, the contract says {want:?}"),
+        ))
+    }
+}

@@ -1,0 +1,135 @@
+//! The inference backend's interface: one camera frame and the vehicle state
+//! in, the commanded branch's stop signals, controls and attention maps out.
+//!
+//! Owns the [`Policy`] trait and its plain-data input and output types, so the
+//! control loop can run on the tract backend ([`crate::tract_policy`]), on a
+//! scripted policy in tests, or in benches without I/O. Implementations write
+//! into a caller's [`PolicyOutput`] (fixed arrays, no allocation by the
+//! caller's side) and return errors rather than panic.
+
+use core::time::Duration;
+
+use crate::contract::{Command, STATE_LEN, STOP_LEN, TOKENS};
+use crate::preprocess::{Frame, PreprocessError};
+
+/// The state token's four scalars: the vehicle speed now and the controls
+/// applied at the previous tick (the paper's t − 1).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct VehicleState {
+    /// Forward speed, m/s.
+    pub speed: f32,
+    /// Steer applied at t − 1, [−1, 1].
+    pub steer: f32,
+    /// Throttle applied at t − 1, [0, 1].
+    pub throttle: f32,
+    /// Brake applied at t − 1, [0, 1].
+    pub brake: f32,
+}
+
+impl VehicleState {
+    /// In the bundle's state order: speed, steer, throttle, brake.
+    pub const fn to_array(self) -> [f32; STATE_LEN] {
+        [self.speed, self.steer, self.throttle, self.brake]
+    }
+}
+
+/// One frame's input.
+#[derive(Debug, Clone, Copy)]
+pub struct PolicyInput<'a> {
+    /// The camera frame, RGB24 at the camera's size.
+    pub frame: Frame<'a>,
+    /// The state token.
+    pub state: VehicleState,
+    /// The branch to run.
+    pub command: Command,
+}
+
+/// Wall time of each part of one step (telemetry only).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PartTimings {
+    /// Crop, resize, scale.
+    pub preprocess: Duration,
+    /// Backbone.
+    pub backbone: Duration,
+    /// Stage 1 of the commanded branch.
+    pub stage1: Duration,
+    /// Stage 2 of the commanded branch.
+    pub stage2: Duration,
+}
+
+impl PartTimings {
+    /// Sum of the parts.
+    pub fn total(&self) -> Duration {
+        self.preprocess + self.backbone + self.stage1 + self.stage2
+    }
+}
+
+/// One frame's raw output (before the guard).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyOutput {
+    /// Stop intentions: traffic light, pedestrian, vehicle (1 = stop).
+    pub stop: [f32; STOP_LEN],
+    /// Steer, [−1, 1].
+    pub steer: f32,
+    /// Throttle, [0, 1].
+    pub throttle: f32,
+    /// Brake, [0, 1].
+    pub brake: f32,
+    /// Stage 1's state-token attention over the 72 visual tokens.
+    pub attention1: [f32; TOKENS],
+    /// Stage 2's state-token attention over the 72 visual tokens.
+    pub attention2: [f32; TOKENS],
+    /// Time per part.
+    pub timings: PartTimings,
+}
+
+impl Default for PolicyOutput {
+    fn default() -> Self {
+        PolicyOutput {
+            stop: [0.0; STOP_LEN],
+            steer: 0.0,
+            throttle: 0.0,
+            brake: 0.0,
+            attention1: [0.0; TOKENS],
+            attention2: [0.0; TOKENS],
+            timings: PartTimings::default(),
+        }
+    }
+}
+
+/// Why a policy step failed.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    /// The frame could not be preprocessed.
+    #[error(transparent)]
+    Frame(#[from] PreprocessError),
+    /// The bundle has no branch for this command.
+    #[error("the bundle has no branch for command {0}")]
+    MissingBranch(Command),
+    /// The inference engine failed on a part.
+    #[error("{part}: inference failed: {message}")]
+    Engine {
+        /// The bundle file.
+        part: String,
+        /// The engine's message.
+        message: String,
+    },
+}
+
+/// An inference backend for the agent.
+pub trait Policy {
+    /// Run the commanded branch on one frame, writing every output into `out`.
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError>;
+
+    /// The CCM: predicted speed at t + 1 (m/s) for these controls at speed `speed`.
+    fn next_speed(
+        &mut self,
+        steer: f32,
+        throttle: f32,
+        brake: f32,
+        speed: f32,
+    ) -> Result<f32, PolicyError>;
+
+    /// Whether the policy has a branch for `command`.
+    fn has_branch(&self, command: Command) -> bool;
+}

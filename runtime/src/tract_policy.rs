@@ -1,0 +1,280 @@
+//! The tract implementation of [`Policy`]: every part's state spawned once at
+//! start, inputs written into tensors allocated at start, only the commanded
+//! branch run per frame.
+//!
+//! Owns the per-frame chain backbone → stage 1 → stage 2 of one branch, and
+//! the CCM. Start-up ([`TractPolicy::new`]) allocates everything our code
+//! uses; a step then allocates nothing in our code (the counting-allocator
+//! test holds it to that). tract itself allocates inside each run (a fixed
+//! number of blocks, the same every frame: the README reports the figure);
+//! the vehicle binary runs on a fixed heap for that reason. Switching
+//! command between frames only selects another branch's already spawned
+//! states. The parts are timed with the monotonic clock for telemetry; the
+//! times never feed a decision. Never panics: engine failures are errors.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use tract_onnx::prelude::*;
+
+use crate::bundle::{PlannedPart, Plans};
+use crate::contract::{CONTROL_LEN, Command, IMAGE_HEIGHT, IMAGE_WIDTH, STOP_LEN, TOKENS};
+use crate::manifest::PreprocessingSpec;
+use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+use crate::preprocess::{Frame, Preprocessor};
+
+/// Called with `true` before and `false` after each engine run; lets a test
+/// attribute allocations to tract rather than to our code. A no-op by default.
+pub type EngineHook = fn(bool);
+
+fn no_hook(_: bool) {}
+
+struct Part {
+    path: String,
+    state: TypedSimpleState,
+}
+
+impl Part {
+    fn spawn(part: &PlannedPart) -> Result<Part, PolicyError> {
+        let state = part.plan.spawn().map_err(|e| PolicyError::Engine {
+            part: part.path.clone(),
+            message: format!("{e:#}"),
+        })?;
+        Ok(Part {
+            path: part.path.clone(),
+            state,
+        })
+    }
+
+    fn run(&mut self, inputs: TVec<TValue>, hook: EngineHook) -> Result<TVec<TValue>, PolicyError> {
+        hook(true);
+        let result = self.state.run(inputs);
+        hook(false);
+        result.map_err(|e| self.error(e))
+    }
+
+    fn error(&self, e: TractError) -> PolicyError {
+        PolicyError::Engine {
+            part: self.path.clone(),
+            message: format!("{e:#}"),
+        }
+    }
+}
+
+struct Branch {
+    stage1: Part,
+    stage2: Part,
+}
+
+/// A buffer we own and hand to tract by reference count; tract drops its
+/// reference at the end of each run, so we can write it again without
+/// allocating.
+struct Input {
+    name: &'static str,
+    tensor: Arc<Tensor>,
+}
+
+impl Input {
+    fn zeros(name: &'static str, shape: &[usize]) -> Result<Input, PolicyError> {
+        let tensor = Tensor::zero::<f32>(shape).map_err(|e| PolicyError::Engine {
+            part: name.into(),
+            message: format!("{e:#}"),
+        })?;
+        Ok(Input {
+            name,
+            tensor: Arc::new(tensor),
+        })
+    }
+
+    /// Write the buffer in place through `f`, once tract has let go of it.
+    fn write<R>(&mut self, f: impl FnOnce(&mut [f32]) -> R) -> Result<R, PolicyError> {
+        let name = self.name;
+        let busy = |why: &str| PolicyError::Engine {
+            part: name.into(),
+            message: format!("input buffer {why}"),
+        };
+        let tensor =
+            Arc::get_mut(&mut self.tensor).ok_or_else(|| busy("still held by the engine"))?;
+        let mut view = tensor
+            .try_as_plain_ram_mut()
+            .map_err(|_| busy("is not in plain memory"))?;
+        let slice = view
+            .as_slice_mut::<f32>()
+            .map_err(|_| busy("is not float32"))?;
+        Ok(f(slice))
+    }
+
+    fn read(&self) -> &[f32] {
+        self.tensor
+            .as_plain_ram()
+            .and_then(|v| v.as_slice::<f32>().ok())
+            .unwrap_or(&[])
+    }
+
+    fn value(&self) -> TValue {
+        TValue::from_const(Arc::clone(&self.tensor))
+    }
+}
+
+fn copy_out(part: &Part, value: &TValue, dst: &mut [f32]) -> Result<(), PolicyError> {
+    let src = value
+        .try_as_plain_ram()
+        .and_then(|v| v.as_slice::<f32>())
+        .map_err(|e| part.error(e))?;
+    if src.len() != dst.len() {
+        return Err(PolicyError::Engine {
+            part: part.path.clone(),
+            message: format!("output holds {} values, expected {}", src.len(), dst.len()),
+        });
+    }
+    dst.copy_from_slice(src);
+    Ok(())
+}
+
+/// The agent on tract: one spawned state per part, buffers from start.
+pub struct TractPolicy {
+    backbone: Part,
+    ccm: Part,
+    branches: [Option<Branch>; 4],
+    preprocessor: Preprocessor,
+    image: Input,
+    state: Input,
+    ccm_input: Input,
+    hook: EngineHook,
+}
+
+impl TractPolicy {
+    /// Spawn every part's state and allocate every buffer, for frames of
+    /// `camera_width × camera_height`.
+    pub fn new(
+        plans: &Plans,
+        preprocessing: &PreprocessingSpec,
+        camera_width: usize,
+        camera_height: usize,
+    ) -> Result<TractPolicy, PolicyError> {
+        let mut branches: [Option<Branch>; 4] = [None, None, None, None];
+        for (command, s1, s2) in &plans.branches {
+            branches[command.index()] = Some(Branch {
+                stage1: Part::spawn(s1)?,
+                stage2: Part::spawn(s2)?,
+            });
+        }
+        Ok(TractPolicy {
+            backbone: Part::spawn(&plans.backbone)?,
+            ccm: Part::spawn(&plans.ccm)?,
+            branches,
+            preprocessor: Preprocessor::new(preprocessing, camera_width, camera_height)?,
+            image: Input::zeros("image", &[1, 3, IMAGE_HEIGHT, IMAGE_WIDTH])?,
+            state: Input::zeros("state", &[1, 4])?,
+            ccm_input: Input::zeros("ccm_input", &[1, 4])?,
+            hook: no_hook,
+        })
+    }
+
+    /// Install an [`EngineHook`] (tests use it to attribute allocations).
+    pub fn with_engine_hook(mut self, hook: EngineHook) -> TractPolicy {
+        self.hook = hook;
+        self
+    }
+
+    /// The camera size this policy was built for.
+    pub fn camera_size(&self) -> (usize, usize) {
+        self.preprocessor.frame_size()
+    }
+
+    /// Preprocess `frame` into the image input tensor (no allocation).
+    pub fn preprocess(&mut self, frame: Frame<'_>) -> Result<(), PolicyError> {
+        let pre = &mut self.preprocessor;
+        self.image.write(|out| pre.run(frame, out))??;
+        Ok(())
+    }
+
+    /// The preprocessed image input (after [`TractPolicy::preprocess`]).
+    pub fn input_image(&self) -> &[f32] {
+        self.image.read()
+    }
+
+    /// Run the chain on the image already in the input tensor.
+    fn run_chain(
+        &mut self,
+        input: &PolicyInput<'_>,
+        out: &mut PolicyOutput,
+        t0: Instant,
+    ) -> Result<(), PolicyError> {
+        let hook = self.hook;
+        let branch = self.branches[input.command.index()]
+            .as_mut()
+            .ok_or(PolicyError::MissingBranch(input.command))?;
+        let state = input.state.to_array();
+        self.state.write(|buf| buf.copy_from_slice(&state))?;
+
+        let t1 = Instant::now();
+        let mut features = self.backbone.run(tvec!(self.image.value()), hook)?;
+        if features.len() != 1 {
+            return Err(self.backbone.error(anyhow::anyhow!("expected 1 output")));
+        }
+        let features = features.swap_remove(0);
+
+        let t2 = Instant::now();
+        let mut s1 = branch
+            .stage1
+            .run(tvec!(features, self.state.value()), hook)?;
+        if s1.len() != 3 {
+            return Err(branch.stage1.error(anyhow::anyhow!("expected 3 outputs")));
+        }
+        copy_out(&branch.stage1, &s1[1], &mut out.stop)?;
+        copy_out(&branch.stage1, &s1[2], &mut out.attention1)?;
+        let seq = s1.swap_remove(0);
+
+        let t3 = Instant::now();
+        let s2 = branch.stage2.run(tvec!(seq), hook)?;
+        if s2.len() != 2 {
+            return Err(branch.stage2.error(anyhow::anyhow!("expected 2 outputs")));
+        }
+        let mut controls = [0.0f32; CONTROL_LEN];
+        copy_out(&branch.stage2, &s2[0], &mut controls)?;
+        copy_out(&branch.stage2, &s2[1], &mut out.attention2)?;
+        [out.steer, out.throttle, out.brake] = controls;
+        drop(s2);
+        let t4 = Instant::now();
+
+        out.timings.preprocess = t1 - t0;
+        out.timings.backbone = t2 - t1;
+        out.timings.stage1 = t3 - t2;
+        out.timings.stage2 = t4 - t3;
+        Ok(())
+    }
+}
+
+impl Policy for TractPolicy {
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        let t0 = Instant::now();
+        self.preprocess(input.frame)?;
+        self.run_chain(input, out, t0)
+    }
+
+    fn next_speed(
+        &mut self,
+        steer: f32,
+        throttle: f32,
+        brake: f32,
+        speed: f32,
+    ) -> Result<f32, PolicyError> {
+        let values = [steer, throttle, brake, speed];
+        self.ccm_input.write(|buf| buf.copy_from_slice(&values))?;
+        let out = self.ccm.run(tvec!(self.ccm_input.value()), self.hook)?;
+        let first = out
+            .first()
+            .ok_or_else(|| self.ccm.error(anyhow::anyhow!("no output")))?;
+        let mut v = [0.0f32; 1];
+        copy_out(&self.ccm, first, &mut v)?;
+        Ok(v[0])
+    }
+
+    fn has_branch(&self, command: Command) -> bool {
+        self.branches[command.index()].is_some()
+    }
+}
+
+// Keep the sizes the output arrays rely on tied to the contract.
+const _: () = assert!(STOP_LEN == 3 && TOKENS == 72);

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Every test of statedrive, on a fresh machine or a warm one: the README's test command.
+#
+# Installs what the tests need (the Python environment, see setup-python.sh),
+# then runs the training side's pytest suite and the Rust workspace's tests,
+# including the integration tests that call the exporter. Cargo's target
+# folder defaults to $STATEDRIVE_CACHE/target, outside the checkout, so reruns
+# and fresh clones on the same machine build warm.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$root"
+cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
+export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
+
+venv=$(scripts/setup-python.sh)
+export STATEDRIVE_EXPORT=$venv/bin/statedrive-export
+export STATEDRIVE_PYTHON=$venv/bin/python
+
+echo "== training side: pytest (export/tests)"
+"$venv/bin/python" -m pytest -q export/tests
+
+echo "== vehicle side: cargo test (workspace, release, with the exporter tests)"
+cargo test --release --workspace --features statedrive/exporter-tests
