@@ -13,15 +13,20 @@
 //! - [`policy`]: the [`policy::Policy`] trait and its data types;
 //! - [`tract_policy`]: the tract backend.
 //!
+//! `bundle` and `tract_policy` need the default `tract` feature; the rest is
+//! pure and builds without it (the fuzz targets do).
+//!
 //! Nothing in this crate panics on bad input: a bundle, frame or engine
 //! failure is an error value that names the file or field. After start-up,
 //! a policy step allocates nothing in this crate's code.
 #![deny(missing_docs)]
 #![forbid(unsafe_code)]
 
+#[cfg(feature = "tract")]
 pub mod bundle;
 pub mod contract;
 pub mod manifest;
 pub mod policy;
 pub mod preprocess;
+#[cfg(feature = "tract")]
 pub mod tract_policy;

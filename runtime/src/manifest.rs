@@ -484,3 +484,271 @@ fn check_decls(
         ))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::{Value, json};
+
+    fn decls(specs: &[crate::contract::TensorSpec]) -> Value {
+        specs
+            .iter()
+            .map(|s| json!({"name": s.name, "shape": s.shape, "dtype": "float32"}))
+            .collect()
+    }
+
+    /// A valid manifest built from the contract, as the exporter writes it.
+    fn valid() -> Value {
+        let mut files = serde_json::Map::new();
+        let mut entry = |path: String, role: Role, command: Option<&str>| {
+            let (ins, outs) = part_io(role);
+            files.insert(
+                path,
+                json!({"role": role.name(), "command": command, "sha256": "ab".repeat(32),
+                       "bytes": 10, "parameters": 5, "inputs": decls(ins), "outputs": decls(outs)}),
+            );
+        };
+        entry("backbone.onnx".into(), Role::Backbone, None);
+        entry("ccm.onnx".into(), Role::Ccm, None);
+        let mut commands = Vec::new();
+        for c in Command::ALL {
+            entry(
+                format!("{}/stage1.onnx", c.name()),
+                Role::Stage1,
+                Some(c.name()),
+            );
+            entry(
+                format!("{}/stage2.onnx", c.name()),
+                Role::Stage2,
+                Some(c.name()),
+            );
+            commands.push(json!({"name": c.name(), "code": c.code(),
+                "stage1": format!("{}/stage1.onnx", c.name()), "stage2": format!("{}/stage2.onnx", c.name())}));
+        }
+        json!({
+            "format": "statedrive-bundle", "format_version": 1, "opset": 18,
+            "model": {"image_width": 200, "image_height": 88, "dim": 64, "depth": 4, "heads": 3,
+                      "dim_head": 64, "mlp_dim": 128, "commands": ["follow_lane", "left", "right", "straight"]},
+            "preprocessing": {"reference_size": [800, 600], "crop_box": [0, 90, 800, 485],
+                "resize": {"method": "area", "width": 200, "height": 88}, "scale": 1.0 / 255.0,
+                "channel_order": "RGB", "layout": "NCHW", "dtype": "float32"},
+            "state": {"order": ["speed", "steer", "throttle", "brake"], "units": ["m/s", "1", "1", "1"]},
+            "ccm": {"file": "ccm.onnx", "input_order": ["steer", "throttle", "brake", "speed"]},
+            "stop_order": ["traffic_light", "pedestrian", "vehicle"],
+            "control_order": ["steer", "throttle", "brake"],
+            "feature_map": [4, 18],
+            "backbone": "backbone.onnx",
+            "commands": commands,
+            "files": files,
+            "provenance": {"source": "init", "seed": 0},
+        })
+    }
+
+    fn parse(v: &Value) -> Result<Manifest, ManifestError> {
+        Manifest::parse(&v.to_string())
+    }
+
+    fn field_of(e: ManifestError) -> String {
+        match e {
+            ManifestError::Field { field, .. } => field,
+            ManifestError::Unsupported { field, .. } => field.to_string(),
+            ManifestError::Syntax(s) => s,
+        }
+    }
+
+    #[test]
+    fn the_exporters_layout_parses() {
+        let m = parse(&valid()).unwrap();
+        assert_eq!(m.parts().len(), 10);
+        assert_eq!(m.branch_commands().collect::<Vec<_>>(), Command::ALL);
+    }
+
+    #[test]
+    fn each_broken_field_is_named() {
+        type Edit = Box<dyn Fn(&mut Value)>;
+        let cases: Vec<(&str, Edit)> = vec![
+            ("format", Box::new(|m| m["format"] = json!("onnx-zip"))),
+            (
+                "format_version",
+                Box::new(|m| m["format_version"] = json!(2)),
+            ),
+            (
+                "format_version",
+                Box::new(|m| m["format_version"] = json!("1")),
+            ),
+            (
+                "model.image_width/image_height",
+                Box::new(|m| m["model"]["image_width"] = json!(320)),
+            ),
+            (
+                "feature_map",
+                Box::new(|m| m["feature_map"] = json!([5, 18])),
+            ),
+            (
+                "preprocessing.resize.method",
+                Box::new(|m| m["preprocessing"]["resize"]["method"] = json!("bilinear")),
+            ),
+            (
+                "preprocessing.crop_box",
+                Box::new(|m| m["preprocessing"]["crop_box"] = json!([0, 500, 800, 485])),
+            ),
+            (
+                "preprocessing.scale",
+                Box::new(|m| m["preprocessing"]["scale"] = json!(-1.0)),
+            ),
+            (
+                "preprocessing.layout",
+                Box::new(|m| m["preprocessing"]["layout"] = json!("NHWC")),
+            ),
+            (
+                "state.order",
+                Box::new(|m| m["state"]["order"] = json!(["steer", "speed", "throttle", "brake"])),
+            ),
+            (
+                "state.units",
+                Box::new(|m| m["state"]["units"][0] = json!("km/h")),
+            ),
+            (
+                "ccm.input_order",
+                Box::new(|m| m["ccm"]["input_order"][3] = json!("accel")),
+            ),
+            (
+                "commands[1].code",
+                Box::new(|m| m["commands"][1]["code"] = json!(7)),
+            ),
+            (
+                "commands[2].name",
+                Box::new(|m| m["commands"][2]["name"] = json!("u_turn")),
+            ),
+            (
+                r#"files["left/stage2.onnx"]"#,
+                Box::new(|m| {
+                    m["files"]
+                        .as_object_mut()
+                        .unwrap()
+                        .remove("left/stage2.onnx");
+                }),
+            ),
+            (
+                r#"files["extra.onnx"]"#,
+                Box::new(|m| {
+                    let e = m["files"]["ccm.onnx"].clone();
+                    m["files"]["extra.onnx"] = e;
+                }),
+            ),
+            (
+                r#"files["ccm.onnx"].sha256"#,
+                Box::new(|m| m["files"]["ccm.onnx"]["sha256"] = json!("ABC")),
+            ),
+            (
+                r#"files["ccm.onnx"].role"#,
+                Box::new(|m| m["files"]["ccm.onnx"]["role"] = json!("stage1")),
+            ),
+            (
+                r#"files["right/stage1.onnx"].command"#,
+                Box::new(|m| m["files"]["right/stage1.onnx"]["command"] = json!("left")),
+            ),
+            (
+                r#"files["backbone.onnx"].inputs"#,
+                Box::new(|m| {
+                    m["files"]["backbone.onnx"]["inputs"][0]["shape"] = json!([1, 3, 88, 201])
+                }),
+            ),
+            (
+                r#"files["left/stage1.onnx"].outputs"#,
+                Box::new(|m| {
+                    m["files"]["left/stage1.onnx"]["outputs"][0]["name"] = json!("sequence")
+                }),
+            ),
+            (
+                r#"files["../../etc/passwd"]"#,
+                Box::new(|m| m["backbone"] = json!("../../etc/passwd")),
+            ),
+        ];
+        for (want, edit) in cases {
+            let mut m = valid();
+            edit(&mut m);
+            let got = field_of(parse(&m).unwrap_err());
+            assert!(
+                got.contains(want),
+                "expected an error naming {want}, got {got}"
+            );
+        }
+    }
+
+    #[test]
+    fn missing_fields_and_garbage_are_syntax_errors_naming_the_field() {
+        let mut m = valid();
+        m["files"]["ccm.onnx"]
+            .as_object_mut()
+            .unwrap()
+            .remove("sha256");
+        let e = parse(&m).unwrap_err().to_string();
+        assert!(e.contains("sha256"), "{e}");
+        for text in ["", "[]", "{", "null", "{\"format\": 3}", "\u{0}"] {
+            assert!(Manifest::parse(text).is_err(), "{text:?} parsed");
+        }
+    }
+
+    /// Every JSON pointer of a value's leaves and inner nodes.
+    fn pointers(v: &Value, at: String, out: &mut Vec<String>) {
+        out.push(at.clone());
+        match v {
+            Value::Object(m) => {
+                for (k, c) in m {
+                    pointers(
+                        c,
+                        format!("{at}/{}", k.replace('~', "~0").replace('/', "~1")),
+                        out,
+                    );
+                }
+            }
+            Value::Array(a) => {
+                for (i, c) in a.iter().enumerate() {
+                    pointers(c, format!("{at}/{i}"), out);
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn arb_json() -> impl proptest::strategy::Strategy<Value = Value> {
+        use proptest::prelude::*;
+        prop_oneof![
+            Just(Value::Null),
+            any::<bool>().prop_map(Value::from),
+            any::<i64>().prop_map(Value::from),
+            any::<u64>().prop_map(Value::from),
+            any::<f64>()
+                .prop_map(|f| serde_json::Number::from_f64(f).map_or(Value::Null, Value::Number)),
+            ".{0,12}".prop_map(Value::from),
+            proptest::collection::vec(any::<u32>().prop_map(Value::from), 0..6)
+                .prop_map(Value::from),
+            Just(json!({})),
+        ]
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn parse_never_panics_on_arbitrary_text(text in ".{0,400}") {
+            let _ = Manifest::parse(&text);
+        }
+
+        #[test]
+        fn parse_never_panics_on_mutated_manifests(pick in proptest::prelude::any::<usize>(), value in arb_json()) {
+            let mut m = valid();
+            let mut all = Vec::new();
+            pointers(&m, String::new(), &mut all);
+            let at = &all[pick % all.len()];
+            if at.is_empty() {
+                m = value;
+            } else if let Some(slot) = m.pointer_mut(at) {
+                *slot = value;
+            }
+            if let Ok(parsed) = parse(&m) {
+                // Whatever survives validation still describes all ten parts.
+                proptest::prop_assert_eq!(parsed.parts().len(), 10);
+            }
+        }
+    }
+}

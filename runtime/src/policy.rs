@@ -9,7 +9,7 @@
 
 use core::time::Duration;
 
-use crate::contract::{Command, STATE_LEN, STOP_LEN, TOKENS};
+use crate::contract::{Command, STATE_LEN, STATE_ORDER, STOP_LEN, TOKENS};
 use crate::preprocess::{Frame, PreprocessError};
 
 /// The state token's four scalars: the vehicle speed now and the controls
@@ -30,6 +30,18 @@ impl VehicleState {
     /// In the bundle's state order: speed, steer, throttle, brake.
     pub const fn to_array(self) -> [f32; STATE_LEN] {
         [self.speed, self.steer, self.throttle, self.brake]
+    }
+
+    /// The state, or the first non-finite field as an error. Finite values
+    /// outside their usual range are passed on as they are: the model sees
+    /// what the vehicle reports, and the guard judges the result.
+    pub fn check_finite(self) -> Result<VehicleState, PolicyError> {
+        for (field, value) in STATE_ORDER.into_iter().zip(self.to_array()) {
+            if !value.is_finite() {
+                return Err(PolicyError::NonFiniteState { field, value });
+            }
+        }
+        Ok(self)
     }
 }
 
@@ -106,6 +118,14 @@ pub enum PolicyError {
     /// The bundle has no branch for this command.
     #[error("the bundle has no branch for command {0}")]
     MissingBranch(Command),
+    /// A state value is NaN or infinite (rule: refused, never fed to the model).
+    #[error("state value `{field}` is not finite ({value})")]
+    NonFiniteState {
+        /// `speed`, `steer`, `throttle` or `brake`.
+        field: &'static str,
+        /// The value.
+        value: f32,
+    },
     /// The inference engine failed on a part.
     #[error("{part}: inference failed: {message}")]
     Engine {
@@ -132,4 +152,34 @@ pub trait Policy {
 
     /// Whether the policy has a branch for `command`.
     fn has_branch(&self, command: Command) -> bool;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_state_is_refused_naming_the_field() {
+        let ok = VehicleState {
+            speed: 3.0,
+            ..VehicleState::default()
+        };
+        assert!(ok.check_finite().is_ok());
+        for (i, field) in STATE_ORDER.into_iter().enumerate() {
+            for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                let mut a = ok.to_array();
+                a[i] = bad;
+                let s = VehicleState {
+                    speed: a[0],
+                    steer: a[1],
+                    throttle: a[2],
+                    brake: a[3],
+                };
+                match s.check_finite() {
+                    Err(PolicyError::NonFiniteState { field: f, .. }) => assert_eq!(f, field),
+                    other => panic!("{field}={bad}: {other:?}"),
+                }
+            }
+        }
+    }
 }

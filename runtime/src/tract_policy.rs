@@ -9,7 +9,8 @@
 //! number of blocks, the same every frame: the README reports the figure);
 //! the vehicle binary runs on a fixed heap for that reason. Switching
 //! command between frames only selects another branch's already spawned
-//! states. The parts are timed with the monotonic clock for telemetry; the
+//! states. A non-finite state value is refused before any part runs
+//! ([`VehicleState::check_finite`]). The parts are timed with the monotonic clock for telemetry; the
 //! times never feed a decision. Never panics: engine failures are errors.
 
 use std::sync::Arc;
@@ -20,7 +21,7 @@ use tract_onnx::prelude::*;
 use crate::bundle::{PlannedPart, Plans};
 use crate::contract::{CONTROL_LEN, Command, IMAGE_HEIGHT, IMAGE_WIDTH, STOP_LEN, TOKENS};
 use crate::manifest::PreprocessingSpec;
-use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput, VehicleState};
 use crate::preprocess::{Frame, Preprocessor};
 
 /// Called with `true` before and `false` after each engine run; lets a test
@@ -140,6 +141,9 @@ pub struct TractPolicy {
     image: Input,
     state: Input,
     ccm_input: Input,
+    /// The last backbone output and stage 1 sequence, kept between parts.
+    features: Option<TValue>,
+    seq: Option<TValue>,
     hook: EngineHook,
 }
 
@@ -167,6 +171,8 @@ impl TractPolicy {
             image: Input::zeros("image", &[1, 3, IMAGE_HEIGHT, IMAGE_WIDTH])?,
             state: Input::zeros("state", &[1, 4])?,
             ccm_input: Input::zeros("ccm_input", &[1, 4])?,
+            features: None,
+            seq: None,
             hook: no_hook,
         })
     }
@@ -194,39 +200,68 @@ impl TractPolicy {
         self.image.read()
     }
 
-    /// Run the chain on the image already in the input tensor.
-    fn run_chain(
-        &mut self,
-        input: &PolicyInput<'_>,
-        out: &mut PolicyOutput,
-        t0: Instant,
-    ) -> Result<(), PolicyError> {
-        let hook = self.hook;
-        let branch = self.branches[input.command.index()]
+    fn branch(&mut self, command: Command) -> Result<&mut Branch, PolicyError> {
+        self.branches[command.index()]
             .as_mut()
-            .ok_or(PolicyError::MissingBranch(input.command))?;
-        let state = input.state.to_array();
-        self.state.write(|buf| buf.copy_from_slice(&state))?;
+            .ok_or(PolicyError::MissingBranch(command))
+    }
 
-        let t1 = Instant::now();
-        let mut features = self.backbone.run(tvec!(self.image.value()), hook)?;
-        if features.len() != 1 {
+    /// Run the backbone on the image in the input tensor; keeps the features.
+    pub fn run_backbone(&mut self) -> Result<(), PolicyError> {
+        self.features = None;
+        let mut out = self.backbone.run(tvec!(self.image.value()), self.hook)?;
+        if out.len() != 1 {
             return Err(self.backbone.error(anyhow::anyhow!("expected 1 output")));
         }
-        let features = features.swap_remove(0);
+        self.features = Some(out.swap_remove(0));
+        Ok(())
+    }
 
-        let t2 = Instant::now();
-        let mut s1 = branch
-            .stage1
-            .run(tvec!(features, self.state.value()), hook)?;
+    /// Run stage 1 of `command` on the kept features and `state`; writes the
+    /// stop signals and attention map into `out` and keeps the sequence.
+    pub fn run_stage1(
+        &mut self,
+        command: Command,
+        state: VehicleState,
+        out: &mut PolicyOutput,
+    ) -> Result<(), PolicyError> {
+        let values = state.check_finite()?.to_array();
+        self.state.write(|buf| buf.copy_from_slice(&values))?;
+        self.seq = None;
+        let hook = self.hook;
+        let state_value = self.state.value();
+        let features = self.features.clone();
+        let branch = self.branch(command)?;
+        let features = features.ok_or_else(|| {
+            branch
+                .stage1
+                .error(anyhow::anyhow!("no features: run the backbone first"))
+        })?;
+        let mut s1 = branch.stage1.run(tvec!(features, state_value), hook)?;
         if s1.len() != 3 {
             return Err(branch.stage1.error(anyhow::anyhow!("expected 3 outputs")));
         }
         copy_out(&branch.stage1, &s1[1], &mut out.stop)?;
         copy_out(&branch.stage1, &s1[2], &mut out.attention1)?;
-        let seq = s1.swap_remove(0);
+        self.seq = Some(s1.swap_remove(0));
+        Ok(())
+    }
 
-        let t3 = Instant::now();
+    /// Run stage 2 of `command` on the kept sequence; writes the controls and
+    /// attention map into `out`.
+    pub fn run_stage2(
+        &mut self,
+        command: Command,
+        out: &mut PolicyOutput,
+    ) -> Result<(), PolicyError> {
+        let hook = self.hook;
+        let seq = self.seq.clone();
+        let branch = self.branch(command)?;
+        let seq = seq.ok_or_else(|| {
+            branch
+                .stage2
+                .error(anyhow::anyhow!("no sequence: run stage 1 first"))
+        })?;
         let s2 = branch.stage2.run(tvec!(seq), hook)?;
         if s2.len() != 2 {
             return Err(branch.stage2.error(anyhow::anyhow!("expected 2 outputs")));
@@ -235,22 +270,30 @@ impl TractPolicy {
         copy_out(&branch.stage2, &s2[0], &mut controls)?;
         copy_out(&branch.stage2, &s2[1], &mut out.attention2)?;
         [out.steer, out.throttle, out.brake] = controls;
-        drop(s2);
-        let t4 = Instant::now();
-
-        out.timings.preprocess = t1 - t0;
-        out.timings.backbone = t2 - t1;
-        out.timings.stage1 = t3 - t2;
-        out.timings.stage2 = t4 - t3;
         Ok(())
     }
 }
 
 impl Policy for TractPolicy {
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        if !self.has_branch(input.command) {
+            return Err(PolicyError::MissingBranch(input.command));
+        }
+        input.state.check_finite()?;
         let t0 = Instant::now();
         self.preprocess(input.frame)?;
-        self.run_chain(input, out, t0)
+        let t1 = Instant::now();
+        self.run_backbone()?;
+        let t2 = Instant::now();
+        self.run_stage1(input.command, input.state, out)?;
+        let t3 = Instant::now();
+        self.run_stage2(input.command, out)?;
+        let t4 = Instant::now();
+        out.timings.preprocess = t1 - t0;
+        out.timings.backbone = t2 - t1;
+        out.timings.stage1 = t3 - t2;
+        out.timings.stage2 = t4 - t3;
+        Ok(())
     }
 
     fn next_speed(
@@ -260,7 +303,13 @@ impl Policy for TractPolicy {
         brake: f32,
         speed: f32,
     ) -> Result<f32, PolicyError> {
-        let values = [steer, throttle, brake, speed];
+        let state = VehicleState {
+            speed,
+            steer,
+            throttle,
+            brake,
+        };
+        let values = [steer, throttle, brake, state.check_finite()?.speed];
         self.ccm_input.write(|buf| buf.copy_from_slice(&values))?;
         let out = self.ccm.run(tvec!(self.ccm_input.value()), self.hook)?;
         let first = out

@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# Latency benchmarks, side by side in one run:
+#
+#   1. the same bundle timed under onnxruntime (1 thread, all graph
+#      optimisations) and under the runtime (tract), alternating in rounds,
+#      with p50, p99 and the ratio per part;
+#   2. the criterion benches per stage of the tick (skip with NO_CRITERION=1).
+#
+# FRAMES (default 300) frames per engine per round, ROUNDS (default 3).
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$root"
+cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
+export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
+frames=${FRAMES:-300}
+rounds=${ROUNDS:-3}
+
+venv=$(scripts/setup-python.sh)
+export STATEDRIVE_EXPORT=$venv/bin/statedrive-export
+cargo build --release --quiet -p statedrive
+statedrive=$CARGO_TARGET_DIR/release/statedrive
+
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+"$STATEDRIVE_EXPORT" init --seed 0 --out "$work/bundle" >/dev/null
+"$STATEDRIVE_EXPORT" synth --out "$work/episode" --frames 2 --seed 0 >/dev/null
+image=$work/episode/CentralRGB_00001.png
+
+for r in $(seq 1 "$rounds"); do
+  "$STATEDRIVE_EXPORT" bench --bundle "$work/bundle" --image "$image" --frames "$frames" > "$work/ort-$r.json"
+  "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" > "$work/tract-$r.json"
+done
+
+echo "== one command's pipeline, batch 1, one thread; $rounds rounds x $frames frames per engine, alternating"
+"$venv/bin/python" - "$work" "$rounds" <<'PY'
+import json, sys
+import numpy as np
+work, rounds = sys.argv[1], int(sys.argv[2])
+def load(engine):
+    out = {}
+    for r in range(1, rounds + 1):
+        for k, v in json.load(open(f"{work}/{engine}-{r}.json"))["samples"].items():
+            out.setdefault(k, []).extend(v)
+    return {k: np.array(v) for k, v in out.items()}
+ort, tract = load("ort"), load("tract")
+print(f"{'part':<12} {'ort p50':>9} {'ort p99':>9} {'tract p50':>10} {'tract p99':>10} {'tract/ort p50':>14}")
+for part in ("backbone", "stage1", "stage2", "pipeline"):
+    o, t = ort[part], tract[part]
+    po, pt = np.percentile(o, 50), np.percentile(t, 50)
+    print(f"{part:<12} {po:9.0f} {np.percentile(o, 99):9.0f} {pt:10.0f} {np.percentile(t, 99):10.0f} {pt / po:14.2f}")
+for part in ("preprocess", "step"):
+    t = tract[part]
+    print(f"{part:<12} {'':>9} {'':>9} {np.percentile(t, 50):10.0f} {np.percentile(t, 99):10.0f}")
+print("(microseconds; 'pipeline' = backbone + stage 1 + stage 2; 'step' adds preprocessing of the 800x600 frame)")
+PY
+
+if [ -z "${NO_CRITERION:-}" ]; then
+  echo "== criterion benches (benches/policy.rs)"
+  STATEDRIVE_BUNDLE=$work/bundle cargo bench -p statedrive --bench policy -- --noplot
+fi

@@ -1,0 +1,239 @@
+//! Parity: the runtime's outputs against onnxruntime's (`statedrive-export
+//! reference`) on the same bundle, for all four commands, several images
+//! (full-size frames through the crop and resize, noise at other camera
+//! sizes) and several states. Every output within 1e-4; the preprocessed
+//! input within 1/255 of the Python implementation.
+
+mod support;
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use serde_json::Value;
+use statedrive::bundle::Bundle;
+use statedrive::contract::Command;
+use statedrive::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use statedrive::tract_policy::TractPolicy;
+use support::{Rgb, bundle, episode, export, max_abs_diff, scratch};
+
+const TOLERANCE: f64 = 1e-4;
+
+fn images() -> Vec<PathBuf> {
+    let dir = scratch().join("images");
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut out = vec![
+        episode().join("CentralRGB_00005.png"),
+        episode().join("CentralRGB_00030.png"),
+    ];
+    for (name, w, h, seed) in [
+        ("noise_800x600.png", 800, 600, 1),
+        ("noise_640x480.png", 640, 480, 2),
+        ("noise_1280x720.png", 1280, 720, 3),
+    ] {
+        let path = dir.join(name);
+        Rgb::noise(w, h, seed).save(&path);
+        out.push(path);
+    }
+    out
+}
+
+const STATES: [VehicleState; 3] = [
+    VehicleState {
+        speed: 0.0,
+        steer: 0.0,
+        throttle: 0.0,
+        brake: 1.0,
+    },
+    VehicleState {
+        speed: 4.5,
+        steer: -0.3,
+        throttle: 0.6,
+        brake: 0.0,
+    },
+    VehicleState {
+        speed: 9.7,
+        steer: 0.8,
+        throttle: 0.1,
+        brake: 0.2,
+    },
+];
+
+fn floats(v: &Value, key: &str) -> Vec<f64> {
+    v[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("reference has no list {key}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn runtime_matches_onnxruntime_on_every_output() {
+    let images = images();
+    // One exporter call answers every (image, command, state).
+    let mut requests = String::new();
+    let mut keys = Vec::new();
+    for image in &images {
+        for command in Command::ALL {
+            for (si, s) in STATES.iter().enumerate() {
+                requests.push_str(
+                    &serde_json::json!({
+                        "image": image,
+                        "command": command.name(),
+                        "state": s.to_array(),
+                    })
+                    .to_string(),
+                );
+                requests.push('\n');
+                keys.push((image.clone(), command, si));
+            }
+        }
+    }
+    let req_path = scratch().join("requests.jsonl");
+    std::fs::write(&req_path, requests).unwrap();
+    let out = export(&[
+        "reference",
+        "--bundle",
+        bundle().to_str().unwrap(),
+        "--requests",
+        req_path.to_str().unwrap(),
+        "--with-input",
+    ]);
+    let refs: Vec<Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(refs.len(), keys.len());
+
+    let b = Bundle::open(bundle()).expect("bundle");
+    let plans = b.plan().expect("plans");
+    let mut policies: HashMap<PathBuf, (Rgb, TractPolicy)> = HashMap::new();
+    for image in &images {
+        let rgb = Rgb::load(image);
+        let policy =
+            TractPolicy::new(&plans, &b.manifest().preprocessing, rgb.width, rgb.height).unwrap();
+        policies.insert(image.clone(), (rgb, policy));
+    }
+
+    let mut worst: HashMap<&str, f64> = HashMap::new();
+    let mut note = |name: &'static str, d: f64| {
+        let w = worst.entry(name).or_insert(0.0);
+        *w = w.max(d);
+    };
+    // Interleave commands on the same policy: a switch must cost nothing but
+    // running the other branch, and never leak state between branches.
+    for ((image, command, si), r) in keys.iter().zip(&refs) {
+        let (rgb, policy) = policies.get_mut(image).unwrap();
+        let mut out = PolicyOutput::default();
+        let input = PolicyInput {
+            frame: rgb.frame(),
+            state: STATES[*si],
+            command: *command,
+        };
+        policy.step(&input, &mut out).unwrap();
+        let ctx = format!("{} {command} state {si}", image.display());
+        let d_input = max_abs_diff(policy.input_image(), &floats(r, "input"));
+        assert!(d_input <= 1.0 / 255.0, "{ctx}: input differs by {d_input}");
+        note("input", d_input);
+        let checks: [(&'static str, Vec<f32>, Vec<f64>); 6] = [
+            ("stop", out.stop.to_vec(), floats(r, "stop")),
+            ("steer", vec![out.steer], vec![r["steer"].as_f64().unwrap()]),
+            (
+                "throttle",
+                vec![out.throttle],
+                vec![r["throttle"].as_f64().unwrap()],
+            ),
+            ("brake", vec![out.brake], vec![r["brake"].as_f64().unwrap()]),
+            (
+                "attention1",
+                out.attention1.to_vec(),
+                floats(r, "attention1"),
+            ),
+            (
+                "attention2",
+                out.attention2.to_vec(),
+                floats(r, "attention2"),
+            ),
+        ];
+        for (name, got, want) in checks {
+            let d = max_abs_diff(&got, &want);
+            assert!(d <= TOLERANCE, "{ctx}: {name} differs by {d}");
+            note(name, d);
+        }
+        let next = policy
+            .next_speed(out.steer, out.throttle, out.brake, STATES[*si].speed)
+            .unwrap();
+        let d = (f64::from(next) - r["ccm_next_speed"].as_f64().unwrap()).abs();
+        assert!(d <= TOLERANCE, "{ctx}: ccm_next_speed differs by {d}");
+        note("ccm_next_speed", d);
+    }
+    let mut names: Vec<_> = worst.into_iter().collect();
+    names.sort_by(|a, b| a.0.cmp(b.0));
+    println!(
+        "parity over {} cases, max abs diff per output: {names:?}",
+        keys.len()
+    );
+}
+
+#[test]
+fn infer_prints_the_reference_field_names() {
+    let image = episode().join("CentralRGB_00012.png");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_statedrive"))
+        .args(["infer", "--bundle", bundle().to_str().unwrap(), "--image"])
+        .arg(&image)
+        .args([
+            "--command",
+            "right",
+            "--speed",
+            "3.2",
+            "--steer",
+            "-0.1",
+            "--throttle",
+            "0.4",
+            "--brake",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let want: Value = serde_json::from_str(&export(&[
+        "reference",
+        "--bundle",
+        bundle().to_str().unwrap(),
+        "--image",
+        image.to_str().unwrap(),
+        "--command",
+        "right",
+        "--state",
+        "3.2,-0.1,0.4,0",
+    ]))
+    .unwrap();
+    for key in ["stop", "attention1", "attention2"] {
+        assert!(
+            max_abs_diff(
+                &floats(&got, key)
+                    .iter()
+                    .map(|&v| v as f32)
+                    .collect::<Vec<_>>(),
+                &floats(&want, key)
+            ) <= TOLERANCE
+        );
+    }
+    for key in ["steer", "throttle", "brake", "ccm_next_speed"] {
+        let d = (got[key].as_f64().unwrap() - want[key].as_f64().unwrap()).abs();
+        assert!(d <= TOLERANCE, "{key} differs by {d}");
+    }
+    for part in ["preprocess", "backbone", "stage1", "stage2", "total"] {
+        assert!(
+            got["timings_us"][part].as_f64().unwrap() > 0.0,
+            "{part} not timed"
+        );
+    }
+    assert_eq!(got["command"], "right");
+    assert_eq!(got["code"], 4);
+}

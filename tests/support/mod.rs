@@ -1,0 +1,133 @@
+//! Helpers shared by the integration tests: the exporter as a subprocess
+//! (found through `$STATEDRIVE_EXPORT`, which `scripts/test.sh` sets), a
+//! bundle and an episode made once per test binary, PNG fixtures.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+/// The `statedrive-export` executable; fails the test with a clear message if unset.
+pub fn exporter() -> PathBuf {
+    match std::env::var_os("STATEDRIVE_EXPORT") {
+        Some(p) => PathBuf::from(p),
+        None => panic!(
+            "STATEDRIVE_EXPORT is not set: these tests call the Python exporter; \
+             run scripts/test.sh, or set it to the statedrive-export of the venv \
+             that scripts/setup-python.sh prints"
+        ),
+    }
+}
+
+/// Run the exporter; panics with its stderr on failure.
+pub fn export(args: &[&str]) -> String {
+    let out = Command::new(exporter())
+        .args(args)
+        .output()
+        .expect("cannot start statedrive-export");
+    assert!(
+        out.status.success(),
+        "statedrive-export {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).expect("exporter output is not UTF-8")
+}
+
+/// A scratch folder kept for the life of the test binary.
+pub fn scratch() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| tempfile::tempdir().expect("no temp dir"))
+        .path()
+}
+
+/// A seed-11 bundle made once per test binary.
+pub fn bundle() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch().join("bundle");
+        export(&["init", "--seed", "11", "--out", dir.to_str().unwrap()]);
+        dir
+    })
+}
+
+/// A generated 800x600 episode of 40 frames made once per test binary.
+pub fn episode() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch().join("episode");
+        export(&[
+            "synth",
+            "--out",
+            dir.to_str().unwrap(),
+            "--frames",
+            "40",
+            "--seed",
+            "4",
+        ]);
+        dir
+    })
+}
+
+/// An RGB24 image in memory.
+pub struct Rgb {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl Rgb {
+    pub fn load(path: &Path) -> Rgb {
+        let img = image::open(path).expect("cannot read PNG").to_rgb8();
+        Rgb {
+            width: img.width() as usize,
+            height: img.height() as usize,
+            data: img.into_raw(),
+        }
+    }
+
+    /// Deterministic noise (a xorshift), so every pixel value and edge case occurs.
+    pub fn noise(width: usize, height: usize, seed: u64) -> Rgb {
+        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let data = (0..width * height * 3)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                (x >> 24) as u8
+            })
+            .collect();
+        Rgb {
+            width,
+            height,
+            data,
+        }
+    }
+
+    pub fn save(&self, path: &Path) {
+        image::save_buffer(
+            path,
+            &self.data,
+            self.width as u32,
+            self.height as u32,
+            image::ColorType::Rgb8,
+        )
+        .expect("cannot write PNG");
+    }
+
+    pub fn frame(&self) -> statedrive::preprocess::Frame<'_> {
+        statedrive::preprocess::Frame {
+            width: self.width,
+            height: self.height,
+            rgb: &self.data,
+        }
+    }
+}
+
+/// Largest absolute difference between two equally long slices.
+pub fn max_abs_diff(a: &[f32], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len(), "length mismatch");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (f64::from(*x) - y).abs())
+        .fold(0.0, f64::max)
+}
