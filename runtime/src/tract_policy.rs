@@ -19,7 +19,9 @@ use std::time::Instant;
 use tract_onnx::prelude::*;
 
 use crate::bundle::{PlannedPart, Plans};
-use crate::contract::{CONTROL_LEN, Command, IMAGE_HEIGHT, IMAGE_WIDTH, STOP_LEN, TOKENS};
+use crate::contract::{
+    CONTROL_LEN, Command, IMAGE_HEIGHT, IMAGE_WIDTH, Role, STOP_LEN, TOKENS, part_io,
+};
 use crate::manifest::PreprocessingSpec;
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput, VehicleState};
 use crate::preprocess::{Frame, Preprocessor};
@@ -33,10 +35,12 @@ fn no_hook(_: bool) {}
 struct Part {
     path: String,
     state: TypedSimpleState,
+    /// Outputs the contract gives this part's role.
+    outputs: usize,
 }
 
 impl Part {
-    fn spawn(part: &PlannedPart) -> Result<Part, PolicyError> {
+    fn spawn(part: &PlannedPart, role: Role) -> Result<Part, PolicyError> {
         let state = part.plan.spawn().map_err(|e| PolicyError::Engine {
             part: part.path.clone(),
             message: format!("{e:#}"),
@@ -44,14 +48,24 @@ impl Part {
         Ok(Part {
             path: part.path.clone(),
             state,
+            outputs: part_io(role).1.len(),
         })
     }
 
+    /// Run the part; its outputs, checked to be as many as the contract says.
     fn run(&mut self, inputs: TVec<TValue>, hook: EngineHook) -> Result<TVec<TValue>, PolicyError> {
         hook(true);
         let result = self.state.run(inputs);
         hook(false);
-        result.map_err(|e| self.error(e))
+        let out = result.map_err(|e| self.error(e))?;
+        if out.len() != self.outputs {
+            return Err(self.error(anyhow::anyhow!(
+                "{} outputs, the contract says {}",
+                out.len(),
+                self.outputs
+            )));
+        }
+        Ok(out)
     }
 
     fn error(&self, e: TractError) -> PolicyError {
@@ -159,13 +173,13 @@ impl TractPolicy {
         let mut branches: [Option<Branch>; 4] = [None, None, None, None];
         for (command, s1, s2) in &plans.branches {
             branches[command.index()] = Some(Branch {
-                stage1: Part::spawn(s1)?,
-                stage2: Part::spawn(s2)?,
+                stage1: Part::spawn(s1, Role::Stage1)?,
+                stage2: Part::spawn(s2, Role::Stage2)?,
             });
         }
         Ok(TractPolicy {
-            backbone: Part::spawn(&plans.backbone)?,
-            ccm: Part::spawn(&plans.ccm)?,
+            backbone: Part::spawn(&plans.backbone, Role::Backbone)?,
+            ccm: Part::spawn(&plans.ccm, Role::Ccm)?,
             branches,
             preprocessor: Preprocessor::new(preprocessing, camera_width, camera_height)?,
             image: Input::zeros("image", &[1, 3, IMAGE_HEIGHT, IMAGE_WIDTH])?,
@@ -210,9 +224,6 @@ impl TractPolicy {
     pub fn run_backbone(&mut self) -> Result<(), PolicyError> {
         self.features = None;
         let mut out = self.backbone.run(tvec!(self.image.value()), self.hook)?;
-        if out.len() != 1 {
-            return Err(self.backbone.error(anyhow::anyhow!("expected 1 output")));
-        }
         self.features = Some(out.swap_remove(0));
         Ok(())
     }
@@ -238,9 +249,6 @@ impl TractPolicy {
                 .error(anyhow::anyhow!("no features: run the backbone first"))
         })?;
         let mut s1 = branch.stage1.run(tvec!(features, state_value), hook)?;
-        if s1.len() != 3 {
-            return Err(branch.stage1.error(anyhow::anyhow!("expected 3 outputs")));
-        }
         copy_out(&branch.stage1, &s1[1], &mut out.stop)?;
         copy_out(&branch.stage1, &s1[2], &mut out.attention1)?;
         self.seq = Some(s1.swap_remove(0));
@@ -263,9 +271,6 @@ impl TractPolicy {
                 .error(anyhow::anyhow!("no sequence: run stage 1 first"))
         })?;
         let s2 = branch.stage2.run(tvec!(seq), hook)?;
-        if s2.len() != 2 {
-            return Err(branch.stage2.error(anyhow::anyhow!("expected 2 outputs")));
-        }
         let mut controls = [0.0f32; CONTROL_LEN];
         copy_out(&branch.stage2, &s2[0], &mut controls)?;
         copy_out(&branch.stage2, &s2[1], &mut out.attention2)?;
@@ -312,11 +317,8 @@ impl Policy for TractPolicy {
         let values = [steer, throttle, brake, state.check_finite()?.speed];
         self.ccm_input.write(|buf| buf.copy_from_slice(&values))?;
         let out = self.ccm.run(tvec!(self.ccm_input.value()), self.hook)?;
-        let first = out
-            .first()
-            .ok_or_else(|| self.ccm.error(anyhow::anyhow!("no output")))?;
         let mut v = [0.0f32; 1];
-        copy_out(&self.ccm, first, &mut v)?;
+        copy_out(&self.ccm, &out[0], &mut v)?;
         Ok(v[0])
     }
 
