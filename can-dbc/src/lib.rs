@@ -1,14 +1,24 @@
-//! statedrive's CAN interface (`can-dbc/`): the vehicle's DBC file and the codec
+//! statedrive's CAN interface (`can-dbc/`): the vehicle's DBC and the codec
 //! that every other part of the runtime uses to read and write CAN frames.
 //!
-//! This crate depends on nothing in the workspace. Its contract (DESIGN.md,
-//! "CAN"): parse a DBC once at start into fixed signal layouts, then decode
-//! and encode without allocating; counters and checksums checked on receive
-//! and generated on transmit; the candump log format for recording and
-//! replay. It must never allocate on the tick, read a clock or do I/O, and
-//! it never panics on any input.
+//! This crate depends on nothing in the workspace. The layers, in order:
 //!
-//! Status: the codec arrives with issue 4; this crate holds its place in the
-//! workspace so the crate map and dependency rules are fixed from the start.
+//! - [`database`]: a DBC parsed once at start (the `can-dbc` crate) into
+//!   fixed layouts; everything the codec cannot honour is refused there,
+//!   naming the message and signal;
+//! - [`layout`]: decode and encode without allocating (Intel and Motorola,
+//!   signed and unsigned, 1 to 64 bits, floats, factor and offset, value
+//!   tables, simple multiplexing), one rounding rule, clamping that never wraps;
+//! - [`e2e`]: counters and CRC-8 checksums, generated on transmit and checked
+//!   on receive, rejected frames counted by reason;
+//! - [`candump`]: the `candump -l` log format, read and written losslessly.
+//!
+//! After loading, nothing here allocates, reads a clock or does I/O, and no
+//! input makes it panic: a bad frame is an error value and the codec goes on.
 #![deny(missing_docs)]
 #![forbid(unsafe_code)]
+
+pub mod candump;
+pub mod database;
+pub mod e2e;
+pub mod layout;

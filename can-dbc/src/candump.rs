@@ -1,0 +1,257 @@
+//! The candump log format, as `candump -l` writes and `canplayer` reads it:
+//! `(1700000000.123456) vcan0 1F0#0011223344556677`.
+//!
+//! Owns parsing one line into a [`LogFrame`] that borrows the interface name
+//! (no allocation) and writing one back, losslessly: a line in candump's
+//! canonical form (6-digit microseconds, 3 hex digits for a standard ID, 8
+//! for an extended one, uppercase data) round-trips byte for byte. Remote
+//! frames (`123#R`, `123#R5`) are read and written. CAN FD lines
+//! (`123##1...`) are refused with [`LogError::CanFd`]: the codec handles
+//! classic CAN only. Never panics.
+
+use core::fmt;
+
+use crate::layout::MAX_DLC;
+
+/// One frame of a candump log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LogFrame<'a> {
+    /// Seconds since the epoch.
+    pub seconds: u64,
+    /// Microseconds within the second.
+    pub micros: u32,
+    /// Interface name (`vcan0`).
+    pub interface: &'a str,
+    /// CAN ID.
+    pub id: u32,
+    /// Whether the ID is extended (29 bits).
+    pub extended: bool,
+    /// A remote transmission request.
+    pub remote: bool,
+    /// Payload length.
+    pub len: u8,
+    /// Payload (the first `len` bytes).
+    pub data: [u8; MAX_DLC],
+}
+
+impl LogFrame<'_> {
+    /// The payload.
+    pub fn payload(&self) -> &[u8] {
+        &self.data[..usize::from(self.len)]
+    }
+
+    /// Timestamp in microseconds since the epoch.
+    pub fn timestamp_us(&self) -> u64 {
+        self.seconds * 1_000_000 + u64::from(self.micros)
+    }
+}
+
+/// A line that is not a classic-CAN candump line; names what was wrong.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LogError {
+    /// Not `(SECONDS.MICROS) IFACE FRAME`.
+    Shape,
+    /// The timestamp is not `digits.digits` with 1 to 6 fraction digits.
+    Timestamp,
+    /// The ID is not 3 or 8 hex digits, or too large.
+    Id,
+    /// The data is not an even number of hex digits, or more than 8 bytes.
+    Data,
+    /// A CAN FD frame (`##`), which this codec does not handle.
+    CanFd,
+}
+
+impl fmt::Display for LogError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            LogError::Shape => "not a candump line: expected `(SECONDS.MICROS) IFACE ID#DATA`",
+            LogError::Timestamp => "bad timestamp: expected `(SECONDS.MICROS)`",
+            LogError::Id => {
+                "bad CAN ID: expected 3 hex digits (standard) or 8 (extended, < 0x20000000)"
+            }
+            LogError::Data => "bad data: expected an even number of hex digits, at most 8 bytes",
+            LogError::CanFd => "CAN FD frames (`##`) are not supported",
+        })
+    }
+}
+
+impl std::error::Error for LogError {}
+
+fn hex(b: u8) -> Option<u8> {
+    match b {
+        b'0'..=b'9' => Some(b - b'0'),
+        b'a'..=b'f' => Some(b - b'a' + 10),
+        b'A'..=b'F' => Some(b - b'A' + 10),
+        _ => None,
+    }
+}
+
+/// Parse one candump line (a trailing newline is allowed).
+pub fn parse_line(line: &str) -> Result<LogFrame<'_>, LogError> {
+    let line = line.trim_end_matches(['\n', '\r']);
+    let mut parts = line.split(' ').filter(|p| !p.is_empty());
+    let (Some(stamp), Some(interface), Some(frame), None) =
+        (parts.next(), parts.next(), parts.next(), parts.next())
+    else {
+        return Err(LogError::Shape);
+    };
+    let stamp = stamp
+        .strip_prefix('(')
+        .and_then(|s| s.strip_suffix(')'))
+        .ok_or(LogError::Timestamp)?;
+    let (secs, frac) = stamp.split_once('.').ok_or(LogError::Timestamp)?;
+    if secs.is_empty()
+        || secs.len() > 19
+        || !secs.bytes().all(|b| b.is_ascii_digit())
+        || frac.is_empty()
+        || frac.len() > 6
+        || !frac.bytes().all(|b| b.is_ascii_digit())
+    {
+        return Err(LogError::Timestamp);
+    }
+    let seconds: u64 = secs.parse().map_err(|_| LogError::Timestamp)?;
+    let mut micros: u32 = frac.parse().map_err(|_| LogError::Timestamp)?;
+    for _ in frac.len()..6 {
+        micros *= 10;
+    }
+    let (id_text, rest) = frame.split_once('#').ok_or(LogError::Shape)?;
+    if rest.starts_with('#') {
+        return Err(LogError::CanFd);
+    }
+    let extended = match id_text.len() {
+        3 => false,
+        8 => true,
+        _ => return Err(LogError::Id),
+    };
+    let mut id = 0u32;
+    for b in id_text.bytes() {
+        id = (id << 4) | u32::from(hex(b).ok_or(LogError::Id)?);
+    }
+    if (extended && id > 0x1FFF_FFFF) || (!extended && id > 0x7FF) {
+        return Err(LogError::Id);
+    }
+    let mut data = [0u8; MAX_DLC];
+    let (remote, len) = if let Some(r) = rest.strip_prefix('R') {
+        let len = match r.as_bytes() {
+            [] => 0,
+            [d] if d.is_ascii_digit() && *d <= b'8' => d - b'0',
+            _ => return Err(LogError::Data),
+        };
+        (true, len)
+    } else {
+        let bytes = rest.as_bytes();
+        if bytes.len() % 2 != 0 || bytes.len() > 2 * MAX_DLC {
+            return Err(LogError::Data);
+        }
+        for (i, pair) in bytes.chunks(2).enumerate() {
+            let hi = hex(pair[0]).ok_or(LogError::Data)?;
+            let lo = hex(pair[1]).ok_or(LogError::Data)?;
+            data[i] = (hi << 4) | lo;
+        }
+        (false, (bytes.len() / 2) as u8)
+    };
+    Ok(LogFrame {
+        seconds,
+        micros,
+        interface,
+        id,
+        extended,
+        remote,
+        len,
+        data,
+    })
+}
+
+/// Write a frame as a candump line (no newline), in candump's canonical form.
+pub fn write_line(f: &mut impl fmt::Write, frame: &LogFrame<'_>) -> fmt::Result {
+    write!(
+        f,
+        "({}.{:06}) {} ",
+        frame.seconds, frame.micros, frame.interface
+    )?;
+    if frame.extended {
+        write!(f, "{:08X}#", frame.id)?;
+    } else {
+        write!(f, "{:03X}#", frame.id)?;
+    }
+    if frame.remote {
+        f.write_char('R')?;
+        if frame.len > 0 {
+            write!(f, "{}", frame.len)?;
+        }
+        return Ok(());
+    }
+    for b in frame.payload() {
+        write!(f, "{b:02X}")?;
+    }
+    Ok(())
+}
+
+impl fmt::Display for LogFrame<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write_line(f, self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn canonical_lines_round_trip_byte_for_byte() {
+        for line in [
+            "(1700000000.123456) vcan0 1F0#0011223344556677",
+            "(1700000000.000001) can0 7FF#",
+            "(0.000000) vcan1 000#FF",
+            "(1700000123.999999) vcan0 1ABCDEF0#DEADBEEF",
+            "(1700000000.500000) vcan0 123#R",
+            "(1700000000.500000) vcan0 123#R5",
+        ] {
+            let f = parse_line(line).unwrap();
+            assert_eq!(f.to_string(), line);
+        }
+    }
+
+    #[test]
+    fn fields_are_read() {
+        let f = parse_line("(1700000000.123456) vcan0 1F0#0011223344556677\n").unwrap();
+        assert_eq!(
+            (f.seconds, f.micros, f.interface),
+            (1_700_000_000, 123_456, "vcan0")
+        );
+        assert_eq!(
+            (f.id, f.extended, f.remote, f.len),
+            (0x1F0, false, false, 8)
+        );
+        assert_eq!(f.payload(), &[0, 0x11, 0x22, 0x33, 0x44, 0x55, 0x66, 0x77]);
+        assert_eq!(f.timestamp_us(), 1_700_000_000_123_456);
+        let short = parse_line("(5.25) vcan0 1f0#ab").unwrap();
+        assert_eq!((short.micros, short.payload()), (250_000, &[0xAB][..]));
+    }
+
+    #[test]
+    fn malformed_lines_name_the_field() {
+        use LogError::*;
+        for (line, want) in [
+            ("", Shape),
+            ("(1.0) vcan0", Shape),
+            ("(1.0) vcan0 123#00 extra", Shape),
+            ("1.0 vcan0 123#00", Timestamp),
+            ("(1) vcan0 123#00", Timestamp),
+            ("(1.1234567) vcan0 123#00", Timestamp),
+            ("(x.1) vcan0 123#00", Timestamp),
+            ("(1.0) vcan0 12#00", Id),
+            ("(1.0) vcan0 800#00", Id),
+            ("(1.0) vcan0 G23#00", Id),
+            ("(1.0) vcan0 3FFFFFFF#00", Id),
+            ("(1.0) vcan0 123#0", Data),
+            ("(1.0) vcan0 123#0G", Data),
+            ("(1.0) vcan0 123#000102030405060708", Data),
+            ("(1.0) vcan0 123#R9", Data),
+            ("(1.0) vcan0 123##10011", CanFd),
+            ("(1.0) vcan0 123", Shape),
+        ] {
+            assert_eq!(parse_line(line), Err(want), "{line:?}");
+        }
+    }
+}

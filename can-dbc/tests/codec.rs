@@ -1,0 +1,299 @@
+//! The codec on statedrive.dbc and on a DBC of hard cases: property round
+//! trips, hand-checked bit layouts, checksums and counters, and the errors
+//! a bad DBC gets.
+
+use proptest::prelude::*;
+use statedrive_can::database::{Database, DbcError};
+use statedrive_can::e2e::{self, CounterCheck, CounterStep, Reject};
+use statedrive_can::layout::{Clamp, CodecError, MessageLayout, ValueKind};
+
+fn statedrive() -> Database {
+    Database::parse(include_str!("../statedrive.dbc")).expect("statedrive.dbc")
+}
+
+fn hard() -> Database {
+    Database::parse(include_str!("../tests_hard_cases.dbc")).expect("hard cases")
+}
+
+fn all_signals(db: &Database) -> Vec<(usize, usize)> {
+    db.messages()
+        .iter()
+        .enumerate()
+        .flat_map(|(m, msg)| (0..msg.signals.len()).map(move |s| (m, s)))
+        .collect()
+}
+
+#[test]
+fn statedrive_dbc_layout() {
+    let db = statedrive();
+    let names: Vec<&str> = db.messages().iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "VEHICLE_SPEED",
+            "DRIVER_OVERRIDES",
+            "NAV_COMMAND",
+            "DRIVE_COMMAND",
+            "RUNTIME_STATUS"
+        ]
+    );
+    let cycles: Vec<Option<u32>> = db.messages().iter().map(|m| m.cycle_time_ms).collect();
+    assert_eq!(cycles, [Some(10), Some(20), Some(100), Some(50), Some(100)]);
+    for m in db.messages() {
+        assert!(m.counter.is_some() && m.checksum.is_some(), "{}", m.name);
+    }
+    let (_, nav) = db.by_name("NAV_COMMAND").unwrap();
+    let cmd = &nav.signals[nav.signal_index("COMMAND").unwrap()];
+    assert_eq!(cmd.label(3), Some("left"));
+    assert_eq!(cmd.label(5), Some("straight"));
+    assert_eq!(db.by_id(0x200, false).unwrap().1.name, "DRIVE_COMMAND");
+    assert!(db.by_id(0x200, true).is_none());
+}
+
+#[test]
+fn hand_checked_bits() {
+    let db = hard();
+    let (_, m) = db.by_name("MOTOROLA_CROSSING").unwrap();
+    // M12_CROSS: start 3, Motorola: bits 3..0 of byte 0 are the top nibble,
+    // byte 1 the low byte.
+    let mut data = [0u8; 8];
+    m.encode_signal(&mut data, 0, f64::from(0xABC)).unwrap();
+    assert_eq!(&data[..2], &[0x0A, 0xBC]);
+    assert_eq!(m.decode_signal(0, &data).unwrap(), Some(f64::from(0xABC)));
+    // M1 is the top bit of byte 7.
+    m.encode_signal(&mut data, 3, 1.0).unwrap();
+    assert_eq!(data[7], 0x80);
+    // SIGNED_WIDTHS: S3 = -1 sets bits 1..3.
+    let (_, s) = db.by_name("SIGNED_WIDTHS").unwrap();
+    let mut data = [0u8; 8];
+    s.encode_signal(&mut data, 1, -1.0).unwrap();
+    assert_eq!(data[0], 0b1110);
+    assert_eq!(s.decode_signal(1, &data).unwrap(), Some(-1.0));
+    // Motorola signed 16 at start 55: bytes 6..7 big endian.
+    s.encode_signal(&mut data, 4, -0.1).unwrap();
+    assert_eq!(&data[6..], &[0xFF, 0xFF]);
+}
+
+#[test]
+fn rounding_is_half_up_and_clamping_never_wraps() {
+    let db = statedrive();
+    let (_, m) = db.by_name("DRIVE_COMMAND").unwrap();
+    let throttle = &m.signals[m.signal_index("THROTTLE").unwrap()];
+    assert_eq!(throttle.encode(0.00005).unwrap(), (1, Clamp::None)); // exact half goes up
+    assert_eq!(throttle.encode(0.000049).unwrap(), (0, Clamp::None));
+    assert_eq!(throttle.encode(1.5).unwrap(), (10000, Clamp::High));
+    assert_eq!(throttle.encode(-0.2).unwrap(), (0, Clamp::Low));
+    assert_eq!(throttle.encode(f64::NAN), Err(CodecError::NonFinite));
+    let steer = &m.signals[m.signal_index("STEER").unwrap()];
+    let (raw, c) = steer.encode(-1.7).unwrap();
+    assert_eq!((steer.signed(raw), c), (-10000, Clamp::Low));
+    // No DBC range: clamped to what the bits hold.
+    let db = hard();
+    let (_, m) = db.by_name("EXTENDED_OFFSETS").unwrap();
+    let tiny = &m.signals[m.signal_index("TINY").unwrap()];
+    assert_eq!(tiny.encode(9.0).unwrap(), (3, Clamp::High));
+    let offs = &m.signals[m.signal_index("OFFS").unwrap()];
+    assert_eq!(offs.encode(-100.0).unwrap(), (0, Clamp::Low));
+    assert_eq!(offs.encode(1000.0).unwrap(), (1023, Clamp::High));
+    // A negative factor turns the raw clamp around: a large physical value is low raw.
+    let (_, n) = db.by_name("NEGATIVE_FACTOR").unwrap();
+    let neg = &n.signals[0];
+    assert_eq!(neg.encode(1e9).unwrap(), (0, Clamp::High));
+    assert_eq!(neg.encode(-1e9).unwrap(), (65535, Clamp::Low));
+}
+
+#[test]
+fn multiplexed_signals_decode_only_on_their_page() {
+    let db = hard();
+    let (_, m) = db.by_name("MUXED").unwrap();
+    let mut data = [0u8; 8];
+    let page0_a = m.signal_index("PAGE0_A").unwrap();
+    let page1_a = m.signal_index("PAGE1_A").unwrap();
+    m.encode_signal(&mut data, 0, 1.0).unwrap();
+    m.encode_signal(&mut data, page1_a, -12.345).unwrap();
+    assert_eq!(m.decode_signal(page0_a, &data).unwrap(), None);
+    let got = m.decode_signal(page1_a, &data).unwrap().unwrap();
+    assert!((got + 12.345).abs() < 1e-9, "{got}");
+    let mut out = [Some(0.0); 6];
+    m.decode(&data, &mut out).unwrap();
+    assert_eq!(out[page0_a], None);
+    assert_eq!(m.signals[0].label(m.signals[0].raw(&data)), Some("page1"));
+}
+
+#[test]
+fn wrong_length_is_an_error_not_a_panic() {
+    let db = statedrive();
+    let (_, m) = db.by_name("DRIVE_COMMAND").unwrap();
+    assert_eq!(
+        m.decode_signal(0, &[0; 3]),
+        Err(CodecError::WrongLength {
+            expected: 8,
+            got: 3
+        })
+    );
+    let mut out = [None; 9];
+    assert!(m.decode(&[0; 9], &mut out).is_err());
+    assert!(m.encode_signal(&mut [0u8; 2], 0, 1.0).is_err());
+}
+
+#[test]
+fn checksum_and_counter_on_transmit_and_receive() {
+    let db = statedrive();
+    let (_, m) = db.by_name("VEHICLE_SPEED").unwrap();
+    let mut check = CounterCheck::new(4, 1);
+    for counter in 0..40u8 {
+        let mut data = [0u8; 4];
+        m.encode_signal(&mut data, 2, 7.25).unwrap();
+        e2e::protect(m, &mut data, counter);
+        let cs = m.signals[m.checksum.unwrap()].raw(&data) as u8;
+        assert_eq!(Some(cs), e2e::checksum(m, &data));
+        let c = m.signals[m.counter.unwrap()].raw(&data) as u8;
+        assert_eq!(c, counter % 16);
+        assert_eq!(check.check(c), CounterStep::Accepted { lost: 0 });
+        // Any single flipped bit outside the checksum byte breaks the CRC.
+        for bit in 8..32 {
+            let mut bad = data;
+            bad[bit / 8] ^= 1 << (bit % 8);
+            assert_ne!(e2e::checksum(m, &bad), Some(cs), "bit {bit}");
+        }
+    }
+    // The same payload under another ID has another checksum (the data ID is covered).
+    let (_, o) = db.by_name("DRIVER_OVERRIDES").unwrap();
+    let data = [0u8, 0x13, 0x01, 0x00];
+    assert_ne!(e2e::checksum(m, &data), e2e::checksum(o, &data));
+    assert_eq!(Reject::ALL.len(), 5);
+}
+
+fn layout_err(text: &str) -> DbcError {
+    Database::parse(text).unwrap_err()
+}
+
+#[test]
+fn unsupported_dbcs_are_refused_naming_message_and_signal() {
+    let head = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n";
+    let cases = [
+        (
+            "BO_ 1 FD: 64 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n",
+            "message FD: 64 bytes: CAN FD",
+        ),
+        (
+            "BO_ 1 M: 2 A\n SG_ WIDE : 8|16@1+ (1,0) [0|0] \"\" A\n",
+            "signal WIDE: bits 8|16@1 fall outside",
+        ),
+        (
+            "BO_ 1 M: 2 A\n SG_ MOT : 0|16@0+ (1,0) [0|0] \"\" A\n",
+            "signal MOT: bits 0|16@0 fall outside",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ Z : 0|0@1+ (1,0) [0|0] \"\" A\n",
+            "signal Z: 0 bits",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ F : 0|8@1+ (0,0) [0|0] \"\" A\n",
+            "signal F: factor 0",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ MSG_CHECKSUM : 3|8@1+ (1,0) [0|0] \"\" A\n",
+            "signal MSG_CHECKSUM: a checksum must be",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ A_COUNTER : 0|12@1+ (1,0) [0|0] \"\" A\n",
+            "signal A_COUNTER: a counter must be",
+        ),
+        (
+            "BO_ 4095 M: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n",
+            "standard ID 0xfff exceeds 11 bits",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\nBO_ 1 N: 8 A\n SG_ Y : 0|8@1+ (1,0) [0|0] \"\" A\n",
+            "message N: ID 0x1 is defined twice",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ F : 0|16@1- (1,0) [0|0] \"\" A\n\nSIG_VALTYPE_ 1 F : 1;\n",
+            "signal F: a float signal must be 32 bits",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ MUX M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ SUB m1M : 4|4@1+ (1,0) [0|0] \"\" A\n",
+            "signal SUB: extended multiplexing",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ X : 0|8@1+ (1,0 [0|0] \"\" A\n",
+            "DBC does not parse",
+        ),
+    ];
+    for (body, want) in cases {
+        let e = layout_err(&format!("{head}{body}")).to_string();
+        assert!(e.contains(want), "expected {want:?}, got {e:?}");
+    }
+}
+
+/// A physical value on the signal's raw grid, drawn from the raw range.
+fn on_grid(msg: &MessageLayout, sig: usize, unit: f64) -> f64 {
+    let s = &msg.signals[sig];
+    let (lo, hi) = s.raw_range();
+    let (lo, hi) = (lo.max(-(2f64.powi(52))), hi.min(2f64.powi(52)));
+    let raw = (lo + unit * (hi - lo)).round();
+    raw * s.factor + s.offset
+}
+
+proptest! {
+    #[test]
+    fn encode_then_decode_is_within_one_step(pick in any::<prop::sample::Index>(), unit in 0.0f64..=1.0, db_pick in any::<bool>()) {
+        let db = if db_pick { statedrive() } else { hard() };
+        let signals = all_signals(&db);
+        let (m, s) = signals[pick.index(signals.len())];
+        let msg = &db.messages()[m];
+        let sig = &msg.signals[s];
+        let value = match sig.kind {
+            ValueKind::Float32 => f64::from((unit * 2000.0 - 1000.0) as f32) * sig.factor + sig.offset,
+            ValueKind::Float64 => (unit * 2e6 - 1e6) * sig.factor + sig.offset,
+            _ => on_grid(msg, s, unit),
+        };
+        let value = if sig.has_range() { value.clamp(sig.min, sig.max) } else { value };
+        let mut data = vec![0u8; usize::from(msg.dlc)];
+        // Select the signal's page when it is multiplexed.
+        if let (statedrive_can::layout::Multiplex::Multiplexed(page), Some(mux)) = (sig.multiplex, msg.multiplexor) {
+            msg.signals[mux].put_raw(&mut data, page);
+        }
+        let clamp = msg.encode_signal(&mut data, s, value).unwrap();
+        prop_assert_eq!(clamp, Clamp::None);
+        let got = msg.decode_signal(s, &data).unwrap().unwrap();
+        let tol = match sig.kind {
+            ValueKind::Float32 => (value.abs() * 1e-6).max(1e-6) * sig.factor.abs(),
+            ValueKind::Float64 => value.abs() * 1e-12 + 1e-12,
+            _ => sig.resolution() * (1.0 + 1e-9) + value.abs() * 1e-12,
+        };
+        prop_assert!((got - value).abs() <= tol, "{}.{}: {} -> {}", msg.name, sig.name, value, got);
+    }
+
+    #[test]
+    fn raw_bits_round_trip_and_leave_other_bits_alone(pick in any::<prop::sample::Index>(), bits in any::<u64>(), noise in any::<[u8; 8]>()) {
+        let db = hard();
+        let signals = all_signals(&db);
+        let (m, s) = signals[pick.index(signals.len())];
+        let msg = &db.messages()[m];
+        let sig = &msg.signals[s];
+        let n = usize::from(msg.dlc);
+        let mask = if sig.size == 64 { u64::MAX } else { (1u64 << sig.size) - 1 };
+        let mut data = noise[..n].to_vec();
+        let before = data.clone();
+        sig.put_raw(&mut data, bits & mask);
+        prop_assert_eq!(sig.raw(&data), bits & mask);
+        let positions: Vec<usize> = sig.bit_positions(n).unwrap().collect();
+        for pos in 0..n * 8 {
+            if !positions.contains(&pos) {
+                prop_assert_eq!((data[pos / 8] >> (pos % 8)) & 1, (before[pos / 8] >> (pos % 8)) & 1);
+            }
+        }
+    }
+
+    #[test]
+    fn decoding_any_payload_never_panics(id in 0u32..0x800, data in proptest::collection::vec(any::<u8>(), 0..=8)) {
+        let db = statedrive();
+        if let Some((_, m)) = db.by_id(id, false) {
+            let mut out = [None; 16];
+            let _ = m.decode(&data, &mut out);
+            let _ = e2e::checksum(m, &data);
+        }
+    }
+}
