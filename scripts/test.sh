@@ -2,8 +2,9 @@
 # Every test of statedrive, on a fresh machine or a warm one: the README's test command.
 #
 # Installs what the tests need (the Python environment, see setup-python.sh),
-# then runs the training side's pytest suite and the Rust workspace's tests,
-# including the integration tests that call the exporter. Cargo's target
+# builds the runtime, then runs the training side's pytest suite, the
+# cross-checks of the CAN codec against cantools (tests/test_cantools.py),
+# and the Rust workspace's tests, including those that call the exporter. Cargo's target
 # folder defaults to $STATEDRIVE_CACHE/target, outside the checkout, so reruns
 # and fresh clones on the same machine build warm.
 set -euo pipefail
@@ -16,8 +17,12 @@ venv=$(scripts/setup-python.sh)
 export STATEDRIVE_EXPORT=$venv/bin/statedrive-export
 export STATEDRIVE_PYTHON=$venv/bin/python
 
-echo "== training side: pytest (export/tests)"
-"$venv/bin/python" -m pytest -q export/tests
+echo "== building the runtime (cargo build --release)"
+cargo build --release -p statedrive
+export STATEDRIVE_BIN=$CARGO_TARGET_DIR/release/statedrive
+
+echo "== training side and cross-language checks: pytest (export/tests, tests/)"
+"$venv/bin/python" -m pytest -q export/tests tests
 
 echo "== vehicle side: cargo test (workspace, release, with the exporter tests)"
 cargo test --release --workspace --features statedrive/exporter-tests

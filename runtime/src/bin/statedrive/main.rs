@@ -8,7 +8,12 @@
 //! statedrive check-bundle DIR
 //! statedrive infer --bundle DIR --image PNG --command NAME --speed V --steer S --throttle T --brake B
 //! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N]
+//! statedrive can decode --dbc FILE --id ID --data HEX
+//! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
+//! statedrive can log --dbc FILE LOG
 //! ```
+
+mod can;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -80,6 +85,9 @@ enum Cmd {
         #[arg(long, default_value_t = 50)]
         warmup: usize,
     },
+    /// CAN codec: decode, encode, read candump logs with a DBC.
+    #[command(subcommand)]
+    Can(can::CanCmd),
 }
 
 fn main() -> ExitCode {
@@ -119,6 +127,7 @@ fn run(cli: Cli) -> Result<()> {
             frames,
             warmup,
         } => bench(&bundle, image.as_deref(), &command, frames, warmup),
+        Cmd::Can(cmd) => can::run(cmd),
     }
 }
 
