@@ -76,7 +76,7 @@ fn parse_id(text: &str) -> Result<(u32, bool)> {
 
 fn parse_hex(text: &str) -> Result<Vec<u8>> {
     let digits: String = text.chars().filter(|c| !c.is_whitespace()).collect();
-    if digits.len() % 2 != 0 {
+    if !digits.len().is_multiple_of(2) {
         bail!("--data: {text:?} has an odd number of hex digits");
     }
     (0..digits.len())
