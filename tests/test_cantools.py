@@ -29,7 +29,7 @@ import cantools
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-DBCS = [ROOT / "can-dbc" / "statedrive.dbc", ROOT / "can-dbc" / "tests_hard_cases.dbc"]
+DBCS = [ROOT / "can-dbc" / name for name in ("statedrive.dbc", "tests_hard_cases.dbc", "production_example.dbc")]
 
 
 def statedrive() -> str:

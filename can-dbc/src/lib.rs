@@ -11,7 +11,9 @@
 //!   tables, simple multiplexing), one rounding rule, clamping that never wraps;
 //! - [`e2e`]: counters and CRC-8 checksums, generated on transmit and checked
 //!   on receive, rejected frames counted by reason;
-//! - [`candump`]: the `candump -l` log format, read and written losslessly.
+//! - [`candump`]: the `candump -l` log format, read and written losslessly;
+//! - [`mapping`]: the runtime's logical signals bound to any DBC by a TOML
+//!   file, with unit conversion.
 //!
 //! After loading, nothing here allocates, reads a clock or does I/O, and no
 //! input makes it panic: a bad frame is an error value and the codec goes on.
@@ -22,3 +24,4 @@ pub mod candump;
 pub mod database;
 pub mod e2e;
 pub mod layout;
+pub mod mapping;
