@@ -13,6 +13,9 @@ use core::fmt;
 
 use crate::layout::MAX_DLC;
 
+/// Largest timestamp, in seconds, whose microseconds fit in a `u64`.
+pub const MAX_SECONDS: u64 = (u64::MAX - 999_999) / 1_000_000;
+
 /// One frame of a candump log.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LogFrame<'a> {
@@ -40,9 +43,12 @@ impl LogFrame<'_> {
         &self.data[..usize::from(self.len)]
     }
 
-    /// Timestamp in microseconds since the epoch.
+    /// Timestamp in microseconds since the epoch (the parser refuses
+    /// seconds that would overflow it).
     pub fn timestamp_us(&self) -> u64 {
-        self.seconds * 1_000_000 + u64::from(self.micros)
+        self.seconds
+            .saturating_mul(1_000_000)
+            .saturating_add(u64::from(self.micros))
     }
 }
 
@@ -110,6 +116,9 @@ pub fn parse_line(line: &str) -> Result<LogFrame<'_>, LogError> {
         return Err(LogError::Timestamp);
     }
     let seconds: u64 = secs.parse().map_err(|_| LogError::Timestamp)?;
+    if seconds > MAX_SECONDS {
+        return Err(LogError::Timestamp);
+    }
     let mut micros: u32 = frac.parse().map_err(|_| LogError::Timestamp)?;
     for _ in frac.len()..6 {
         micros *= 10;
@@ -240,6 +249,8 @@ mod tests {
             ("(1) vcan0 123#00", Timestamp),
             ("(1.1234567) vcan0 123#00", Timestamp),
             ("(x.1) vcan0 123#00", Timestamp),
+            // A fuzz finding: µs of this overflowed u64.
+            ("(170000000000000000.123456) vcan0 1F0#00", Timestamp),
             ("(1.0) vcan0 12#00", Id),
             ("(1.0) vcan0 800#00", Id),
             ("(1.0) vcan0 G23#00", Id),

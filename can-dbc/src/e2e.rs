@@ -163,9 +163,10 @@ impl CounterCheck {
         self.previous = None;
     }
 
-    /// Check a received counter value.
+    /// Check a received counter value (bits above the counter's width are ignored).
     pub fn check(&mut self, counter: u8) -> CounterStep {
-        let modulus = 1u16 << self.bits.min(8);
+        let modulus = 1u16 << self.bits.clamp(1, 8);
+        let counter = (u16::from(counter) % modulus) as u8;
         let Some(prev) = self.previous else {
             self.previous = Some(counter);
             return CounterStep::Accepted { lost: 0 };
@@ -218,6 +219,11 @@ mod tests {
         assert_eq!(c.check(10), CounterStep::Accepted { lost: 0 }); // resynchronised
         c.reset();
         assert_eq!(c.check(4), CounterStep::Accepted { lost: 0 });
+        // Bits above the width are ignored (a fuzz finding: this underflowed).
+        assert_eq!(c.check(0xF5), CounterStep::Accepted { lost: 0 });
+        let mut wide = CounterCheck::new(4, 15);
+        assert_eq!(wide.check(0), CounterStep::Accepted { lost: 0 });
+        assert_eq!(wide.check(0xFF), CounterStep::Accepted { lost: 14 });
     }
 
     #[test]
