@@ -11,7 +11,10 @@
 //!   (start-up only);
 //! - [`preprocess`]: camera frame → model input (allocation-free per frame);
 //! - [`policy`]: the [`policy::Policy`] trait and its data types;
-//! - [`tract_policy`]: the tract backend.
+//! - [`tract_policy`]: the tract backend;
+//! - [`config`]: the vehicle config (limits, timeouts, guard settings);
+//! - [`guard`]: the coherency guard and its state machine, the only maker
+//!   of the [`guard::SafeCommand`] the TX path accepts.
 //!
 //! `bundle` and `tract_policy` need the default `tract` feature; the rest is
 //! pure and builds without it (the fuzz targets do).
@@ -24,7 +27,9 @@
 
 #[cfg(feature = "tract")]
 pub mod bundle;
+pub mod config;
 pub mod contract;
+pub mod guard;
 pub mod manifest;
 pub mod policy;
 pub mod preprocess;
