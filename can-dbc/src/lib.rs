@@ -23,5 +23,11 @@
 pub mod candump;
 pub mod database;
 pub mod e2e;
+pub mod frame;
 pub mod layout;
 pub mod mapping;
+
+/// The default vehicle interface, `can-dbc/statedrive.dbc`, embedded.
+pub const STATEDRIVE_DBC: &str = include_str!("../statedrive.dbc");
+/// The mapping of the runtime's signals onto it, `can-dbc/mappings/statedrive.toml`.
+pub const STATEDRIVE_MAPPING: &str = include_str!("../mappings/statedrive.toml");

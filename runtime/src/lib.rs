@@ -14,7 +14,12 @@
 //! - [`tract_policy`]: the tract backend;
 //! - [`config`]: the vehicle config (limits, timeouts, guard settings);
 //! - [`guard`]: the coherency guard and its state machine, the only maker
-//!   of the [`guard::SafeCommand`] the TX path accepts.
+//!   of the [`guard::SafeCommand`] the TX path accepts;
+//! - [`can_io`]: the CAN RX store (checked, newest value per signal with its
+//!   time) and the TX encoder;
+//! - [`clock`]: embedded-time clocks (monotonic, manual);
+//! - [`control`]: the control core, `Controller::step(&rx, &input, now)`;
+//! - [`episode`]: recorded CARLA100 drives for `statedrive replay`.
 //!
 //! `bundle` and `tract_policy` need the default `tract` feature; the rest is
 //! pure and builds without it (the fuzz targets do).
@@ -27,8 +32,12 @@
 
 #[cfg(feature = "tract")]
 pub mod bundle;
+pub mod can_io;
+pub mod clock;
 pub mod config;
 pub mod contract;
+pub mod control;
+pub mod episode;
 pub mod guard;
 pub mod manifest;
 pub mod policy;

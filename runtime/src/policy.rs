@@ -154,6 +154,48 @@ pub trait Policy {
     fn has_branch(&self, command: Command) -> bool;
 }
 
+/// A policy whose outputs come from a function: for tests, soaks and
+/// benches of the control loop without a model. Its CCM is a point-mass
+/// model: `v + (3.5·throttle − 7·brake)·dt`, `dt` = 0.1 s, floored at 0.
+pub struct ScriptedPolicy<F> {
+    script: F,
+    branches: [bool; 4],
+}
+
+impl<F: FnMut(&PolicyInput<'_>) -> PolicyOutput> ScriptedPolicy<F> {
+    /// A policy with every branch, answering with `script`.
+    pub fn new(script: F) -> Self {
+        ScriptedPolicy {
+            script,
+            branches: [true; 4],
+        }
+    }
+
+    /// The same without a branch for `command`.
+    pub fn without(mut self, command: Command) -> Self {
+        self.branches[command.index()] = false;
+        self
+    }
+}
+
+impl<F: FnMut(&PolicyInput<'_>) -> PolicyOutput> Policy for ScriptedPolicy<F> {
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        if !self.has_branch(input.command) {
+            return Err(PolicyError::MissingBranch(input.command));
+        }
+        *out = (self.script)(input);
+        Ok(())
+    }
+
+    fn next_speed(&mut self, _steer: f32, throttle: f32, brake: f32, speed: f32) -> Result<f32, PolicyError> {
+        Ok((speed + (3.5 * throttle - 7.0 * brake) * 0.1).max(0.0))
+    }
+
+    fn has_branch(&self, command: Command) -> bool {
+        self.branches[command.index()]
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,9 +11,11 @@
 //! statedrive can decode --dbc FILE --id ID --data HEX
 //! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
 //! statedrive can log --dbc FILE LOG
+//! statedrive replay --bundle DIR --episode DIR --out DIR [--config FILE] [--dbc FILE --mapping FILE]
 //! ```
 
 mod can;
+mod replay;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -85,6 +87,27 @@ enum Cmd {
         #[arg(long, default_value_t = 50)]
         warmup: usize,
     },
+    /// Drive a recorded CARLA100 episode through the control loop; CAN out to OUT/can.log.
+    Replay {
+        /// The bundle folder.
+        #[arg(long)]
+        bundle: PathBuf,
+        /// The episode folder (CARLA100 format).
+        #[arg(long)]
+        episode: PathBuf,
+        /// Output folder: can.log, telemetry.jsonl, summary.txt.
+        #[arg(long)]
+        out: PathBuf,
+        /// Vehicle config (TOML); default: the documented defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// DBC of the vehicle; default: the embedded statedrive.dbc.
+        #[arg(long, requires = "mapping")]
+        dbc: Option<PathBuf>,
+        /// Mapping file for that DBC; default: the embedded statedrive mapping.
+        #[arg(long, requires = "dbc")]
+        mapping: Option<PathBuf>,
+    },
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
     Can(can::CanCmd),
@@ -128,6 +151,21 @@ fn run(cli: Cli) -> Result<()> {
             warmup,
         } => bench(&bundle, image.as_deref(), &command, frames, warmup),
         Cmd::Can(cmd) => can::run(cmd),
+        Cmd::Replay {
+            bundle,
+            episode,
+            out,
+            config,
+            dbc,
+            mapping,
+        } => replay::run(replay::ReplayArgs {
+            bundle,
+            episode,
+            out,
+            config,
+            dbc,
+            mapping,
+        }),
     }
 }
 
