@@ -12,21 +12,8 @@ use support::{bundle, scratch};
 
 fn copy(name: &str) -> PathBuf {
     let dst = scratch().join(name);
-    copy_dir(bundle(), &dst);
+    support::copy_dir(bundle(), &dst);
     dst
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for entry in std::fs::read_dir(src).unwrap() {
-        let entry = entry.unwrap();
-        let to = dst.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &to);
-        } else {
-            std::fs::copy(entry.path(), to).unwrap();
-        }
-    }
 }
 
 fn edit_manifest(dir: &Path, f: impl FnOnce(&mut Value)) {

@@ -242,12 +242,7 @@ impl Default for TxEncoder {
     }
 }
 
-fn encode(
-    db: &Database,
-    bindings: &[Binding],
-    values: &[f64],
-    counter: u8,
-) -> Option<CanFrame> {
+fn encode(db: &Database, bindings: &[Binding], values: &[f64], counter: u8) -> Option<CanFrame> {
     let mi = bindings.first()?.message;
     let m = &db.messages()[mi];
     let mut data = [0u8; 8];
@@ -271,7 +266,12 @@ impl TxEncoder {
     }
 
     /// The drive command frame. Only a guard-made [`SafeCommand`] is accepted.
-    pub fn drive(&mut self, db: &Database, map: &VehicleMapping, cmd: &SafeCommand) -> Option<CanFrame> {
+    pub fn drive(
+        &mut self,
+        db: &Database,
+        map: &VehicleMapping,
+        cmd: &SafeCommand,
+    ) -> Option<CanFrame> {
         let s = cmd.stop();
         let b = |v: bool| if v { 1.0 } else { 0.0 };
         let values = [

@@ -126,7 +126,12 @@ impl<P: Policy> Controller<P> {
     }
 
     /// Input health at `now`.
-    fn health(&mut self, rx: &RxStore, input: &TickInput<'_>, now: u64) -> (Faults, Option<Command>) {
+    fn health(
+        &mut self,
+        rx: &RxStore,
+        input: &TickInput<'_>,
+        now: u64,
+    ) -> (Faults, Option<Command>) {
         let mut f = Faults::NONE;
         let t = self.timeouts;
         if !fresh(rx.speed, now, t.speed) {
@@ -201,7 +206,10 @@ impl<P: Policy> Controller<P> {
             if self.policy.step(&pin, &mut self.out).is_ok() {
                 self.policy_ticks += 1;
                 let o = self.out;
-                ccm_next_speed = self.policy.next_speed(o.steer, o.throttle, o.brake, speed).ok();
+                ccm_next_speed = self
+                    .policy
+                    .next_speed(o.steer, o.throttle, o.brake, speed)
+                    .ok();
                 raw = Some(RawOutput {
                     stop: o.stop,
                     steer: o.steer,

@@ -98,8 +98,14 @@ impl Episode {
             let num = name
                 .strip_prefix("measurements_")
                 .and_then(|s| s.strip_suffix(".json"))
-                .or_else(|| name.strip_prefix("CentralRGB_").and_then(|s| s.strip_suffix(".png")));
-            if let Some(n) = num.filter(|n| n.len() == 5).and_then(|n| n.parse::<usize>().ok()) {
+                .or_else(|| {
+                    name.strip_prefix("CentralRGB_")
+                        .and_then(|s| s.strip_suffix(".png"))
+                });
+            if let Some(n) = num
+                .filter(|n| n.len() == 5)
+                .and_then(|n| n.parse::<usize>().ok())
+            {
                 last = Some(last.map_or(n, |l: usize| l.max(n)));
             }
         }

@@ -187,7 +187,13 @@ impl<F: FnMut(&PolicyInput<'_>) -> PolicyOutput> Policy for ScriptedPolicy<F> {
         Ok(())
     }
 
-    fn next_speed(&mut self, _steer: f32, throttle: f32, brake: f32, speed: f32) -> Result<f32, PolicyError> {
+    fn next_speed(
+        &mut self,
+        _steer: f32,
+        throttle: f32,
+        brake: f32,
+        speed: f32,
+    ) -> Result<f32, PolicyError> {
         Ok((speed + (3.5 * throttle - 7.0 * brake) * 0.1).max(0.0))
     }
 

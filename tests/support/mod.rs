@@ -3,6 +3,8 @@
 //! bundle and an episode made once per test binary, PNG fixtures.
 #![allow(dead_code)]
 
+pub mod bus;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -130,4 +132,18 @@ pub fn max_abs_diff(a: &[f32], b: &[f64]) -> f64 {
         .zip(b)
         .map(|(x, y)| (f64::from(*x) - y).abs())
         .fold(0.0, f64::max)
+}
+
+/// Copy a folder tree.
+pub fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for entry in std::fs::read_dir(src).unwrap() {
+        let entry = entry.unwrap();
+        let to = dst.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &to);
+        } else {
+            std::fs::copy(entry.path(), to).unwrap();
+        }
+    }
 }

@@ -64,20 +64,31 @@ fn log_frame(out: &mut String, at_us: u64, f: &CanFrame) {
     out.push('\n');
 }
 
-pub fn load_interface(dbc: Option<&Path>, mapping: Option<&Path>) -> Result<(Database, VehicleMapping)> {
+pub fn load_interface(
+    dbc: Option<&Path>,
+    mapping: Option<&Path>,
+) -> Result<(Database, VehicleMapping)> {
     let dbc_text = match dbc {
-        Some(p) => std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?,
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?
+        }
         None => statedrive_can::STATEDRIVE_DBC.to_string(),
     };
     let db = Database::parse(&dbc_text).with_context(|| {
-        dbc.map_or("embedded statedrive.dbc".into(), |p| p.display().to_string())
+        dbc.map_or("embedded statedrive.dbc".into(), |p| {
+            p.display().to_string()
+        })
     })?;
     let map_text = match mapping {
-        Some(p) => std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?,
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?
+        }
         None => statedrive_can::STATEDRIVE_MAPPING.to_string(),
     };
     let map = VehicleMapping::parse(&map_text, &db).with_context(|| {
-        mapping.map_or("embedded mappings/statedrive.toml".into(), |p| p.display().to_string())
+        mapping.map_or("embedded mappings/statedrive.toml".into(), |p| {
+            p.display().to_string()
+        })
     })?;
     Ok((db, map))
 }
@@ -86,7 +97,8 @@ pub fn load_config(path: Option<&Path>) -> Result<VehicleConfig> {
     match path {
         None => Ok(VehicleConfig::default()),
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?;
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("{}: cannot read", p.display()))?;
             VehicleConfig::parse(&text).with_context(|| p.display().to_string())
         }
     }
@@ -113,13 +125,19 @@ pub fn run(a: ReplayArgs) -> Result<()> {
     let (db, map) = load_interface(a.dbc.as_deref(), a.mapping.as_deref())?;
     let episode = Episode::open(&a.episode)?;
     let first = image::open(&episode.frames[0].image)
-        .with_context(|| format!("{}: not a readable image", episode.frames[0].image.display()))?
+        .with_context(|| {
+            format!(
+                "{}: not a readable image",
+                episode.frames[0].image.display()
+            )
+        })?
         .to_rgb8();
     let (w, h) = (first.width() as usize, first.height() as usize);
     let bundle = Bundle::open(&a.bundle)?;
     let plans = bundle.plan()?;
     let policy = TractPolicy::new(&plans, &bundle.manifest().preprocessing, w, h)?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("{}: cannot create", a.out.display()))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("{}: cannot create", a.out.display()))?;
 
     let mut rx = RxStore::new(db.clone(), map.clone());
     let mut ctl = Controller::new(policy, cfg, &rx);
@@ -141,8 +159,9 @@ pub fn run(a: ReplayArgs) -> Result<()> {
 
     let mut can_log = String::new();
     let mut telemetry = std::io::BufWriter::new(
-        std::fs::File::create(a.out.join("telemetry.jsonl"))
-            .with_context(|| format!("{}: cannot create", a.out.join("telemetry.jsonl").display()))?,
+        std::fs::File::create(a.out.join("telemetry.jsonl")).with_context(|| {
+            format!("{}: cannot create", a.out.join("telemetry.jsonl").display())
+        })?,
     );
     let mut latencies = Vec::with_capacity(episode.frames.len());
     let mut misses = 0u64;
@@ -168,7 +187,11 @@ pub fn run(a: ReplayArgs) -> Result<()> {
                 }
                 if map.nav_command.message == s.message {
                     let raw = map.nav_values[usize::from(frame.directions - 2)];
-                    let _ = map.nav_command.write(&db, payload, raw as f64 * map.nav_command.scale + map.nav_command.offset);
+                    let _ = map.nav_command.write(
+                        &db,
+                        payload,
+                        raw as f64 * map.nav_command.scale + map.nav_command.offset,
+                    );
                 }
                 e2e::protect(m, payload, s.counter);
                 s.counter = s.counter.wrapping_add(1);
@@ -184,7 +207,12 @@ pub fn run(a: ReplayArgs) -> Result<()> {
             .with_context(|| format!("{}: not a readable image", frame.image.display()))?
             .to_rgb8();
         if (img.width() as usize, img.height() as usize) != (w, h) {
-            anyhow::bail!("{}: {}x{}, the episode's first frame is {w}x{h}", frame.image.display(), img.width(), img.height());
+            anyhow::bail!(
+                "{}: {}x{}, the episode's first frame is {w}x{h}",
+                frame.image.display(),
+                img.width(),
+                img.height()
+            );
         }
         let input = TickInput {
             frame: Frame {
@@ -230,7 +258,11 @@ pub fn run(a: ReplayArgs) -> Result<()> {
                 Reason::SoftDisableComplete => "soft_disable_complete".to_string(),
                 Reason::Fault(f) => f.names().collect::<Vec<_>>().join("+"),
             };
-            transitions.push(format!("tick {i}: {} -> {} ({why})", tr.from.name(), tr.to.name()));
+            transitions.push(format!(
+                "tick {i}: {} -> {} ({why})",
+                tr.from.name(),
+                tr.to.name()
+            ));
         }
         if let Some(p) = out.policy {
             predicted += 1;
@@ -264,33 +296,68 @@ pub fn run(a: ReplayArgs) -> Result<()> {
     }
     telemetry.flush().context("telemetry.jsonl: write failed")?;
     let log_path = a.out.join("can.log");
-    std::fs::write(&log_path, &can_log).with_context(|| format!("{}: cannot write", log_path.display()))?;
+    std::fs::write(&log_path, &can_log)
+        .with_context(|| format!("{}: cannot write", log_path.display()))?;
 
     // Summary.
     let mut sorted = latencies.clone();
     sorted.sort_by(f64::total_cmp);
     let mut s = String::new();
     let n = episode.frames.len();
-    let _ = writeln!(s, "replay of {} ({} frames at {} fps) with {}", episode.root.display(), n, episode.fps, a.bundle.display());
-    let _ = writeln!(s, "  {:<34} {}", "ticks", n);
-    let _ = writeln!(s, "  {:<34} {:.2} / {:.2}", "tick latency p50 / p99 (ms)", percentile(&sorted, 50.0), percentile(&sorted, 99.0));
-    let _ = writeln!(s, "  {:<34} {} (deadline {} ms)", "deadline misses", misses, cfg.timeouts.deadline_ms);
-    let _ = writeln!(s, "  {:<34} {}", "camera frame gaps", ctl.frame_gaps);
-    let _ = writeln!(s, "  {:<34} accepted {}, rejected {}, lost {}", "CAN RX frames", rx.accepted, rx.rejects.total(), rx.rejects.lost);
-    let _ = writeln!(s, "  {:<34} {}", "CAN TX frames", tx_frames);
+    let _ = writeln!(
+        s,
+        "replay of {} ({} frames at {} fps) with {}",
+        episode.root.display(),
+        n,
+        episode.fps,
+        a.bundle.display()
+    );
+    let _ = writeln!(s, "  {:<40} {}", "ticks", n);
+    let _ = writeln!(
+        s,
+        "  {:<40} {:.2} / {:.2}",
+        "tick latency p50 / p99 (ms)",
+        percentile(&sorted, 50.0),
+        percentile(&sorted, 99.0)
+    );
+    let _ = writeln!(
+        s,
+        "  {:<40} {} (deadline {} ms)",
+        "deadline misses", misses, cfg.timeouts.deadline_ms
+    );
+    let _ = writeln!(s, "  {:<40} {}", "camera frame gaps", ctl.frame_gaps);
+    let _ = writeln!(
+        s,
+        "  {:<40} accepted {}, rejected {}, lost {}",
+        "CAN RX frames",
+        rx.accepted,
+        rx.rejects.total(),
+        rx.rejects.lost
+    );
+    let _ = writeln!(s, "  {:<40} {}", "CAN TX frames", tx_frames);
     for (k, (_, name)) in Interventions::ALL.iter().enumerate() {
-        let _ = writeln!(s, "  {:<34} {}", format!("guard intervention: {name} (ticks)"), interventions[k]);
+        let _ = writeln!(
+            s,
+            "  {:<40} {}",
+            format!("guard intervention: {name} (ticks)"),
+            interventions[k]
+        );
     }
     for (k, (_, name)) in Faults::ALL.iter().enumerate() {
         if fault_ticks[k] > 0 {
-            let _ = writeln!(s, "  {:<34} {}", format!("fault: {name} (ticks)"), fault_ticks[k]);
+            let _ = writeln!(
+                s,
+                "  {:<40} {}",
+                format!("fault: {name} (ticks)"),
+                fault_ticks[k]
+            );
         }
     }
-    let _ = writeln!(s, "  {:<34} {}", "inertia events", inertia);
+    let _ = writeln!(s, "  {:<40} {}", "inertia events", inertia);
     let p = predicted.max(1) as f64;
     let _ = writeln!(
         s,
-        "  {:<34} steer {:.4}, throttle {:.4}, brake {:.4} ({} frames)",
+        "  {:<40} steer {:.4}, throttle {:.4}, brake {:.4} ({} frames)",
         "offline MAE vs recorded controls",
         abs_err[0] / p,
         abs_err[1] / p,
@@ -301,8 +368,14 @@ pub fn run(a: ReplayArgs) -> Result<()> {
     for t in &transitions {
         let _ = writeln!(s, "    {t}");
     }
-    let _ = writeln!(s, "  outputs: {} and {}", log_path.display(), a.out.join("telemetry.jsonl").display());
+    let _ = writeln!(
+        s,
+        "  outputs: {} and {}",
+        log_path.display(),
+        a.out.join("telemetry.jsonl").display()
+    );
     print!("{s}");
-    std::fs::write(a.out.join("summary.txt"), &s).with_context(|| format!("{}: cannot write", a.out.join("summary.txt").display()))?;
+    std::fs::write(a.out.join("summary.txt"), &s)
+        .with_context(|| format!("{}: cannot write", a.out.join("summary.txt").display()))?;
     Ok(())
 }
