@@ -242,6 +242,12 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_file_documents_exactly_the_defaults() {
+        let c = VehicleConfig::parse(include_str!("../vehicle.toml")).unwrap();
+        assert_eq!(c, VehicleConfig::default());
+    }
+
+    #[test]
     fn bad_values_name_the_field() {
         for (text, field) in [
             ("[limits]\nsteer_max = 1.5", "limits.steer_max"),
