@@ -88,26 +88,7 @@ enum Cmd {
         warmup: usize,
     },
     /// Drive a recorded CARLA100 episode through the control loop; CAN out to OUT/can.log.
-    Replay {
-        /// The bundle folder.
-        #[arg(long)]
-        bundle: PathBuf,
-        /// The episode folder (CARLA100 format).
-        #[arg(long)]
-        episode: PathBuf,
-        /// Output folder: can.log, telemetry.jsonl, summary.txt.
-        #[arg(long)]
-        out: PathBuf,
-        /// Vehicle config (TOML); default: the documented defaults.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// DBC of the vehicle; default: the embedded statedrive.dbc.
-        #[arg(long, requires = "mapping")]
-        dbc: Option<PathBuf>,
-        /// Mapping file for that DBC; default: the embedded statedrive mapping.
-        #[arg(long, requires = "dbc")]
-        mapping: Option<PathBuf>,
-    },
+    Replay(replay::ReplayArgs),
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
     Can(can::CanCmd),
@@ -151,21 +132,7 @@ fn run(cli: Cli) -> Result<()> {
             warmup,
         } => bench(&bundle, image.as_deref(), &command, frames, warmup),
         Cmd::Can(cmd) => can::run(cmd),
-        Cmd::Replay {
-            bundle,
-            episode,
-            out,
-            config,
-            dbc,
-            mapping,
-        } => replay::run(replay::ReplayArgs {
-            bundle,
-            episode,
-            out,
-            config,
-            dbc,
-            mapping,
-        }),
+        Cmd::Replay(args) => replay::run(args),
     }
 }
 

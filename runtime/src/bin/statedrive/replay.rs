@@ -35,13 +35,26 @@ use statedrive_can::e2e;
 use statedrive_can::frame::CanFrame;
 use statedrive_can::mapping::VehicleMapping;
 
-/// Replay settings.
+/// `statedrive replay` arguments.
+#[derive(clap::Args)]
 pub struct ReplayArgs {
+    /// The bundle folder.
+    #[arg(long)]
     pub bundle: PathBuf,
+    /// The episode folder (CARLA100 format).
+    #[arg(long)]
     pub episode: PathBuf,
+    /// Output folder: can.log, telemetry.jsonl, summary.txt.
+    #[arg(long)]
     pub out: PathBuf,
+    /// Vehicle config (TOML); default: the documented defaults.
+    #[arg(long)]
     pub config: Option<PathBuf>,
+    /// DBC of the vehicle; default: the embedded statedrive.dbc.
+    #[arg(long, requires = "mapping")]
     pub dbc: Option<PathBuf>,
+    /// Mapping file for that DBC; default: the embedded statedrive mapping.
+    #[arg(long, requires = "dbc")]
     pub mapping: Option<PathBuf>,
 }
 
