@@ -71,6 +71,7 @@ impl Rig {
             frame_seq: self.seq,
             frame_at_us: now,
             engage_request: engage,
+            io_faults: statedrive::guard::Faults::NONE,
         };
         self.ctl.step(&self.rx, &input, now)
     }

@@ -93,6 +93,7 @@ fn a_hundred_thousand_ticks_allocate_nothing() {
             frame_seq: tick,
             frame_at_us: now,
             engage_request: true,
+            io_faults: statedrive::guard::Faults::NONE,
         };
         let out = ctl.step(&rx, &input, now);
         ctl.finish_tick(0);

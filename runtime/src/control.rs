@@ -33,6 +33,9 @@ pub struct TickInput<'a> {
     pub frame_at_us: u64,
     /// Somebody asks to engage this tick.
     pub engage_request: bool,
+    /// Faults the I/O edges saw since the last tick (bus errors, camera
+    /// source errors), added to the health check's.
+    pub io_faults: Faults,
 }
 
 /// One tick's result.
@@ -132,7 +135,7 @@ impl<P: Policy> Controller<P> {
         input: &TickInput<'_>,
         now: u64,
     ) -> (Faults, Option<Command>) {
-        let mut f = Faults::NONE;
+        let mut f = input.io_faults;
         let t = self.timeouts;
         if !fresh(rx.speed, now, t.speed) {
             f = f.with(Faults::SPEED_STALE);

@@ -15,7 +15,7 @@
 //! - Engaged → SoftDisable on any fault (stale speed, navigation or
 //!   override message, a rejected frame, a stale camera frame, a non-finite
 //!   or missing policy output, an invalid navigation command, a deadline
-//!   overrun): throttle 0, steer held, brake ramped to the soft-disable brake.
+//!   overrun, a CAN bus error, a camera source error): throttle 0, steer held, brake ramped to the soft-disable brake.
 //! - SoftDisable → Fault when the vehicle is still with the brake at its
 //!   target, or after `soft_disable_ticks`; → Disengaged on an override.
 //! - Disengaged and Fault send zeros with `engaged = false` (the vehicle
@@ -92,9 +92,13 @@ impl Faults {
     pub const NAV_INVALID: Faults = Faults(1 << 7);
     /// The previous tick overran its deadline.
     pub const DEADLINE_OVERRUN: Faults = Faults(1 << 8);
+    /// The CAN bus reported error frames, bus-off or a socket failure.
+    pub const BUS_ERROR: Faults = Faults(1 << 9);
+    /// The camera source failed (closed, cut short, wrong size).
+    pub const CAMERA_ERROR: Faults = Faults(1 << 10);
 
     /// Every fault with its name, in bit order.
-    pub const ALL: [(Faults, &'static str); 9] = [
+    pub const ALL: [(Faults, &'static str); 11] = [
         (Faults::SPEED_STALE, "speed_stale"),
         (Faults::NAV_STALE, "nav_stale"),
         (Faults::OVERRIDES_STALE, "overrides_stale"),
@@ -104,6 +108,8 @@ impl Faults {
         (Faults::POLICY_ERROR, "policy_error"),
         (Faults::NAV_INVALID, "nav_invalid"),
         (Faults::DEADLINE_OVERRUN, "deadline_overrun"),
+        (Faults::BUS_ERROR, "bus_error"),
+        (Faults::CAMERA_ERROR, "camera_error"),
     ];
 
     /// No fault.

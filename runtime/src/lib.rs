@@ -18,6 +18,8 @@
 //! - [`can_io`]: the CAN RX store (checked, newest value per signal with its
 //!   time) and the TX encoder;
 //! - [`clock`]: embedded-time clocks (monotonic, manual);
+//! - [`bus`]: CAN backends for the live loop (SocketCAN, a fake for tests),
+//!   the receive thread and its fixed-capacity queue;
 //! - [`control`]: the control core, `Controller::step(&rx, &input, now)`;
 //! - [`episode`]: recorded CARLA100 drives for `statedrive replay`.
 //!
@@ -32,6 +34,7 @@
 
 #[cfg(feature = "tract")]
 pub mod bundle;
+pub mod bus;
 pub mod can_io;
 pub mod clock;
 pub mod config;

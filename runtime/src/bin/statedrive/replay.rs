@@ -236,6 +236,7 @@ pub fn run(a: ReplayArgs) -> Result<()> {
             frame_seq: i as u64,
             frame_at_us: t,
             engage_request: !ever_engaged,
+            io_faults: statedrive::guard::Faults::NONE,
         };
         let t0 = now_us(&mono);
         let out = ctl.step(&rx, &input, now_us(&clock));
