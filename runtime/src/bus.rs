@@ -188,7 +188,7 @@ impl RxThread {
     }
 
     /// The next received frame, if any (never blocks).
-    pub fn next(&mut self) -> Option<Received> {
+    pub fn try_recv(&mut self) -> Option<Received> {
         self.consumer.dequeue()
     }
 
@@ -397,7 +397,7 @@ mod tests {
         let mut rx = RxThread::spawn(bus, MonotonicClock::new()).unwrap();
         let mut got = Vec::new();
         wait_for(|| {
-            while let Some(r) = rx.next() {
+            while let Some(r) = rx.try_recv() {
                 got.push(r);
             }
             got.len() == 10
@@ -428,7 +428,7 @@ mod tests {
         );
         assert!(stats.rx_dropped.load(Ordering::Relaxed) > 0);
         let mut n = 0;
-        while rx.next().is_some() {
+        while rx.try_recv().is_some() {
             n += 1;
         }
         assert_eq!(n, RX_QUEUE_CAPACITY - 1);
@@ -456,7 +456,7 @@ mod tests {
         assert_eq!(stats.failures.load(Ordering::Relaxed), 1);
         assert_eq!(reopened.load(Ordering::Relaxed), 2);
         assert_eq!(stats.trouble(), 4);
-        assert_eq!(rx.next().map(|r| r.frame.id), Some(0x1A0));
+        assert_eq!(rx.try_recv().map(|r| r.frame.id), Some(0x1A0));
     }
 
     #[test]
