@@ -20,6 +20,8 @@
 //! - [`clock`]: embedded-time clocks (monotonic, manual);
 //! - [`bus`]: CAN backends for the live loop (SocketCAN, a fake for tests),
 //!   the receive thread and its fixed-capacity queue;
+//! - [`camera`]: camera frame sources (raw RGB24 streams, PNG folders,
+//!   episodes), newest frame wins;
 //! - [`control`]: the control core, `Controller::step(&rx, &input, now)`;
 //! - [`episode`]: recorded CARLA100 drives for `statedrive replay`.
 //!
@@ -35,6 +37,7 @@
 #[cfg(feature = "tract")]
 pub mod bundle;
 pub mod bus;
+pub mod camera;
 pub mod can_io;
 pub mod clock;
 pub mod config;

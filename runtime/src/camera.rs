@@ -1,0 +1,488 @@
+//! Camera frame sources for the live loop, behind one trait.
+//!
+//! Owns [`FrameSource`] and its implementations:
+//! - [`RawStream`]: RGB24 frames of a given width and height from stdin, a
+//!   FIFO or a file (`ffmpeg -f rawvideo -pix_fmt rgb24 -` or a GStreamer
+//!   pipeline can feed it). A reader thread fills three buffers allocated at
+//!   start; the newest complete frame wins, frames overwritten before the
+//!   loop took them are dropped and counted. A regular file is paced at the
+//!   given frame rate; a pipe is paced by its writer. A stream that closes or
+//!   ends inside a frame is an error the loop reports (a guard fault).
+//! - [`PngSequence`]: a folder of PNGs or a CARLA100 episode's
+//!   `CentralRGB_*.png`, at a given rate (PNG decoding allocates per frame:
+//!   for tests and demos, not for the vehicle).
+//!
+//! The source string (`--camera`): `raw:PATH:WxH@FPS` (PATH `-` is stdin),
+//! `png:DIR@FPS`, `episode:DIR` (the episode's own rate).
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+/// A camera source that cannot be opened or that failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CameraError {
+    /// The `--camera` text is not a known source.
+    #[error("--camera {0:?}: expected raw:PATH:WxH@FPS, png:DIR@FPS or episode:DIR")]
+    Spec(String),
+    /// The source cannot be opened or read.
+    #[error("camera {source_name}: {problem}")]
+    Source {
+        /// The source.
+        source_name: String,
+        /// What happened.
+        problem: String,
+    },
+    /// The stream closed (cleanly, between frames).
+    #[error("camera {0}: the stream closed")]
+    Closed(String),
+}
+
+/// One frame as the loop gets it.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraFrame<'a> {
+    /// RGB24 pixels, `width × height × 3`.
+    pub rgb: &'a [u8],
+    /// Sequence number of the frame in the source (gaps are drops).
+    pub seq: u64,
+}
+
+/// Where frames come from.
+pub trait FrameSource {
+    /// Width and height of every frame.
+    fn size(&self) -> (usize, usize);
+    /// The newest frame, waiting up to `timeout` for one; `Ok(None)` on timeout.
+    fn next_frame(&mut self, timeout: Duration) -> Result<Option<CameraFrame<'_>>, CameraError>;
+    /// Frames dropped because a newer one arrived first.
+    fn dropped(&self) -> u64;
+}
+
+#[derive(Debug)]
+struct Shared {
+    /// Buffer index of the newest complete frame not yet taken, and its seq.
+    ready: Option<(usize, u64)>,
+    /// Buffer index the loop holds.
+    held: usize,
+    /// The reader's error or end, once.
+    ended: Option<CameraError>,
+    dropped: u64,
+}
+
+/// RGB24 frames from a byte stream, newest wins.
+pub struct RawStream {
+    width: usize,
+    height: usize,
+    buffers: Arc<[Mutex<Vec<u8>>; 3]>,
+    shared: Arc<(Mutex<Shared>, Condvar)>,
+    current: Vec<u8>,
+    name: String,
+}
+
+fn reader_loop(
+    mut input: Box<dyn Read + Send>,
+    len: usize,
+    pace: Option<Duration>,
+    buffers: Arc<[Mutex<Vec<u8>>; 3]>,
+    shared: Arc<(Mutex<Shared>, Condvar)>,
+    name: String,
+) {
+    let (lock, cv) = &*shared;
+    let mut seq = 0u64;
+    let started = Instant::now();
+    loop {
+        // A buffer neither ready nor held by the loop.
+        let target = {
+            let s = match lock.lock() {
+                Ok(s) => s,
+                Err(_) => return,
+            };
+            (0..3)
+                .find(|&i| Some(i) != s.ready.map(|r| r.0) && i != s.held)
+                .unwrap_or(0)
+        };
+        let result = match buffers[target].lock() {
+            Ok(mut buf) => read_frame(&mut input, &mut buf[..len]),
+            Err(_) => return,
+        };
+        let Ok(mut s) = lock.lock() else { return };
+        match result {
+            Ok(true) => {
+                if s.ready.is_some() {
+                    s.dropped += 1;
+                }
+                s.ready = Some((target, seq));
+                seq += 1;
+                cv.notify_all();
+            }
+            Ok(false) => {
+                s.ended = Some(CameraError::Closed(name.clone()));
+                cv.notify_all();
+                return;
+            }
+            Err(problem) => {
+                s.ended = Some(CameraError::Source {
+                    source_name: name.clone(),
+                    problem,
+                });
+                cv.notify_all();
+                return;
+            }
+        }
+        drop(s);
+        if let Some(p) = pace {
+            let due = started + p * (seq as u32);
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
+    }
+}
+
+/// Read exactly one frame: `Ok(true)`, or `Ok(false)` at a clean end, or an
+/// error when the stream ends inside a frame.
+fn read_frame(input: &mut dyn Read, buf: &mut [u8]) -> Result<bool, String> {
+    let mut got = 0;
+    while got < buf.len() {
+        match input.read(&mut buf[got..]) {
+            Ok(0) if got == 0 => return Ok(false),
+            Ok(0) => {
+                return Err(format!(
+                    "cut short: {got} of {} bytes of a frame (wrong size?)",
+                    buf.len()
+                ));
+            }
+            Ok(n) => got += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e.to_string()),
+        }
+    }
+    Ok(true)
+}
+
+impl RawStream {
+    /// Frames of `width × height` from `input`; `pace` paces a file.
+    pub fn new(
+        input: Box<dyn Read + Send>,
+        width: usize,
+        height: usize,
+        pace: Option<Duration>,
+        name: &str,
+    ) -> Result<RawStream, CameraError> {
+        let len = width
+            .checked_mul(height)
+            .and_then(|n| n.checked_mul(3))
+            .filter(|&n| n > 0 && n <= 64 << 20)
+            .ok_or_else(|| CameraError::Source {
+                source_name: name.into(),
+                problem: format!("{width}x{height} is not a usable frame size"),
+            })?;
+        let buffers = Arc::new([
+            Mutex::new(vec![0u8; len]),
+            Mutex::new(vec![0u8; len]),
+            Mutex::new(vec![0u8; len]),
+        ]);
+        let shared = Arc::new((
+            Mutex::new(Shared {
+                ready: None,
+                held: 2,
+                ended: None,
+                dropped: 0,
+            }),
+            Condvar::new(),
+        ));
+        {
+            let (b, s, n) = (Arc::clone(&buffers), Arc::clone(&shared), name.to_string());
+            std::thread::Builder::new()
+                .name("camera".into())
+                .spawn(move || reader_loop(input, len, pace, b, s, n))
+                .map_err(|e| CameraError::Source {
+                    source_name: name.into(),
+                    problem: e.to_string(),
+                })?;
+        }
+        Ok(RawStream {
+            width,
+            height,
+            buffers,
+            shared,
+            current: vec![0u8; len],
+            name: name.to_string(),
+        })
+    }
+
+    /// Open a raw stream at `path` (`-` for stdin).
+    pub fn open(
+        path: &str,
+        width: usize,
+        height: usize,
+        fps: f64,
+    ) -> Result<RawStream, CameraError> {
+        let err = |problem: String| CameraError::Source {
+            source_name: path.into(),
+            problem,
+        };
+        if path == "-" {
+            return RawStream::new(Box::new(std::io::stdin()), width, height, None, "stdin");
+        }
+        let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
+        let regular = file.metadata().map(|m| m.is_file()).unwrap_or(false);
+        let pace = (regular && fps > 0.0).then(|| Duration::from_secs_f64(1.0 / fps));
+        RawStream::new(Box::new(file), width, height, pace, path)
+    }
+}
+
+impl FrameSource for RawStream {
+    fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    fn next_frame(&mut self, timeout: Duration) -> Result<Option<CameraFrame<'_>>, CameraError> {
+        let (lock, cv) = &*self.shared;
+        let poisoned = || CameraError::Source {
+            source_name: self.name.clone(),
+            problem: "reader thread failed".into(),
+        };
+        let mut s = lock.lock().map_err(|_| poisoned())?;
+        if s.ready.is_none() && s.ended.is_none() {
+            s = cv.wait_timeout(s, timeout).map_err(|_| poisoned())?.0;
+        }
+        let Some((index, seq)) = s.ready.take() else {
+            return match &s.ended {
+                Some(e) => Err(e.clone()),
+                None => Ok(None),
+            };
+        };
+        s.held = index;
+        drop(s);
+        // Copy out so the reader can reuse every buffer; `current` is ours.
+        let buf = self.buffers[index].lock().map_err(|_| poisoned())?;
+        self.current.copy_from_slice(&buf);
+        drop(buf);
+        Ok(Some(CameraFrame {
+            rgb: &self.current,
+            seq,
+        }))
+    }
+
+    fn dropped(&self) -> u64 {
+        self.shared.0.lock().map_or(0, |s| s.dropped)
+    }
+}
+
+/// PNG files at a fixed rate (a folder, or an episode's central camera).
+pub struct PngSequence {
+    paths: Vec<PathBuf>,
+    period: Duration,
+    width: usize,
+    height: usize,
+    next: usize,
+    started: Option<Instant>,
+    current: Vec<u8>,
+}
+
+fn load_png(path: &Path) -> Result<(usize, usize, Vec<u8>), CameraError> {
+    let img = image::open(path)
+        .map_err(|e| CameraError::Source {
+            source_name: path.display().to_string(),
+            problem: format!("not a readable image ({e})"),
+        })?
+        .to_rgb8();
+    Ok((img.width() as usize, img.height() as usize, img.into_raw()))
+}
+
+impl PngSequence {
+    /// Every `*.png` in `dir` (sorted by name) at `fps`.
+    pub fn folder(dir: &Path, fps: f64) -> Result<PngSequence, CameraError> {
+        let entries = std::fs::read_dir(dir).map_err(|e| CameraError::Source {
+            source_name: dir.display().to_string(),
+            problem: e.to_string(),
+        })?;
+        let mut paths: Vec<PathBuf> = entries
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")))
+            .collect();
+        paths.sort();
+        PngSequence::new(paths, fps, dir)
+    }
+
+    /// An episode's `CentralRGB_*.png` at the episode's rate.
+    pub fn episode(dir: &Path) -> Result<PngSequence, CameraError> {
+        let ep = crate::episode::Episode::open(dir).map_err(|e| CameraError::Source {
+            source_name: dir.display().to_string(),
+            problem: e.to_string(),
+        })?;
+        let fps = ep.fps;
+        PngSequence::new(ep.frames.into_iter().map(|f| f.image).collect(), fps, dir)
+    }
+
+    fn new(paths: Vec<PathBuf>, fps: f64, dir: &Path) -> Result<PngSequence, CameraError> {
+        let first = paths.first().ok_or_else(|| CameraError::Source {
+            source_name: dir.display().to_string(),
+            problem: "no PNG files".into(),
+        })?;
+        if !(fps > 0.0 && fps.is_finite()) {
+            return Err(CameraError::Spec(format!("{}@{fps}", dir.display())));
+        }
+        let (width, height, _) = load_png(first)?;
+        Ok(PngSequence {
+            paths,
+            period: Duration::from_secs_f64(1.0 / fps),
+            width,
+            height,
+            next: 0,
+            started: None,
+            current: vec![0u8; width * height * 3],
+        })
+    }
+}
+
+impl FrameSource for PngSequence {
+    fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    fn next_frame(&mut self, timeout: Duration) -> Result<Option<CameraFrame<'_>>, CameraError> {
+        if self.next >= self.paths.len() {
+            return Err(CameraError::Closed(format!(
+                "{} frames played",
+                self.paths.len()
+            )));
+        }
+        let started = *self.started.get_or_insert_with(Instant::now);
+        let due = started + self.period * (self.next as u32);
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            if wait > timeout {
+                std::thread::sleep(timeout);
+                return Ok(None);
+            }
+            std::thread::sleep(wait);
+        }
+        let path = &self.paths[self.next];
+        let (w, h, rgb) = load_png(path)?;
+        if (w, h) != (self.width, self.height) {
+            return Err(CameraError::Source {
+                source_name: path.display().to_string(),
+                problem: format!("{w}x{h}, the sequence is {}x{}", self.width, self.height),
+            });
+        }
+        self.current.copy_from_slice(&rgb);
+        let seq = self.next as u64;
+        self.next += 1;
+        Ok(Some(CameraFrame {
+            rgb: &self.current,
+            seq,
+        }))
+    }
+
+    fn dropped(&self) -> u64 {
+        0
+    }
+}
+
+/// Open the source a `--camera` string names.
+pub fn open(spec: &str) -> Result<Box<dyn FrameSource>, CameraError> {
+    let bad = || CameraError::Spec(spec.to_string());
+    if let Some(rest) = spec.strip_prefix("raw:") {
+        let (path, geom) = rest.rsplit_once(':').ok_or_else(bad)?;
+        let (size, fps) = geom.split_once('@').ok_or_else(bad)?;
+        let (w, h) = size.split_once('x').ok_or_else(bad)?;
+        let (w, h): (usize, usize) = (w.parse().map_err(|_| bad())?, h.parse().map_err(|_| bad())?);
+        let fps: f64 = fps.parse().map_err(|_| bad())?;
+        return Ok(Box::new(RawStream::open(path, w, h, fps)?));
+    }
+    if let Some(rest) = spec.strip_prefix("png:") {
+        let (dir, fps) = rest.rsplit_once('@').ok_or_else(bad)?;
+        let fps: f64 = fps.parse().map_err(|_| bad())?;
+        return Ok(Box::new(PngSequence::folder(Path::new(dir), fps)?));
+    }
+    if let Some(dir) = spec.strip_prefix("episode:") {
+        return Ok(Box::new(PngSequence::episode(Path::new(dir))?));
+    }
+    Err(bad())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frames(w: usize, h: usize, n: usize) -> Vec<u8> {
+        (0..n).flat_map(|i| vec![i as u8; w * h * 3]).collect()
+    }
+
+    #[test]
+    fn raw_frames_arrive_whole_and_in_order() {
+        let data = frames(4, 3, 5);
+        let mut s = RawStream::new(
+            Box::new(std::io::Cursor::new(data)),
+            4,
+            3,
+            Some(Duration::from_millis(5)),
+            "test",
+        )
+        .unwrap();
+        let mut seen = Vec::new();
+        loop {
+            match s.next_frame(Duration::from_millis(200)) {
+                Ok(Some(f)) => {
+                    assert!(f.rgb.iter().all(|&b| b == f.rgb[0]));
+                    seen.push(f.seq);
+                }
+                Ok(None) => continue,
+                Err(CameraError::Closed(_)) => break,
+                Err(e) => panic!("{e}"),
+            }
+        }
+        assert_eq!(seen, vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn the_newest_frame_wins_and_drops_are_counted() {
+        let data = frames(4, 3, 20);
+        // Unpaced: the reader runs ahead of a loop that sleeps.
+        let mut s =
+            RawStream::new(Box::new(std::io::Cursor::new(data)), 4, 3, None, "test").unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+        let f = s.next_frame(Duration::from_millis(100)).unwrap().unwrap();
+        assert_eq!(f.seq, 19, "the newest");
+        assert_eq!(f.rgb[0], 19);
+        assert_eq!(s.dropped(), 19);
+    }
+
+    #[test]
+    fn a_stream_cut_inside_a_frame_is_an_error() {
+        let mut data = frames(4, 3, 2);
+        data.truncate(4 * 3 * 3 + 10);
+        let mut s =
+            RawStream::new(Box::new(std::io::Cursor::new(data)), 4, 3, None, "test").unwrap();
+        let mut err = None;
+        for _ in 0..50 {
+            match s.next_frame(Duration::from_millis(20)) {
+                Err(e) => {
+                    err = Some(e);
+                    break;
+                }
+                Ok(_) => {}
+            }
+        }
+        let e = err.expect("an error").to_string();
+        assert!(e.contains("cut short"), "{e}");
+    }
+
+    #[test]
+    fn bad_specs_are_named() {
+        for spec in [
+            "",
+            "raw:-:800x600",
+            "raw:-:800@10",
+            "png:dir",
+            "v4l:/dev/video0",
+            "raw:-:0x0@10",
+        ] {
+            assert!(open(spec).is_err(), "{spec}");
+        }
+        let e = open("png:/nonexistent@10").err().unwrap().to_string();
+        assert!(e.contains("/nonexistent"), "{e}");
+    }
+}
