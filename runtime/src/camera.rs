@@ -458,12 +458,9 @@ mod tests {
             RawStream::new(Box::new(std::io::Cursor::new(data)), 4, 3, None, "test").unwrap();
         let mut err = None;
         for _ in 0..50 {
-            match s.next_frame(Duration::from_millis(20)) {
-                Err(e) => {
-                    err = Some(e);
-                    break;
-                }
-                Ok(_) => {}
+            if let Err(e) = s.next_frame(Duration::from_millis(20)) {
+                err = Some(e);
+                break;
             }
         }
         let e = err.expect("an error").to_string();
