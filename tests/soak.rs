@@ -1,6 +1,7 @@
 //! Soak: 100 000 ticks of the whole loop (RX path, control core with a
 //! scripted policy, guard, TX encoding and candump formatting) allocate
-//! nothing in our code after warm-up, and the heap does not grow.
+//! nothing in our code after warm-up, the heap does not grow, and the
+//! process takes no new page faults (getrusage).
 
 mod support;
 
@@ -71,6 +72,7 @@ fn a_hundred_thousand_ticks_allocate_nothing() {
     let mut engaged_ticks = 0u64;
     let mut transitions = 0u64;
     let mut measured = (0u64, 0i64);
+    let mut faults_at_start = 0u64;
     for tick in 0..TICKS {
         if tick == 1_000 {
             // Warm-up done: count from here.
@@ -78,6 +80,7 @@ fn a_hundred_thousand_ticks_allocate_nothing() {
                 ALLOCATIONS.load(Ordering::Relaxed),
                 LIVE.load(Ordering::Relaxed),
             );
+            faults_at_start = statedrive::rt::minor_page_faults();
         }
         let now = now_us(&clock);
         // The driver brakes for a moment every 10 000 ticks: disengage, re-engage.
@@ -122,15 +125,17 @@ fn a_hundred_thousand_ticks_allocate_nothing() {
         }
         clock.advance(TICK_US);
     }
+    let page_faults = statedrive::rt::minor_page_faults() - faults_at_start;
     let allocations = ALLOCATIONS.load(Ordering::Relaxed) - measured.0;
     let growth = LIVE.load(Ordering::Relaxed) - measured.1;
     println!(
         "soak: {} ticks counted, {allocations} allocations, heap growth {growth} bytes, \
-         {engaged_ticks} engaged ticks, {transitions} transitions",
+         {page_faults} new page faults, {engaged_ticks} engaged ticks, {transitions} transitions",
         TICKS - 1_000
     );
     assert_eq!(allocations, 0, "our code allocated on the tick");
     assert_eq!(growth, 0, "the heap grew");
+    assert_eq!(page_faults, 0, "steady state took new page faults");
     assert!(
         engaged_ticks > TICKS / 2,
         "the loop should mostly drive: {engaged_ticks}"

@@ -249,6 +249,11 @@ impl<P: Policy> Controller<P> {
         }
     }
 
+    /// Release control for shutdown (see [`Guard::release`]).
+    pub fn release(&mut self) -> (crate::guard::SafeCommand, Option<crate::guard::Transition>) {
+        self.guard.release()
+    }
+
     /// Report how long the tick took; an overrun is a fault on the next tick.
     pub fn finish_tick(&mut self, latency_us: u64) {
         if latency_us > self.timeouts.deadline {

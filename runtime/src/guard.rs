@@ -151,6 +151,8 @@ pub enum Reason {
     Fault(Faults),
     /// The soft-disable ramp finished.
     SoftDisableComplete,
+    /// The process is shutting down.
+    Shutdown,
 }
 
 /// One state change.
@@ -338,6 +340,20 @@ impl Guard {
     /// The command sent at the previous tick.
     pub fn applied(&self) -> SafeCommand {
         self.prev
+    }
+
+    /// Release control for shutdown: disengaged, and the idle command
+    /// (zeros, `engaged = false`) to send last.
+    pub fn release(&mut self) -> (SafeCommand, Option<Transition>) {
+        let from = self.mode;
+        self.mode = Mode::Disengaged;
+        self.prev = SafeCommand::IDLE;
+        let t = (from != Mode::Disengaged).then_some(Transition {
+            from,
+            to: Mode::Disengaged,
+            reason: Reason::Shutdown,
+        });
+        (SafeCommand::IDLE, t)
     }
 
     /// One tick: the next state and the command to send.

@@ -20,6 +20,8 @@
 //! - [`clock`]: embedded-time clocks (monotonic, manual);
 //! - [`bus`]: CAN backends for the live loop (SocketCAN, a fake for tests),
 //!   the receive thread and its fixed-capacity queue;
+//! - [`rt`]: real-time set-up (mlockall, SCHED_FIFO, affinity, denormals,
+//!   shutdown signals), the one module allowed `unsafe`;
 //! - [`camera`]: camera frame sources (raw RGB24 streams, PNG folders,
 //!   episodes), newest frame wins;
 //! - [`control`]: the control core, `Controller::step(&rx, &input, now)`;
@@ -32,7 +34,7 @@
 //! failure is an error value that names the file or field. After start-up,
 //! a policy step allocates nothing in this crate's code.
 #![deny(missing_docs)]
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)]
 
 #[cfg(feature = "tract")]
 pub mod bundle;
@@ -48,5 +50,6 @@ pub mod guard;
 pub mod manifest;
 pub mod policy;
 pub mod preprocess;
+pub mod rt;
 #[cfg(feature = "tract")]
 pub mod tract_policy;

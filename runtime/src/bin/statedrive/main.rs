@@ -11,11 +11,14 @@
 //! statedrive can decode --dbc FILE --id ID --data HEX
 //! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
 //! statedrive can log --dbc FILE LOG
+//! statedrive run --bundle DIR --camera SOURCE [--can IFACE] [--config FILE] [--engage] [--mlock] [--fifo P] [--cpu N] [--flush-denormals]
 //! statedrive replay --bundle DIR --episode DIR --out DIR [--config FILE] [--dbc FILE --mapping FILE]
 //! ```
 
 mod can;
+mod logger;
 mod replay;
+mod run;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -34,6 +37,9 @@ use statedrive::tract_policy::TractPolicy;
 #[derive(Parser)]
 #[command(name = "statedrive", version, about = "statedrive vehicle runtime")]
 struct Cli {
+    /// Log lines as JSON (default: human lines) on stderr.
+    #[arg(long, global = true)]
+    log_json: bool,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -89,13 +95,17 @@ enum Cmd {
     },
     /// Drive a recorded CARLA100 episode through the control loop; CAN out to OUT/can.log.
     Replay(replay::ReplayArgs),
+    /// The live loop: camera in, SocketCAN (or the file backend) in and out.
+    Run(run::RunArgs),
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
     Can(can::CanCmd),
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    logger::init(cli.log_json);
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -133,6 +143,7 @@ fn run(cli: Cli) -> Result<()> {
         } => bench(&bundle, image.as_deref(), &command, frames, warmup),
         Cmd::Can(cmd) => can::run(cmd),
         Cmd::Replay(args) => replay::run(args),
+        Cmd::Run(args) => run::run(args),
     }
 }
 

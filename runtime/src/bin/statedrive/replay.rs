@@ -270,6 +270,7 @@ pub fn run(a: ReplayArgs) -> Result<()> {
                 Reason::EngageRequested => "engage_requested".to_string(),
                 Reason::DriverOverride => "driver_override".to_string(),
                 Reason::SoftDisableComplete => "soft_disable_complete".to_string(),
+                Reason::Shutdown => "shutdown".to_string(),
                 Reason::Fault(f) => f.names().collect::<Vec<_>>().join("+"),
             };
             transitions.push(format!(

@@ -1,0 +1,349 @@
+//! `statedrive run`: the live loop on a vehicle computer.
+//!
+//! Frames from a camera source drive the loop (newest wins); vehicle inputs
+//! come from SocketCAN through the receive thread's queue; the drive command
+//! and status heartbeat go out at their DBC cycle times (the drive command
+//! also right after every tick). Without `--can` the file backend is used:
+//! commands are written as a candump log (`--can-log`) and nothing is
+//! received, so the guard never engages. Real-time steps are optional flags,
+//! each reported at start. SIGINT/SIGTERM end the loop, and a final safe
+//! command (disengaged, zeros) is sent before exit. A camera that closes,
+//! errors or stalls and a bus that fails are log lines and guard faults; the
+//! loop then keeps sending safe commands until the guard has left control,
+//! and exits with an error naming the cause.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result, bail};
+
+use statedrive::bundle::Bundle;
+use statedrive::bus::{RawBus, RxThread, SocketCanBus};
+use statedrive::camera::{self, CameraError};
+use statedrive::can_io::{RxStore, Status, TxEncoder};
+use statedrive::clock::{MonotonicClock, now_us};
+use statedrive::control::{Controller, TickInput};
+use statedrive::guard::{Faults, Mode, SafeCommand};
+use statedrive::preprocess::Frame;
+use statedrive::rt;
+use statedrive::tract_policy::TractPolicy;
+use statedrive_can::candump::{LogFrame, write_line};
+use statedrive_can::frame::CanFrame;
+
+use crate::replay::{load_config, load_interface};
+
+/// `statedrive run` arguments.
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// The bundle folder.
+    #[arg(long)]
+    pub bundle: PathBuf,
+    /// Camera source: raw:PATH:WxH@FPS (PATH - is stdin), png:DIR@FPS, episode:DIR.
+    #[arg(long)]
+    pub camera: String,
+    /// SocketCAN interface (can0, vcan0); without it, the file backend.
+    #[arg(long)]
+    pub can: Option<String>,
+    /// File backend: the candump log commands are written to.
+    #[arg(long, default_value = "statedrive-can.log")]
+    pub can_log: PathBuf,
+    /// Vehicle config (TOML); default: the documented defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// DBC of the vehicle; default: the embedded statedrive.dbc.
+    #[arg(long, requires = "mapping")]
+    pub dbc: Option<PathBuf>,
+    /// Mapping file for that DBC.
+    #[arg(long, requires = "dbc")]
+    pub mapping: Option<PathBuf>,
+    /// Ask to engage once, as soon as the guard allows (there is no engage
+    /// button on the default interface).
+    #[arg(long)]
+    pub engage: bool,
+    /// mlockall at start.
+    #[arg(long)]
+    pub mlock: bool,
+    /// SCHED_FIFO priority (1-99) for the loop thread.
+    #[arg(long)]
+    pub fifo: Option<i32>,
+    /// Pin the loop thread to this CPU.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Flush denormals to zero on the loop thread.
+    #[arg(long)]
+    pub flush_denormals: bool,
+    /// Stop after this many camera frames (tests, demos).
+    #[arg(long)]
+    pub max_frames: Option<u64>,
+}
+
+enum Tx {
+    Can(SocketCanBus),
+    File(std::io::BufWriter<std::fs::File>),
+}
+
+impl Tx {
+    fn send(&mut self, f: &CanFrame) -> Result<()> {
+        match self {
+            Tx::Can(bus) => bus.write(f).map_err(anyhow::Error::from),
+            Tx::File(w) => {
+                let t = SystemTime::now()
+                    .duration_since(UNIX_EPOCH)
+                    .unwrap_or_default();
+                let lf = LogFrame {
+                    seconds: t.as_secs(),
+                    micros: t.subsec_micros(),
+                    interface: "file0",
+                    id: f.id,
+                    extended: f.extended,
+                    remote: false,
+                    len: f.len,
+                    data: f.data,
+                };
+                let mut line = heapless::String::<64>::new();
+                let _ = write_line(&mut line, &lf);
+                writeln!(w, "{line}").context("--can-log: write failed")
+            }
+        }
+    }
+}
+
+fn report(step: rt::Step) {
+    match step.result {
+        Ok(d) => log::info!("real-time: {}: {d}", step.name),
+        Err(e) => log::warn!("real-time: {}: not set: {e}", step.name),
+    }
+}
+
+pub fn run(a: RunArgs) -> Result<()> {
+    report(rt::install_shutdown_signals());
+    if a.mlock {
+        report(rt::lock_memory());
+    }
+    if let Some(p) = a.fifo {
+        if !(1..=99).contains(&p) {
+            bail!("--fifo {p}: a SCHED_FIFO priority is 1 to 99");
+        }
+        report(rt::fifo_priority(p));
+    }
+    if let Some(cpu) = a.cpu {
+        report(rt::pin_to_cpu(cpu));
+    }
+    if a.flush_denormals {
+        report(rt::flush_denormals());
+    }
+    let cfg = load_config(a.config.as_deref())?;
+    let (db, map) = load_interface(a.dbc.as_deref(), a.mapping.as_deref())?;
+    let mut cam = camera::open(&a.camera)?;
+    let (w, h) = cam.size();
+    let bundle = Bundle::open(&a.bundle)?;
+    let plans = bundle.plan()?;
+    let policy = TractPolicy::new(&plans, &bundle.manifest().preprocessing, w, h)?;
+    let mut rx = RxStore::new(db.clone(), map.clone());
+    let mut ctl = Controller::new(policy, cfg, &rx);
+    let mut enc = TxEncoder::new();
+    let clock = MonotonicClock::new();
+
+    let filters: Vec<(u32, bool)> = map
+        .rx_messages()
+        .into_iter()
+        .map(|m| (db.messages()[m].id, db.messages()[m].extended))
+        .collect();
+    let (mut rx_thread, mut tx) = match &a.can {
+        Some(iface) => {
+            let rx_bus = SocketCanBus::open(iface, &filters, Duration::from_millis(5))?;
+            let tx_bus = SocketCanBus::open(iface, &[], Duration::from_millis(5))?;
+            log::info!(
+                "CAN: SocketCAN on {iface}, receiving {} message(s)",
+                filters.len()
+            );
+            (Some(RxThread::spawn(rx_bus, clock)?), Tx::Can(tx_bus))
+        }
+        None => {
+            let f = std::fs::File::create(&a.can_log)
+                .with_context(|| format!("{}: cannot create", a.can_log.display()))?;
+            log::info!(
+                "CAN: file backend, commands to {} (no input: the guard will not engage)",
+                a.can_log.display()
+            );
+            (None, Tx::File(std::io::BufWriter::new(f)))
+        }
+    };
+    let period = |m: usize| u64::from(db.messages()[m].cycle_time_ms.unwrap_or(100)) * 1000;
+    let (drive_period, status_period) = (period(map.drive_message()), period(map.status_message()));
+    let camera_timeout = Duration::from_millis(u64::from(cfg.timeouts.camera_ms));
+    log::info!(
+        "loop: camera {}x{} from {}, drive every {} ms, status every {} ms",
+        w,
+        h,
+        a.camera,
+        drive_period / 1000,
+        status_period / 1000
+    );
+
+    let mut last = vec![0u8; w * h * 3];
+    let mut last_seq = 0u64;
+    let mut last_at = now_us(&clock);
+    let mut have_frame = false;
+    let mut camera_failure: Option<CameraError> = None;
+    let mut bus_trouble = 0u64;
+    let mut next_drive = 0u64;
+    let mut next_status = 0u64;
+    let mut command: Option<SafeCommand> = None;
+    let mut mode = Mode::Disengaged;
+    let mut faults = Faults::NONE;
+    let mut frames = 0u64;
+    let mut ever_engaged = false;
+    let mut last_latency_ms = 0.0f32;
+    let mut rejected_logged = 0u64;
+
+    while !rt::shutdown_requested() {
+        if a.max_frames.is_some_and(|m| frames >= m) {
+            break;
+        }
+        let now = now_us(&clock);
+        let until_tx = next_drive.min(next_status).saturating_sub(now);
+        let wait = camera_timeout.min(Duration::from_micros(until_tx.max(1_000)));
+        let mut tick_now = false;
+        if camera_failure.is_none() {
+            match cam.next_frame(wait) {
+                Ok(Some(f)) => {
+                    last.copy_from_slice(f.rgb);
+                    last_seq = f.seq;
+                    last_at = now_us(&clock);
+                    have_frame = true;
+                    frames += 1;
+                    tick_now = true;
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    log::error!("{e}: the guard leaves control");
+                    camera_failure = Some(e);
+                }
+            }
+        } else {
+            std::thread::sleep(wait);
+        }
+        let now = now_us(&clock);
+        // No frame for a camera timeout (or a failed source): tick on the old
+        // frame so the guard sees the staleness.
+        if !tick_now
+            && now.saturating_sub(last_at) >= camera_timeout.as_micros() as u64
+            && have_frame
+        {
+            tick_now = true;
+        }
+        if let Some(t) = rx_thread.as_mut() {
+            while let Some(r) = t.try_recv() {
+                if let Err(reason) = rx.handle(&r.frame, r.at_us) {
+                    let total = rx.rejects.total();
+                    if total >= rejected_logged * 2 || total == 1 {
+                        log::warn!(
+                            "CAN RX: rejected {:#x} ({}); {total} rejected so far",
+                            r.frame.id,
+                            reason.name()
+                        );
+                        rejected_logged = total;
+                    }
+                }
+            }
+        }
+        if tick_now {
+            let mut io_faults = Faults::NONE;
+            if let Some(t) = rx_thread.as_ref() {
+                let trouble = t.stats.trouble();
+                if trouble > bus_trouble {
+                    io_faults = io_faults.with(Faults::BUS_ERROR);
+                    log::warn!(
+                        "CAN bus: {} error frame(s), bus-off or socket failure(s) since the last tick",
+                        trouble - bus_trouble
+                    );
+                }
+                bus_trouble = trouble;
+            }
+            if camera_failure.is_some() {
+                io_faults = io_faults.with(Faults::CAMERA_ERROR);
+            }
+            let input = TickInput {
+                frame: Frame {
+                    width: w,
+                    height: h,
+                    rgb: &last,
+                },
+                frame_seq: last_seq,
+                frame_at_us: last_at,
+                engage_request: a.engage && !ever_engaged,
+                io_faults,
+            };
+            let t0 = now_us(&clock);
+            let out = ctl.step(&rx, &input, t0);
+            let latency = now_us(&clock) - t0;
+            ctl.finish_tick(latency);
+            last_latency_ms = latency as f32 / 1000.0;
+            if let Some(tr) = out.guard.transition {
+                log::info!(
+                    "guard: {} -> {} ({:?})",
+                    tr.from.name(),
+                    tr.to.name(),
+                    tr.reason
+                );
+            }
+            ever_engaged |= out.guard.mode == Mode::Engaged;
+            mode = out.guard.mode;
+            faults = out.guard.faults;
+            command = Some(out.guard.command);
+            next_drive = now_us(&clock); // send right away
+        }
+        let now = now_us(&clock);
+        if let Some(c) = command.as_ref()
+            && now >= next_drive
+        {
+            if let Some(f) = enc.drive(&db, &map, c)
+                && let Err(e) = tx.send(&f)
+            {
+                log::warn!("CAN TX drive command: {e}");
+            }
+            next_drive = now + drive_period;
+        }
+        if now >= next_status {
+            let st = Status::new(mode, faults, last_latency_ms, ctl.deadline_misses);
+            if let Some(f) = enc.status(&db, &map, &st)
+                && let Err(e) = tx.send(&f)
+            {
+                log::warn!("CAN TX status: {e}");
+            }
+            next_status = now + status_period;
+        }
+        if camera_failure.is_some() && matches!(mode, Mode::Disengaged | Mode::Fault) {
+            break;
+        }
+    }
+
+    // Final safe command: disengaged, zeros.
+    let (last_cmd, tr) = ctl.release();
+    if let Some(tr) = tr {
+        log::info!("guard: {} -> {} (shutdown)", tr.from.name(), tr.to.name());
+    }
+    if let Some(f) = enc.drive(&db, &map, &last_cmd) {
+        tx.send(&f).context("final safe command")?;
+    }
+    if let Tx::File(w) = &mut tx {
+        w.flush().context("--can-log: write failed")?;
+    }
+    if let Some(t) = rx_thread.as_mut() {
+        t.shutdown();
+    }
+    log::info!(
+        "stopped after {frames} frame(s), {} dropped by the camera, {} deadline miss(es), RX accepted {} rejected {}",
+        cam.dropped(),
+        ctl.deadline_misses,
+        rx.accepted,
+        rx.rejects.total()
+    );
+    match camera_failure {
+        Some(CameraError::Closed(_)) if a.max_frames.is_none() => bail!("camera ended"),
+        Some(e @ CameraError::Source { .. }) => Err(e.into()),
+        _ => Ok(()),
+    }
+}

@@ -1,0 +1,135 @@
+//! `statedrive run` with the file backend: frames from an episode or a raw
+//! stream, commands into a candump log, a clean stop on SIGTERM with a final
+//! safe command, and clear errors for a bad camera or interface.
+
+mod support;
+
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use support::{bundle, episode, scratch};
+
+fn statedrive() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_statedrive"))
+}
+
+fn drive_frames(log: &str) -> Vec<[f64; 4]> {
+    let db = statedrive_can::database::Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
+    let (_, m) = db.by_name("DRIVE_COMMAND").unwrap();
+    log.lines()
+        .map(|l| statedrive_can::candump::parse_line(l).unwrap())
+        .filter(|f| f.id == m.id)
+        .map(|f| {
+            let get = |n: &str| {
+                m.decode_signal(m.signal_index(n).unwrap(), f.payload())
+                    .unwrap()
+                    .unwrap()
+            };
+            [get("STEER"), get("THROTTLE"), get("BRAKE"), get("ENGAGED")]
+        })
+        .collect()
+}
+
+#[test]
+fn runs_an_episode_and_ends_with_a_safe_command() {
+    let log = scratch().join("run-episode.log");
+    let out = statedrive()
+        .args(["run", "--bundle", bundle().to_str().unwrap()])
+        .arg("--camera")
+        .arg(format!("episode:{}", episode().display()))
+        .args(["--max-frames", "15", "--can-log", log.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("file backend") && err.contains("stopped after 15 frame(s)"),
+        "{err}"
+    );
+    let drives = drive_frames(&std::fs::read_to_string(&log).unwrap());
+    assert!(drives.len() >= 15, "{} drive frames", drives.len());
+    // Nothing is received on the file backend: the guard never engages.
+    assert!(drives.iter().all(|d| d[3] == 0.0 && d[1] == 0.0));
+    assert_eq!(*drives.last().unwrap(), [0.0, 0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn sigterm_stops_cleanly_with_a_final_safe_command() {
+    let log = scratch().join("run-sigterm.log");
+    let raw = scratch().join("frames.rgb");
+    std::fs::write(&raw, vec![90u8; 320 * 240 * 3 * 400]).unwrap();
+    let child = statedrive()
+        .args(["run", "--bundle", bundle().to_str().unwrap()])
+        .arg("--camera")
+        .arg(format!("raw:{}:320x240@20", raw.display()))
+        .args(["--can-log", log.to_str().unwrap()])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let ok = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("stopped after"), "{err}");
+    let drives = drive_frames(&std::fs::read_to_string(&log).unwrap());
+    assert!(drives.len() > 5);
+    assert_eq!(*drives.last().unwrap(), [0.0, 0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn bad_cameras_and_interfaces_are_clear_errors() {
+    let raw = scratch().join("short.rgb");
+    std::fs::write(&raw, vec![0u8; 320 * 240 * 3 + 100]).unwrap();
+    let out = statedrive()
+        .args(["run", "--bundle", bundle().to_str().unwrap()])
+        .arg("--camera")
+        .arg(format!("raw:{}:320x240@20", raw.display()))
+        .args(["--can-log", scratch().join("short.log").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("cut short"), "{err}");
+    for (camera, want) in [
+        ("v4l:/dev/video9", "--camera"),
+        ("png:/nonexistent@10", "/nonexistent"),
+    ] {
+        let out = statedrive()
+            .args([
+                "run",
+                "--bundle",
+                bundle().to_str().unwrap(),
+                "--camera",
+                camera,
+            ])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(want),
+            "{camera}: {err}"
+        );
+    }
+    let out = statedrive()
+        .args([
+            "run",
+            "--bundle",
+            bundle().to_str().unwrap(),
+            "--can",
+            "nosuchcan7",
+        ])
+        .arg("--camera")
+        .arg(format!("episode:{}", episode().display()))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("CAN interface nosuchcan7"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+}
