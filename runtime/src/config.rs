@@ -137,10 +137,27 @@ impl Default for GuardSettings {
     }
 }
 
+/// Process memory.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Memory {
+    /// Size of the fixed heap reserved at start by `statedrive run`, MiB
+    /// (0: the system allocator).
+    pub heap_mb: usize,
+}
+
+impl Default for Memory {
+    fn default() -> Self {
+        Memory { heap_mb: 256 }
+    }
+}
+
 /// The whole config.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct VehicleConfig {
+    /// Process memory.
+    pub memory: Memory,
     /// Output and rate limits.
     pub limits: Limits,
     /// Freshness and deadline.
@@ -210,6 +227,12 @@ impl VehicleConfig {
                     "{} must lie in [limits.pedal_epsilon, limits.brake_max]",
                     g.soft_disable_brake
                 ),
+            });
+        }
+        if self.memory.heap_mb > 64 * 1024 {
+            return Err(ConfigError::Field {
+                field: "memory.heap_mb",
+                problem: format!("{} MiB is more than 64 GiB", self.memory.heap_mb),
             });
         }
         let t = &self.timeouts;

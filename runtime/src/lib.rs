@@ -21,7 +21,8 @@
 //! - [`bus`]: CAN backends for the live loop (SocketCAN, a fake for tests),
 //!   the receive thread and its fixed-capacity queue;
 //! - [`rt`]: real-time set-up (mlockall, SCHED_FIFO, affinity, denormals,
-//!   shutdown signals), the one module allowed `unsafe`;
+//!   shutdown signals) and [`heap`], the fixed TLSF heap: the two modules
+//!   allowed `unsafe`;
 //! - [`camera`]: camera frame sources (raw RGB24 streams, PNG folders,
 //!   episodes), newest frame wins;
 //! - [`control`]: the control core, `Controller::step(&rx, &input, now)`;
@@ -47,6 +48,7 @@ pub mod contract;
 pub mod control;
 pub mod episode;
 pub mod guard;
+pub mod heap;
 pub mod manifest;
 pub mod policy;
 pub mod preprocess;

@@ -15,6 +15,11 @@
 //! statedrive replay --bundle DIR --episode DIR --out DIR [--config FILE] [--dbc FILE --mapping FILE]
 //! ```
 
+/// The process's allocator: the system's until `statedrive run` reserves
+/// the fixed heap (`[memory] heap_mb`).
+#[global_allocator]
+static HEAP: statedrive::heap::FixedHeap = statedrive::heap::FixedHeap::new();
+
 mod can;
 mod logger;
 mod replay;

@@ -134,6 +134,15 @@ pub fn run(a: RunArgs) -> Result<()> {
         report(rt::flush_denormals());
     }
     let cfg = load_config(a.config.as_deref())?;
+    if cfg.memory.heap_mb > 0 {
+        crate::HEAP.reserve(cfg.memory.heap_mb)?;
+        log::info!(
+            "memory: fixed heap of {} MiB reserved and pre-faulted (TLSF)",
+            cfg.memory.heap_mb
+        );
+    } else {
+        log::info!("memory: system allocator ([memory] heap_mb = 0)");
+    }
     let (db, map) = load_interface(a.dbc.as_deref(), a.mapping.as_deref())?;
     let mut cam = camera::open(&a.camera)?;
     let (w, h) = cam.size();
@@ -280,6 +289,16 @@ pub fn run(a: RunArgs) -> Result<()> {
             let out = ctl.step(&rx, &input, t0);
             let latency = now_us(&clock) - t0;
             ctl.finish_tick(latency);
+            if ctl.ticks == u64::from(cfg.guard.warmup_ticks).max(1) && crate::HEAP.overflows() > 0
+            {
+                bail!(
+                    "warm-up needed more than the {} MiB fixed heap ({} allocation(s) fell back to the system; \
+                     peak {} MiB): raise [memory] heap_mb",
+                    cfg.memory.heap_mb,
+                    crate::HEAP.overflows(),
+                    crate::HEAP.peak() >> 20
+                );
+            }
             last_latency_ms = latency as f32 / 1000.0;
             if let Some(tr) = out.guard.transition {
                 log::info!(
@@ -335,11 +354,14 @@ pub fn run(a: RunArgs) -> Result<()> {
         t.shutdown();
     }
     log::info!(
-        "stopped after {frames} frame(s), {} dropped by the camera, {} deadline miss(es), RX accepted {} rejected {}",
+        "stopped after {frames} frame(s), {} dropped by the camera, {} deadline miss(es), RX accepted {} rejected {}; \
+         heap peak {} KiB, {} overflow(s)",
         cam.dropped(),
         ctl.deadline_misses,
         rx.accepted,
-        rx.rejects.total()
+        rx.rejects.total(),
+        crate::HEAP.peak() >> 10,
+        crate::HEAP.overflows()
     );
     match camera_failure {
         Some(CameraError::Closed(_)) if a.max_frames.is_none() => bail!("camera ended"),

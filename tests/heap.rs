@@ -1,0 +1,64 @@
+//! The fixed heap with the real policy: after warm-up, tract's per-frame
+//! allocations come from the TLSF region, the process takes no new page
+//! faults and the heap does not grow, over 300 frames.
+
+mod support;
+
+use statedrive::bundle::Bundle;
+use statedrive::contract::Command;
+use statedrive::heap::FixedHeap;
+use statedrive::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use statedrive::tract_policy::TractPolicy;
+use support::{Rgb, bundle, episode};
+
+#[global_allocator]
+static HEAP: FixedHeap = FixedHeap::new();
+
+#[test]
+fn steady_state_takes_no_page_faults_and_no_heap_growth() {
+    // Everything the test harness and the loader allocate before this comes
+    // from the system; from here on, from the region.
+    HEAP.reserve(128).unwrap();
+    let b = Bundle::open(bundle()).unwrap();
+    let plans = b.plan().unwrap();
+    let rgb = Rgb::load(&episode().join("CentralRGB_00010.png"));
+    let mut policy =
+        TractPolicy::new(&plans, &b.manifest().preprocessing, rgb.width, rgb.height).unwrap();
+    let mut out = PolicyOutput::default();
+    let mut step = |command, speed| {
+        let input = PolicyInput {
+            frame: rgb.frame(),
+            state: VehicleState {
+                speed,
+                steer: 0.0,
+                throttle: 0.2,
+                brake: 0.0,
+            },
+            command,
+        };
+        policy.step(&input, &mut out).unwrap();
+        policy
+            .next_speed(out.steer, out.throttle, out.brake, speed)
+            .unwrap();
+    };
+    for command in Command::ALL {
+        for _ in 0..5 {
+            step(command, 3.0);
+        }
+    }
+    let faults0 = statedrive::rt::minor_page_faults();
+    let in_use0 = HEAP.in_use();
+    for i in 0..300 {
+        step(Command::ALL[i % 4], (i % 10) as f32);
+        assert_eq!(HEAP.in_use(), in_use0, "frame {i}: the heap grew or shrank");
+    }
+    let faults = statedrive::rt::minor_page_faults() - faults0;
+    println!(
+        "fixed heap: {} KiB in use between frames, peak {} KiB, {} overflow(s), {faults} new page faults over 300 frames",
+        in_use0 >> 10,
+        HEAP.peak() >> 10,
+        HEAP.overflows()
+    );
+    assert_eq!(HEAP.overflows(), 0, "the 128 MiB region was too small");
+    assert_eq!(faults, 0, "steady state took new page faults");
+}
