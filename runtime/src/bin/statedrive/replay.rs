@@ -47,6 +47,14 @@ pub struct ReplayArgs {
     /// Output folder: can.log, telemetry.jsonl, summary.txt.
     #[arg(long)]
     pub out: PathBuf,
+    /// The vehicle: config, DBC and mapping.
+    #[command(flatten)]
+    pub vehicle: VehicleArgs,
+}
+
+/// The vehicle's config and CAN interface, shared by `replay` and `run`.
+#[derive(clap::Args)]
+pub struct VehicleArgs {
     /// Vehicle config (TOML); default: the documented defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -56,6 +64,15 @@ pub struct ReplayArgs {
     /// Mapping file for that DBC; default: the embedded statedrive mapping.
     #[arg(long, requires = "dbc")]
     pub mapping: Option<PathBuf>,
+}
+
+impl VehicleArgs {
+    /// The config, DBC and mapping these arguments name (or the defaults).
+    pub fn load(&self) -> Result<(VehicleConfig, Database, VehicleMapping)> {
+        let cfg = load_config(self.config.as_deref())?;
+        let (db, map) = load_interface(self.dbc.as_deref(), self.mapping.as_deref())?;
+        Ok((cfg, db, map))
+    }
 }
 
 /// Seconds added to the episode's clock in the CAN log (a fixed epoch, so the
@@ -77,7 +94,7 @@ fn log_frame(out: &mut String, at_us: u64, f: &CanFrame) {
     out.push('\n');
 }
 
-pub fn load_interface(
+fn load_interface(
     dbc: Option<&Path>,
     mapping: Option<&Path>,
 ) -> Result<(Database, VehicleMapping)> {
@@ -106,7 +123,7 @@ pub fn load_interface(
     Ok((db, map))
 }
 
-pub fn load_config(path: Option<&Path>) -> Result<VehicleConfig> {
+fn load_config(path: Option<&Path>) -> Result<VehicleConfig> {
     match path {
         None => Ok(VehicleConfig::default()),
         Some(p) => {
@@ -134,8 +151,7 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 pub fn run(a: ReplayArgs) -> Result<()> {
-    let cfg = load_config(a.config.as_deref())?;
-    let (db, map) = load_interface(a.dbc.as_deref(), a.mapping.as_deref())?;
+    let (cfg, db, map) = a.vehicle.load()?;
     let episode = Episode::open(&a.episode)?;
     let first = image::open(&episode.frames[0].image)
         .with_context(|| {

@@ -31,7 +31,7 @@ use statedrive::tract_policy::TractPolicy;
 use statedrive_can::candump::{LogFrame, write_line};
 use statedrive_can::frame::CanFrame;
 
-use crate::replay::{load_config, load_interface};
+use crate::replay::VehicleArgs;
 
 /// `statedrive run` arguments.
 #[derive(clap::Args)]
@@ -48,15 +48,9 @@ pub struct RunArgs {
     /// File backend: the candump log commands are written to.
     #[arg(long, default_value = "statedrive-can.log")]
     pub can_log: PathBuf,
-    /// Vehicle config (TOML); default: the documented defaults.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// DBC of the vehicle; default: the embedded statedrive.dbc.
-    #[arg(long, requires = "mapping")]
-    pub dbc: Option<PathBuf>,
-    /// Mapping file for that DBC.
-    #[arg(long, requires = "dbc")]
-    pub mapping: Option<PathBuf>,
+    /// The vehicle: config, DBC and mapping.
+    #[command(flatten)]
+    pub vehicle: VehicleArgs,
     /// Ask to engage once, as soon as the guard allows (there is no engage
     /// button on the default interface).
     #[arg(long)]
@@ -133,7 +127,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     if a.flush_denormals {
         report(rt::flush_denormals());
     }
-    let cfg = load_config(a.config.as_deref())?;
+    let (cfg, db, map) = a.vehicle.load()?;
     if cfg.memory.heap_mb > 0 {
         crate::HEAP.reserve(cfg.memory.heap_mb)?;
         log::info!(
@@ -143,7 +137,6 @@ pub fn run(a: RunArgs) -> Result<()> {
     } else {
         log::info!("memory: system allocator ([memory] heap_mb = 0)");
     }
-    let (db, map) = load_interface(a.dbc.as_deref(), a.mapping.as_deref())?;
     let mut cam = camera::open(&a.camera)?;
     let (w, h) = cam.size();
     let bundle = Bundle::open(&a.bundle)?;
