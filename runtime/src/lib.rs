@@ -26,7 +26,8 @@
 //! - [`camera`]: camera frame sources (raw RGB24 streams, PNG folders,
 //!   episodes), newest frame wins;
 //! - [`control`]: the control core, `Controller::step(&rx, &input, now)`;
-//! - [`episode`]: recorded CARLA100 drives for `statedrive replay`.
+//! - [`episode`]: recorded CARLA100 drives for `statedrive replay`;
+//! - [`sim`]: a vehicle simulator, the other end of the bus in HIL tests.
 //!
 //! `bundle` and `tract_policy` need the default `tract` feature; the rest is
 //! pure and builds without it (the fuzz targets do).
@@ -53,5 +54,6 @@ pub mod manifest;
 pub mod policy;
 pub mod preprocess;
 pub mod rt;
+pub mod sim;
 #[cfg(feature = "tract")]
 pub mod tract_policy;
