@@ -12,6 +12,7 @@
 //! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
 //! statedrive can log --dbc FILE LOG
 //! statedrive run --bundle DIR --camera SOURCE [--can IFACE] [--config FILE] [--engage] [--mlock] [--fifo P] [--cpu N] [--flush-denormals]
+//! statedrive sim --can IFACE [--speed V] [--duration S] [--nav T:CODE] [--drop|--corrupt|--freeze MSG:FROM-TO] [--silence|--override FROM-TO] [--flood N:FROM-TO] [--camera-out FIFO]
 //! statedrive replay --bundle DIR --episode DIR --out DIR [--config FILE] [--dbc FILE --mapping FILE]
 //! ```
 
@@ -24,6 +25,7 @@ mod can;
 mod logger;
 mod replay;
 mod run;
+mod sim;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -102,6 +104,8 @@ enum Cmd {
     Replay(replay::ReplayArgs),
     /// The live loop: camera in, SocketCAN (or the file backend) in and out.
     Run(run::RunArgs),
+    /// A vehicle simulator on a CAN bus, for hardware-in-the-loop tests.
+    Sim(sim::SimArgs),
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
     Can(can::CanCmd),
@@ -149,6 +153,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Can(cmd) => can::run(cmd),
         Cmd::Replay(args) => replay::run(args),
         Cmd::Run(args) => run::run(args),
+        Cmd::Sim(args) => sim::run(args),
     }
 }
 

@@ -1,0 +1,303 @@
+//! `statedrive sim`: the vehicle simulator on a real CAN bus (vcan or CAN).
+//!
+//! Puts `statedrive::sim::VehicleSim` on SocketCAN: every millisecond it
+//! sends what is due, reads what the runtime sent, integrates the vehicle;
+//! optionally it feeds the runtime's camera with generated RGB24 frames on a
+//! FIFO or file (`--camera-out`). Faults by flag, each `FROM-TO` in seconds
+//! since start. At the end it prints a JSON report: drive-command periods
+//! (median, worst, jitter), counter and checksum errors, the first braking
+//! command after `--watch`, throttle while disengaged, heartbeat loss.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use serde_json::json;
+
+use statedrive::bus::{BusEvent, RawBus, SocketCanBus};
+use statedrive::clock::{MonotonicClock, now_us};
+use statedrive::sim::{Fault, FaultKind, Message, VehicleSim};
+
+use crate::replay::VehicleArgs;
+
+/// `statedrive sim` arguments.
+#[derive(clap::Args)]
+pub struct SimArgs {
+    /// SocketCAN interface.
+    #[arg(long)]
+    pub can: String,
+    /// The vehicle: config, DBC and mapping.
+    #[command(flatten)]
+    pub vehicle: VehicleArgs,
+    /// Initial (and the driver's cruise) speed, m/s.
+    #[arg(long, default_value_t = 5.0)]
+    pub speed: f64,
+    /// Run for this many seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub duration: f64,
+    /// Navigation command changes, T:CODE (seconds, CARLA code 2-5).
+    #[arg(long = "nav", value_name = "T:CODE")]
+    pub nav: Vec<String>,
+    /// Stop sending a message: speed|overrides|nav:FROM-TO.
+    #[arg(long = "drop", value_name = "MSG:FROM-TO")]
+    pub drop: Vec<String>,
+    /// Corrupt a message's checksum: MSG:FROM-TO.
+    #[arg(long = "corrupt", value_name = "MSG:FROM-TO")]
+    pub corrupt: Vec<String>,
+    /// Freeze a message's counter: MSG:FROM-TO.
+    #[arg(long = "freeze", value_name = "MSG:FROM-TO")]
+    pub freeze: Vec<String>,
+    /// Send nothing: FROM-TO.
+    #[arg(long = "silence", value_name = "FROM-TO")]
+    pub silence: Vec<String>,
+    /// Press the brake pedal: FROM-TO.
+    #[arg(long = "override", value_name = "FROM-TO")]
+    pub driver_override: Vec<String>,
+    /// Flood bad-checksum frames: N:FROM-TO (N per ms).
+    #[arg(long = "flood", value_name = "N:FROM-TO")]
+    pub flood: Vec<String>,
+    /// Report the first braking command after this time (s).
+    #[arg(long)]
+    pub watch: Option<f64>,
+    /// The runtime's heartbeat is lost after this long without one (ms).
+    #[arg(long, default_value_t = 500)]
+    pub heartbeat_timeout_ms: u64,
+    /// Write generated camera frames here (a FIFO or file).
+    #[arg(long)]
+    pub camera_out: Option<PathBuf>,
+    /// Size of the generated frames, WxH.
+    #[arg(long, default_value = "320x240")]
+    pub camera_size: String,
+    /// Rate of the generated frames.
+    #[arg(long, default_value_t = 10.0)]
+    pub fps: f64,
+    /// Write the report here too.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+}
+
+fn span(text: &str, flag: &str) -> Result<(u64, u64)> {
+    let (a, b) = text
+        .split_once('-')
+        .with_context(|| format!("{flag} {text:?}: expected FROM-TO in seconds"))?;
+    let s = |v: &str| -> Result<u64> {
+        let x: f64 = v
+            .parse()
+            .with_context(|| format!("{flag} {text:?}: {v:?} is not a number"))?;
+        if !(x.is_finite() && x >= 0.0) {
+            bail!("{flag} {text:?}: {v} is not a time");
+        }
+        Ok((x * 1e6) as u64)
+    };
+    Ok((s(a)?, s(b)?))
+}
+
+fn message(text: &str, flag: &str) -> Result<(Message, u64, u64)> {
+    let (m, rest) = text
+        .split_once(':')
+        .with_context(|| format!("{flag} {text:?}: expected MSG:FROM-TO"))?;
+    let m = match m {
+        "speed" => Message::Speed,
+        "overrides" => Message::Overrides,
+        "nav" => Message::Nav,
+        other => bail!("{flag} {text:?}: unknown message {other:?} (speed, overrides, nav)"),
+    };
+    let (a, b) = span(rest, flag)?;
+    Ok((m, a, b))
+}
+
+fn frame_image(width: usize, height: usize, distance: f64, buf: &mut [u8]) {
+    // A road-grey frame with a bright band that moves with the distance driven.
+    let band = ((distance * 20.0) as usize) % height.max(1);
+    for y in 0..height {
+        let v = if (y + height - band) % height < height / 8 {
+            230
+        } else {
+            90
+        };
+        for x in 0..width {
+            let i = (y * width + x) * 3;
+            buf[i] = v;
+            buf[i + 1] = v;
+            buf[i + 2] = (v as usize * x / width.max(1)) as u8;
+        }
+    }
+}
+
+pub fn run(a: SimArgs) -> Result<()> {
+    let (_cfg, db, map) = a.vehicle.load()?;
+    let mut sim = VehicleSim::new(db.clone(), map.clone(), a.speed);
+    for (flag, list, make) in [
+        (
+            "--drop",
+            &a.drop,
+            FaultKind::Drop as fn(Message) -> FaultKind,
+        ),
+        ("--corrupt", &a.corrupt, FaultKind::CorruptChecksum),
+        ("--freeze", &a.freeze, FaultKind::FreezeCounter),
+    ] {
+        for t in list {
+            let (m, from_us, to_us) = message(t, flag)?;
+            sim.inject(Fault {
+                kind: make(m),
+                from_us,
+                to_us,
+            });
+        }
+    }
+    for t in &a.silence {
+        let (from_us, to_us) = span(t, "--silence")?;
+        sim.inject(Fault {
+            kind: FaultKind::Silence,
+            from_us,
+            to_us,
+        });
+    }
+    for t in &a.driver_override {
+        let (from_us, to_us) = span(t, "--override")?;
+        sim.inject(Fault {
+            kind: FaultKind::DriverOverride,
+            from_us,
+            to_us,
+        });
+    }
+    for t in &a.flood {
+        let (n, rest) = t
+            .split_once(':')
+            .with_context(|| format!("--flood {t:?}: expected N:FROM-TO"))?;
+        let per_ms: u32 = n
+            .parse()
+            .with_context(|| format!("--flood {t:?}: {n:?} is not a count"))?;
+        let (from_us, to_us) = span(rest, "--flood")?;
+        sim.inject(Fault {
+            kind: FaultKind::Flood { per_ms },
+            from_us,
+            to_us,
+        });
+    }
+    let mut nav_changes: Vec<(u64, u8)> = Vec::new();
+    for t in &a.nav {
+        let (at, code) = t
+            .split_once(':')
+            .with_context(|| format!("--nav {t:?}: expected T:CODE"))?;
+        let at: f64 = at
+            .parse()
+            .with_context(|| format!("--nav {t:?}: {at:?} is not a time"))?;
+        let code: u8 = code
+            .parse()
+            .ok()
+            .filter(|c| (2..=5).contains(c))
+            .with_context(|| format!("--nav {t:?}: the code must be 2-5"))?;
+        nav_changes.push(((at * 1e6) as u64, code));
+    }
+    nav_changes.sort_unstable();
+    if let Some(w) = a.watch {
+        sim.watch((w * 1e6) as u64);
+    }
+    let rx_ids: Vec<(u32, bool)> = [map.drive_message(), map.status_message()]
+        .iter()
+        .map(|&m| (db.messages()[m].id, db.messages()[m].extended))
+        .collect();
+    let mut rx = SocketCanBus::open(&a.can, &rx_ids, Duration::from_millis(5))?;
+    let mut tx = SocketCanBus::open(&a.can, &[], Duration::from_millis(5))?;
+
+    let (cw, ch) = a
+        .camera_size
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+        .with_context(|| format!("--camera-size {:?}: expected WxH", a.camera_size))?;
+    let mut camera = match &a.camera_out {
+        Some(p) => Some(
+            std::fs::OpenOptions::new()
+                .write(true)
+                .create(true)
+                .truncate(false)
+                .open(p)
+                .with_context(|| format!("{}: cannot open for writing", p.display()))?,
+        ),
+        None => None,
+    };
+    let mut image = vec![0u8; cw * ch * 3];
+    let frame_period = (1e6 / a.fps.max(0.1)) as u64;
+    let mut next_frame = 0u64;
+    let mut distance = 0.0;
+
+    let clock = MonotonicClock::new();
+    let end = (a.duration * 1e6) as u64;
+    let mut heartbeat_lost_at: Option<u64> = None;
+    let mut tx_errors = 0u64;
+    loop {
+        let now = now_us(&clock);
+        if now >= end {
+            break;
+        }
+        while let Some(&(at, code)) = nav_changes.first() {
+            if at > now {
+                break;
+            }
+            sim.nav = code;
+            nav_changes.remove(0);
+        }
+        let mut out = Vec::new();
+        sim.due_frames(now, &mut |f| out.push(f));
+        for f in &out {
+            if tx.write(f).is_err() {
+                tx_errors += 1;
+            }
+        }
+        while let Ok(Some(ev)) = rx.read(Duration::from_micros(200)) {
+            if let BusEvent::Frame(f) = ev {
+                sim.on_frame(&f, now_us(&clock));
+            }
+        }
+        if let Some(last) = sim.view.last_status_us
+            && heartbeat_lost_at.is_none()
+            && now.saturating_sub(last) > a.heartbeat_timeout_ms * 1000
+        {
+            heartbeat_lost_at = Some(now);
+        }
+        if let Some(cam) = camera.as_mut()
+            && now >= next_frame
+        {
+            frame_image(cw, ch, distance, &mut image);
+            cam.write_all(&image)
+                .context("--camera-out: the runtime's camera input closed")?;
+            next_frame = now + frame_period;
+        }
+        let dt = 0.001;
+        sim.integrate(dt);
+        distance += sim.speed * dt;
+        std::thread::sleep(Duration::from_micros(800));
+    }
+    let times = &sim.view.drive_times_us;
+    let mut periods: Vec<f64> = times
+        .windows(2)
+        .map(|w| (w[1] - w[0]) as f64 / 1e3)
+        .collect();
+    periods.sort_by(f64::total_cmp);
+    let median = periods.get(periods.len() / 2).copied();
+    let worst = periods.last().copied();
+    let report = json!({
+        "duration_s": a.duration,
+        "drive_frames": sim.view.drive_frames,
+        "drive_period_ms": {"median": median, "worst": worst, "best": periods.first(), "jitter": median.zip(worst).map(|(m, w)| w - m)},
+        "bad_checksums": sim.view.bad_checksums,
+        "counter_errors": sim.view.counter_errors,
+        "status_frames": sim.view.status_frames,
+        "guard_state": sim.view.guard_state,
+        "throttle_while_disengaged": sim.view.throttle_while_disengaged,
+        "watch_s": a.watch,
+        "first_brake_after_s": sim.view.first_brake_after_us.map(|t| t as f64 / 1e6),
+        "heartbeat_lost_at_s": heartbeat_lost_at.map(|t| t as f64 / 1e6),
+        "last_status_s": sim.view.last_status_us.map(|t| t as f64 / 1e6),
+        "final_speed": sim.speed,
+        "tx_errors": tx_errors,
+    });
+    println!("{report}");
+    if let Some(p) = &a.report {
+        std::fs::write(p, format!("{report}\n"))
+            .with_context(|| format!("{}: cannot write", p.display()))?;
+    }
+    Ok(())
+}
