@@ -66,7 +66,7 @@ fn sigterm_stops_cleanly_with_a_final_safe_command() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    std::thread::sleep(Duration::from_millis(3000));
     let ok = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status()
