@@ -2,8 +2,8 @@
 //!
 //! Frames from a camera source drive the loop (newest wins); vehicle inputs
 //! come from SocketCAN through the receive thread's queue; the drive command
-//! and status heartbeat go out at their DBC cycle times (the drive command
-//! also right after every tick). Without `--can` the file backend is used:
+//! (the latest guarded one) and the status heartbeat go out at their DBC
+//! cycle times, on a fixed schedule. Without `--can` the file backend is used:
 //! commands are written as a candump log (`--can-log`) and nothing is
 //! received, so the guard never engages. Real-time steps are optional flags,
 //! each reported at start. SIGINT/SIGTERM end the loop, and a final safe
@@ -25,6 +25,7 @@ use statedrive::can_io::{RxStore, Status, TxEncoder};
 use statedrive::clock::{MonotonicClock, now_us};
 use statedrive::control::{Controller, TickInput};
 use statedrive::guard::{Faults, Mode, SafeCommand};
+use statedrive::policy::{Policy, PolicyInput, PolicyOutput, ScriptedPolicy};
 use statedrive::preprocess::Frame;
 use statedrive::rt;
 use statedrive::tract_policy::TractPolicy;
@@ -36,9 +37,14 @@ use crate::replay::VehicleArgs;
 /// `statedrive run` arguments.
 #[derive(clap::Args)]
 pub struct RunArgs {
-    /// The bundle folder.
+    /// The bundle folder (not needed with `--policy scripted:…`).
+    #[arg(long, required_unless_present = "policy")]
+    pub bundle: Option<PathBuf>,
+    /// `scripted:THROTTLE` replaces the model by constant outputs (go, steer
+    /// 0, that throttle): for hardware-in-the-loop tests of timing and
+    /// protocol where emulation cannot run the model at camera rate.
     #[arg(long)]
-    pub bundle: PathBuf,
+    pub policy: Option<String>,
     /// Camera source: raw:PATH:WxH@FPS (PATH - is stdin), png:DIR@FPS, episode:DIR.
     #[arg(long)]
     pub camera: String,
@@ -137,11 +143,46 @@ pub fn run(a: RunArgs) -> Result<()> {
     } else {
         log::info!("memory: system allocator ([memory] heap_mb = 0)");
     }
-    let mut cam = camera::open(&a.camera)?;
+    let cam = camera::open(&a.camera)?;
     let (w, h) = cam.size();
-    let bundle = Bundle::open(&a.bundle)?;
-    let plans = bundle.plan()?;
-    let policy = TractPolicy::new(&plans, &bundle.manifest().preprocessing, w, h)?;
+    match a.policy.as_deref() {
+        None | Some("model") => {
+            let dir = a
+                .bundle
+                .as_deref()
+                .context("--bundle is needed to run the model")?;
+            let bundle = Bundle::open(dir)?;
+            let plans = bundle.plan()?;
+            let policy = TractPolicy::new(&plans, &bundle.manifest().preprocessing, w, h)?;
+            drive(&a, cfg, db, map, cam, policy)
+        }
+        Some(spec) => {
+            let throttle: f32 = spec
+                .strip_prefix("scripted:")
+                .and_then(|t| t.parse().ok())
+                .filter(|t: &f32| (0.0..=1.0).contains(t))
+                .with_context(|| {
+                    format!("--policy {spec:?}: expected model or scripted:THROTTLE (0 to 1)")
+                })?;
+            log::info!("policy: scripted (go, steer 0, throttle {throttle}), no model");
+            let policy = ScriptedPolicy::new(move |_: &PolicyInput<'_>| PolicyOutput {
+                throttle,
+                ..PolicyOutput::default()
+            });
+            drive(&a, cfg, db, map, cam, policy)
+        }
+    }
+}
+
+fn drive<P: Policy>(
+    a: &RunArgs,
+    cfg: statedrive::config::VehicleConfig,
+    db: statedrive_can::database::Database,
+    map: statedrive_can::mapping::VehicleMapping,
+    mut cam: Box<dyn camera::FrameSource>,
+    policy: P,
+) -> Result<()> {
+    let (w, h) = cam.size();
     let mut rx = RxStore::new(db.clone(), map.clone());
     let mut ctl = Controller::new(policy, cfg, &rx);
     let mut enc = TxEncoder::new();
@@ -305,7 +346,6 @@ pub fn run(a: RunArgs) -> Result<()> {
             mode = out.guard.mode;
             faults = out.guard.faults;
             command = Some(out.guard.command);
-            next_drive = now_us(&clock); // send right away
         }
         let now = now_us(&clock);
         if let Some(c) = command.as_ref()

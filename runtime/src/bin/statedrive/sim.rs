@@ -261,8 +261,12 @@ pub fn run(a: SimArgs) -> Result<()> {
             && now >= next_frame
         {
             frame_image(cw, ch, distance, &mut image);
-            cam.write_all(&image)
-                .context("--camera-out: the runtime's camera input closed")?;
+            if let Err(e) = cam.write_all(&image) {
+                // The runtime stopped reading (it exited or was killed): keep
+                // simulating the bus, e.g. to see its heartbeat stop.
+                log::warn!("--camera-out: the runtime's camera input closed ({e}); no more frames");
+                camera = None;
+            }
             next_frame = now + frame_period;
         }
         let dt = 0.001;
