@@ -4,7 +4,9 @@
 # Installs what the tests need (the Python environment, see setup-python.sh),
 # builds the runtime, then runs the training side's pytest suite, the
 # cross-checks of the CAN codec against cantools (tests/test_cantools.py),
-# and the Rust workspace's tests, including those that call the exporter. Cargo's target
+# the Rust workspace's tests, including those that call the exporter, and
+# the hardware-in-the-loop scenarios on vcan in a qemu guest (tests/hil/,
+# installing qemu and the guest's packages with apt when missing). Cargo's target
 # folder defaults to $STATEDRIVE_CACHE/target, outside the checkout, so reruns
 # and fresh clones on the same machine build warm.
 set -euo pipefail
@@ -26,3 +28,6 @@ echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 
 echo "== vehicle side: cargo test (workspace, release, with the exporter tests)"
 cargo test --release --workspace --features statedrive/exporter-tests
+
+echo "== hardware in the loop: the runtime and the vehicle simulator on vcan in a qemu guest"
+HIL_OUT=${HIL_OUT:-$root/out/hil} bash tests/hil/run.sh --install

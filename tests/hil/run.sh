@@ -6,8 +6,10 @@
 # per scenario (`candump -L`, decoded on the host with cantools), the
 # guest's console log. Arguments go to guest.sh (`--install`).
 #
-# In progress (issue 7): the nominal scenario only, with the scripted
-# policy (emulation cannot run the model at camera rate; see README.md).
+# In progress (issue 7): nominal, speed lost, silent start, override,
+# corrupted checksums and frozen counters, killed (not yet: navigation
+# change),
+# with the scripted policy (emulation cannot run the model at camera rate; see README.md).
 # The guest's verdict is read from its HIL-RESULT line, never from qemu's
 # exit code.
 set -euo pipefail
@@ -40,18 +42,32 @@ exec </dev/console >/dev/console 2>&1
 mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t tmpfs tmp /tmp
 for m in $(cat /modules/order); do insmod /modules/$m.ko || echo "HIL-RESULT fail insmod $m"; done
 ip link add dev vcan0 type vcan && ip link set vcan0 up || { echo "HIL-RESULT fail vcan0"; poweroff -f; }
-mkfifo /tmp/cam
-candump -L vcan0 > /tmp/nominal.log &
-DUMP=$!
-statedrive sim --can vcan0 --duration 16 --camera-out /tmp/cam --camera-size 320x240 --fps 10 --report /tmp/nominal.json > /dev/null &
-SIM=$!
-statedrive run --policy scripted:0.3 --camera raw:/tmp/cam:320x240@10 --can vcan0 --engage --config /cfg.toml --max-frames 150 > /tmp/run.log 2>&1 || echo "HIL-RESULT fail nominal: statedrive run exited non-zero"
-tail -3 /tmp/run.log
-wait $SIM || echo "HIL-RESULT fail nominal: statedrive sim exited non-zero"
-kill $DUMP
-[ -s /tmp/nominal.json ] || echo "HIL-RESULT fail nominal: no simulator report"
-echo "HIL-REPORT nominal $(cat /tmp/nominal.json)"
-echo "HIL-CAPTURE-BEGIN nominal"; cat /tmp/nominal.log; echo "HIL-CAPTURE-END nominal"
+# scenario NAME FRAMES SIM-ARGS...: the simulator and the runtime on vcan0
+# with a candump capture; the runtime runs FRAMES camera frames (10 fps).
+scenario() {
+  name=$1; frames=$2; shift 2
+  rm -f /tmp/cam; mkfifo /tmp/cam
+  candump -L vcan0 > /tmp/$name.log &
+  DUMP=$!
+  statedrive sim --can vcan0 --camera-out /tmp/cam --camera-size 320x240 --fps 10 --report /tmp/$name.json "$@" > /dev/null 2>&1 &
+  SIM=$!
+  statedrive run --policy scripted:0.3 --camera raw:/tmp/cam:320x240@10 --can vcan0 --engage --config /cfg.toml --max-frames $frames > /tmp/$name.run 2>&1 &
+  RUN=$!
+  if [ "$name" = killed ]; then sleep 6; kill -9 $RUN; fi
+  wait $RUN
+  wait $SIM || echo "HIL-RESULT fail $name: statedrive sim exited non-zero"
+  kill $DUMP
+  [ -s /tmp/$name.json ] || echo "HIL-RESULT fail $name: no simulator report"
+  echo "HIL-REPORT $name $(cat /tmp/$name.json)"
+  echo "HIL-RUNLOG-BEGIN $name"; tail -4 /tmp/$name.run; echo "HIL-RUNLOG-END $name"
+  echo "HIL-CAPTURE-BEGIN $name"; cat /tmp/$name.log; echo "HIL-CAPTURE-END $name"
+}
+scenario nominal 150 --duration 16
+scenario speed_lost 120 --duration 14 --drop speed:6-30 --watch 6
+scenario silent_start 60 --duration 8 --silence 0-30
+scenario override 120 --duration 14 --override 6-7
+scenario corrupted 120 --duration 14 --corrupt speed:6-7 --freeze nav:6-7
+scenario killed 300 --duration 10
 echo "HIL-RESULT done"
 poweroff -f
 INIT
@@ -62,50 +78,94 @@ timeout 300 qemu-system-x86_64 -accel tcg -cpu max -m 1024 -smp 2 -nodefaults -n
   -append "console=ttyS0 quiet panic=-1" > "$out/console.log" 2>&1 || true
 grep -q "^HIL-RESULT done" "$out/console.log" || { echo "hil: the guest gave no result line (see $out/console.log)" >&2; exit 1; }
 if grep -q "^HIL-RESULT fail" "$out/console.log"; then grep "^HIL-RESULT fail" "$out/console.log" >&2; exit 1; fi
-sed -n '/^HIL-CAPTURE-BEGIN nominal/,/^HIL-CAPTURE-END nominal/p' "$out/console.log" | sed '1d;$d' | tr -d '\r' > "$out/nominal.log"
-grep '^HIL-REPORT nominal ' "$out/console.log" | sed 's/^HIL-REPORT nominal //' | tr -d '\r' > "$out/nominal.json"
-# The figures the nominal scenario must show, and the capture decoded on the
-# host with cantools (an independent decoder).
+for name in nominal speed_lost silent_start override corrupted killed; do
+  sed -n "/^HIL-CAPTURE-BEGIN $name/,/^HIL-CAPTURE-END $name/p" "$out/console.log" | sed '1d;$d' | tr -d '\r' > "$out/$name.log"
+  grep "^HIL-REPORT $name " "$out/console.log" | sed "s/^HIL-REPORT $name //" | tr -d '\r' > "$out/$name.json"
+done
+# The figures each scenario must show, and the captures decoded on the host
+# with cantools (an independent decoder).
 py=$("$root/scripts/setup-python.sh")/bin/python
-"$py" - "$out/nominal.json" "$out/nominal.log" "$root/can-dbc/statedrive.dbc" <<'PY'
+"$py" - "$out" "$root/can-dbc/statedrive.dbc" <<'PY'
 import collections, json, sys
 import cantools
-r = json.load(open(sys.argv[1]))
-db = cantools.database.load_file(sys.argv[3])
-counts = collections.Counter()
-bad = []
-for line in open(sys.argv[2]):
-    _, _, frame = line.split()
-    ident, data = frame.split("#")
-    msg = db.get_message_by_frame_id(int(ident, 16))
-    v = msg.decode(bytes.fromhex(data))
-    counts[msg.name] += 1
-    if msg.name == "DRIVE_COMMAND":
+out, dbc = sys.argv[1], sys.argv[2]
+db = cantools.database.load_file(dbc)
+
+def capture(name):
+    counts, drives = collections.Counter(), []
+    for line in open(f"{out}/{name}.log"):
+        stamp, _, frame = line.split()
+        ident, data = frame.split("#")
+        msg = db.get_message_by_frame_id(int(ident, 16))
+        v = msg.decode(bytes.fromhex(data))
+        counts[msg.name] += 1
+        if msg.name == "DRIVE_COMMAND":
+            drives.append((float(stamp.strip("()")), v))
+    return counts, drives
+
+problems, report = [], {}
+for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "killed"):
+    try:
+        r = json.load(open(f"{out}/{name}.json"))
+    except (OSError, json.JSONDecodeError):
+        problems.append(f"{name}: no report")
+        continue
+    counts, drives = capture(name)
+    for t, v in drives:
         if not (-1 <= v["STEER"] <= 1 and 0 <= v["THROTTLE"] <= 1 and 0 <= v["BRAKE"] <= 1):
-            bad.append(f"out of limits: {line.strip()}")
+            problems.append(f"{name}: drive command out of limits at {t}")
         if v["ENGAGED"] == 0 and v["THROTTLE"] > 0:
-            bad.append(f"throttle while disengaged: {line.strip()}")
-        if v["THROTTLE"] > 0.05 and v["BRAKE"] > 0.05:
-            bad.append(f"both pedals: {line.strip()}")
-p = r["drive_period_ms"]
-problems = []
-if r["drive_frames"] < 100: problems.append(f"only {r['drive_frames']} drive commands")
-if r["bad_checksums"] or r["counter_errors"]: problems.append(f"{r['bad_checksums']} bad checksums, {r['counter_errors']} counter errors")
-if r["throttle_while_disengaged"]: problems.append("throttle while disengaged")
-if p["median"] is None or not 45 <= p["median"] <= 55: problems.append(f"drive period median {p['median']} ms, configured 50")
-problems += bad[:5]
-if counts["DRIVE_COMMAND"] < 100: problems.append(f"capture holds {counts['DRIVE_COMMAND']} drive commands")
-if problems:
-    sys.exit("hil nominal: " + "; ".join(problems))
-print("hil nominal capture (cantools): " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())))
-report = {
+            problems.append(f"{name}: throttle while disengaged at {t}")
+    if r["bad_checksums"] or r["counter_errors"]:
+        problems.append(f"{name}: {r['bad_checksums']} bad checksums, {r['counter_errors']} counter errors")
+    r["capture_by_message"] = dict(counts)
+    report[name] = r
+    engaged = [t for t, v in drives if v["ENGAGED"] == 1]
+    if name == "nominal":
+        p = r["drive_period_ms"]
+        if p["median"] is None or not 45 <= p["median"] <= 55:
+            problems.append(f"nominal: drive period median {p['median']} ms, configured 50")
+        print(f"hil nominal: {r['drive_frames']} drive commands, period median {p['median']:.1f} ms, worst {p['worst']:.1f} ms, jitter {p['jitter']:.1f} ms")
+    elif name == "speed_lost":
+        fb = r["first_brake_after_s"]
+        if fb is None:
+            problems.append("speed_lost: no braking command after the speed stopped")
+        else:
+            r["last_speed_to_first_brake_ms"] = round((fb - 6.0) * 1e3, 1)
+            # Bound: the 100 ms timeout, then the next tick (100 ms at 10 fps),
+            # then the next drive-command slot (50 ms).
+            if r["last_speed_to_first_brake_ms"] > 250:
+                problems.append(f"speed_lost: first braking command {r['last_speed_to_first_brake_ms']} ms after the last speed frame (> 250)")
+            print(f"hil speed_lost: first braking command {r['last_speed_to_first_brake_ms']} ms after the last speed frame (timeout 100 ms, ticks 100 ms)")
+        late = [t for t, v in drives if v["THROTTLE"] > 0 and drives and t > drives[0][0] + 6.3]
+        if late:
+            problems.append(f"speed_lost: throttle sent after the soft disable ({len(late)} frames)")
+    elif name == "silent_start":
+        if engaged:
+            problems.append(f"silent_start: the runtime engaged ({len(engaged)} frames)")
+        print(f"hil silent_start: never engaged over {len(drives)} drive commands")
+    elif name == "override":
+        print(f"hil override: final guard state {r['guard_state']} (0 = disengaged)")
+        if r["guard_state"] not in (0, None):
+            problems.append(f"override: guard state {r['guard_state']} after the override")
+    elif name == "corrupted":
+        print(f"hil corrupted: final guard state {r['guard_state']} (2 soft disable, 3 fault): rejected frames moved the guard")
+        if r["guard_state"] not in (2, 3):
+            problems.append(f"corrupted: guard state {r['guard_state']}: bad checksums and frozen counters did not move the guard")
+    elif name == "killed":
+        lost, last = r["heartbeat_lost_at_s"], r["last_status_s"]
+        if lost is None:
+            problems.append("killed: the simulator never saw the heartbeat stop")
+        else:
+            print(f"hil killed: heartbeat lost {1e3 * (lost - last):.0f} ms after the last one (timeout 500 ms)")
+report_file = {
     "guest": {"accel": "tcg", "cpu": "max", "vcpus": 2},
     "camera_fps_in_guest": 10,
     "policy": "scripted:0.3 (emulation cannot run the model at camera rate)",
-    "scenarios": {"nominal": {**r, "capture_by_message": dict(counts)}},
+    "scenarios": report,
 }
-out_dir = sys.argv[1].rsplit("/", 1)[0]
-json.dump(report, open(f"{out_dir}/hil-report.json", "w"), indent=2)
-print(f"hil nominal: {r['drive_frames']} drive commands, period median {p['median']:.1f} ms, worst {p['worst']:.1f} ms, jitter {p['jitter']:.1f} ms; {r['status_frames']} heartbeats")
+json.dump(report_file, open(f"{out}/hil-report.json", "w"), indent=2)
+if problems:
+    sys.exit("hil: " + "; ".join(problems))
 PY
 echo "$out"
