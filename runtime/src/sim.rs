@@ -83,6 +83,10 @@ pub struct RuntimeView {
     pub throttle_while_disengaged: u64,
     /// Last guard state code from the heartbeat.
     pub guard_state: Option<u8>,
+    /// First time the commanded steer changed after `watch_from_us`.
+    pub first_steer_change_after_us: Option<u64>,
+    /// Steer of the first drive command at or after `watch_from_us`.
+    pub steer_at_watch: Option<f64>,
 }
 
 /// The simulated vehicle.
@@ -162,6 +166,8 @@ impl VehicleSim {
     pub fn watch(&mut self, t_us: u64) {
         self.watch_from_us = Some(t_us);
         self.view.first_brake_after_us = None;
+        self.view.first_steer_change_after_us = None;
+        self.view.steer_at_watch = None;
     }
 
     fn active(&self, now: u64, pred: impl Fn(&FaultKind) -> bool) -> bool {
@@ -272,6 +278,20 @@ impl VehicleSim {
             self.view.drive_times_us.push(now);
             if d[3] < 0.5 && d[1] > 0.0 {
                 self.view.throttle_while_disengaged += 1;
+            }
+            if let Some(from) = self.watch_from_us
+                && now >= from
+            {
+                match self.view.steer_at_watch {
+                    None => self.view.steer_at_watch = Some(d[0]),
+                    Some(s0)
+                        if (d[0] - s0).abs() > 1e-3
+                            && self.view.first_steer_change_after_us.is_none() =>
+                    {
+                        self.view.first_steer_change_after_us = Some(now);
+                    }
+                    _ => {}
+                }
             }
             if let Some(from) = self.watch_from_us
                 && now >= from

@@ -6,9 +6,8 @@
 # per scenario (`candump -L`, decoded on the host with cantools), the
 # guest's console log. Arguments go to guest.sh (`--install`).
 #
-# In progress (issue 7): nominal, speed lost, silent start, override,
-# corrupted checksums and frozen counters, killed (not yet: navigation
-# change),
+# Scenarios: nominal, speed lost, silent start, override, corrupted
+# checksums and frozen counters, navigation change, killed,
 # with the scripted policy (emulation cannot run the model at camera rate; see README.md).
 # The guest's verdict is read from its HIL-RESULT line, never from qemu's
 # exit code.
@@ -67,6 +66,7 @@ scenario speed_lost 120 --duration 14 --drop speed:6-30 --watch 6
 scenario silent_start 60 --duration 8 --silence 0-30
 scenario override 120 --duration 14 --override 6-7
 scenario corrupted 120 --duration 14 --corrupt speed:6-7 --freeze nav:6-7
+scenario nav_change 120 --duration 14 --nav 6:3 --watch 6
 scenario killed 300 --duration 10
 echo "HIL-RESULT done"
 poweroff -f
@@ -78,7 +78,7 @@ timeout 300 qemu-system-x86_64 -accel tcg -cpu max -m 1024 -smp 2 -nodefaults -n
   -append "console=ttyS0 quiet panic=-1" > "$out/console.log" 2>&1 || true
 grep -q "^HIL-RESULT done" "$out/console.log" || { echo "hil: the guest gave no result line (see $out/console.log)" >&2; exit 1; }
 if grep -q "^HIL-RESULT fail" "$out/console.log"; then grep "^HIL-RESULT fail" "$out/console.log" >&2; exit 1; fi
-for name in nominal speed_lost silent_start override corrupted killed; do
+for name in nominal speed_lost silent_start override corrupted nav_change killed; do
   sed -n "/^HIL-CAPTURE-BEGIN $name/,/^HIL-CAPTURE-END $name/p" "$out/console.log" | sed '1d;$d' | tr -d '\r' > "$out/$name.log"
   grep "^HIL-REPORT $name " "$out/console.log" | sed "s/^HIL-REPORT $name //" | tr -d '\r' > "$out/$name.json"
 done
@@ -104,7 +104,7 @@ def capture(name):
     return counts, drives
 
 problems, report = [], {}
-for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "killed"):
+for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed"):
     try:
         r = json.load(open(f"{out}/{name}.json"))
     except (OSError, json.JSONDecodeError):
@@ -152,6 +152,17 @@ for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "
         print(f"hil corrupted: final guard state {r['guard_state']} (2 soft disable, 3 fault): rejected frames moved the guard")
         if r["guard_state"] not in (2, 3):
             problems.append(f"corrupted: guard state {r['guard_state']}: bad checksums and frozen counters did not move the guard")
+    elif name == "nav_change":
+        ch = r["first_steer_change_after_s"]
+        if ch is None:
+            problems.append("nav_change: the left branch's steer never showed after the navigation change")
+        else:
+            r["nav_change_to_new_branch_ms"] = round((ch - 6.0) * 1e3, 1)
+            # Bound: the next NAV_COMMAND frame (100 ms), the next tick
+            # (100 ms), the next drive-command slot (50 ms).
+            if r["nav_change_to_new_branch_ms"] > 250:
+                problems.append(f"nav_change: new branch after {r['nav_change_to_new_branch_ms']} ms (> 250)")
+            print(f"hil nav_change: the new branch's steer on the bus {r['nav_change_to_new_branch_ms']} ms after the change")
     elif name == "killed":
         lost, last = r["heartbeat_lost_at_s"], r["last_status_s"]
         if lost is None:

@@ -23,6 +23,7 @@ use statedrive::bus::{RawBus, RxThread, SocketCanBus};
 use statedrive::camera::{self, CameraError};
 use statedrive::can_io::{RxStore, Status, TxEncoder};
 use statedrive::clock::{MonotonicClock, now_us};
+use statedrive::contract::Command;
 use statedrive::control::{Controller, TickInput};
 use statedrive::guard::{Faults, Mode, SafeCommand};
 use statedrive::policy::{Policy, PolicyInput, PolicyOutput, ScriptedPolicy};
@@ -40,9 +41,10 @@ pub struct RunArgs {
     /// The bundle folder (not needed with `--policy scripted:…`).
     #[arg(long, required_unless_present = "policy")]
     pub bundle: Option<PathBuf>,
-    /// `scripted:THROTTLE` replaces the model by constant outputs (go, steer
-    /// 0, that throttle): for hardware-in-the-loop tests of timing and
-    /// protocol where emulation cannot run the model at camera rate.
+    /// `scripted:THROTTLE` replaces the model by fixed outputs (go, that
+    /// throttle, a steer per branch so the branch shows on the bus): for
+    /// hardware-in-the-loop tests of timing and protocol where emulation
+    /// cannot run the model at camera rate.
     #[arg(long)]
     pub policy: Option<String>,
     /// Camera source: raw:PATH:WxH@FPS (PATH - is stdin), png:DIR@FPS, episode:DIR.
@@ -164,9 +166,18 @@ pub fn run(a: RunArgs) -> Result<()> {
                 .with_context(|| {
                     format!("--policy {spec:?}: expected model or scripted:THROTTLE (0 to 1)")
                 })?;
-            log::info!("policy: scripted (go, steer 0, throttle {throttle}), no model");
-            let policy = ScriptedPolicy::new(move |_: &PolicyInput<'_>| PolicyOutput {
+            log::info!(
+                "policy: scripted (go, throttle {throttle}, steer by branch: follow_lane 0, left -0.1, right 0.1, straight 0.05), no model"
+            );
+            let policy = ScriptedPolicy::new(move |input: &PolicyInput<'_>| PolicyOutput {
                 throttle,
+                // A steer per branch, so the branch that ran shows on the bus.
+                steer: match input.command {
+                    Command::FollowLane => 0.0,
+                    Command::Left => -0.1,
+                    Command::Right => 0.1,
+                    Command::Straight => 0.05,
+                },
                 ..PolicyOutput::default()
             });
             drive(&a, cfg, db, map, cam, policy)

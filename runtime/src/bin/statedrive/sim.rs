@@ -293,6 +293,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         "throttle_while_disengaged": sim.view.throttle_while_disengaged,
         "watch_s": a.watch,
         "first_brake_after_s": sim.view.first_brake_after_us.map(|t| t as f64 / 1e6),
+        "first_steer_change_after_s": sim.view.first_steer_change_after_us.map(|t| t as f64 / 1e6),
         "heartbeat_lost_at_s": heartbeat_lost_at.map(|t| t as f64 / 1e6),
         "last_status_s": sim.view.last_status_us.map(|t| t as f64 / 1e6),
         "final_speed": sim.speed,
