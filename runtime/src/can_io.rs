@@ -104,17 +104,24 @@ impl RxStore {
         &self.map
     }
 
-    /// Check one received frame and, if it is good, update the latest values.
-    pub fn receive(&mut self, frame: &CanFrame) -> Result<(), Reject> {
-        let r = self.check(frame);
-        match r {
-            Ok(()) => self.accepted += 1,
-            Err(reason) => self.rejects.add(reason),
+    /// Check one received frame (ID, DLC, checksum, counter); count it as
+    /// accepted or rejected by reason; when accepted, update the latest values.
+    pub fn handle(&mut self, frame: &CanFrame, at_us: u64) -> Result<(), Reject> {
+        match self.check(frame) {
+            Ok(mi) => {
+                self.accepted += 1;
+                self.apply(mi, frame, at_us);
+                Ok(())
+            }
+            Err(reason) => {
+                self.rejects.add(reason);
+                Err(reason)
+            }
         }
-        r
     }
 
-    fn check(&mut self, frame: &CanFrame) -> Result<(), Reject> {
+    /// The frame's message index, if the frame passes every check.
+    fn check(&mut self, frame: &CanFrame) -> Result<usize, Reject> {
         let Some((mi, m)) = self.db.by_id(frame.id, frame.extended) else {
             return Err(Reject::UnknownId);
         };
@@ -137,14 +144,11 @@ impl RxStore {
                 CounterStep::Rejected(reason) => return Err(reason),
             }
         }
-        Ok(())
+        Ok(mi)
     }
 
-    /// Apply an accepted frame's values (call after `receive` returned Ok).
-    pub fn apply(&mut self, frame: &CanFrame, at_us: u64) {
-        let Some((mi, _)) = self.db.by_id(frame.id, frame.extended) else {
-            return;
-        };
+    /// Take the values of an accepted frame of message `mi`.
+    fn apply(&mut self, mi: usize, frame: &CanFrame, at_us: u64) {
         let data = frame.payload();
         let map = &self.map;
         if map.speed.message == mi
@@ -178,13 +182,6 @@ impl RxStore {
             }
             self.overrides = Some(Stamped { value: o, at_us });
         }
-    }
-
-    /// Receive and, when accepted, apply a frame.
-    pub fn handle(&mut self, frame: &CanFrame, at_us: u64) -> Result<(), Reject> {
-        self.receive(frame)?;
-        self.apply(frame, at_us);
-        Ok(())
     }
 
     /// Timeout (µs) of a message: `stale_periods` cycle times, or an override.
