@@ -104,6 +104,25 @@ def capture(name):
     return counts, drives
 
 problems, report = [], {}
+WATCH_S = 6.0  # both timed scenarios change their input at 6 s
+
+
+def delay_ms(r, key, name, missing):
+    """Delay from the change at WATCH_S to the simulator's `key` event.
+
+    Bound: the input's next effect on the runtime (the 100 ms speed timeout,
+    or the next 100 ms NAV_COMMAND frame), the next tick (100 ms at 10 fps),
+    the next drive-command slot (50 ms): 250 ms, plus 150 ms for TCG
+    scheduling (drive periods up to 201 ms were measured).
+    """
+    if r[key] is None:
+        problems.append(missing)
+        return None
+    ms = r[name] = round((r[key] - WATCH_S) * 1e3, 1)
+    if ms > 400:
+        problems.append(f"{name}: {ms} ms (> 250 + 150)")
+    return ms
+
 for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed"):
     try:
         r = json.load(open(f"{out}/{name}.json"))
@@ -127,17 +146,9 @@ for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "
             problems.append(f"nominal: drive period median {p['median']} ms, configured 50")
         print(f"hil nominal: {r['drive_frames']} drive commands, period median {p['median']:.1f} ms, worst {p['worst']:.1f} ms, jitter {p['jitter']:.1f} ms")
     elif name == "speed_lost":
-        fb = r["first_brake_after_s"]
-        if fb is None:
-            problems.append("speed_lost: no braking command after the speed stopped")
-        else:
-            r["last_speed_to_first_brake_ms"] = round((fb - 6.0) * 1e3, 1)
-            # Bound: the 100 ms timeout, then the next tick (100 ms at 10 fps),
-            # then the next drive-command slot (50 ms): 250 ms, plus 150 ms
-            # for TCG scheduling (drive periods up to 201 ms were measured).
-            if r["last_speed_to_first_brake_ms"] > 400:
-                problems.append(f"speed_lost: first braking command {r['last_speed_to_first_brake_ms']} ms after the last speed frame (> 250 + 150)")
-            print(f"hil speed_lost: first braking command {r['last_speed_to_first_brake_ms']} ms after the last speed frame (timeout 100 ms, ticks 100 ms)")
+        ms = delay_ms(r, "first_brake_after_s", "last_speed_to_first_brake_ms", "speed_lost: no braking command after the speed stopped")
+        if ms is not None:
+            print(f"hil speed_lost: first braking command {ms} ms after the last speed frame (timeout 100 ms, ticks 100 ms)")
         late = [t for t, v in drives if v["THROTTLE"] > 0 and drives and t > drives[0][0] + 6.3]
         if late:
             problems.append(f"speed_lost: throttle sent after the soft disable ({len(late)} frames)")
@@ -154,17 +165,9 @@ for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "
         if r["guard_state"] not in (2, 3):
             problems.append(f"corrupted: guard state {r['guard_state']}: bad checksums and frozen counters did not move the guard")
     elif name == "nav_change":
-        ch = r["first_steer_change_after_s"]
-        if ch is None:
-            problems.append("nav_change: the left branch's steer never showed after the navigation change")
-        else:
-            r["nav_change_to_new_branch_ms"] = round((ch - 6.0) * 1e3, 1)
-            # Bound: the next NAV_COMMAND frame (100 ms), the next tick
-            # (100 ms), the next drive-command slot (50 ms): 250 ms, plus
-            # 150 ms for TCG scheduling, as for speed_lost.
-            if r["nav_change_to_new_branch_ms"] > 400:
-                problems.append(f"nav_change: new branch after {r['nav_change_to_new_branch_ms']} ms (> 250 + 150)")
-            print(f"hil nav_change: the new branch's steer on the bus {r['nav_change_to_new_branch_ms']} ms after the change")
+        ms = delay_ms(r, "first_steer_change_after_s", "nav_change_to_new_branch_ms", "nav_change: the left branch's steer never showed after the navigation change")
+        if ms is not None:
+            print(f"hil nav_change: the new branch's steer on the bus {ms} ms after the change")
     elif name == "killed":
         lost, last = r["heartbeat_lost_at_s"], r["last_status_s"]
         if lost is None:
