@@ -81,6 +81,10 @@ pub struct RuntimeView {
     pub first_brake_after_us: Option<u64>,
     /// Drive commands with throttle > 0 while not engaged.
     pub throttle_while_disengaged: u64,
+    /// Drive commands with throttle > 0 after `first_brake_after_us`: the
+    /// runtime must not throttle again until it is re-engaged, and the
+    /// simulator never re-engages it after a watch.
+    pub throttle_after_brake: u64,
     /// Last guard state code from the heartbeat.
     pub guard_state: Option<u8>,
     /// First time the commanded steer changed after `watch_from_us`.
@@ -166,6 +170,7 @@ impl VehicleSim {
     pub fn watch(&mut self, t_us: u64) {
         self.watch_from_us = Some(t_us);
         self.view.first_brake_after_us = None;
+        self.view.throttle_after_brake = 0;
         self.view.first_steer_change_after_us = None;
         self.view.steer_at_watch = None;
     }
@@ -292,6 +297,9 @@ impl VehicleSim {
                     }
                     _ => {}
                 }
+            }
+            if self.view.first_brake_after_us.is_some() && d[1] > 0.0 {
+                self.view.throttle_after_brake += 1;
             }
             if let Some(from) = self.watch_from_us
                 && now >= from
@@ -446,6 +454,11 @@ mod tests {
         assert!(soft.2.contains(Faults::SPEED_STALE));
         assert_eq!(sim.view.first_brake_after_us, Some(1_150_000));
         assert_eq!(sim.view.throttle_while_disengaged, 0);
+        assert_eq!(sim.view.throttle_after_brake, 0);
+        assert!(
+            sim.view.drive_frames > 50,
+            "commands went on after the brake"
+        );
         assert!(
             modes
                 .iter()
@@ -453,6 +466,39 @@ mod tests {
                 .all(|m| m.1 != Mode::Engaged),
             "never re-engages by itself"
         );
+    }
+
+    /// A drive command frame with these values, as a runtime would send it.
+    fn drive_frame(db: &Database, map: &VehicleMapping, d: [f64; 4], counter: u8) -> CanFrame {
+        let msg = &db.messages()[map.drive_message()];
+        let mut data = vec![0u8; usize::from(msg.dlc)];
+        for (b, v) in map.drive.iter().zip(d) {
+            b.write(db, &mut data, v).unwrap();
+        }
+        e2e::protect(msg, &mut data, counter);
+        CanFrame::new(msg.id, msg.extended, &data).unwrap()
+    }
+
+    #[test]
+    fn throttle_after_the_first_brake_is_counted() {
+        let (db, map) = interface();
+        let mut sim = VehicleSim::new(db.clone(), map.clone(), 5.0);
+        sim.watch(50_000);
+        let frames = [
+            [0.0, 0.4, 0.0, 1.0], // before the watch: throttle is fine
+            [0.0, 0.4, 0.0, 1.0], // after the watch, still throttling
+            [0.0, 0.0, 0.3, 1.0], // the first brake
+            [0.0, 0.2, 0.0, 1.0], // throttle again: a defect
+            [0.0, 0.0, 0.3, 1.0],
+        ];
+        for (i, d) in frames.into_iter().enumerate() {
+            let f = drive_frame(&db, &map, d, i as u8);
+            sim.on_frame(&f, 50_000 * i as u64);
+        }
+        assert_eq!(sim.view.drive_frames, 5);
+        assert_eq!(sim.view.counter_errors, 0);
+        assert_eq!(sim.view.first_brake_after_us, Some(100_000));
+        assert_eq!(sim.view.throttle_after_brake, 1);
     }
 
     #[test]

@@ -19,7 +19,7 @@ if [ "${#missing[@]}" -gt 0 ]; then
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
       qemu-system-x86 busybox-static can-utils cpio kmod xz-utils >&2
   else
-    echo "hil: missing ${missing[*]}: run tests/hil/guest.sh --install (apt: qemu-system-x86 busybox-static can-utils cpio kmod xz-utils)" >&2
+    echo "hil: missing ${missing[*]}: run tests/hil/run.sh --install, or guest.sh --install (apt: qemu-system-x86 busybox-static can-utils cpio kmod xz-utils)" >&2
     exit 1
   fi
 fi

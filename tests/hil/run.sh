@@ -1,82 +1,112 @@
 #!/usr/bin/env bash
 # Hardware-in-the-loop over vcan: the runtime (`statedrive run`) and the
-# vehicle simulator (`statedrive sim`) on a real vcan bus inside a small
-# Linux guest (this kernel has no CAN; see guest.sh). Prints the output
-# folder ($HIL_OUT, default out/hil): hil-report.json, one candump capture
-# per scenario (`candump -L`, decoded on the host with cantools), the
-# guest's console log. Arguments go to guest.sh (`--install`).
+# vehicle simulator (`statedrive sim`) exchange real CAN frames through the
+# kernel's vcan driver, in the scenarios of scenarios.sh. Natively where
+# `vcan0` exists or can be created (`ip link add dev vcan0 type vcan`),
+# otherwise inside a small Linux guest under qemu (guest.sh: this machine's
+# kernel has no CAN). HIL_MODE=native or HIL_MODE=guest forces one; a forced
+# mode that cannot set up its bus fails and says what is missing.
+#
+# Prints the output folder ($HIL_OUT, default out/hil): hil-report.json, one
+# candump capture per scenario (`candump -L`, decoded on the host with
+# cantools), the console log of the run. `--install` installs missing apt
+# packages (can-utils natively; the guest's set otherwise).
 #
 # Scenarios: nominal, speed lost, silent start, override, corrupted
-# checksums and frozen counters, navigation change, killed,
-# with the scripted policy (emulation cannot run the model at camera rate; see README.md).
-# The guest's verdict is read from its HIL-RESULT line, never from qemu's
+# checksums and frozen counters, navigation change, killed, with the
+# scripted policy (emulation cannot run the model at camera rate; see
+# README.md). The verdict is read from HIL-RESULT lines, never from qemu's
 # exit code.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
 out=${HIL_OUT:-$root/out/hil}
-guest=$("$root/tests/hil/guest.sh" "$@")
+mode=${HIL_MODE:-auto}
+install=${1:-}
+
+# vcan0 on this kernel: present, or created now (then removed at exit).
+created_vcan=
+native_bus() {
+  if ip link show vcan0 >/dev/null 2>&1; then
+    ip link set vcan0 up 2>/dev/null || true
+    ip link show vcan0 | grep -q UP
+    return
+  fi
+  modprobe vcan 2>/dev/null || true
+  ip link add dev vcan0 type vcan 2>/dev/null || return 1
+  created_vcan=1
+  ip link set vcan0 up
+}
+case $mode in
+  auto) if native_bus; then mode=native; else mode=guest; fi ;;
+  native)
+    native_bus || {
+      echo "hil: HIL_MODE=native but vcan0 does not exist and cannot be created: 'ip link add dev vcan0 type vcan' failed (this kernel needs the vcan module, CONFIG_CAN_VCAN, and the command needs root or CAP_NET_ADMIN); or use HIL_MODE=guest" >&2
+      exit 1
+    } ;;
+  guest) ;;
+  *) echo "hil: HIL_MODE=$mode: expected auto, native or guest" >&2; exit 1 ;;
+esac
+
 cargo build --release -q -p statedrive --manifest-path "$root/Cargo.toml"
 bin=$CARGO_TARGET_DIR/release/statedrive
-
 rm -rf "$out"; mkdir -p "$out"
-work=$(mktemp -d); trap 'rm -rf "$work"' EXIT
-r=$work/root
-mkdir -p "$r"/{bin,modules,dev,proc,sys,tmp,lib64,lib/x86_64-linux-gnu,out}
-cp "$(command -v busybox)" "$r/bin/"
-for a in sh mount insmod ip sleep cat echo poweroff mkdir ls mkfifo kill wc; do ln -sf busybox "$r/bin/$a"; done
-strip -o "$r/bin/statedrive" "$bin"
-cp "$(command -v candump)" "$r/bin/"
-# The dynamic libraries the two binaries need (no static rebuild of tract).
-for lib in $(ldd "$bin" "$(command -v candump)" | awk '$3 ~ /^\// {print $3} $1 ~ /^\/lib/ {print $1}' | sort -u); do
-  mkdir -p "$r$(dirname "$lib")"; cp -L "$lib" "$r$lib"
-done
-cp "$guest"/modules/*.ko "$guest/modules/order" "$r/modules/"
-printf '[memory]\nheap_mb = 32\n[timeouts]\ncamera_ms = 1500\n' > "$r/cfg.toml"
-cat > "$r/init" <<'INIT'
+work=$(mktemp -d)
+trap 'rm -rf "$work"; [ -z "$created_vcan" ] || ip link del vcan0 2>/dev/null || true' EXIT
+cfg='[memory]\nheap_mb = 32\n[timeouts]\ncamera_ms = 1500\n'
+
+if [ "$mode" = native ]; then
+  if ! command -v candump >/dev/null 2>&1; then
+    if [ "$install" = --install ]; then
+      apt-get update -qq
+      DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends can-utils >&2
+    else
+      echo "hil: missing candump: run tests/hil/run.sh --install (apt: can-utils)" >&2
+      exit 1
+    fi
+  fi
+  echo "hil: native, on this kernel's vcan0" >&2
+  printf "$cfg" > "$work/cfg.toml"
+  SD=$bin W=$work CFG=$work/cfg.toml IF=vcan0 timeout 300 sh "$root/tests/hil/scenarios.sh" > "$out/console.log" 2>&1 || true
+  where='{"mode": "native"}'
+else
+  guest=$("$root/tests/hil/guest.sh" $install)
+  echo "hil: in a qemu guest (TCG), kernel $(cat "$guest/kernel-version")" >&2
+  r=$work/root
+  mkdir -p "$r"/{bin,modules,dev,proc,sys,tmp,lib64,lib/x86_64-linux-gnu,out}
+  cp "$(command -v busybox)" "$r/bin/"
+  for a in sh mount insmod ip sleep cat echo poweroff mkdir ls mkfifo kill wc tail rm; do ln -sf busybox "$r/bin/$a"; done
+  strip -o "$r/bin/statedrive" "$bin"
+  cp "$(command -v candump)" "$r/bin/"
+  # The dynamic libraries the two binaries need (no static rebuild of tract).
+  for lib in $(ldd "$bin" "$(command -v candump)" | awk '$3 ~ /^\// {print $3} $1 ~ /^\/lib/ {print $1}' | sort -u); do
+    mkdir -p "$r$(dirname "$lib")"; cp -L "$lib" "$r$lib"
+  done
+  cp "$guest"/modules/*.ko "$guest/modules/order" "$r/modules/"
+  printf "$cfg" > "$r/cfg.toml"
+  cp "$root/tests/hil/scenarios.sh" "$r/scenarios.sh"
+  cat > "$r/init" <<'INIT'
 #!/bin/sh
 mount -t devtmpfs dev /dev
 exec </dev/console >/dev/console 2>&1
 mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t tmpfs tmp /tmp
 for m in $(cat /modules/order); do insmod /modules/$m.ko || echo "HIL-RESULT fail insmod $m"; done
-ip link add dev vcan0 type vcan && ip link set vcan0 up || { echo "HIL-RESULT fail vcan0"; poweroff -f; }
-# scenario NAME FRAMES SIM-ARGS...: the simulator and the runtime on vcan0
-# with a candump capture; the runtime runs FRAMES camera frames (10 fps).
-scenario() {
-  name=$1; frames=$2; shift 2
-  rm -f /tmp/cam; mkfifo /tmp/cam
-  candump -L vcan0 > /tmp/$name.log &
-  DUMP=$!
-  statedrive sim --can vcan0 --camera-out /tmp/cam --camera-size 320x240 --fps 10 --report /tmp/$name.json "$@" > /dev/null 2>&1 &
-  SIM=$!
-  statedrive run --policy scripted:0.3 --camera raw:/tmp/cam:320x240@10 --can vcan0 --engage --config /cfg.toml --max-frames $frames > /tmp/$name.run 2>&1 &
-  RUN=$!
-  if [ "$name" = killed ]; then sleep 6; kill -9 $RUN; fi
-  wait $RUN
-  wait $SIM || echo "HIL-RESULT fail $name: statedrive sim exited non-zero"
-  kill $DUMP
-  [ -s /tmp/$name.json ] || echo "HIL-RESULT fail $name: no simulator report"
-  echo "HIL-REPORT $name $(cat /tmp/$name.json)"
-  echo "HIL-RUNLOG-BEGIN $name"; tail -4 /tmp/$name.run; echo "HIL-RUNLOG-END $name"
-  echo "HIL-CAPTURE-BEGIN $name"; cat /tmp/$name.log; echo "HIL-CAPTURE-END $name"
-}
-scenario nominal 150 --duration 16
-scenario speed_lost 120 --duration 14 --drop speed:6-30 --watch 6
-scenario silent_start 60 --duration 8 --silence 0-30
-scenario override 120 --duration 14 --override 6-7
-scenario corrupted 120 --duration 14 --corrupt speed:6-7 --freeze nav:6-7
-scenario nav_change 120 --duration 14 --nav 6:3 --watch 6
-scenario killed 300 --duration 10
-echo "HIL-RESULT done"
+if ip link add dev vcan0 type vcan && ip link set vcan0 up; then
+  W=/tmp CFG=/cfg.toml sh /scenarios.sh
+else
+  echo "HIL-RESULT fail vcan0"
+fi
 poweroff -f
 INIT
-chmod +x "$r/init"
-(cd "$r" && find . | cpio -o -H newc 2>/dev/null | gzip -1 > "$work/initrd.gz")
-timeout 300 qemu-system-x86_64 -accel tcg -cpu max -m 1024 -smp 2 -nodefaults -no-user-config \
-  -display none -serial stdio -no-reboot -kernel "$guest/vmlinux" -initrd "$work/initrd.gz" \
-  -append "console=ttyS0 quiet panic=-1" > "$out/console.log" 2>&1 || true
-grep -q "^HIL-RESULT done" "$out/console.log" || { echo "hil: the guest gave no result line (see $out/console.log)" >&2; exit 1; }
+  chmod +x "$r/init"
+  (cd "$r" && find . | cpio -o -H newc 2>/dev/null | gzip -1 > "$work/initrd.gz")
+  timeout 300 qemu-system-x86_64 -accel tcg -cpu max -m 1024 -smp 2 -nodefaults -no-user-config \
+    -display none -serial stdio -no-reboot -kernel "$guest/vmlinux" -initrd "$work/initrd.gz" \
+    -append "console=ttyS0 quiet panic=-1" > "$out/console.log" 2>&1 || true
+  where='{"mode": "guest", "accel": "tcg", "cpu": "max", "vcpus": 2}'
+fi
+grep -q "^HIL-RESULT done" "$out/console.log" || { echo "hil: the $mode run gave no result line (see $out/console.log)" >&2; exit 1; }
 if grep -q "^HIL-RESULT fail" "$out/console.log"; then grep "^HIL-RESULT fail" "$out/console.log" >&2; exit 1; fi
 for name in nominal speed_lost silent_start override corrupted nav_change killed; do
   sed -n "/^HIL-CAPTURE-BEGIN $name/,/^HIL-CAPTURE-END $name/p" "$out/console.log" | sed '1d;$d' | tr -d '\r' > "$out/$name.log"
@@ -85,10 +115,10 @@ done
 # The figures each scenario must show, and the captures decoded on the host
 # with cantools (an independent decoder).
 py=$("$root/scripts/setup-python.sh")/bin/python
-"$py" - "$out" "$root/can-dbc/statedrive.dbc" <<'PY'
+"$py" - "$out" "$root/can-dbc/statedrive.dbc" "$where" <<'PY'
 import collections, json, sys
 import cantools
-out, dbc = sys.argv[1], sys.argv[2]
+out, dbc, where = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
 db = cantools.database.load_file(dbc)
 
 def capture(name):
@@ -149,9 +179,9 @@ for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "
         ms = delay_ms(r, "first_brake_after_s", "last_speed_to_first_brake_ms", "speed_lost: no braking command after the speed stopped")
         if ms is not None:
             print(f"hil speed_lost: first braking command {ms} ms after the last speed frame (timeout 100 ms, ticks 100 ms)")
-        late = [t for t, v in drives if v["THROTTLE"] > 0 and drives and t > drives[0][0] + 6.3]
-        if late:
-            problems.append(f"speed_lost: throttle sent after the soft disable ({len(late)} frames)")
+        if r["throttle_after_brake"]:
+            problems.append(f"speed_lost: throttle sent after the first braking command ({r['throttle_after_brake']} frames)")
+        print(f"hil speed_lost: {r['throttle_after_brake']} throttle commands after the first braking command")
     elif name == "silent_start":
         if engaged:
             problems.append(f"silent_start: the runtime engaged ({len(engaged)} frames)")
@@ -175,8 +205,8 @@ for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "
         else:
             print(f"hil killed: heartbeat lost {1e3 * (lost - last):.0f} ms after the last one (timeout 500 ms)")
 report_file = {
-    "guest": {"accel": "tcg", "cpu": "max", "vcpus": 2},
-    "camera_fps_in_guest": 10,
+    "where": where,
+    "camera_fps": 10,
     "policy": "scripted:0.3 (emulation cannot run the model at camera rate)",
     "scenarios": report,
 }

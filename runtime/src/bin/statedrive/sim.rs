@@ -291,6 +291,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         "status_frames": sim.view.status_frames,
         "guard_state": sim.view.guard_state,
         "throttle_while_disengaged": sim.view.throttle_while_disengaged,
+        "throttle_after_brake": sim.view.throttle_after_brake,
         "watch_s": a.watch,
         "first_brake_after_s": sim.view.first_brake_after_us.map(|t| t as f64 / 1e6),
         "first_steer_change_after_s": sim.view.first_steer_change_after_us.map(|t| t as f64 / 1e6),
