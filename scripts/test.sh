@@ -29,5 +29,5 @@ echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 echo "== vehicle side: cargo test (workspace, release, with the exporter tests)"
 cargo test --release --workspace --features statedrive/exporter-tests
 
-echo "== hardware in the loop: the runtime and the vehicle simulator on vcan in a qemu guest"
+echo "== hardware in the loop: the runtime and the vehicle simulator on vcan (native vcan0, else a qemu guest)"
 HIL_OUT=${HIL_OUT:-$root/out/hil} bash tests/hil/run.sh --install
