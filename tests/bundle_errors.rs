@@ -34,7 +34,7 @@ fn rehash(dir: &Path, rel: &str) {
 }
 
 fn check_bundle(dir: &Path) -> (bool, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_statedrive"))
+    let out = support::statedrive()
         .arg("check-bundle")
         .arg(dir)
         .output()
@@ -184,7 +184,7 @@ fn a_truncated_file_is_refused() {
 }
 
 fn infer(args: &[&str]) -> (bool, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_statedrive"))
+    let out = support::statedrive()
         .args(["infer", "--bundle", bundle().to_str().unwrap()])
         .args(args)
         .output()

@@ -178,7 +178,7 @@ fn runtime_matches_onnxruntime_on_every_output() {
 #[test]
 fn infer_prints_the_reference_field_names() {
     let image = episode().join("CentralRGB_00012.png");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_statedrive"))
+    let out = support::statedrive()
         .args(["infer", "--bundle", bundle().to_str().unwrap(), "--image"])
         .arg(&image)
         .args([
@@ -236,4 +236,30 @@ fn infer_prints_the_reference_field_names() {
     }
     assert_eq!(got["command"], "right");
     assert_eq!(got["code"], 4);
+}
+
+#[test]
+fn the_kernel_report_names_the_isa_and_a_matmul_kernel_for_every_part() {
+    let opened = Bundle::open(bundle()).unwrap();
+    let plans = opened.plan().unwrap();
+    let k = plans.kernels();
+    let arch = std::env::consts::ARCH;
+    assert!(k.isa.starts_with(arch), "ISA {} on {arch}", k.isa);
+    assert!(k.routines.iter().any(|(f, _)| f == "Sigmoid"), "{k:?}");
+    assert_eq!(
+        k.matmul.len(),
+        2 + 2 * opened.manifest().branch_commands().count()
+    );
+    for (part, mmm) in &k.matmul {
+        assert!(!mmm.is_empty(), "{part}: no matmul kernel");
+    }
+    let out = support::statedrive()
+        .args(["check-bundle", "--kernels"])
+        .arg(bundle())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains(&format!("ISA {}", k.isa)), "{text}");
+    assert!(text.contains("matmul backbone.onnx: "), "{text}");
 }

@@ -36,7 +36,7 @@ fn inputs() -> &'static (PathBuf, PathBuf) {
 }
 
 fn replay(bundle: &Path, episode: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_statedrive"))
+    support::statedrive()
         .arg("replay")
         .arg("--bundle")
         .arg(bundle)

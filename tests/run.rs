@@ -10,7 +10,7 @@ use std::time::Duration;
 use support::{bundle, episode, scratch};
 
 fn statedrive() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_statedrive"))
+    support::statedrive()
 }
 
 fn drive_frames(log: &str) -> Vec<[f64; 4]> {

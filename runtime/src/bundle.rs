@@ -382,3 +382,68 @@ fn plan_part(
     let optimized = typed.into_optimized().map_err(engine("optimising"))?;
     optimized.into_runnable().map_err(engine("planning"))
 }
+
+/// The tract kernels a build selects on the machine it runs on: what the
+/// README reports per target (`statedrive check-bundle DIR --kernels`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KernelReport {
+    /// The instruction-set rung tract detected (`TRACT_CPU_ISA` edits it),
+    /// e.g. `aarch64 neon (neon)` or `x86_64 fma (sse2,…,avx2,fma)`.
+    pub isa: String,
+    /// Per element-wise or reduction function, the f32 kernel tract picks.
+    pub routines: Vec<(String, String)>,
+    /// Per part, the matrix-multiply kernels of its `OptMatMul` nodes with
+    /// how many nodes use each, sorted by name.
+    pub matmul: Vec<(String, Vec<(String, usize)>)>,
+}
+
+impl Plans {
+    /// Every planned part with its file name, in a fixed order.
+    pub fn all(&self) -> Vec<&PlannedPart> {
+        let mut all = vec![&self.backbone, &self.ccm];
+        for (_, s1, s2) in &self.branches {
+            all.push(s1);
+            all.push(s2);
+        }
+        all
+    }
+
+    /// The kernels tract selected for these plans on this machine.
+    pub fn kernels(&self) -> KernelReport {
+        use tract_onnx::prelude::tract_linalg::{isa, routines};
+        let native = isa::native();
+        let arch = native.arch().map_or_else(
+            || "generic".to_string(),
+            |a| format!("{a:?}").to_lowercase(),
+        );
+        let routines = routines::Func::ALL
+            .iter()
+            .filter_map(|&f| {
+                routines::best_for(f, DatumType::F32, &native)
+                    .map(|r| (format!("{f:?}"), r.name().to_string()))
+            })
+            .collect();
+        let matmul = self
+            .all()
+            .into_iter()
+            .map(|part| {
+                let mut counts = std::collections::BTreeMap::<String, usize>::new();
+                for node in part.plan.model().nodes() {
+                    if let Some(op) =
+                        node.op_as::<tract_onnx::tract_core::ops::matmul::optimized::OptMatMul>()
+                    {
+                        for mmm in &op.mmm {
+                            *counts.entry(mmm.name().to_string()).or_default() += 1;
+                        }
+                    }
+                }
+                (part.path.clone(), counts.into_iter().collect())
+            })
+            .collect();
+        KernelReport {
+            isa: format!("{arch} {} ({native:?})", native.nickname()),
+            routines,
+            matmul,
+        }
+    }
+}

@@ -9,6 +9,24 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
+/// A command for the `statedrive` binary under test. Where the tests run
+/// under emulation (scripts/cross.sh sets `STATEDRIVE_TEST_RUNNER`, e.g.
+/// `qemu-aarch64-static -cpu cortex-a72`), the binary is for the target too
+/// and is started through the same runner: this machine has no binfmt_misc,
+/// so the kernel cannot start a foreign binary by itself.
+pub fn statedrive() -> Command {
+    let bin = env!("CARGO_BIN_EXE_statedrive");
+    match std::env::var("STATEDRIVE_TEST_RUNNER") {
+        Ok(runner) if !runner.trim().is_empty() => {
+            let mut words = runner.split_whitespace();
+            let mut cmd = Command::new(words.next().unwrap_or_default());
+            cmd.args(words).arg(bin);
+            cmd
+        }
+        _ => Command::new(bin),
+    }
+}
+
 /// The `statedrive-export` executable; fails the test with a clear message if unset.
 pub fn exporter() -> PathBuf {
     match std::env::var_os("STATEDRIVE_EXPORT") {

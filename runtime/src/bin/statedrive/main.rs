@@ -5,7 +5,7 @@
 //! `error: ...` line on stderr naming the file or field, and a non-zero exit.
 //!
 //! ```text
-//! statedrive check-bundle DIR
+//! statedrive check-bundle DIR [--kernels]
 //! statedrive infer --bundle DIR --image PNG --command NAME --speed V --steer S --throttle T --brake B
 //! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N]
 //! statedrive can decode --dbc FILE --id ID --data HEX
@@ -57,6 +57,10 @@ enum Cmd {
     CheckBundle {
         /// The bundle folder.
         dir: PathBuf,
+        /// Also print the tract kernels selected on this machine (ISA,
+        /// element-wise routines, matrix-multiply kernels per part).
+        #[arg(long)]
+        kernels: bool,
     },
     /// Run one frame through the commanded branch; JSON on stdout.
     Infer {
@@ -125,7 +129,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::CheckBundle { dir } => check_bundle(&dir),
+        Cmd::CheckBundle { dir, kernels } => check_bundle(&dir, kernels),
         Cmd::Infer {
             bundle,
             image,
@@ -222,11 +226,11 @@ fn load_policy(dir: &Path, width: usize, height: usize) -> Result<(Bundle, Tract
     Ok((bundle, policy))
 }
 
-fn check_bundle(dir: &Path) -> Result<()> {
+fn check_bundle(dir: &Path, kernels: bool) -> Result<()> {
     let t0 = Instant::now();
     let bundle = Bundle::open(dir)?;
     let t1 = Instant::now();
-    bundle.plan()?;
+    let plans = bundle.plan()?;
     let t2 = Instant::now();
     let m = bundle.manifest();
     println!(
@@ -268,6 +272,25 @@ fn check_bundle(dir: &Path) -> Result<()> {
         (t1 - t0).as_secs_f64() * 1e3,
         (t2 - t1).as_secs_f64() * 1e3
     );
+    if kernels {
+        let k = plans.kernels();
+        println!("tract kernels on this machine: ISA {}", k.isa);
+        let routines: Vec<String> = k.routines.iter().map(|(f, n)| format!("{f}={n}")).collect();
+        println!("  routines (f32): {}", routines.join(" "));
+        // Parts with the same kernels (the branches' stages) on one line.
+        let mut groups: Vec<(Vec<&str>, String)> = Vec::new();
+        for (part, mmm) in &k.matmul {
+            let list: Vec<String> = mmm.iter().map(|(n, c)| format!("{n}×{c}")).collect();
+            let list = list.join(" ");
+            match groups.iter_mut().find(|g| g.1 == list) {
+                Some(g) => g.0.push(part),
+                None => groups.push((vec![part], list)),
+            }
+        }
+        for (parts, list) in groups {
+            println!("  matmul {}: {list}", parts.join(", "));
+        }
+    }
     Ok(())
 }
 
