@@ -1,5 +1,5 @@
 //! Memory: after warm-up, the runtime's own code allocates nothing per frame,
-//! and tract's allocations per frame are constant over 1000 frames.
+//! and tract's allocations per frame are constant over 1000 frames (100 under emulation).
 //!
 //! A counting global allocator attributes every allocation on this thread
 //! either to tract (between the policy's engine-hook calls, which bracket
@@ -96,9 +96,10 @@ fn steady_state_allocations() {
                 .unwrap();
         }
     }
-    let mut per_frame = Vec::with_capacity(1000);
-    for frame in 0..1000 {
-        let command = Command::ALL[frame / 250];
+    let frames = support::iterations(1000, 100);
+    let mut per_frame = Vec::with_capacity(frames);
+    for frame in 0..frames {
+        let command = Command::ALL[frame * Command::ALL.len() / frames];
         reset();
         let input = PolicyInput {
             frame: rgb.frame(),
@@ -137,7 +138,7 @@ fn steady_state_allocations() {
         "the engine hook saw no tract allocation: is it wired?"
     );
     println!(
-        "per frame over 1000 frames (4 commands, CCM included): our code 0 allocations; \
+        "per frame over {frames} frames (4 commands, CCM included): our code 0 allocations; \
          tract {} allocations, {} bytes",
         first.0, first.1
     );

@@ -1,6 +1,6 @@
 //! The fixed heap with the real policy: after warm-up, tract's per-frame
 //! allocations come from the TLSF region, the process takes no new page
-//! faults and the heap does not grow, over 300 frames.
+//! faults and the heap does not grow, over 300 frames (40 under emulation).
 
 mod support;
 
@@ -48,17 +48,24 @@ fn steady_state_takes_no_page_faults_and_no_heap_growth() {
     }
     let faults0 = statedrive::rt::minor_page_faults();
     let in_use0 = HEAP.in_use();
-    for i in 0..300 {
+    let frames = support::iterations(300, 40);
+    for i in 0..frames {
         step(Command::ALL[i % 4], (i % 10) as f32);
         assert_eq!(HEAP.in_use(), in_use0, "frame {i}: the heap grew or shrank");
     }
     let faults = statedrive::rt::minor_page_faults() - faults0;
     println!(
-        "fixed heap: {} KiB in use between frames, peak {} KiB, {} overflow(s), {faults} new page faults over 300 frames",
+        "fixed heap: {} KiB in use between frames, peak {} KiB, {} overflow(s), {faults} new page faults over {frames} frames",
         in_use0 >> 10,
         HEAP.peak() >> 10,
         HEAP.overflows()
     );
     assert_eq!(HEAP.overflows(), 0, "the 128 MiB region was too small");
-    assert_eq!(faults, 0, "steady state took new page faults");
+    // Under qemu-user, getrusage counts the emulator's page faults too (its
+    // translation cache grows as it meets code): 2 over 40 frames were seen
+    // there with the heap constant. The heap checks above hold everywhere;
+    // the page-fault count is this machine's property only natively.
+    if !support::emulated() {
+        assert_eq!(faults, 0, "steady state took new page faults");
+    }
 }

@@ -58,7 +58,7 @@ fn sigterm_stops_cleanly_with_a_final_safe_command() {
     let log = scratch().join("run-sigterm.log");
     let raw = scratch().join("frames.rgb");
     std::fs::write(&raw, vec![90u8; 320 * 240 * 3 * 400]).unwrap();
-    let child = statedrive()
+    let mut child = statedrive()
         .args(["run", "--bundle", bundle().to_str().unwrap()])
         .arg("--camera")
         .arg(format!("raw:{}:320x240@20", raw.display()))
@@ -66,18 +66,37 @@ fn sigterm_stops_cleanly_with_a_final_safe_command() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(3000));
+    // Wait for the loop to start (planning the bundle takes seconds under
+    // emulation), let it drive a while, then stop it.
+    let stderr = child.stderr.take().unwrap();
+    let (started, loop_started) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufRead::lines(std::io::BufReader::new(stderr)) {
+            let line = line.unwrap();
+            if line.contains("loop: camera") {
+                let _ = started.send(());
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    loop_started
+        .recv_timeout(Duration::from_secs(300))
+        .expect("the loop never started");
+    std::thread::sleep(Duration::from_millis(support::iterations(1000, 8000) as u64));
     let ok = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status()
         .unwrap();
     assert!(ok.success());
-    let out = child.wait_with_output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{err}");
+    let status = child.wait().unwrap();
+    let err = reader.join().unwrap();
+    assert!(status.success(), "{err}");
     assert!(err.contains("stopped after"), "{err}");
     let drives = drive_frames(&std::fs::read_to_string(&log).unwrap());
-    assert!(drives.len() > 5);
+    assert!(drives.len() > 5, "{} drive commands: {err}", drives.len());
     assert_eq!(*drives.last().unwrap(), [0.0, 0.0, 0.0, 0.0]);
 }
 
@@ -154,4 +173,32 @@ fn the_simulator_refuses_bad_flags_and_missing_interfaces() {
             "{args:?}: {err}"
         );
     }
+}
+
+#[test]
+fn require_rt_refuses_to_start_when_a_real_time_step_fails() {
+    // CPU 100000 is beyond CPU_SETSIZE on every machine: the affinity step
+    // fails. Without --require-rt that is a warning and the run goes on.
+    let run = |extra: &[&str]| {
+        statedrive()
+            .args(["run", "--policy", "scripted:0.2", "--max-frames", "2"])
+            .arg("--camera")
+            .arg(format!("episode:{}", episode().display()))
+            .args(["--can-log", scratch().join("rt.log").to_str().unwrap()])
+            .args(["--cpu", "100000"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = run(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("CPU affinity: not set"), "{err}");
+    let out = run(&["--require-rt"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("--require-rt: CPU affinity: CPU 100000 is beyond CPU_SETSIZE"),
+        "{err}"
+    );
 }

@@ -27,6 +27,20 @@ pub fn statedrive() -> Command {
     }
 }
 
+/// Whether the tests run under emulation (qemu-user, through the runner
+/// that scripts/cross.sh sets, which also sets `STATEDRIVE_TEST_RUNNER`).
+pub fn emulated() -> bool {
+    std::env::var("STATEDRIVE_TEST_RUNNER").is_ok_and(|r| !r.trim().is_empty())
+}
+
+/// A loop count: `native` on the machine itself, `emulated` under qemu-user,
+/// where one policy step takes about 600 ms instead of 5 (measured with
+/// `statedrive bench` under `qemu-aarch64-static -cpu cortex-a72`). The
+/// checks are the same; only the number of frames differs.
+pub fn iterations(native: usize, emulated: usize) -> usize {
+    if self::emulated() { emulated } else { native }
+}
+
 /// The `statedrive-export` executable; fails the test with a clear message if unset.
 pub fn exporter() -> PathBuf {
     match std::env::var_os("STATEDRIVE_EXPORT") {

@@ -75,6 +75,12 @@ pub struct RunArgs {
     /// Flush denormals to zero on the loop thread.
     #[arg(long)]
     pub flush_denormals: bool,
+    /// Refuse to start when a requested real-time step (--mlock, --fifo,
+    /// --cpu, --flush-denormals) cannot be set, instead of warning: for the
+    /// vehicle, where a missing LimitMEMLOCK or LimitRTPRIO must not go
+    /// unnoticed.
+    #[arg(long)]
+    pub require_rt: bool,
     /// Stop after this many camera frames (tests, demos).
     #[arg(long)]
     pub max_frames: Option<u64>,
@@ -111,29 +117,40 @@ impl Tx {
     }
 }
 
-fn report(step: rt::Step) {
+/// Log a real-time step; a failed one is also added to `failed`.
+fn report(step: rt::Step, failed: &mut Vec<String>) {
     match step.result {
         Ok(d) => log::info!("real-time: {}: {d}", step.name),
-        Err(e) => log::warn!("real-time: {}: not set: {e}", step.name),
+        Err(e) => {
+            log::warn!("real-time: {}: not set: {e}", step.name);
+            failed.push(format!("{}: {e}", step.name));
+        }
     }
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
-    report(rt::install_shutdown_signals());
+    let mut failed = Vec::new();
+    report(rt::install_shutdown_signals(), &mut failed);
     if a.mlock {
-        report(rt::lock_memory());
+        report(rt::lock_memory(), &mut failed);
     }
     if let Some(p) = a.fifo {
         if !(1..=99).contains(&p) {
             bail!("--fifo {p}: a SCHED_FIFO priority is 1 to 99");
         }
-        report(rt::fifo_priority(p));
+        report(rt::fifo_priority(p), &mut failed);
     }
     if let Some(cpu) = a.cpu {
-        report(rt::pin_to_cpu(cpu));
+        report(rt::pin_to_cpu(cpu), &mut failed);
     }
     if a.flush_denormals {
-        report(rt::flush_denormals());
+        report(rt::flush_denormals(), &mut failed);
+    }
+    if a.require_rt && !failed.is_empty() {
+        bail!(
+            "--require-rt: {} (under systemd: LimitMEMLOCK=infinity for --mlock, LimitRTPRIO for --fifo)",
+            failed.join("; ")
+        );
     }
     let (cfg, db, map) = a.vehicle.load()?;
     if cfg.memory.heap_mb > 0 {
