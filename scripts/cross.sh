@@ -171,11 +171,25 @@ if [ "$action" = test ]; then
   export STATEDRIVE_TEST_RUNNER="$qemu -cpu $cpu"
   t1=$(date +%s)
   say "testing statedrive and statedrive-can for $triple under $qemu -cpu $cpu"
+  # --show-output: the figures the tests print (parity, allocations, heap).
   cargo +debian-web test --release --locked --target "$triple" \
-    -p statedrive -p statedrive-can --features statedrive/exporter-tests
+    -p statedrive -p statedrive-can --features statedrive/exporter-tests -- --show-output
   say "tests for $triple passed in $(( $(date +%s) - t1 )) s"
   bundle=$outdir/bundle
   [ -f "$bundle/manifest.json" ] || "$STATEDRIVE_EXPORT" init --seed 0 --out "$bundle" >/dev/null
-  $qemu -cpu $cpu "$outdir/statedrive" check-bundle "$bundle" --kernels > "$outdir/kernels.txt"
-  grep -A99 "^tract kernels" "$outdir/kernels.txt" >&2
+  # Under qemu-user tract reads the host's /proc/cpuinfo, so it cannot tell
+  # the core: the report is given as detected, then per core kind forced
+  # with tract's knob (aarch64: which cores have tuned kernels).
+  kinds=(detected)
+  [ "$target" = aarch64 ] && kinds+=(a53 a55 a72 neoverse)
+  : > "$outdir/kernels.txt"
+  for kind in "${kinds[@]}"; do
+    echo "== CPU kind: $kind" >> "$outdir/kernels.txt"
+    if [ "$kind" = detected ]; then
+      $qemu -cpu $cpu "$outdir/statedrive" check-bundle "$bundle" --kernels >> "$outdir/kernels.txt" 2>&1
+    else
+      TRACT_CPU_AARCH64_KIND=$kind $qemu -cpu $cpu "$outdir/statedrive" check-bundle "$bundle" --kernels >> "$outdir/kernels.txt" 2>&1
+    fi
+  done
+  grep -E "^== CPU kind|^tract kernels|matmul" "$outdir/kernels.txt" >&2
 fi

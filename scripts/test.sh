@@ -6,7 +6,10 @@
 # cross-checks of the CAN codec against cantools (tests/test_cantools.py),
 # the Rust workspace's tests, including those that call the exporter, and
 # the hardware-in-the-loop scenarios on vcan in a qemu guest (tests/hil/,
-# installing qemu and the guest's packages with apt when missing). Cargo's target
+# installing qemu and the guest's packages with apt when missing), and the
+# runtime's and can-dbc's suites cross-compiled for aarch64 and run under
+# qemu-user (scripts/cross.sh test, installing the pinned cross toolchain
+# with apt when missing; STATEDRIVE_SKIP_CROSS=1 leaves it out). Cargo's target
 # folder defaults to $STATEDRIVE_CACHE/target, outside the checkout, so reruns
 # and fresh clones on the same machine build warm.
 set -euo pipefail
@@ -31,3 +34,10 @@ cargo test --release --workspace --features statedrive/exporter-tests
 
 echo "== hardware in the loop: the runtime and the vehicle simulator on vcan (native vcan0, else a qemu guest)"
 HIL_OUT=${HIL_OUT:-$root/out/hil} bash tests/hil/run.sh --install
+
+if [ "${STATEDRIVE_SKIP_CROSS:-}" = 1 ]; then
+  echo "== aarch64: skipped (STATEDRIVE_SKIP_CROSS=1)"
+else
+  echo "== aarch64: the vehicle binary cross-compiled, its suites under qemu-user (scripts/cross.sh test)"
+  scripts/cross.sh test
+fi
