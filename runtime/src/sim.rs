@@ -91,6 +91,9 @@ pub struct RuntimeView {
     pub first_steer_change_after_us: Option<u64>,
     /// Steer of the first drive command at or after `watch_from_us`.
     pub steer_at_watch: Option<f64>,
+    /// Whether the last drive command before `watch_from_us` was engaged:
+    /// a scenario that watches a change must start it engaged.
+    pub engaged_before_watch: Option<bool>,
 }
 
 /// The simulated vehicle.
@@ -173,6 +176,7 @@ impl VehicleSim {
         self.view.throttle_after_brake = 0;
         self.view.first_steer_change_after_us = None;
         self.view.steer_at_watch = None;
+        self.view.engaged_before_watch = None;
     }
 
     fn active(&self, now: u64, pred: impl Fn(&FaultKind) -> bool) -> bool {
@@ -297,6 +301,11 @@ impl VehicleSim {
                     }
                     _ => {}
                 }
+            }
+            if let Some(from) = self.watch_from_us
+                && now < from
+            {
+                self.view.engaged_before_watch = Some(d[3] >= 0.5);
             }
             if self.view.first_brake_after_us.is_some() && d[1] > 0.0 {
                 self.view.throttle_after_brake += 1;
@@ -499,6 +508,7 @@ mod tests {
         assert_eq!(sim.view.counter_errors, 0);
         assert_eq!(sim.view.first_brake_after_us, Some(100_000));
         assert_eq!(sim.view.throttle_after_brake, 1);
+        assert_eq!(sim.view.engaged_before_watch, Some(true));
     }
 
     #[test]
@@ -544,17 +554,22 @@ mod tests {
 
     #[test]
     fn a_driver_override_disengages_on_the_same_tick() {
-        let (_, modes) = hil(
+        let (sim, modes) = hil(
             |s| {
                 s.inject(Fault {
                     kind: FaultKind::DriverOverride,
                     from_us: 1_000_000,
                     to_us: 1_200_000,
-                })
+                });
+                s.watch(1_000_000);
             },
             2.0,
         );
         let first = modes.iter().find(|m| m.0 >= 1_000_000).unwrap();
         assert_eq!(first.1, Mode::Disengaged, "{first:?}");
+        // What the HIL harness checks: engaged before, and the disengaged
+        // command on the bus from the tick that saw the override.
+        assert_eq!(sim.view.engaged_before_watch, Some(true));
+        assert_eq!(sim.view.first_brake_after_us, Some(1_000_000));
     }
 }

@@ -54,7 +54,14 @@ bin=$CARGO_TARGET_DIR/release/statedrive
 rm -rf "$out"; mkdir -p "$out"
 work=$(mktemp -d)
 trap 'rm -rf "$work"; [ -z "$created_vcan" ] || ip link del vcan0 2>/dev/null || true' EXIT
-cfg='[memory]\nheap_mb = 32\n[timeouts]\ncamera_ms = 1500\n'
+# The runtime's config for the scenarios. In the guest, TCG stalls the
+# whole guest for up to ~180 ms at times (drive periods that long were
+# measured), longer than the 100 ms speed timeout, which then soft-disables
+# the runtime in any scenario: there the CAN timeouts are 30 cycle times
+# (speed 300 ms) instead of 10 and the tick deadline 300 ms instead of 100,
+# and the checks below use those timeouts.
+if [ "$mode" = guest ]; then stale_periods=30 deadline_ms=300; else stale_periods=10 deadline_ms=100; fi
+cfg="[memory]\\nheap_mb = 32\\n[timeouts]\\ncamera_ms = 1500\\nstale_periods = $stale_periods\\ndeadline_ms = $deadline_ms\\n"
 
 if [ "$mode" = native ]; then
   if ! command -v candump >/dev/null 2>&1; then
@@ -69,7 +76,7 @@ if [ "$mode" = native ]; then
   echo "hil: native, on this kernel's vcan0" >&2
   printf "$cfg" > "$work/cfg.toml"
   SD=$bin W=$work CFG=$work/cfg.toml IF=vcan0 timeout 300 sh "$root/tests/hil/scenarios.sh" > "$out/console.log" 2>&1 || true
-  where='{"mode": "native"}'
+  where="{\"mode\": \"native\", \"stale_periods\": $stale_periods, \"deadline_ms\": $deadline_ms}"
 else
   guest=$("$root/tests/hil/guest.sh" $install)
   echo "hil: in a qemu guest (TCG), kernel $(cat "$guest/kernel-version")" >&2
@@ -104,7 +111,7 @@ INIT
   timeout 300 qemu-system-x86_64 -accel tcg -cpu max -m 1024 -smp 2 -nodefaults -no-user-config \
     -display none -serial stdio -no-reboot -kernel "$guest/vmlinux" -initrd "$work/initrd.gz" \
     -append "console=ttyS0 quiet panic=-1" > "$out/console.log" 2>&1 || true
-  where='{"mode": "guest", "accel": "tcg", "cpu": "max", "vcpus": 2}'
+  where="{\"mode\": \"guest\", \"accel\": \"tcg\", \"cpu\": \"max\", \"vcpus\": 2, \"stale_periods\": $stale_periods, \"deadline_ms\": $deadline_ms}"
 fi
 grep -q "^HIL-RESULT done" "$out/console.log" || { echo "hil: the $mode run gave no result line (see $out/console.log)" >&2; exit 1; }
 if grep -q "^HIL-RESULT fail" "$out/console.log"; then grep "^HIL-RESULT fail" "$out/console.log" >&2; exit 1; fi
@@ -134,23 +141,36 @@ def capture(name):
     return counts, drives
 
 problems, report = [], {}
-WATCH_S = 6.0  # both timed scenarios change their input at 6 s
+WATCH_S = 6.0  # the watched scenarios change their input at 6 s
+# The design's delays, from the DBC cycle times and the config: a message is
+# stale after stale_periods cycle times; a tick every 100 ms (10 fps); the
+# next drive-command slot within 50 ms.
+SPEED_TIMEOUT_MS = 10 * where["stale_periods"]  # VEHICLE_SPEED every 10 ms
+TICK_MS, TX_MS = 100, 50
+TCG_MS = 150  # scheduling allowance (drive periods up to 201 ms were measured in the guest)
+BOUNDS = {
+    # speed timeout, then the next tick, then the next TX slot
+    "speed_lost": SPEED_TIMEOUT_MS + TICK_MS + TX_MS,
+    # the next DRIVER_OVERRIDES frame (20 ms), the next tick, the next slot
+    "override": 20 + TICK_MS + TX_MS,
+    # the next NAV_COMMAND frame (100 ms), the next tick, the next slot
+    "nav_change": 100 + TICK_MS + TX_MS,
+}
 
 
-def delay_ms(r, key, name, missing):
-    """Delay from the change at WATCH_S to the simulator's `key` event.
-
-    Bound: the input's next effect on the runtime (the 100 ms speed timeout,
-    or the next 100 ms NAV_COMMAND frame), the next tick (100 ms at 10 fps),
-    the next drive-command slot (50 ms): 250 ms, plus 150 ms for TCG
-    scheduling (drive periods up to 201 ms were measured).
-    """
+def delay_ms(r, scenario, key, name, missing):
+    """Delay from the change at WATCH_S to the simulator's `key` event,
+    checked against the scenario's design bound plus the TCG allowance. A
+    watched scenario must have been engaged before the change."""
+    if r.get("engaged_before_watch") is not True:
+        problems.append(f"{scenario}: not engaged before the change at {WATCH_S} s (engaged_before_watch = {r.get('engaged_before_watch')})")
     if r[key] is None:
         problems.append(missing)
         return None
     ms = r[name] = round((r[key] - WATCH_S) * 1e3, 1)
-    if ms > 400:
-        problems.append(f"{name}: {ms} ms (> 250 + 150)")
+    bound = BOUNDS[scenario] + TCG_MS
+    if ms > bound:
+        problems.append(f"{name}: {ms} ms (> {BOUNDS[scenario]} + {TCG_MS})")
     return ms
 
 for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed"):
@@ -176,9 +196,9 @@ for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "
             problems.append(f"nominal: drive period median {p['median']} ms, configured 50")
         print(f"hil nominal: {r['drive_frames']} drive commands, period median {p['median']:.1f} ms, worst {p['worst']:.1f} ms, jitter {p['jitter']:.1f} ms")
     elif name == "speed_lost":
-        ms = delay_ms(r, "first_brake_after_s", "last_speed_to_first_brake_ms", "speed_lost: no braking command after the speed stopped")
+        ms = delay_ms(r, name, "first_brake_after_s", "last_speed_to_first_brake_ms", "speed_lost: no braking command after the speed stopped")
         if ms is not None:
-            print(f"hil speed_lost: first braking command {ms} ms after the last speed frame (timeout 100 ms, ticks 100 ms)")
+            print(f"hil speed_lost: first braking command {ms} ms after the last speed frame (speed timeout {SPEED_TIMEOUT_MS} ms, bound {BOUNDS[name]} + {TCG_MS} ms)")
         if r["throttle_after_brake"]:
             problems.append(f"speed_lost: throttle sent after the first braking command ({r['throttle_after_brake']} frames)")
         print(f"hil speed_lost: {r['throttle_after_brake']} throttle commands after the first braking command")
@@ -187,17 +207,19 @@ for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "
             problems.append(f"silent_start: the runtime engaged ({len(engaged)} frames)")
         print(f"hil silent_start: never engaged over {len(drives)} drive commands")
     elif name == "override":
-        print(f"hil override: final guard state {r['guard_state']} (0 = disengaged)")
-        if r["guard_state"] not in (0, None):
-            problems.append(f"override: guard state {r['guard_state']} after the override")
+        ms = delay_ms(r, name, "first_brake_after_s", "override_to_disengaged_ms", "override: no disengaged command after the override")
+        if ms is not None:
+            print(f"hil override: disengaged on the bus {ms} ms after the override (bound {BOUNDS[name]} + {TCG_MS} ms); final guard state {r['guard_state']} (0 = disengaged)")
+        if r["guard_state"] != 0:
+            problems.append(f"override: guard state {r['guard_state']} after the override, expected 0 (disengaged)")
     elif name == "corrupted":
         print(f"hil corrupted: final guard state {r['guard_state']} (2 soft disable, 3 fault): rejected frames moved the guard")
         if r["guard_state"] not in (2, 3):
             problems.append(f"corrupted: guard state {r['guard_state']}: bad checksums and frozen counters did not move the guard")
     elif name == "nav_change":
-        ms = delay_ms(r, "first_steer_change_after_s", "nav_change_to_new_branch_ms", "nav_change: the left branch's steer never showed after the navigation change")
+        ms = delay_ms(r, name, "first_steer_change_after_s", "nav_change_to_new_branch_ms", "nav_change: the left branch's steer never showed after the navigation change")
         if ms is not None:
-            print(f"hil nav_change: the new branch's steer on the bus {ms} ms after the change")
+            print(f"hil nav_change: the new branch's steer on the bus {ms} ms after the change (bound {BOUNDS[name]} + {TCG_MS} ms)")
     elif name == "killed":
         lost, last = r["heartbeat_lost_at_s"], r["last_status_s"]
         if lost is None:

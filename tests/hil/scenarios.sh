@@ -37,7 +37,7 @@ scenario() {
 scenario nominal 150 --duration 16
 scenario speed_lost 120 --duration 14 --drop speed:6-30 --watch 6
 scenario silent_start 60 --duration 8 --silence 0-30
-scenario override 120 --duration 14 --override 6-7
+scenario override 120 --duration 14 --override 6-7 --watch 6
 scenario corrupted 120 --duration 14 --corrupt speed:6-7 --freeze nav:6-7
 scenario nav_change 120 --duration 14 --nav 6:3 --watch 6
 scenario killed 300 --duration 10

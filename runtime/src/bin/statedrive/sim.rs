@@ -292,6 +292,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         "guard_state": sim.view.guard_state,
         "throttle_while_disengaged": sim.view.throttle_while_disengaged,
         "throttle_after_brake": sim.view.throttle_after_brake,
+        "engaged_before_watch": sim.view.engaged_before_watch,
         "watch_s": a.watch,
         "first_brake_after_s": sim.view.first_brake_after_us.map(|t| t as f64 / 1e6),
         "first_steer_change_after_s": sim.view.first_steer_change_after_us.map(|t| t as f64 / 1e6),
