@@ -89,8 +89,10 @@ pub struct RuntimeView {
     pub guard_state: Option<u8>,
     /// First time the commanded steer changed after `watch_from_us`.
     pub first_steer_change_after_us: Option<u64>,
-    /// Steer of the first drive command at or after `watch_from_us`.
-    pub steer_at_watch: Option<f64>,
+    /// Steer of the last drive command before `watch_from_us`: what the
+    /// steer changes from. (The first command after the change may already
+    /// carry the new steer, when the runtime answers within one TX slot.)
+    pub steer_before_watch: Option<f64>,
     /// Whether the last drive command before `watch_from_us` was engaged:
     /// a scenario that watches a change must start it engaged.
     pub engaged_before_watch: Option<bool>,
@@ -116,6 +118,8 @@ pub struct VehicleSim {
     drive_check: CounterCheck,
     status_check: CounterCheck,
     watch_from_us: Option<u64>,
+    /// Scheduled navigation changes `(at_us, code)`, in time order.
+    nav_changes: Vec<(u64, u8)>,
     /// What the runtime did.
     pub view: RuntimeView,
 }
@@ -158,6 +162,7 @@ impl VehicleSim {
             drive_check: CounterCheck::new(d, 0),
             status_check: CounterCheck::new(s, 0),
             watch_from_us: None,
+            nav_changes: Vec::new(),
             view: RuntimeView::default(),
             db,
             map,
@@ -169,13 +174,19 @@ impl VehicleSim {
         self.faults.push(fault);
     }
 
+    /// Change the navigation command (CARLA code) to `code` at `at_us`.
+    pub fn change_nav(&mut self, at_us: u64, code: u8) {
+        self.nav_changes.push((at_us, code));
+        self.nav_changes.sort_unstable();
+    }
+
     /// Record the first braking command from `t_us` on (e.g. the last speed frame).
     pub fn watch(&mut self, t_us: u64) {
         self.watch_from_us = Some(t_us);
         self.view.first_brake_after_us = None;
         self.view.throttle_after_brake = 0;
         self.view.first_steer_change_after_us = None;
-        self.view.steer_at_watch = None;
+        self.view.steer_before_watch = None;
         self.view.engaged_before_watch = None;
     }
 
@@ -222,6 +233,12 @@ impl VehicleSim {
 
     /// Every vehicle frame due at `now` (µs), faults applied, into `out`.
     pub fn due_frames(&mut self, now: u64, out: &mut impl FnMut(CanFrame)) {
+        while let Some(&(at, code)) = self.nav_changes.first()
+            && at <= now
+        {
+            self.nav = code;
+            self.nav_changes.remove(0);
+        }
         let silent = self.active(now, |k| matches!(k, FaultKind::Silence));
         for (which, m) in MESSAGES.into_iter().enumerate() {
             if now < self.next_due_us[which] {
@@ -288,24 +305,20 @@ impl VehicleSim {
             if d[3] < 0.5 && d[1] > 0.0 {
                 self.view.throttle_while_disengaged += 1;
             }
-            if let Some(from) = self.watch_from_us
-                && now >= from
-            {
-                match self.view.steer_at_watch {
-                    None => self.view.steer_at_watch = Some(d[0]),
-                    Some(s0)
-                        if (d[0] - s0).abs() > 1e-3
-                            && self.view.first_steer_change_after_us.is_none() =>
+            match self.watch_from_us {
+                Some(from) if now < from => {
+                    self.view.engaged_before_watch = Some(d[3] >= 0.5);
+                    self.view.steer_before_watch = Some(d[0]);
+                }
+                Some(_) => {
+                    if let Some(s0) = self.view.steer_before_watch
+                        && (d[0] - s0).abs() > 1e-3
+                        && self.view.first_steer_change_after_us.is_none()
                     {
                         self.view.first_steer_change_after_us = Some(now);
                     }
-                    _ => {}
                 }
-            }
-            if let Some(from) = self.watch_from_us
-                && now < from
-            {
-                self.view.engaged_before_watch = Some(d[3] >= 0.5);
+                None => {}
             }
             if self.view.first_brake_after_us.is_some() && d[1] > 0.0 {
                 self.view.throttle_after_brake += 1;
@@ -382,11 +395,31 @@ mod tests {
         sim_setup: impl FnOnce(&mut VehicleSim),
         seconds: f64,
     ) -> (VehicleSim, Vec<(u64, Mode, Faults)>) {
+        hil_with(go, sim_setup, seconds)
+    }
+
+    /// Steer by branch, as `statedrive run --policy scripted:…` does.
+    fn by_branch(input: &PolicyInput<'_>) -> PolicyOutput {
+        PolicyOutput {
+            throttle: 0.4,
+            steer: match input.command {
+                crate::contract::Command::Left => -0.5,
+                _ => 0.0,
+            },
+            ..PolicyOutput::default()
+        }
+    }
+
+    fn hil_with(
+        policy: fn(&PolicyInput<'_>) -> PolicyOutput,
+        sim_setup: impl FnOnce(&mut VehicleSim),
+        seconds: f64,
+    ) -> (VehicleSim, Vec<(u64, Mode, Faults)>) {
         let (db, map) = interface();
         let mut sim = VehicleSim::new(db.clone(), map.clone(), 5.0);
         sim_setup(&mut sim);
         let mut rx = RxStore::new(db.clone(), map.clone());
-        let policy = ScriptedPolicy::new(go as fn(&PolicyInput<'_>) -> PolicyOutput);
+        let policy = ScriptedPolicy::new(policy);
         let mut ctl = Controller::new(policy, VehicleConfig::default(), &rx);
         let mut tx = TxEncoder::new();
         let pixels = vec![0u8; 8 * 6 * 3];
@@ -486,6 +519,28 @@ mod tests {
         }
         e2e::protect(msg, &mut data, counter);
         CanFrame::new(msg.id, msg.extended, &data).unwrap()
+    }
+
+    #[test]
+    fn a_navigation_change_shows_as_the_new_branchs_steer() {
+        // The change at 1.000 s: the NAV frame goes out at 1.000 s (every
+        // 100 ms from 0), the tick at 1.000 s runs the left branch, its
+        // command goes out on that tick.
+        let (sim, _) = hil_with(
+            by_branch,
+            |s| {
+                s.change_nav(1_000_000, 3);
+                s.watch(1_000_000);
+            },
+            2.0,
+        );
+        assert_eq!(sim.view.engaged_before_watch, Some(true));
+        assert_eq!(sim.view.steer_before_watch, Some(0.0));
+        let at = sim
+            .view
+            .first_steer_change_after_us
+            .expect("the steer changed");
+        assert!((1_000_000..=1_100_000).contains(&at), "{at}");
     }
 
     #[test]

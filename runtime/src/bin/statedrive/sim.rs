@@ -176,7 +176,6 @@ pub fn run(a: SimArgs) -> Result<()> {
             to_us,
         });
     }
-    let mut nav_changes: Vec<(u64, u8)> = Vec::new();
     for t in &a.nav {
         let (at, code) = t
             .split_once(':')
@@ -189,9 +188,8 @@ pub fn run(a: SimArgs) -> Result<()> {
             .ok()
             .filter(|c| (2..=5).contains(c))
             .with_context(|| format!("--nav {t:?}: the code must be 2-5"))?;
-        nav_changes.push(((at * 1e6) as u64, code));
+        sim.change_nav((at * 1e6) as u64, code);
     }
-    nav_changes.sort_unstable();
     if let Some(w) = a.watch {
         sim.watch((w * 1e6) as u64);
     }
@@ -231,13 +229,6 @@ pub fn run(a: SimArgs) -> Result<()> {
         let now = now_us(&clock);
         if now >= end {
             break;
-        }
-        while let Some(&(at, code)) = nav_changes.first() {
-            if at > now {
-                break;
-            }
-            sim.nav = code;
-            nav_changes.remove(0);
         }
         let mut out = Vec::new();
         sim.due_frames(now, &mut |f| out.push(f));
