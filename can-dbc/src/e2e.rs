@@ -46,6 +46,18 @@ pub fn checksum(msg: &MessageLayout, data: &[u8]) -> Option<u8> {
     Some(digest.finalize())
 }
 
+/// The checksum verdict of a received payload of `msg`: `None` when the
+/// message has no checksum, else whether the stored byte matches.
+pub fn checksum_ok(msg: &MessageLayout, data: &[u8]) -> Option<bool> {
+    let ci = msg.checksum?;
+    Some(checksum(msg, data) == Some(msg.signals[ci].raw(data) as u8))
+}
+
+/// The counter value of a payload of `msg`, if the message has a counter.
+pub fn counter(msg: &MessageLayout, data: &[u8]) -> Option<u8> {
+    msg.counter.map(|ci| msg.signals[ci].raw(data) as u8)
+}
+
 /// Write `counter` (if the message has one) and then the checksum (if any).
 pub fn protect(msg: &MessageLayout, data: &mut [u8], counter: u8) {
     if usize::from(msg.dlc) != data.len() {

@@ -149,12 +149,15 @@ fn checksum_and_counter_on_transmit_and_receive() {
         assert_eq!(Some(cs), e2e::checksum(m, &data));
         let c = m.signals[m.counter.unwrap()].raw(&data) as u8;
         assert_eq!(c, counter % 16);
+        assert_eq!(e2e::counter(m, &data), Some(c));
+        assert_eq!(e2e::checksum_ok(m, &data), Some(true));
         assert_eq!(check.check(c), CounterStep::Accepted { lost: 0 });
         // Any single flipped bit outside the checksum byte breaks the CRC.
         for bit in 8..32 {
             let mut bad = data;
             bad[bit / 8] ^= 1 << (bit % 8);
             assert_ne!(e2e::checksum(m, &bad), Some(cs), "bit {bit}");
+            assert_eq!(e2e::checksum_ok(m, &bad), Some(false), "bit {bit}");
         }
     }
     // The same payload under another ID has another checksum (the data ID is covered).
@@ -162,6 +165,11 @@ fn checksum_and_counter_on_transmit_and_receive() {
     let data = [0u8, 0x13, 0x01, 0x00];
     assert_ne!(e2e::checksum(m, &data), e2e::checksum(o, &data));
     assert_eq!(Reject::ALL.len(), 5);
+    // A message without a checksum or counter has no verdict and no value.
+    let hard = hard();
+    let (_, plain) = hard.by_name("SIGNED_WIDTHS").unwrap();
+    assert_eq!(e2e::checksum_ok(plain, &[0u8; 8]), None);
+    assert_eq!(e2e::counter(plain, &[0u8; 8]), None);
 }
 
 fn layout_err(text: &str) -> DbcError {

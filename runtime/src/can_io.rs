@@ -132,13 +132,10 @@ impl RxStore {
         if data.len() != usize::from(m.dlc) {
             return Err(Reject::WrongDlc);
         }
-        if let Some(ci) = m.checksum
-            && e2e::checksum(m, data) != Some(m.signals[ci].raw(data) as u8)
-        {
+        if e2e::checksum_ok(m, data) == Some(false) {
             return Err(Reject::BadChecksum);
         }
-        if let (Some(ci), Some(check)) = (m.counter, self.counters[mi].as_mut()) {
-            let value = m.signals[ci].raw(data) as u8;
+        if let (Some(value), Some(check)) = (e2e::counter(m, data), self.counters[mi].as_mut()) {
             match check.check(value) {
                 CounterStep::Accepted { lost } => self.rejects.lost += u64::from(lost),
                 CounterStep::Rejected(reason) => return Err(reason),

@@ -279,10 +279,8 @@ impl VehicleSim {
         if data.len() != usize::from(msg.dlc) {
             return;
         }
-        let cs_ok = msg
-            .checksum
-            .is_none_or(|ci| e2e::checksum(msg, data) == Some(msg.signals[ci].raw(data) as u8));
-        let counter = msg.counter.map(|ci| msg.signals[ci].raw(data) as u8);
+        let cs_ok = e2e::checksum_ok(msg, data) != Some(false);
+        let counter = e2e::counter(msg, data);
         if mi == self.map.drive_message() {
             if !cs_ok {
                 self.view.bad_checksums += 1;

@@ -107,9 +107,7 @@ fn decode_json(m: &MessageLayout, data: &[u8]) -> Result<Value> {
             }
         }
     }
-    let checksum_ok = m
-        .checksum
-        .map(|i| e2e::checksum(m, data) == Some(m.signals[i].raw(data) as u8));
+    let checksum_ok = e2e::checksum_ok(m, data);
     Ok(json!({
         "message": m.name,
         "id": format!("{:#x}", m.id),
@@ -215,9 +213,8 @@ fn log_json(
     };
     match decode_json(m, frame.payload()) {
         Ok(mut v) => {
-            if let Some(i) = m.counter {
+            if let (Some(i), Some(c)) = (m.counter, e2e::counter(m, frame.payload())) {
                 let bits = m.signals[i].size;
-                let c = m.signals[i].raw(frame.payload()) as u8;
                 let check = counters
                     .entry((m.id, m.extended))
                     .or_insert_with(|| CounterCheck::new(bits, 1));
