@@ -132,7 +132,7 @@ ensure_toolchain() {
   local rv
   rv=$(rustc +debian-web --version 2>/dev/null) || die "'rustc +debian-web' does not run: relink with 'rustup toolchain uninstall debian-web && rustup toolchain link debian-web /usr'"
   [[ $rv == "rustc $RUST_UPSTREAM"* ]] || die "'rustc +debian-web' is '$rv', expected $RUST_UPSTREAM"
-  for t in "$gnu-gcc" "$gnu-strip" "$qemu"; do
+  for t in "$gnu-gcc" "$gnu-strip" "$gnu-objdump" "$qemu"; do
     command -v "$t" >/dev/null || die "$t not found after installing ${cross_pkgs[*]}"
   done
   say "toolchain: $rv (Debian $ver), $("$gnu-gcc" --version | head -1), $("$qemu" --version | head -1)"
@@ -161,7 +161,8 @@ else
     -p statedrive -p statedrive-can --features statedrive/exporter-tests
 fi
 "$gnu-strip" -o "$outdir/statedrive" "$bin"
-say "built in $(( $(date +%s) - t0 )) s: $outdir/statedrive, $(stat -c %s "$outdir/statedrive") bytes stripped"
+glibc=$("$gnu-objdump" -T "$outdir/statedrive" | grep -o 'GLIBC_[0-9.]*' | sort -uV | tail -1)
+say "built in $(( $(date +%s) - t0 )) s: $outdir/statedrive, $(stat -c %s "$outdir/statedrive") bytes stripped, needs ${glibc/_/ } or later on the target"
 
 if [ "$action" = test ]; then
   venv=$(scripts/setup-python.sh)

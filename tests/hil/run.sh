@@ -147,7 +147,11 @@ WATCH_S = 6.0  # the watched scenarios change their input at 6 s
 # next drive-command slot within 50 ms.
 SPEED_TIMEOUT_MS = 10 * where["stale_periods"]  # VEHICLE_SPEED every 10 ms
 TICK_MS, TX_MS = 100, 50
-TCG_MS = 150  # scheduling allowance (drive periods up to 201 ms were measured in the guest)
+# Scheduling allowance on top of the design's delay. In the guest: TCG stalls
+# of up to ~160 ms past a TX slot were measured (drive periods up to 208 ms),
+# and an override answered 249 ms after the change against 170 by design;
+# 250 ms covers the worst stall seen with margin. Natively: 50 ms.
+TCG_MS = 250 if where["mode"] == "guest" else 50
 BOUNDS = {
     # speed timeout, then the next tick, then the next TX slot
     "speed_lost": SPEED_TIMEOUT_MS + TICK_MS + TX_MS,
@@ -229,6 +233,8 @@ for name in ("nominal", "speed_lost", "silent_start", "override", "corrupted", "
 report_file = {
     "where": where,
     "camera_fps": 10,
+    "design_bounds_ms": BOUNDS,
+    "scheduling_allowance_ms": TCG_MS,
     "policy": "scripted:0.3 (emulation cannot run the model at camera rate)",
     "scenarios": report,
 }
