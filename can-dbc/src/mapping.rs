@@ -107,8 +107,18 @@ impl Binding {
 
     /// Write a runtime value into `data`.
     pub fn write(&self, db: &Database, data: &mut [u8], value: f64) -> Result<Clamp, CodecError> {
-        let m = &db.messages()[self.message];
-        m.encode_signal(data, self.signal, (value - self.offset) / self.scale)
+        self.write_dbc(db, data, (value - self.offset) / self.scale)
+    }
+
+    /// Write a value in the DBC's own units (before this binding's scale and
+    /// offset), e.g. a value-table entry.
+    pub fn write_dbc(
+        &self,
+        db: &Database,
+        data: &mut [u8],
+        value: f64,
+    ) -> Result<Clamp, CodecError> {
+        db.messages()[self.message].encode_signal(data, self.signal, value)
     }
 }
 
@@ -259,6 +269,13 @@ impl VehicleMapping {
             .iter()
             .position(|&v| v == raw)
             .map(|i| 2 + i as u8)
+    }
+
+    /// The navigation signal's value (DBC units) for a CARLA code (2–5): the
+    /// inverse of [`VehicleMapping::nav_code`].
+    pub fn nav_value(&self, code: u8) -> Option<i64> {
+        let i = usize::from(code.checked_sub(2)?);
+        self.nav_values.get(i).copied()
     }
 
     /// Messages the runtime receives (for kernel filters), deduplicated.

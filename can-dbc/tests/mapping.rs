@@ -55,6 +55,14 @@ fn navigation_values_map_to_carla_codes() {
     assert_eq!(prod.nav_code(2), Some(4));
     assert_eq!(prod.nav_code(0), Some(5));
     assert_eq!(prod.nav_code(9), None);
+    // nav_value is its inverse on the four codes, None elsewhere.
+    for code in 2..=5u8 {
+        for (_, m) in &all {
+            assert_eq!(m.nav_code(m.nav_value(code).unwrap()), Some(code));
+        }
+    }
+    assert_eq!((prod.nav_value(2), prod.nav_value(5)), (Some(3), Some(0)));
+    assert_eq!((prod.nav_value(1), prod.nav_value(6)), (None, None));
 }
 
 #[test]

@@ -381,14 +381,19 @@ impl FrameSource for PngSequence {
     }
 }
 
+/// A frame size written `WxH` (e.g. `320x240`).
+pub fn parse_size(text: &str) -> Option<(usize, usize)> {
+    let (w, h) = text.split_once('x')?;
+    Some((w.parse().ok()?, h.parse().ok()?))
+}
+
 /// Open the source a `--camera` string names.
 pub fn open(spec: &str) -> Result<Box<dyn FrameSource>, CameraError> {
     let bad = || CameraError::Spec(spec.to_string());
     if let Some(rest) = spec.strip_prefix("raw:") {
         let (path, geom) = rest.rsplit_once(':').ok_or_else(bad)?;
         let (size, fps) = geom.split_once('@').ok_or_else(bad)?;
-        let (w, h) = size.split_once('x').ok_or_else(bad)?;
-        let (w, h): (usize, usize) = (w.parse().map_err(|_| bad())?, h.parse().map_err(|_| bad())?);
+        let (w, h) = parse_size(size).ok_or_else(bad)?;
         let fps: f64 = fps.parse().map_err(|_| bad())?;
         return Ok(Box::new(RawStream::open(path, w, h, fps)?));
     }
@@ -481,5 +486,9 @@ mod tests {
         }
         let e = open("png:/nonexistent@10").err().unwrap().to_string();
         assert!(e.contains("/nonexistent"), "{e}");
+        assert_eq!(parse_size("320x240"), Some((320, 240)));
+        for bad in ["320", "320x", "x240", "-1x2", "3.5x2"] {
+            assert_eq!(parse_size(bad), None, "{bad}");
+        }
     }
 }

@@ -39,6 +39,13 @@ pub struct Fault {
     pub to_us: u64,
 }
 
+impl Fault {
+    /// Whether the fault is active at `now` (µs).
+    pub fn covers(&self, now: u64) -> bool {
+        now >= self.from_us && now < self.to_us
+    }
+}
+
 /// The kinds of fault.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum FaultKind {
@@ -191,9 +198,7 @@ impl VehicleSim {
     }
 
     fn active(&self, now: u64, pred: impl Fn(&FaultKind) -> bool) -> bool {
-        self.faults
-            .iter()
-            .any(|f| now >= f.from_us && now < f.to_us && pred(&f.kind))
+        self.faults.iter().any(|f| f.covers(now) && pred(&f.kind))
     }
 
     fn encode(&mut self, which: usize, now: u64, corrupt: bool, freeze: bool) -> Option<CanFrame> {
@@ -214,9 +219,9 @@ impl VehicleSim {
                     .write(&self.db, p, if pressed { 1.0 } else { 0.0 });
             }
             Message::Nav => {
-                let raw = self.map.nav_values[usize::from(self.nav.clamp(2, 5) - 2)] as f64;
-                let nav = self.map.nav_command;
-                let _ = nav.write(&self.db, p, raw * nav.scale + nav.offset);
+                if let Some(v) = self.map.nav_value(self.nav.clamp(2, 5)) {
+                    let _ = self.map.nav_command.write_dbc(&self.db, p, v as f64);
+                }
             }
         }
         e2e::protect(msg, p, self.counters[which]);
@@ -257,7 +262,7 @@ impl VehicleSim {
         let flood: u32 = self
             .faults
             .iter()
-            .filter(|f| now >= f.from_us && now < f.to_us)
+            .filter(|f| f.covers(now))
             .filter_map(|f| match f.kind {
                 FaultKind::Flood { per_ms } => Some(per_ms),
                 _ => None,

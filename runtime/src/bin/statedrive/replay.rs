@@ -214,13 +214,10 @@ pub fn run(a: ReplayArgs) -> Result<()> {
                 if map.speed.message == s.message {
                     let _ = map.speed.write(&db, payload, f64::from(frame.speed));
                 }
-                if map.nav_command.message == s.message {
-                    let raw = map.nav_values[usize::from(frame.directions - 2)];
-                    let _ = map.nav_command.write(
-                        &db,
-                        payload,
-                        raw as f64 * map.nav_command.scale + map.nav_command.offset,
-                    );
+                if map.nav_command.message == s.message
+                    && let Some(v) = map.nav_value(frame.directions)
+                {
+                    let _ = map.nav_command.write_dbc(&db, payload, v as f64);
                 }
                 e2e::protect(m, payload, s.counter);
                 s.counter = s.counter.wrapping_add(1);

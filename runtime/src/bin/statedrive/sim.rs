@@ -146,21 +146,18 @@ pub fn run(a: SimArgs) -> Result<()> {
             });
         }
     }
-    for t in &a.silence {
-        let (from_us, to_us) = span(t, "--silence")?;
-        sim.inject(Fault {
-            kind: FaultKind::Silence,
-            from_us,
-            to_us,
-        });
-    }
-    for t in &a.driver_override {
-        let (from_us, to_us) = span(t, "--override")?;
-        sim.inject(Fault {
-            kind: FaultKind::DriverOverride,
-            from_us,
-            to_us,
-        });
+    for (flag, list, kind) in [
+        ("--silence", &a.silence, FaultKind::Silence),
+        ("--override", &a.driver_override, FaultKind::DriverOverride),
+    ] {
+        for t in list {
+            let (from_us, to_us) = span(t, flag)?;
+            sim.inject(Fault {
+                kind,
+                from_us,
+                to_us,
+            });
+        }
     }
     for t in &a.flood {
         let (n, rest) = t
@@ -200,10 +197,7 @@ pub fn run(a: SimArgs) -> Result<()> {
     let mut rx = SocketCanBus::open(&a.can, &rx_ids, Duration::from_millis(5))?;
     let mut tx = SocketCanBus::open(&a.can, &[], Duration::from_millis(5))?;
 
-    let (cw, ch) = a
-        .camera_size
-        .split_once('x')
-        .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+    let (cw, ch) = statedrive::camera::parse_size(&a.camera_size)
         .with_context(|| format!("--camera-size {:?}: expected WxH", a.camera_size))?;
     let mut camera = match &a.camera_out {
         Some(p) => Some(
