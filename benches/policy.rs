@@ -2,16 +2,17 @@
 //! 200x88), backbone, stage 1, stage 2, and the whole policy step, on one
 //! bundle. The bundle is `$STATEDRIVE_BUNDLE`, or one made with
 //! `$STATEDRIVE_EXPORT init --seed 0` (scripts/bench.sh sets both up).
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::hint::black_box;
 use std::path::PathBuf;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use statedrive::bundle::Bundle;
-use statedrive::contract::Command;
-use statedrive::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
-use statedrive::preprocess::Frame;
-use statedrive::tract_policy::TractPolicy;
+use statedrive::model::contract::Command;
+use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use statedrive::model::preprocess::Frame;
+use statedrive::model::tract_policy::TractPolicy;
 
 fn bundle_dir() -> PathBuf {
     if let Some(dir) = std::env::var_os("STATEDRIVE_BUNDLE") {
@@ -39,8 +40,6 @@ fn frame_bytes(width: usize, height: usize) -> Vec<u8> {
 
 fn benches(c: &mut Criterion) {
     let dir = bundle_dir();
-    let bundle = Bundle::open(&dir).expect("bundle");
-    let plans = bundle.plan().expect("plan");
     let (w, h) = (800, 600);
     let rgb = frame_bytes(w, h);
     let frame = Frame {
@@ -48,8 +47,7 @@ fn benches(c: &mut Criterion) {
         height: h,
         rgb: &rgb,
     };
-    let mut policy =
-        TractPolicy::new(&plans, &bundle.manifest().preprocessing, w, h).expect("policy");
+    let (_, mut policy) = TractPolicy::load(&dir, w, h).expect("bundle");
     let state = VehicleState {
         speed: 5.0,
         steer: 0.0,

@@ -150,17 +150,18 @@ mkdir -p "$outdir"
 
 t0=$(date +%s)
 bin=$CARGO_TARGET_DIR/$triple/release/statedrive
-if [ "$action" = build ]; then
-  say "building statedrive for $triple (release; target folder $CARGO_TARGET_DIR)"
-  cargo +debian-web build --release --locked --target "$triple" -p statedrive
-else
-  # The tests' build makes the binary too (the tests start it), with the
-  # dev-dependencies' features: one build, not two.
-  say "building statedrive and its tests for $triple (release; target folder $CARGO_TARGET_DIR)"
-  cargo +debian-web test --release --locked --target "$triple" --no-run \
-    -p statedrive -p statedrive-can --features statedrive/exporter-tests
-fi
+# The vehicle binary: default features (no simulator, no test features).
+say "building statedrive for $triple (release; target folder $CARGO_TARGET_DIR)"
+cargo +debian-web build --release --locked --target "$triple" -p statedrive
 "$gnu-strip" -o "$outdir/statedrive" "$bin"
+if [ "$action" = test ]; then
+  # The tests build the crate again with the simulator and the exporter
+  # tests (tract and the other dependencies are shared); cargo puts that
+  # binary in place for the tests that start it.
+  say "building the tests for $triple"
+  cargo +debian-web test --release --locked --target "$triple" --no-run \
+    -p statedrive -p statedrive-can --features statedrive/exporter-tests,statedrive/sim
+fi
 glibc=$("$gnu-objdump" -T "$outdir/statedrive" | grep -o 'GLIBC_[0-9.]*' | sort -uV | tail -1)
 say "built in $(( $(date +%s) - t0 )) s: $outdir/statedrive, $(stat -c %s "$outdir/statedrive") bytes stripped, needs ${glibc/_/ } or later on the target"
 
@@ -174,8 +175,14 @@ if [ "$action" = test ]; then
   say "testing statedrive and statedrive-can for $triple under $qemu -cpu $cpu"
   # --show-output: the figures the tests print (parity, allocations, heap).
   cargo +debian-web test --release --locked --target "$triple" \
-    -p statedrive -p statedrive-can --features statedrive/exporter-tests -- --show-output
+    -p statedrive -p statedrive-can --features statedrive/exporter-tests,statedrive/sim -- --show-output
   say "tests for $triple passed in $(( $(date +%s) - t1 )) s"
+  # The vehicle binary carries only what drives a vehicle.
+  if $qemu -cpu $cpu "$outdir/statedrive" sim --help >/dev/null 2>&1; then
+    echo "cross: $outdir/statedrive has the simulator (the sim feature leaked into the vehicle build)" >&2
+    exit 1
+  fi
+  say "the vehicle binary has no simulator: 'statedrive sim' is refused"
   bundle=$outdir/bundle
   [ -f "$bundle/manifest.json" ] || "$STATEDRIVE_EXPORT" init --seed 0 --out "$bundle" >/dev/null
   # Under qemu-user tract reads the host's /proc/cpuinfo, so it cannot tell

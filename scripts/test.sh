@@ -22,15 +22,15 @@ venv=$(scripts/setup-python.sh)
 export STATEDRIVE_EXPORT=$venv/bin/statedrive-export
 export STATEDRIVE_PYTHON=$venv/bin/python
 
-echo "== building the runtime (cargo build --release)"
+echo "== building the runtime (cargo build --release: the vehicle binary, default features)"
 cargo build --release -p statedrive
 export STATEDRIVE_BIN=$CARGO_TARGET_DIR/release/statedrive
 
 echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 "$venv/bin/python" -m pytest -q export/tests tests
 
-echo "== vehicle side: cargo test (workspace, release, with the exporter tests)"
-cargo test --release --workspace --features statedrive/exporter-tests
+echo "== vehicle side: cargo test (workspace, release, with the exporter tests and the simulator)"
+cargo test --release --workspace --features statedrive/exporter-tests,statedrive/sim
 
 echo "== hardware in the loop: the runtime and the vehicle simulator on vcan (native vcan0, else a qemu guest)"
 HIL_OUT=${HIL_OUT:-$root/out/hil} bash tests/hil/run.sh --install

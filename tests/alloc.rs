@@ -5,76 +5,26 @@
 //! either to tract (between the policy's engine-hook calls, which bracket
 //! each `SimpleState::run`) or to our code (everything else: preprocessing,
 //! input writes, output copies, the policy's own bookkeeping).
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod support;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
-use statedrive::bundle::Bundle;
-use statedrive::contract::Command;
-use statedrive::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
-use statedrive::tract_policy::TractPolicy;
+use statedrive::model::contract::Command;
+use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use statedrive::model::tract_policy::TractPolicy;
+use support::counting::{self, Counting, assert_installed, counts};
 use support::{Rgb, bundle, episode};
-
-struct Counting;
-
-thread_local! {
-    static IN_ENGINE: Cell<bool> = const { Cell::new(false) };
-    static OURS: Cell<(u64, u64)> = const { Cell::new((0, 0)) };
-    static ENGINE: Cell<(u64, u64)> = const { Cell::new((0, 0)) };
-}
-
-fn count(bytes: usize) {
-    // `try_with`: the allocator may run while thread locals are torn down.
-    let engine = IN_ENGINE.try_with(Cell::get).unwrap_or(false);
-    let cell = if engine { &ENGINE } else { &OURS };
-    let _ = cell.try_with(|c| {
-        let (n, b) = c.get();
-        c.set((n + 1, b + bytes as u64));
-    });
-}
-
-// SAFETY: forwards every call to the system allocator unchanged; counting
-// touches only const-initialised thread locals, which never allocate.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count(layout.size());
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count(layout.size());
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count(new_size);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
 
 #[global_allocator]
 static ALLOC: Counting = Counting;
 
-fn engine_hook(entering: bool) {
-    IN_ENGINE.with(|c| c.set(entering));
-}
-
-fn reset() {
-    OURS.with(|c| c.set((0, 0)));
-    ENGINE.with(|c| c.set((0, 0)));
-}
-
 #[test]
 fn steady_state_allocations() {
-    let b = Bundle::open(bundle()).unwrap();
-    let plans = b.plan().unwrap();
-    let rgb = Rgb::load(&episode().join("CentralRGB_00020.png"));
-    let mut policy = TractPolicy::new(&plans, &b.manifest().preprocessing, rgb.width, rgb.height)
-        .unwrap()
-        .with_engine_hook(engine_hook);
+    assert_installed();
+    let rgb = Rgb::load(&episode().join("CentralRGB_00020.png")).unwrap();
+    let (_, policy) = TractPolicy::load(bundle(), rgb.width, rgb.height).unwrap();
+    let mut policy = policy.with_engine_hook(counting::engine);
     let mut out = PolicyOutput::default();
     let mut state = VehicleState {
         speed: 5.0,
@@ -100,7 +50,7 @@ fn steady_state_allocations() {
     let mut per_frame = Vec::with_capacity(frames);
     for frame in 0..frames {
         let command = Command::ALL[frame * Command::ALL.len() / frames];
-        reset();
+        let before = counts();
         let input = PolicyInput {
             frame: rgb.frame(),
             state,
@@ -117,8 +67,12 @@ fn steady_state_allocations() {
             throttle: out.throttle,
             brake: out.brake,
         };
-        let ours = OURS.with(Cell::get);
-        let engine = ENGINE.with(Cell::get);
+        let now = counts();
+        let ours = (now.ours - before.ours, now.ours_bytes - before.ours_bytes);
+        let engine = (
+            now.engine - before.engine,
+            now.engine_bytes - before.engine_bytes,
+        );
         assert_eq!(
             ours,
             (0, 0),

@@ -1,13 +1,15 @@
 //! Bad bundles are refused at start with an error naming the file and field,
 //! by the library and by `statedrive check-bundle` (non-zero exit).
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod support;
 
 use std::path::{Path, PathBuf};
 
 use serde_json::Value;
-use statedrive::bundle::{Bundle, BundleError};
-use statedrive::manifest::ManifestError;
+use statedrive::model::bundle::{Bundle, BundleError};
+use statedrive::model::manifest::ManifestError;
 use support::{bundle, scratch};
 
 fn copy(name: &str) -> PathBuf {

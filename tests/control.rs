@@ -1,20 +1,19 @@
 //! The control loop with a manual clock and a scripted policy: timeouts,
 //! engagement, overrides, command switches, rejected frames, no throttle
-//! while not engaged. Frames go through the real RX path (DBC, counters,
-//! checksums) and commands through the real TX path.
+//! while not engaged. The [`statedrive::Runtime`] runs in lockstep with the
+//! vehicle-side sender: frames go through the real RX path (the RX-check
+//! table: DBC, counters, checksums) and commands through the real TX path.
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use statedrive::can_io::{RxStore, TxEncoder};
-use statedrive::clock::{ManualClock, now_us};
-use statedrive::config::VehicleConfig;
-use statedrive::contract::Command;
-use statedrive::control::{Controller, TickInput};
-use statedrive::guard::{Faults, Mode, Reason};
-use statedrive::policy::{PolicyInput, PolicyOutput, ScriptedPolicy};
-use statedrive::preprocess::Frame;
+use statedrive::control::guard::{Faults, Mode, Reason};
+use statedrive::io::can::TxEncoder;
+use statedrive::model::contract::Command;
+use statedrive::model::policy::{PolicyInput, PolicyOutput, ScriptedPolicy};
 use statedrive_can::e2e;
 
 mod support;
-use support::bus::Vehicle;
+use support::lockstep::{Event, Lockstep};
 
 const TICK: u64 = 50_000; // 20 Hz camera
 
@@ -33,75 +32,28 @@ fn go(input: &PolicyInput<'_>) -> PolicyOutput {
 }
 
 type Script = fn(&PolicyInput<'_>) -> PolicyOutput;
+type Rig = Lockstep<ScriptedPolicy<Script>>;
 
-struct Rig {
-    vehicle: Vehicle,
-    rx: RxStore,
-    ctl: Controller<ScriptedPolicy<Script>>,
-    clock: ManualClock,
-    pixels: Vec<u8>,
-    seq: u64,
+fn rig() -> Rig {
+    Lockstep::new(ScriptedPolicy::new(go as Script), TICK)
 }
 
-impl Rig {
-    fn new() -> Rig {
-        let vehicle = Vehicle::new();
-        let rx = RxStore::new(vehicle.db.clone(), vehicle.map.clone());
-        let policy = ScriptedPolicy::new(go as Script);
-        let ctl = Controller::new(policy, VehicleConfig::default(), &rx);
-        Rig {
-            vehicle,
-            rx,
-            ctl,
-            clock: ManualClock::at(0),
-            pixels: vec![0; 8 * 6 * 3],
-            seq: 0,
-        }
+fn engaged() -> Rig {
+    let mut r = rig();
+    for _ in 0..5 {
+        r.tick(true);
     }
-
-    fn tick(&mut self, engage: bool) -> statedrive::control::TickOutput {
-        let now = now_us(&self.clock);
-        self.seq += 1;
-        let input = TickInput {
-            frame: Frame {
-                width: 8,
-                height: 6,
-                rgb: &self.pixels,
-            },
-            frame_seq: self.seq,
-            frame_at_us: now,
-            engage_request: engage,
-            io_faults: statedrive::guard::Faults::NONE,
-        };
-        self.ctl.step(&self.rx, &input, now)
-    }
-
-    /// Vehicle sends, clock moves a tick, runtime ticks.
-    fn drive(&mut self, engage: bool) -> statedrive::control::TickOutput {
-        let now = now_us(&self.clock);
-        self.vehicle.send_all(&mut self.rx, now);
-        let out = self.tick(engage);
-        self.clock.advance(TICK);
-        out
-    }
-
-    fn engaged() -> Rig {
-        let mut r = Rig::new();
-        for _ in 0..5 {
-            r.drive(true);
-        }
-        assert_eq!(r.drive(false).guard.mode, Mode::Engaged);
-        r
-    }
+    assert_eq!(r.tick(false).guard.mode, Mode::Engaged);
+    r
 }
 
 #[test]
 fn never_engages_without_inputs_and_never_throttles_while_disengaged() {
-    let mut r = Rig::new();
+    let mut r = rig();
     // A silent bus: the runtime asks to engage every tick and never may.
+    r.silent = true;
     for _ in 0..100 {
         let out = r.tick(true);
-        r.clock.advance(TICK);
         assert_eq!(out.guard.mode, Mode::Disengaged);
         assert!(out.guard.faults.contains(Faults::SPEED_STALE));
         assert_eq!(out.guard.command.throttle(), 0.0);
@@ -111,21 +63,16 @@ fn never_engages_without_inputs_and_never_throttles_while_disengaged() {
 
 #[test]
 fn a_stale_speed_soft_disables_on_the_first_tick_after_the_timeout() {
-    let mut r = Rig::engaged();
-    let timeout = r.ctl.speed_timeout_us();
+    let mut r = engaged();
+    let timeout = r.rt.controller().timeouts().speed_us;
     assert_eq!(timeout, 100_000, "10 periods of the 10 ms VEHICLE_SPEED");
-    // Speed stops; the others go on.
-    let last_speed = now_us(&r.clock);
-    r.vehicle.send_all(&mut r.rx, last_speed);
+    // Speed stops after the frame sent with the last tick; the others go on.
+    let last_speed = r.now();
+    r.mute = Some(r.vehicle.mapping().speed.message);
     let mut first_soft = None;
     for _ in 0..10 {
-        let now = now_us(&r.clock);
-        for w in 1..3 {
-            let f = r.vehicle.frame(w);
-            r.rx.handle(&f, now).unwrap();
-        }
         let out = r.tick(false);
-        let age = now - last_speed;
+        let age = r.now() - last_speed;
         if age <= timeout {
             assert_eq!(out.guard.mode, Mode::Engaged, "age {age}");
         } else if first_soft.is_none() {
@@ -140,7 +87,6 @@ fn a_stale_speed_soft_disables_on_the_first_tick_after_the_timeout() {
         } else {
             assert_eq!(out.guard.command.throttle(), 0.0, "never throttle again");
         }
-        r.clock.advance(TICK);
     }
     assert_eq!(
         first_soft,
@@ -149,23 +95,25 @@ fn a_stale_speed_soft_disables_on_the_first_tick_after_the_timeout() {
     );
     // Speed returns: still no throttle until a new engage request, which
     // is honoured once the soft disable has run its course (fault).
+    r.mute = None;
     let mut mode = Mode::SoftDisable;
     for _ in 0..60 {
-        let out = r.drive(false);
+        let out = r.tick(false);
         assert_ne!(out.guard.mode, Mode::Engaged);
         assert_eq!(out.guard.command.throttle(), 0.0);
         mode = out.guard.mode;
     }
     assert_eq!(mode, Mode::Fault);
-    let out = r.drive(true);
+    let out = r.tick(true);
     assert_eq!(out.guard.mode, Mode::Engaged);
 }
 
 #[test]
 fn a_driver_override_disengages_on_the_same_tick() {
-    let mut r = Rig::engaged();
-    r.vehicle.brake_pedal = true;
-    let out = r.drive(false);
+    let mut r = engaged();
+    r.signals.brake_pedal = true;
+    // The DRIVER_OVERRIDES frame at the tick's time goes out before it.
+    let out = r.tick(false);
     assert_eq!(out.guard.mode, Mode::Disengaged);
     assert_eq!(out.guard.transition.unwrap().reason, Reason::DriverOverride);
     assert!(!out.guard.command.engaged());
@@ -173,10 +121,15 @@ fn a_driver_override_disengages_on_the_same_tick() {
 
 #[test]
 fn a_navigation_change_runs_the_new_branch_on_the_next_tick() {
-    let mut r = Rig::engaged();
-    assert_eq!(r.drive(false).command, Command::FollowLane);
-    r.vehicle.nav = 3;
-    let out = r.drive(false);
+    let mut r = engaged();
+    assert_eq!(r.tick(false).command, Command::FollowLane);
+    // NAV_COMMAND goes out every 100 ms: send the change now, between ticks.
+    r.signals.nav = 3;
+    let nav = r.vehicle.mapping().nav_command.message;
+    let f = r.vehicle.frame_now(nav, &r.signals).unwrap();
+    let t = r.now();
+    r.rt.receive(&f, t).unwrap();
+    let out = r.tick(false);
     assert_eq!(out.command, Command::Left);
     assert!(
         out.guard.command.steer() < 0.1,
@@ -186,16 +139,18 @@ fn a_navigation_change_runs_the_new_branch_on_the_next_tick() {
 
 #[test]
 fn a_command_without_a_branch_or_an_unknown_code_is_a_fault() {
-    let mut r = Rig::engaged();
+    let mut r = engaged();
     // Code 9 is outside the DBC's range, so the codec would clamp it: put
     // the raw byte in by hand and fix the checksum.
-    let now = now_us(&r.clock);
-    r.vehicle.send_all(&mut r.rx, now);
-    let mut f = r.vehicle.frame(2);
+    let nav = r.vehicle.mapping().nav_command.message;
+    let mut f = r.vehicle.frame_now(nav, &r.signals).unwrap();
     f.data[2] = 9;
-    let m = r.rx.database().by_id(f.id, false).unwrap().1.clone();
+    let m = r.rt.rx().database().messages()[nav].clone();
     f.data[0] = e2e::checksum(&m, f.payload()).unwrap();
-    r.rx.handle(&f, now).unwrap();
+    let t = r.now();
+    r.rt.receive(&f, t).unwrap();
+    // The vehicle's next regular NAV_COMMAND must not overwrite it first.
+    r.mute = Some(nav);
     let out = r.tick(false);
     assert!(out.guard.faults.contains(Faults::NAV_INVALID));
     assert_eq!(out.guard.mode, Mode::SoftDisable);
@@ -203,35 +158,37 @@ fn a_command_without_a_branch_or_an_unknown_code_is_a_fault() {
 
 #[test]
 fn a_bad_checksum_is_rejected_counted_and_soft_disables() {
-    let mut r = Rig::engaged();
-    let now = now_us(&r.clock);
-    let mut f = r.vehicle.frame(0);
+    let mut r = engaged();
+    let speed = r.vehicle.mapping().speed.message;
+    let mut f = r.vehicle.frame_now(speed, &r.signals).unwrap();
     f.data[2] ^= 0x40; // corrupt the speed, keep the old checksum
-    assert_eq!(r.rx.handle(&f, now), Err(e2e::Reject::BadChecksum));
-    assert_eq!(r.rx.rejects.get(e2e::Reject::BadChecksum), 1);
+    let t = r.now();
+    assert_eq!(r.rt.receive(&f, t), Err(e2e::Reject::BadChecksum));
+    assert_eq!(r.rt.rx().rejects.get(e2e::Reject::BadChecksum), 1);
     let out = r.tick(false);
     assert!(out.guard.faults.contains(Faults::RX_REJECTED));
     assert_eq!(out.guard.mode, Mode::SoftDisable);
     // The rejected value was not used.
-    assert!((r.rx.speed.unwrap().value - 5.0).abs() < 0.01);
+    assert!((r.rt.rx().inputs().speed.unwrap().value - 5.0).abs() < 0.01);
 }
 
 #[test]
 fn a_frozen_counter_is_rejected() {
-    let mut r = Rig::engaged();
-    let now = now_us(&r.clock);
-    let f = r.vehicle.frame(0);
-    r.rx.handle(&f, now).unwrap();
-    assert_eq!(r.rx.handle(&f, now), Err(e2e::Reject::CounterFrozen));
+    let mut r = engaged();
+    let speed = r.vehicle.mapping().speed.message;
+    let f = r.vehicle.frame_now(speed, &r.signals).unwrap();
+    let t = r.now();
+    r.rt.receive(&f, t).unwrap();
+    assert_eq!(r.rt.receive(&f, t), Err(e2e::Reject::CounterFrozen));
 }
 
 #[test]
 fn the_tx_path_encodes_the_guarded_command() {
-    let mut r = Rig::engaged();
-    let out = r.drive(false);
+    let mut r = engaged();
+    let out = r.tick(false);
     let mut tx = TxEncoder::new();
-    let db = r.rx.database().clone();
-    let map = r.rx.mapping().clone();
+    let db = r.rt.rx().database().clone();
+    let map = r.rt.rx().mapping().clone();
     let f = tx.drive(&db, &map, &out.guard.command).unwrap();
     let m = &db.messages()[map.drive_message()];
     let back = |name: &str| {
@@ -242,4 +199,140 @@ fn the_tx_path_encodes_the_guarded_command() {
     assert!((back("THROTTLE") - f64::from(out.guard.command.throttle())).abs() < 1e-4);
     assert_eq!(back("ENGAGED"), 1.0);
     assert_eq!(e2e::checksum(m, f.payload()), Some(f.data[0]));
+    // And the runtime puts exactly that command on the bus at its next slot.
+    let mut sent = None;
+    let until = r.now() + 50_000;
+    r.run_until(until, |_, e| {
+        if let Event::Poll(p) = e
+            && let Some(f) = p.tx.iter().find(|f| f.id == m.id)
+        {
+            sent.get_or_insert(*f);
+        }
+    });
+    let sent = sent.expect("a drive command within one period");
+    let value = m
+        .decode_signal(m.signal_index("THROTTLE").unwrap(), sent.payload())
+        .unwrap()
+        .unwrap();
+    assert!(value > 0.0, "engaged and throttling on the bus");
+}
+
+/// The default interface with the three override signals in three messages
+/// of their own cycle times (20, 50, 100 ms), as some vehicles send them.
+const SPLIT_OVERRIDES_DBC: &str = r#"VERSION ""
+
+NS_ :
+	BA_DEF_
+	BA_
+	BA_DEF_DEF_
+
+BS_:
+
+BU_: VEHICLE RUNTIME
+
+BO_ 416 VEHICLE_SPEED: 4 VEHICLE
+ SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
+ SG_ SPEED : 16|16@1+ (0.01,0) [0|655.35] "m/s" RUNTIME
+
+BO_ 420 BRAKE: 2 VEHICLE
+ SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
+ SG_ BRAKE_PEDAL : 12|1@1+ (1,0) [0|1] "" RUNTIME
+
+BO_ 421 GAS: 2 VEHICLE
+ SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
+ SG_ ACCEL_PEDAL : 12|1@1+ (1,0) [0|1] "" RUNTIME
+
+BO_ 422 EPS: 2 VEHICLE
+ SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
+ SG_ STEER_OVERRIDE : 12|1@1+ (1,0) [0|1] "" RUNTIME
+
+BO_ 432 NAV_COMMAND: 3 VEHICLE
+ SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
+ SG_ COMMAND : 16|8@1+ (1,0) [2|5] "" RUNTIME
+
+BO_ 512 DRIVE_COMMAND: 8 RUNTIME
+ SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" VEHICLE
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" VEHICLE
+ SG_ ENGAGED : 12|1@1+ (1,0) [0|1] "" VEHICLE
+ SG_ STOP_TRAFFIC_LIGHT : 13|1@1+ (1,0) [0|1] "" VEHICLE
+ SG_ STOP_PEDESTRIAN : 14|1@1+ (1,0) [0|1] "" VEHICLE
+ SG_ STOP_VEHICLE : 15|1@1+ (1,0) [0|1] "" VEHICLE
+ SG_ STEER : 16|16@1- (0.0001,0) [-1|1] "" VEHICLE
+ SG_ THROTTLE : 32|16@1+ (0.0001,0) [0|1] "" VEHICLE
+ SG_ BRAKE : 48|16@1+ (0.0001,0) [0|1] "" VEHICLE
+
+BO_ 528 RUNTIME_STATUS: 8 RUNTIME
+ SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" VEHICLE
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" VEHICLE
+ SG_ GUARD_STATE : 12|4@1+ (1,0) [0|3] "" VEHICLE
+ SG_ FAULTS : 16|16@1+ (1,0) [0|65535] "" VEHICLE
+ SG_ TICK_LATENCY : 32|16@1+ (0.01,0) [0|655.35] "ms" VEHICLE
+ SG_ DEADLINE_MISSES : 48|16@1+ (1,0) [0|65535] "" VEHICLE
+
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 416 10;
+BA_ "GenMsgCycleTime" BO_ 420 20;
+BA_ "GenMsgCycleTime" BO_ 421 50;
+BA_ "GenMsgCycleTime" BO_ 422 100;
+BA_ "GenMsgCycleTime" BO_ 432 100;
+BA_ "GenMsgCycleTime" BO_ 512 50;
+BA_ "GenMsgCycleTime" BO_ 528 100;
+"#;
+
+#[test]
+fn every_override_message_counts_for_the_override_timeout() {
+    let db = statedrive_can::database::Database::parse(SPLIT_OVERRIDES_DBC).unwrap();
+    let mapping = statedrive_can::STATEDRIVE_MAPPING
+        .replace(
+            "message = \"DRIVER_OVERRIDES\"\nsignal = \"ACCEL_PEDAL\"",
+            "message = \"GAS\"\nsignal = \"ACCEL_PEDAL\"",
+        )
+        .replace(
+            "message = \"DRIVER_OVERRIDES\"\nsignal = \"STEER_OVERRIDE\"",
+            "message = \"EPS\"\nsignal = \"STEER_OVERRIDE\"",
+        )
+        .replace("DRIVER_OVERRIDES", "BRAKE");
+    let map = statedrive_can::mapping::VehicleMapping::parse(&mapping, &db).unwrap();
+    for (message, timeout) in [("BRAKE", 200_000), ("GAS", 500_000), ("EPS", 1_000_000)] {
+        let mut r = Lockstep::with(
+            ScriptedPolicy::new(go as Script),
+            statedrive::control::config::VehicleConfig::default(),
+            db.clone(),
+            map.clone(),
+            TICK,
+        );
+        assert_eq!(
+            r.rt.controller().timeouts().overrides_us,
+            [200_000, 500_000, 1_000_000]
+        );
+        for _ in 0..5 {
+            r.tick(true);
+        }
+        assert_eq!(r.tick(false).guard.mode, Mode::Engaged, "{message}");
+        // That one message stops; the others go on.
+        let (mi, _) = db.by_name(message).unwrap();
+        r.mute = Some(mi);
+        let last = r.now();
+        let mut soft_at = None;
+        while soft_at.is_none() && r.now() < last + 2_000_000 {
+            let out = r.tick(false);
+            if out.guard.mode == Mode::SoftDisable {
+                assert!(out.health.contains(Faults::OVERRIDES_STALE), "{message}");
+                soft_at = Some(r.now());
+            }
+        }
+        // Its last frame went out on its own cycle (a tenth of the timeout)
+        // at or before the last engaged tick; the first 50 ms tick more than
+        // its timeout after that frame sees it stale.
+        let period = timeout / 10;
+        let last_frame = last / period * period;
+        let expect = (last_frame + timeout) / TICK * TICK + TICK;
+        assert_eq!(soft_at, Some(expect), "{message}: timeout {timeout}");
+    }
 }

@@ -1,14 +1,15 @@
 //! The fixed heap with the real policy: after warm-up, tract's per-frame
 //! allocations come from the TLSF region, the process takes no new page
 //! faults and the heap does not grow, over 300 frames (40 under emulation).
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod support;
 
-use statedrive::bundle::Bundle;
-use statedrive::contract::Command;
-use statedrive::heap::FixedHeap;
-use statedrive::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
-use statedrive::tract_policy::TractPolicy;
+use statedrive::io::heap::FixedHeap;
+use statedrive::model::contract::Command;
+use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use statedrive::model::tract_policy::TractPolicy;
 use support::{Rgb, bundle, episode};
 
 #[global_allocator]
@@ -19,11 +20,8 @@ fn steady_state_takes_no_page_faults_and_no_heap_growth() {
     // Everything the test harness and the loader allocate before this comes
     // from the system; from here on, from the region.
     HEAP.reserve(128).unwrap();
-    let b = Bundle::open(bundle()).unwrap();
-    let plans = b.plan().unwrap();
-    let rgb = Rgb::load(&episode().join("CentralRGB_00010.png"));
-    let mut policy =
-        TractPolicy::new(&plans, &b.manifest().preprocessing, rgb.width, rgb.height).unwrap();
+    let rgb = Rgb::load(&episode().join("CentralRGB_00010.png")).unwrap();
+    let (_, mut policy) = TractPolicy::load(bundle(), rgb.width, rgb.height).unwrap();
     let mut out = PolicyOutput::default();
     let mut step = |command, speed| {
         let input = PolicyInput {
@@ -46,14 +44,14 @@ fn steady_state_takes_no_page_faults_and_no_heap_growth() {
             step(command, 3.0);
         }
     }
-    let faults0 = statedrive::rt::minor_page_faults();
+    let faults0 = statedrive::io::rt::minor_page_faults();
     let in_use0 = HEAP.in_use();
     let frames = support::iterations(300, 40);
     for i in 0..frames {
         step(Command::ALL[i % 4], (i % 10) as f32);
         assert_eq!(HEAP.in_use(), in_use0, "frame {i}: the heap grew or shrank");
     }
-    let faults = statedrive::rt::minor_page_faults() - faults0;
+    let faults = statedrive::io::rt::minor_page_faults() - faults0;
     println!(
         "fixed heap: {} KiB in use between frames, peak {} KiB, {} overflow(s), {faults} new page faults over {frames} frames",
         in_use0 >> 10,

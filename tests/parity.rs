@@ -3,6 +3,8 @@
 //! (full-size frames through the crop and resize, noise at other camera
 //! sizes) and several states. Every output within 1e-4; the preprocessed
 //! input within 1/255 of the Python implementation.
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod support;
 
@@ -10,10 +12,10 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use serde_json::Value;
-use statedrive::bundle::Bundle;
-use statedrive::contract::Command;
-use statedrive::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
-use statedrive::tract_policy::TractPolicy;
+use statedrive::model::bundle::Bundle;
+use statedrive::model::contract::Command;
+use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use statedrive::model::tract_policy::TractPolicy;
 use support::{Rgb, bundle, episode, export, max_abs_diff, scratch};
 
 const TOLERANCE: f64 = 1e-4;
@@ -31,7 +33,7 @@ fn images() -> Vec<PathBuf> {
         ("noise_1280x720.png", 1280, 720, 3),
     ] {
         let path = dir.join(name);
-        Rgb::noise(w, h, seed).save(&path);
+        support::save_png(&support::noise(w, h, seed), &path);
         out.push(path);
     }
     out
@@ -109,7 +111,7 @@ fn runtime_matches_onnxruntime_on_every_output() {
     let plans = b.plan().expect("plans");
     let mut policies: HashMap<PathBuf, (Rgb, TractPolicy)> = HashMap::new();
     for image in &images {
-        let rgb = Rgb::load(image);
+        let rgb = Rgb::load(image).unwrap();
         let policy =
             TractPolicy::new(&plans, &b.manifest().preprocessing, rgb.width, rgb.height).unwrap();
         policies.insert(image.clone(), (rgb, policy));

@@ -1,6 +1,8 @@
 //! `statedrive replay` end to end: the golden CAN log (same bundle and
 //! episode give a byte-identical log; `STATEDRIVE_UPDATE_GOLDEN=1` rewrites
 //! the reference), the outputs it writes, and its errors before the loop.
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod support;
 
@@ -106,8 +108,12 @@ fn replay_writes_a_log_every_line_of_which_decodes() {
     let db = statedrive_can::database::Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
     let log = std::fs::read_to_string(out.join("can.log")).unwrap();
     let mut drive = 0;
+    let mut times: std::collections::BTreeMap<&str, Vec<u64>> = Default::default();
+    let mut previous = 0;
     for line in log.lines() {
         let f = statedrive_can::candump::parse_line(line).unwrap();
+        assert!(f.timestamp_us() >= previous, "out of time order: {line}");
+        previous = f.timestamp_us();
         let (_, m) = db
             .by_id(f.id, f.extended)
             .expect("every frame is in the DBC");
@@ -117,6 +123,10 @@ fn replay_writes_a_log_every_line_of_which_decodes() {
             Some(cs),
             "{line}"
         );
+        times
+            .entry(m.name.as_str())
+            .or_default()
+            .push(f.timestamp_us());
         if m.name == "DRIVE_COMMAND" {
             drive += 1;
             let mut v = [None; 9];
@@ -129,7 +139,23 @@ fn replay_writes_a_log_every_line_of_which_decodes() {
             }
         }
     }
-    assert_eq!(drive, 40);
+    // The vehicle's schedule on the episode's clock, whatever the camera
+    // rate: 40 frames at 10 fps cover 4 s; DRIVE_COMMAND every 50 ms and
+    // RUNTIME_STATUS every 100 ms (the DBC's cycle times), both from 0.
+    let period = |name: &str| db.by_name(name).unwrap().1.period_us();
+    for name in ["DRIVE_COMMAND", "RUNTIME_STATUS"] {
+        let t = &times[name];
+        assert!(
+            t.windows(2).all(|w| w[1] - w[0] == period(name)),
+            "{name}: {t:?}"
+        );
+        assert_eq!(t.len() as u64, 4_000_000 / period(name), "{name}");
+    }
+    assert_eq!(drive, 80);
+    // And the vehicle's messages on theirs.
+    for name in ["VEHICLE_SPEED", "DRIVER_OVERRIDES", "NAV_COMMAND"] {
+        assert_eq!(times[name].len() as u64, 4_000_000 / period(name), "{name}");
+    }
 }
 
 #[test]

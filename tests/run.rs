@@ -1,6 +1,8 @@
 //! `statedrive run` with the file backend: frames from an episode or a raw
 //! stream, commands into a candump log, a clean stop on SIGTERM with a final
 //! safe command, and clear errors for a bad camera or interface.
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod support;
 
@@ -151,28 +153,6 @@ fn bad_cameras_and_interfaces_are_clear_errors() {
         "{err}"
     );
     assert!(!err.contains("panicked"), "{err}");
-}
-
-#[test]
-fn the_simulator_refuses_bad_flags_and_missing_interfaces() {
-    for (args, want) in [
-        (vec!["--drop", "spd:1-2"], "unknown message \"spd\""),
-        (vec!["--silence", "2"], "expected FROM-TO"),
-        (vec!["--nav", "1:9"], "the code must be 2-5"),
-        (vec!["--flood", "x:1-2"], "is not a count"),
-        (vec![], "CAN interface nosuchcan3"),
-    ] {
-        let out = statedrive()
-            .args(["sim", "--can", "nosuchcan3", "--duration", "0.1"])
-            .args(&args)
-            .output()
-            .unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            !out.status.success() && err.contains(want),
-            "{args:?}: {err}"
-        );
-    }
 }
 
 #[test]

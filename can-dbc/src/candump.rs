@@ -11,6 +11,7 @@
 
 use core::fmt;
 
+use crate::frame::CanFrame;
 use crate::layout::MAX_DLC;
 
 /// Largest timestamp, in seconds, whose microseconds fit in a `u64`.
@@ -37,7 +38,22 @@ pub struct LogFrame<'a> {
     pub data: [u8; MAX_DLC],
 }
 
-impl LogFrame<'_> {
+impl<'a> LogFrame<'a> {
+    /// A received or sent data frame as a log line's frame, at `at_us` µs
+    /// since the epoch, on `interface`.
+    pub fn of(frame: &CanFrame, at_us: u64, interface: &'a str) -> LogFrame<'a> {
+        LogFrame {
+            seconds: at_us / 1_000_000,
+            micros: (at_us % 1_000_000) as u32,
+            interface,
+            id: frame.id,
+            extended: frame.extended,
+            remote: false,
+            len: frame.len,
+            data: frame.data,
+        }
+    }
+
     /// The payload.
     pub fn payload(&self) -> &[u8] {
         &self.data[..usize::from(self.len)]
@@ -194,6 +210,17 @@ pub fn write_line(f: &mut impl fmt::Write, frame: &LogFrame<'_>) -> fmt::Result 
         write!(f, "{b:02X}")?;
     }
     Ok(())
+}
+
+/// Write a data frame as a candump line (no newline): [`LogFrame::of`] then
+/// [`write_line`].
+pub fn write_frame(
+    f: &mut impl fmt::Write,
+    frame: &CanFrame,
+    at_us: u64,
+    interface: &str,
+) -> fmt::Result {
+    write_line(f, &LogFrame::of(frame, at_us, interface))
 }
 
 impl fmt::Display for LogFrame<'_> {

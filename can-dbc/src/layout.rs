@@ -396,7 +396,18 @@ pub struct MessageLayout {
     pub checksum: Option<usize>,
 }
 
+/// The cycle time of a message whose DBC gives none (no `GenMsgCycleTime`
+/// for it and no default), ms: the period used for its schedule and its
+/// timeout.
+pub const DEFAULT_CYCLE_MS: u32 = 100;
+
 impl MessageLayout {
+    /// The message's period in µs: its `GenMsgCycleTime`, or
+    /// [`DEFAULT_CYCLE_MS`] when the DBC gives none.
+    pub fn period_us(&self) -> u64 {
+        u64::from(self.cycle_time_ms.unwrap_or(DEFAULT_CYCLE_MS)) * 1000
+    }
+
     /// The index of the signal named `name`.
     pub fn signal_index(&self, name: &str) -> Option<usize> {
         self.signals.iter().position(|s| s.name == name)

@@ -13,7 +13,9 @@
 //!   on receive, rejected frames counted by reason;
 //! - [`candump`]: the `candump -l` log format, read and written losslessly;
 //! - [`mapping`]: the runtime's logical signals bound to any DBC by a TOML
-//!   file, with unit conversion.
+//!   file, with unit conversion;
+//! - [`vehicle`]: the vehicle's side of the interface, the frames it sends
+//!   the runtime at their cycle times (replay, the HIL simulator, tests).
 //!
 //! After loading, nothing here allocates, reads a clock or does I/O, and no
 //! input makes it panic: a bad frame is an error value and the codec goes on.
@@ -26,6 +28,7 @@ pub mod e2e;
 pub mod frame;
 pub mod layout;
 pub mod mapping;
+pub mod vehicle;
 
 /// The default vehicle interface, `can-dbc/statedrive.dbc`, embedded.
 pub const STATEDRIVE_DBC: &str = include_str!("../statedrive.dbc");

@@ -1,6 +1,8 @@
 //! The codec on statedrive.dbc and on a DBC of hard cases: property round
 //! trips, hand-checked bit layouts, checksums and counters, and the errors
 //! a bad DBC gets.
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use proptest::prelude::*;
 use statedrive_can::database::{Database, DbcError};

@@ -1,5 +1,7 @@
 //! The shipped vehicle mappings resolve against their DBCs and convert
 //! units; a bad mapping is refused naming the logical signal.
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use statedrive_can::database::Database;
 use statedrive_can::e2e;

@@ -49,7 +49,8 @@ case $mode in
   *) echo "hil: HIL_MODE=$mode: expected auto, native or guest" >&2; exit 1 ;;
 esac
 
-cargo build --release -q -p statedrive --manifest-path "$root/Cargo.toml"
+# The simulator is a test tool: the vehicle binary is built without it.
+cargo build --release -q -p statedrive --features sim --manifest-path "$root/Cargo.toml"
 bin=$CARGO_TARGET_DIR/release/statedrive
 rm -rf "$out"; mkdir -p "$out"
 work=$(mktemp -d)

@@ -1,9 +1,12 @@
 //! Helpers shared by the integration tests: the exporter as a subprocess
 //! (found through `$STATEDRIVE_EXPORT`, which `scripts/test.sh` sets), a
-//! bundle and an episode made once per test binary, PNG fixtures.
+//! bundle and an episode made once per test binary, PNG fixtures, the
+//! counting allocator ([`counting`]) and the runtime on a manual clock
+//! with the vehicle-side sender ([`lockstep`]).
 #![allow(dead_code)]
 
-pub mod bus;
+pub mod counting;
+pub mod lockstep;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -102,59 +105,33 @@ pub fn episode() -> &'static Path {
     })
 }
 
-/// An RGB24 image in memory.
-pub struct Rgb {
-    pub width: usize,
-    pub height: usize,
-    pub data: Vec<u8>,
+/// An RGB24 image in memory: the runtime's own type and PNG reader.
+pub use statedrive::io::camera::RgbImage as Rgb;
+
+/// Deterministic noise (a xorshift), so every pixel value and edge case occurs.
+pub fn noise(width: usize, height: usize, seed: u64) -> Rgb {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let rgb = (0..width * height * 3)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 24) as u8
+        })
+        .collect();
+    Rgb { width, height, rgb }
 }
 
-impl Rgb {
-    pub fn load(path: &Path) -> Rgb {
-        let img = image::open(path).expect("cannot read PNG").to_rgb8();
-        Rgb {
-            width: img.width() as usize,
-            height: img.height() as usize,
-            data: img.into_raw(),
-        }
-    }
-
-    /// Deterministic noise (a xorshift), so every pixel value and edge case occurs.
-    pub fn noise(width: usize, height: usize, seed: u64) -> Rgb {
-        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let data = (0..width * height * 3)
-            .map(|_| {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                (x >> 24) as u8
-            })
-            .collect();
-        Rgb {
-            width,
-            height,
-            data,
-        }
-    }
-
-    pub fn save(&self, path: &Path) {
-        image::save_buffer(
-            path,
-            &self.data,
-            self.width as u32,
-            self.height as u32,
-            image::ColorType::Rgb8,
-        )
-        .expect("cannot write PNG");
-    }
-
-    pub fn frame(&self) -> statedrive::preprocess::Frame<'_> {
-        statedrive::preprocess::Frame {
-            width: self.width,
-            height: self.height,
-            rgb: &self.data,
-        }
-    }
+/// Write an image as a PNG.
+pub fn save_png(img: &Rgb, path: &Path) {
+    image::save_buffer(
+        path,
+        &img.rgb,
+        img.width as u32,
+        img.height as u32,
+        image::ColorType::Rgb8,
+    )
+    .expect("cannot write PNG");
 }
 
 /// Largest absolute difference between two equally long slices.

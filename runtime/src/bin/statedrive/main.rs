@@ -19,13 +19,15 @@
 /// The process's allocator: the system's until `statedrive run` reserves
 /// the fixed heap (`[memory] heap_mb`).
 #[global_allocator]
-static HEAP: statedrive::heap::FixedHeap = statedrive::heap::FixedHeap::new();
+static HEAP: statedrive::io::heap::FixedHeap = statedrive::io::heap::FixedHeap::new();
 
 mod can;
 mod logger;
 mod replay;
 mod run;
+#[cfg(feature = "sim")]
 mod sim;
+mod vehicle;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -35,11 +37,11 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use serde_json::json;
 
-use statedrive::bundle::Bundle;
-use statedrive::contract::Command;
-use statedrive::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
-use statedrive::preprocess::Frame;
-use statedrive::tract_policy::TractPolicy;
+use statedrive::io::camera::RgbImage;
+use statedrive::model::bundle::Bundle;
+use statedrive::model::contract::Command;
+use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use statedrive::model::tract_policy::TractPolicy;
 
 #[derive(Parser)]
 #[command(name = "statedrive", version, about = "statedrive vehicle runtime")]
@@ -108,7 +110,9 @@ enum Cmd {
     Replay(replay::ReplayArgs),
     /// The live loop: camera in, SocketCAN (or the file backend) in and out.
     Run(run::RunArgs),
-    /// A vehicle simulator on a CAN bus, for hardware-in-the-loop tests.
+    /// A vehicle simulator on a CAN bus, for hardware-in-the-loop tests
+    /// (built with the `sim` feature).
+    #[cfg(feature = "sim")]
     Sim(sim::SimArgs),
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
@@ -157,6 +161,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Can(cmd) => can::run(cmd),
         Cmd::Replay(args) => replay::run(args),
         Cmd::Run(args) => run::run(args),
+        #[cfg(feature = "sim")]
         Cmd::Sim(args) => sim::run(args),
     }
 }
@@ -183,49 +188,6 @@ fn check_state(s: VehicleState) -> Result<()> {
     Ok(())
 }
 
-/// An RGB24 image read from a PNG (any colour type is converted).
-struct Image {
-    width: usize,
-    height: usize,
-    rgb: Vec<u8>,
-}
-
-impl Image {
-    fn load(path: &Path) -> Result<Image> {
-        let img = image::open(path)
-            .with_context(|| format!("{}: not a readable image", path.display()))?
-            .to_rgb8();
-        Ok(Image {
-            width: img.width() as usize,
-            height: img.height() as usize,
-            rgb: img.into_raw(),
-        })
-    }
-
-    fn grey(width: usize, height: usize) -> Image {
-        Image {
-            width,
-            height,
-            rgb: vec![128; width * height * 3],
-        }
-    }
-
-    fn frame(&self) -> Frame<'_> {
-        Frame {
-            width: self.width,
-            height: self.height,
-            rgb: &self.rgb,
-        }
-    }
-}
-
-fn load_policy(dir: &Path, width: usize, height: usize) -> Result<(Bundle, TractPolicy)> {
-    let bundle = Bundle::open(dir)?;
-    let plans = bundle.plan()?;
-    let policy = TractPolicy::new(&plans, &bundle.manifest().preprocessing, width, height)?;
-    Ok((bundle, policy))
-}
-
 fn check_bundle(dir: &Path, kernels: bool) -> Result<()> {
     let t0 = Instant::now();
     let bundle = Bundle::open(dir)?;
@@ -244,7 +206,7 @@ fn check_bundle(dir: &Path, kernels: bool) -> Result<()> {
         "  {:<24} {:<9} {:>10} {:>10}  {:<16}  io",
         "part", "role", "params", "stored", "sha256"
     );
-    let shapes = |specs: &[statedrive::contract::TensorSpec]| {
+    let shapes = |specs: &[statedrive::model::contract::TensorSpec]| {
         specs
             .iter()
             .map(|s| format!("{}{:?}", s.name, s.shape))
@@ -297,8 +259,8 @@ fn check_bundle(dir: &Path, kernels: bool) -> Result<()> {
 fn infer(dir: &Path, image: &Path, command: &str, state: VehicleState) -> Result<()> {
     let command = parse_command(command)?;
     check_state(state)?;
-    let img = Image::load(image)?;
-    let (bundle, mut policy) = load_policy(dir, img.width, img.height)?;
+    let img = RgbImage::load(image)?;
+    let (bundle, mut policy) = TractPolicy::load(dir, img.width, img.height)?;
     if !policy.has_branch(command) {
         bail!("{}: the bundle has no branch for {command}", dir.display());
     }
@@ -348,10 +310,14 @@ fn bench(
 ) -> Result<()> {
     let command = parse_command(command)?;
     let img = match image {
-        Some(p) => Image::load(p)?,
-        None => Image::grey(800, 600),
+        Some(p) => RgbImage::load(p)?,
+        None => RgbImage {
+            width: 800,
+            height: 600,
+            rgb: vec![128; 800 * 600 * 3],
+        },
     };
-    let (_bundle, mut policy) = load_policy(dir, img.width, img.height)?;
+    let (_bundle, mut policy) = TractPolicy::load(dir, img.width, img.height)?;
     let input = PolicyInput {
         frame: img.frame(),
         state: VehicleState {

@@ -18,22 +18,22 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
 
-use statedrive::bundle::Bundle;
-use statedrive::bus::{RawBus, RxThread, SocketCanBus};
-use statedrive::camera::{self, CameraError};
-use statedrive::can_io::{RxStore, Status, TxEncoder};
-use statedrive::clock::{MonotonicClock, now_us};
-use statedrive::contract::Command;
-use statedrive::control::{Controller, TickInput};
-use statedrive::guard::{Faults, Mode, SafeCommand};
-use statedrive::policy::{Policy, PolicyInput, PolicyOutput, ScriptedPolicy};
-use statedrive::preprocess::Frame;
-use statedrive::rt;
-use statedrive::tract_policy::TractPolicy;
-use statedrive_can::candump::{LogFrame, write_line};
+use statedrive::Runtime;
+use statedrive::control::clock::{MonotonicClock, now_us};
+use statedrive::control::config::VehicleConfig;
+use statedrive::control::guard::{Faults, Mode};
+use statedrive::io::bus::{RawBus, RxThread, SocketCanBus};
+use statedrive::io::camera::{self, CameraError};
+use statedrive::io::rt;
+use statedrive::model::contract::Command;
+use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, ScriptedPolicy};
+use statedrive::model::tract_policy::TractPolicy;
+use statedrive_can::candump;
+use statedrive_can::database::Database;
 use statedrive_can::frame::CanFrame;
+use statedrive_can::mapping::VehicleMapping;
 
-use crate::replay::VehicleArgs;
+use crate::vehicle::VehicleArgs;
 
 /// `statedrive run` arguments.
 #[derive(clap::Args)]
@@ -99,18 +99,8 @@ impl Tx {
                 let t = SystemTime::now()
                     .duration_since(UNIX_EPOCH)
                     .unwrap_or_default();
-                let lf = LogFrame {
-                    seconds: t.as_secs(),
-                    micros: t.subsec_micros(),
-                    interface: "file0",
-                    id: f.id,
-                    extended: f.extended,
-                    remote: false,
-                    len: f.len,
-                    data: f.data,
-                };
                 let mut line = heapless::String::<64>::new();
-                let _ = write_line(&mut line, &lf);
+                let _ = candump::write_frame(&mut line, f, t.as_micros() as u64, "file0");
                 writeln!(w, "{line}").context("--can-log: write failed")
             }
         }
@@ -170,9 +160,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                 .bundle
                 .as_deref()
                 .context("--bundle is needed to run the model")?;
-            let bundle = Bundle::open(dir)?;
-            let plans = bundle.plan()?;
-            let policy = TractPolicy::new(&plans, &bundle.manifest().preprocessing, w, h)?;
+            let (_bundle, policy) = TractPolicy::load(dir, w, h)?;
             drive(&a, cfg, db, map, cam, policy)
         }
         Some(spec) => {
@@ -202,25 +190,28 @@ pub fn run(a: RunArgs) -> Result<()> {
     }
 }
 
+/// The live loop: the camera, the receive thread and the transmit socket
+/// (or the file backend) around one [`Runtime`] on the monotonic clock.
 fn drive<P: Policy>(
     a: &RunArgs,
-    cfg: statedrive::config::VehicleConfig,
-    db: statedrive_can::database::Database,
-    map: statedrive_can::mapping::VehicleMapping,
+    cfg: VehicleConfig,
+    db: Database,
+    map: VehicleMapping,
     mut cam: Box<dyn camera::FrameSource>,
     policy: P,
 ) -> Result<()> {
     let (w, h) = cam.size();
-    let mut rx = RxStore::new(db.clone(), map.clone());
-    let mut ctl = Controller::new(policy, cfg, &rx);
-    let mut enc = TxEncoder::new();
     let clock = MonotonicClock::new();
-
     let filters: Vec<(u32, bool)> = map
         .rx_messages()
         .into_iter()
         .map(|m| (db.messages()[m].id, db.messages()[m].extended))
         .collect();
+    let (drive_ms, status_ms) = (
+        db.messages()[map.drive_message()].period_us() / 1000,
+        db.messages()[map.status_message()].period_us() / 1000,
+    );
+    let mut rt = Runtime::new(policy, cfg, db, map, (w, h));
     let (mut rx_thread, mut tx) = match &a.can {
         Some(iface) => {
             let rx_bus = SocketCanBus::open(iface, &filters, Duration::from_millis(5))?;
@@ -241,51 +232,30 @@ fn drive<P: Policy>(
             (None, Tx::File(std::io::BufWriter::new(f)))
         }
     };
-    let period = |m: usize| u64::from(db.messages()[m].cycle_time_ms.unwrap_or(100)) * 1000;
-    let (drive_period, status_period) = (period(map.drive_message()), period(map.status_message()));
     let camera_timeout = Duration::from_millis(u64::from(cfg.timeouts.camera_ms));
     log::info!(
-        "loop: camera {}x{} from {}, drive every {} ms, status every {} ms",
-        w,
-        h,
-        a.camera,
-        drive_period / 1000,
-        status_period / 1000
+        "loop: camera {w}x{h} from {}, drive every {drive_ms} ms, status every {status_ms} ms",
+        a.camera
     );
 
-    let mut last = vec![0u8; w * h * 3];
-    let mut last_seq = 0u64;
-    let mut last_at = now_us(&clock);
-    let mut have_frame = false;
     let mut camera_failure: Option<CameraError> = None;
     let mut bus_trouble = 0u64;
-    let mut next_drive = 0u64;
-    let mut next_status = 0u64;
-    let mut command: Option<SafeCommand> = None;
-    let mut mode = Mode::Disengaged;
-    let mut faults = Faults::NONE;
     let mut frames = 0u64;
     let mut ever_engaged = false;
-    let mut last_latency_ms = 0.0f32;
     let mut rejected_logged = 0u64;
 
     while !rt::shutdown_requested() {
         if a.max_frames.is_some_and(|m| frames >= m) {
             break;
         }
-        let now = now_us(&clock);
-        let until_tx = next_drive.min(next_status).saturating_sub(now);
-        let wait = camera_timeout.min(Duration::from_micros(until_tx.max(1_000)));
-        let mut tick_now = false;
+        // Wait for a camera frame until the runtime next needs to run.
+        let wait =
+            Duration::from_micros(rt.poll_at().saturating_sub(now_us(&clock))).min(camera_timeout);
         if camera_failure.is_none() {
             match cam.next_frame(wait) {
                 Ok(Some(f)) => {
-                    last.copy_from_slice(f.rgb);
-                    last_seq = f.seq;
-                    last_at = now_us(&clock);
-                    have_frame = true;
+                    rt.camera_frame(f.rgb, f.seq, now_us(&clock))?;
                     frames += 1;
-                    tick_now = true;
                 }
                 Ok(None) => {}
                 Err(e) => {
@@ -296,19 +266,10 @@ fn drive<P: Policy>(
         } else {
             std::thread::sleep(wait);
         }
-        let now = now_us(&clock);
-        // No frame for a camera timeout (or a failed source): tick on the old
-        // frame so the guard sees the staleness.
-        if !tick_now
-            && now.saturating_sub(last_at) >= camera_timeout.as_micros() as u64
-            && have_frame
-        {
-            tick_now = true;
-        }
         if let Some(t) = rx_thread.as_mut() {
             while let Some(r) = t.try_recv() {
-                if let Err(reason) = rx.handle(&r.frame, r.at_us) {
-                    let total = rx.rejects.total();
+                if let Err(reason) = rt.receive(&r.frame, r.at_us) {
+                    let total = rt.rx().rejects.total();
                     if total >= rejected_logged * 2 || total == 1 {
                         log::warn!(
                             "CAN RX: rejected {:#x} ({}); {total} rejected so far",
@@ -319,93 +280,57 @@ fn drive<P: Policy>(
                     }
                 }
             }
-        }
-        if tick_now {
-            let mut io_faults = Faults::NONE;
-            if let Some(t) = rx_thread.as_ref() {
-                let trouble = t.stats.trouble();
-                if trouble > bus_trouble {
-                    io_faults = io_faults.with(Faults::BUS_ERROR);
-                    log::warn!(
-                        "CAN bus: {} error frame(s), bus-off or socket failure(s) since the last tick",
-                        trouble - bus_trouble
-                    );
-                }
-                bus_trouble = trouble;
-            }
-            if camera_failure.is_some() {
-                io_faults = io_faults.with(Faults::CAMERA_ERROR);
-            }
-            let input = TickInput {
-                frame: Frame {
-                    width: w,
-                    height: h,
-                    rgb: &last,
-                },
-                frame_seq: last_seq,
-                frame_at_us: last_at,
-                engage_request: a.engage && !ever_engaged,
-                io_faults,
-            };
-            let t0 = now_us(&clock);
-            let out = ctl.step(&rx, &input, t0);
-            let latency = now_us(&clock) - t0;
-            ctl.finish_tick(latency);
-            if ctl.ticks == u64::from(cfg.guard.warmup_ticks).max(1) && crate::HEAP.overflows() > 0
-            {
-                bail!(
-                    "warm-up needed more than the {} MiB fixed heap ({} allocation(s) fell back to the system; \
-                     peak {} MiB): raise [memory] heap_mb",
-                    cfg.memory.heap_mb,
-                    crate::HEAP.overflows(),
-                    crate::HEAP.peak() >> 20
+            let trouble = t.stats.trouble();
+            if trouble > bus_trouble {
+                rt.report_faults(Faults::BUS_ERROR);
+                log::warn!(
+                    "CAN bus: {} error frame(s), bus-off or socket failure(s)",
+                    trouble - bus_trouble
                 );
             }
-            last_latency_ms = latency as f32 / 1000.0;
-            if let Some(tr) = out.guard.transition {
-                log::info!(
-                    "guard: {} -> {} ({:?})",
-                    tr.from.name(),
-                    tr.to.name(),
-                    tr.reason
-                );
-            }
-            ever_engaged |= out.guard.mode == Mode::Engaged;
-            mode = out.guard.mode;
-            faults = out.guard.faults;
-            command = Some(out.guard.command);
+            bus_trouble = trouble;
         }
-        let now = now_us(&clock);
-        if let Some(c) = command.as_ref()
-            && now >= next_drive
-        {
-            if let Some(f) = enc.drive(&db, &map, c)
-                && let Err(e) = tx.send(&f)
-            {
-                log::warn!("CAN TX drive command: {e}");
-            }
-            next_drive = now + drive_period;
+        if camera_failure.is_some() {
+            rt.report_faults(Faults::CAMERA_ERROR);
         }
-        if now >= next_status {
-            let st = Status::new(mode, faults, last_latency_ms, ctl.deadline_misses);
-            if let Some(f) = enc.status(&db, &map, &st)
-                && let Err(e) = tx.send(&f)
-            {
-                log::warn!("CAN TX status: {e}");
-            }
-            next_status = now + status_period;
+        if a.engage && !ever_engaged {
+            rt.request_engage();
         }
-        if camera_failure.is_some() && matches!(mode, Mode::Disengaged | Mode::Fault) {
+        let p = rt.poll(&clock);
+        for f in &p.tx {
+            if let Err(e) = tx.send(f) {
+                log::warn!("CAN TX {:#x}: {e}", f.id);
+            }
+        }
+        if p.warmed_up && crate::HEAP.overflows() > 0 {
+            bail!(
+                "warm-up needed more than the {} MiB fixed heap ({} allocation(s) fell back to the system; \
+                 peak {} MiB): raise [memory] heap_mb",
+                cfg.memory.heap_mb,
+                crate::HEAP.overflows(),
+                crate::HEAP.peak() >> 20
+            );
+        }
+        if let Some(tr) = p.tick.and_then(|t| t.guard.transition) {
+            log::info!(
+                "guard: {} -> {} ({})",
+                tr.from.name(),
+                tr.to.name(),
+                tr.reason
+            );
+        }
+        ever_engaged |= rt.mode() == Mode::Engaged;
+        if camera_failure.is_some() && matches!(rt.mode(), Mode::Disengaged | Mode::Fault) {
             break;
         }
     }
 
     // Final safe command: disengaged, zeros.
-    let (last_cmd, tr) = ctl.release();
+    let (last, tr) = rt.shutdown();
     if let Some(tr) = tr {
         log::info!("guard: {} -> {} (shutdown)", tr.from.name(), tr.to.name());
     }
-    if let Some(f) = enc.drive(&db, &map, &last_cmd) {
+    if let Some(f) = last {
         tx.send(&f).context("final safe command")?;
     }
     if let Tx::File(w) = &mut tx {
@@ -414,13 +339,17 @@ fn drive<P: Policy>(
     if let Some(t) = rx_thread.as_mut() {
         t.shutdown();
     }
+    let ctl = rt.controller();
     log::info!(
         "stopped after {frames} frame(s), {} dropped by the camera, {} deadline miss(es), RX accepted {} rejected {}; \
-         heap peak {} KiB, {} overflow(s)",
+         TX {} drive command(s), {} status, {} slot(s) skipped; heap peak {} KiB, {} overflow(s)",
         cam.dropped(),
         ctl.deadline_misses,
-        rx.accepted,
-        rx.rejects.total(),
+        rt.rx().accepted,
+        rt.rx().rejects.total(),
+        rt.tx_stats().drive_frames,
+        rt.tx_stats().status_frames,
+        rt.tx_stats().skipped_slots,
         crate::HEAP.peak() >> 10,
         crate::HEAP.overflows()
     );

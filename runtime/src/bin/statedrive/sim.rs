@@ -1,4 +1,5 @@
 //! `statedrive sim`: the vehicle simulator on a real CAN bus (vcan or CAN).
+//! Built with the `sim` feature only: the vehicle binary does not carry it.
 //!
 //! Puts `statedrive::sim::VehicleSim` on SocketCAN: every millisecond it
 //! sends what is due, reads what the runtime sent, integrates the vehicle;
@@ -15,11 +16,11 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use serde_json::json;
 
-use statedrive::bus::{BusEvent, RawBus, SocketCanBus};
-use statedrive::clock::{MonotonicClock, now_us};
+use statedrive::control::clock::{MonotonicClock, now_us};
+use statedrive::io::bus::{BusEvent, RawBus, SocketCanBus};
 use statedrive::sim::{Fault, FaultKind, Message, VehicleSim};
 
-use crate::replay::VehicleArgs;
+use crate::vehicle::VehicleArgs;
 
 /// `statedrive sim` arguments.
 #[derive(clap::Args)]
@@ -197,7 +198,7 @@ pub fn run(a: SimArgs) -> Result<()> {
     let mut rx = SocketCanBus::open(&a.can, &rx_ids, Duration::from_millis(5))?;
     let mut tx = SocketCanBus::open(&a.can, &[], Duration::from_millis(5))?;
 
-    let (cw, ch) = statedrive::camera::parse_size(&a.camera_size)
+    let (cw, ch) = statedrive::io::camera::parse_size(&a.camera_size)
         .with_context(|| format!("--camera-size {:?}: expected WxH", a.camera_size))?;
     let mut camera = match &a.camera_out {
         Some(p) => Some(

@@ -4,13 +4,15 @@
 //! - [`RawStream`]: RGB24 frames of a given width and height from stdin, a
 //!   FIFO or a file (`ffmpeg -f rawvideo -pix_fmt rgb24 -` or a GStreamer
 //!   pipeline can feed it). A reader thread fills three buffers allocated at
-//!   start; the newest complete frame wins, frames overwritten before the
-//!   loop took them are dropped and counted. A regular file is paced at the
+//!   start; the newest complete frame wins (the loop takes it by swapping
+//!   buffers, no pixel copied), frames overwritten before the loop took them
+//!   are dropped and counted. A regular file is paced at the
 //!   given frame rate; a pipe is paced by its writer. A stream that closes or
 //!   ends inside a frame is an error the loop reports (a guard fault).
 //! - [`PngSequence`]: a folder of PNGs or a CARLA100 episode's
 //!   `CentralRGB_*.png`, at a given rate (PNG decoding allocates per frame:
-//!   for tests and demos, not for the vehicle).
+//!   for tests and demos, not for the vehicle), decoded by [`RgbImage::load`],
+//!   the runtime's one image reader.
 //!
 //! The source string (`--camera`): `raw:PATH:WxH@FPS` (PATH `-` is stdin),
 //! `png:DIR@FPS`, `episode:DIR` (the episode's own rate).
@@ -19,6 +21,8 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
+
+use crate::model::preprocess::Frame;
 
 /// A camera source that cannot be opened or that failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -255,9 +259,10 @@ impl FrameSource for RawStream {
         };
         s.held = index;
         drop(s);
-        // Copy out so the reader can reuse every buffer; `current` is ours.
-        let buf = self.buffers[index].lock().map_err(|_| poisoned())?;
-        self.current.copy_from_slice(&buf);
+        // Swap the frame out (the buffers trade places, no pixel is copied):
+        // `current` is ours, and the reader gets our old buffer to refill.
+        let mut buf = self.buffers[index].lock().map_err(|_| poisoned())?;
+        std::mem::swap(&mut *buf, &mut self.current);
         drop(buf);
         Ok(Some(CameraFrame {
             rgb: &self.current,
@@ -281,14 +286,43 @@ pub struct PngSequence {
     current: Vec<u8>,
 }
 
-fn load_png(path: &Path) -> Result<(usize, usize, Vec<u8>), CameraError> {
-    let img = image::open(path)
-        .map_err(|e| CameraError::Source {
-            source_name: path.display().to_string(),
-            problem: format!("not a readable image ({e})"),
-        })?
-        .to_rgb8();
-    Ok((img.width() as usize, img.height() as usize, img.into_raw()))
+/// An RGB24 image in memory, as a camera delivers one.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RgbImage {
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// `width × height × 3` bytes, row by row.
+    pub rgb: Vec<u8>,
+}
+
+impl RgbImage {
+    /// Read an image file (PNG; any colour type is converted to RGB24). The
+    /// one image decoder of the runtime: camera folders, episodes, replay
+    /// and the command line all read frames through it.
+    pub fn load(path: &Path) -> Result<RgbImage, CameraError> {
+        let img = image::open(path)
+            .map_err(|e| CameraError::Source {
+                source_name: path.display().to_string(),
+                problem: format!("not a readable image ({e})"),
+            })?
+            .to_rgb8();
+        Ok(RgbImage {
+            width: img.width() as usize,
+            height: img.height() as usize,
+            rgb: img.into_raw(),
+        })
+    }
+
+    /// The image as the policy takes a frame.
+    pub fn frame(&self) -> Frame<'_> {
+        Frame {
+            width: self.width,
+            height: self.height,
+            rgb: &self.rgb,
+        }
+    }
 }
 
 impl PngSequence {
@@ -309,7 +343,7 @@ impl PngSequence {
 
     /// An episode's `CentralRGB_*.png` at the episode's rate.
     pub fn episode(dir: &Path) -> Result<PngSequence, CameraError> {
-        let ep = crate::episode::Episode::open(dir).map_err(|e| CameraError::Source {
+        let ep = crate::io::episode::Episode::open(dir).map_err(|e| CameraError::Source {
             source_name: dir.display().to_string(),
             problem: e.to_string(),
         })?;
@@ -325,7 +359,7 @@ impl PngSequence {
         if !(fps > 0.0 && fps.is_finite()) {
             return Err(CameraError::Spec(format!("{}@{fps}", dir.display())));
         }
-        let (width, height, _) = load_png(first)?;
+        let RgbImage { width, height, .. } = RgbImage::load(first)?;
         Ok(PngSequence {
             paths,
             period: Duration::from_secs_f64(1.0 / fps),
@@ -360,14 +394,18 @@ impl FrameSource for PngSequence {
             std::thread::sleep(wait);
         }
         let path = &self.paths[self.next];
-        let (w, h, rgb) = load_png(path)?;
-        if (w, h) != (self.width, self.height) {
+        let img = RgbImage::load(path)?;
+        if (img.width, img.height) != (self.width, self.height) {
             return Err(CameraError::Source {
                 source_name: path.display().to_string(),
-                problem: format!("{w}x{h}, the sequence is {}x{}", self.width, self.height),
+                problem: format!(
+                    "{}x{}, the sequence is {}x{}",
+                    img.width, img.height, self.width, self.height
+                ),
             });
         }
-        self.current.copy_from_slice(&rgb);
+        // The decoded image becomes the current frame as it is: no copy.
+        self.current = img.rgb;
         let seq = self.next as u64;
         self.next += 1;
         Ok(Some(CameraFrame {

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 
 use serde::Deserialize;
 
-use crate::contract::{
+use crate::model::contract::{
     CCM_INPUT_ORDER, CONTROL_ORDER, Command, FORMAT, FORMAT_VERSION, IMAGE_HEIGHT, IMAGE_WIDTH,
     Role, STATE_ORDER, STOP_ORDER, part_io,
 };
@@ -460,7 +460,7 @@ fn check_relative(path: &str) -> Result<(), ManifestError> {
 fn check_decls(
     where_: &str,
     got: &[TensorDecl],
-    want: &[crate::contract::TensorSpec],
+    want: &[crate::model::contract::TensorSpec],
 ) -> Result<(), ManifestError> {
     let same = got.len() == want.len()
         && got
@@ -490,7 +490,7 @@ mod tests {
     use super::*;
     use serde_json::{Value, json};
 
-    fn decls(specs: &[crate::contract::TensorSpec]) -> Value {
+    fn decls(specs: &[crate::model::contract::TensorSpec]) -> Value {
         specs
             .iter()
             .map(|s| json!({"name": s.name, "shape": s.shape, "dtype": "float32"}))

@@ -1,13 +1,18 @@
-//! The control core: one camera frame, the latest CAN inputs and the time in;
-//! the guarded command out. `Controller::step(&rx, &input, now)`.
+//! The control core: one camera frame, the vehicle's latest inputs and the
+//! time in; the guarded command out. `Controller::step(&inputs, &tick, now)`.
 //!
-//! Owns the tick: input health from timestamps (speed, navigation command
-//! and override freshness from the DBC cycle times, rejected frames since
-//! the last tick, the camera frame's age, the previous tick's deadline), the
-//! state token, the policy call (only the commanded branch) and the CCM, and
-//! the guard. Time is passed in (µs on the loop's clock); the core reads no
-//! clock, does no I/O, allocates nothing per tick and never panics: every
-//! failure becomes a guard fault with a reason.
+//! Owns the tick: input health from receive times (speed, navigation command
+//! and every override signal against timeouts resolved at construction,
+//! rejected frames since the last tick, the camera frame's age, the previous
+//! tick's deadline), the state token, the policy call (only the commanded
+//! branch) and the CCM, and the guard, with [`guard`] (the state machine and
+//! the only maker of the command the TX path accepts), [`config`] (the
+//! vehicle config) and [`clock`] (the clocks a loop reads; the core reads
+//! none). The core knows nothing of CAN: the edge that decodes frames
+//! ([`crate::io::can`]) hands it [`VehicleInputs`], values with their
+//! receive times. Time is passed in (µs on the loop's clock); the core does
+//! no I/O, allocates nothing per tick and never panics: every failure
+//! becomes a guard fault with a reason.
 //!
 //! **State token** (our reading of the paper's "speed, steer, throttle,
 //! brake at t − 1"): the vehicle speed now, from CAN, and the controls
@@ -15,12 +20,66 @@
 //! what the vehicle actually did. `guard.state_from_applied = false` feeds
 //! the policy's own previous raw predictions instead.
 
-use crate::can_io::RxStore;
-use crate::config::VehicleConfig;
-use crate::contract::Command;
-use crate::guard::{Faults, Guard, GuardInputs, GuardOutput, RawOutput};
-use crate::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
-use crate::preprocess::Frame;
+pub mod clock;
+pub mod config;
+pub mod guard;
+
+use crate::control::config::VehicleConfig;
+use crate::control::guard::{Faults, Guard, GuardInputs, GuardOutput, RawOutput};
+use crate::model::contract::Command;
+use crate::model::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
+use crate::model::preprocess::Frame;
+
+/// A value and when it was received (µs on the loop's clock).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stamped<T> {
+    /// The value.
+    pub value: T,
+    /// Receive time, µs.
+    pub at_us: u64,
+}
+
+/// The driver override signals, in [`VehicleInputs::overrides`] order.
+pub const OVERRIDE_SIGNALS: [&str; 3] = ["brake_pedal", "accel_pedal", "steer_override"];
+
+/// The vehicle's inputs as the control core needs them: the newest accepted
+/// value of each, with its receive time (`None` until one arrived).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct VehicleInputs {
+    /// Forward speed, m/s.
+    pub speed: Option<Stamped<f32>>,
+    /// Navigation command as a CARLA code (2–5), `None` inside for a value
+    /// the vehicle's mapping does not know.
+    pub nav: Option<Stamped<Option<u8>>>,
+    /// Driver overrides: brake pedal, accelerator, steering (each carried by
+    /// its own message, or sharing one).
+    pub overrides: [Option<Stamped<bool>>; 3],
+    /// Frames rejected since start (any reason): a rise is a fault.
+    pub rejected: u64,
+}
+
+impl VehicleInputs {
+    /// Whether the driver overrides (any override signal last read as active).
+    pub fn driver_override(&self) -> bool {
+        self.overrides.iter().flatten().any(|o| o.value)
+    }
+}
+
+/// The timeouts of every input, µs, resolved at start (for CAN inputs from
+/// the DBC's cycle times and the config: see [`crate::io::can::RxStore`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InputTimeouts {
+    /// Vehicle speed.
+    pub speed_us: u64,
+    /// Navigation command.
+    pub nav_us: u64,
+    /// Each override signal, in [`VehicleInputs::overrides`] order.
+    pub overrides_us: [u64; 3],
+    /// A camera frame older than this is stale.
+    pub camera_us: u64,
+    /// A tick longer than this overran its deadline.
+    pub deadline_us: u64,
+}
 
 /// One tick's input.
 #[derive(Debug, Clone, Copy)]
@@ -55,22 +114,12 @@ pub struct TickOutput {
     pub health: Faults,
 }
 
-/// Timeouts resolved to µs at start.
-#[derive(Debug, Clone, Copy)]
-struct Timeouts {
-    speed: u64,
-    nav: u64,
-    overrides: u64,
-    camera: u64,
-    deadline: u64,
-}
-
 /// The control loop's state across ticks, with its policy.
 pub struct Controller<P: Policy> {
     policy: P,
     guard: Guard,
     cfg: VehicleConfig,
-    timeouts: Timeouts,
+    timeouts: InputTimeouts,
     policy_ticks: u64,
     last_raw: VehicleState,
     last_seq: Option<u64>,
@@ -85,22 +134,13 @@ pub struct Controller<P: Policy> {
     pub ticks: u64,
 }
 
-fn fresh<T>(s: Option<crate::can_io::Stamped<T>>, now: u64, timeout: u64) -> bool {
+fn fresh<T>(s: Option<Stamped<T>>, now: u64, timeout: u64) -> bool {
     s.is_some_and(|s| now.saturating_sub(s.at_us) <= timeout)
 }
 
 impl<P: Policy> Controller<P> {
-    /// A controller for this policy, config and RX store (timeouts from its DBC).
-    pub fn new(policy: P, cfg: VehicleConfig, rx: &RxStore) -> Controller<P> {
-        let t = cfg.timeouts;
-        let map = rx.mapping();
-        let timeouts = Timeouts {
-            speed: rx.timeout_us(map.speed.message, t.speed_ms, t.stale_periods),
-            nav: rx.timeout_us(map.nav_command.message, t.nav_ms, t.stale_periods),
-            overrides: rx.timeout_us(map.brake_pedal.message, t.overrides_ms, t.stale_periods),
-            camera: u64::from(t.camera_ms) * 1000,
-            deadline: u64::from(t.deadline_ms) * 1000,
-        };
+    /// A controller for this policy and config, with these input timeouts.
+    pub fn new(policy: P, cfg: VehicleConfig, timeouts: InputTimeouts) -> Controller<P> {
         Controller {
             policy,
             guard: Guard::new(cfg),
@@ -123,31 +163,41 @@ impl<P: Policy> Controller<P> {
         &self.policy
     }
 
-    /// The speed timeout in µs (from the DBC or the config).
-    pub fn speed_timeout_us(&self) -> u64 {
-        self.timeouts.speed
+    /// The input timeouts it checks.
+    pub fn timeouts(&self) -> &InputTimeouts {
+        &self.timeouts
+    }
+
+    /// The guard's current state.
+    pub fn mode(&self) -> crate::control::guard::Mode {
+        self.guard.mode()
     }
 
     /// Input health at `now`.
     fn health(
         &mut self,
-        rx: &RxStore,
-        input: &TickInput<'_>,
+        inputs: &VehicleInputs,
+        tick: &TickInput<'_>,
         now: u64,
     ) -> (Faults, Option<Command>) {
-        let mut f = input.io_faults;
+        let mut f = tick.io_faults;
         let t = self.timeouts;
-        if !fresh(rx.speed, now, t.speed) {
+        if !fresh(inputs.speed, now, t.speed_us) {
             f = f.with(Faults::SPEED_STALE);
         }
-        if !fresh(rx.overrides, now, t.overrides) {
+        if !inputs
+            .overrides
+            .iter()
+            .zip(t.overrides_us)
+            .all(|(o, timeout)| fresh(*o, now, timeout))
+        {
             f = f.with(Faults::OVERRIDES_STALE);
         }
         let mut command = None;
-        if !fresh(rx.nav, now, t.nav) {
+        if !fresh(inputs.nav, now, t.nav_us) {
             f = f.with(Faults::NAV_STALE);
         } else {
-            command = rx
+            command = inputs
                 .nav
                 .and_then(|n| n.value)
                 .and_then(Command::from_code)
@@ -156,14 +206,13 @@ impl<P: Policy> Controller<P> {
                 f = f.with(Faults::NAV_INVALID);
             }
         }
-        if now.saturating_sub(input.frame_at_us) > t.camera {
+        if now.saturating_sub(tick.frame_at_us) > t.camera_us {
             f = f.with(Faults::CAMERA_STALE);
         }
-        let rejected = rx.rejects.total();
-        if rejected > self.rejects_seen {
+        if inputs.rejected > self.rejects_seen {
             f = f.with(Faults::RX_REJECTED);
         }
-        self.rejects_seen = rejected;
+        self.rejects_seen = inputs.rejected;
         if self.overrun_pending {
             f = f.with(Faults::DEADLINE_OVERRUN);
             self.overrun_pending = false;
@@ -172,7 +221,7 @@ impl<P: Policy> Controller<P> {
     }
 
     /// One tick at time `now` (µs).
-    pub fn step(&mut self, rx: &RxStore, input: &TickInput<'_>, now: u64) -> TickOutput {
+    pub fn step(&mut self, inputs: &VehicleInputs, input: &TickInput<'_>, now: u64) -> TickOutput {
         self.ticks += 1;
         if let Some(prev) = self.last_seq
             && input.frame_seq > prev + 1
@@ -180,9 +229,9 @@ impl<P: Policy> Controller<P> {
             self.frame_gaps += input.frame_seq - prev - 1;
         }
         self.last_seq = Some(input.frame_seq);
-        let (health, valid) = self.health(rx, input, now);
+        let (health, valid) = self.health(inputs, input, now);
         let command = valid.unwrap_or(Command::FollowLane);
-        let speed = rx.speed.map_or(0.0, |s| s.value);
+        let speed = inputs.speed.map_or(0.0, |s| s.value);
         let applied = self.guard.applied();
         let state = if self.cfg.guard.state_from_applied {
             VehicleState {
@@ -234,7 +283,7 @@ impl<P: Policy> Controller<P> {
             raw,
             speed,
             health,
-            driver_override: rx.overrides.is_some_and(|o| o.value.any()),
+            driver_override: inputs.driver_override(),
             engage_request: input.engage_request,
             warmed_up: self.policy_ticks >= u64::from(self.cfg.guard.warmup_ticks),
         };
@@ -250,13 +299,18 @@ impl<P: Policy> Controller<P> {
     }
 
     /// Release control for shutdown (see [`Guard::release`]).
-    pub fn release(&mut self) -> (crate::guard::SafeCommand, Option<crate::guard::Transition>) {
+    pub fn release(
+        &mut self,
+    ) -> (
+        crate::control::guard::SafeCommand,
+        Option<crate::control::guard::Transition>,
+    ) {
         self.guard.release()
     }
 
     /// Report how long the tick took; an overrun is a fault on the next tick.
     pub fn finish_tick(&mut self, latency_us: u64) {
-        if latency_us > self.timeouts.deadline {
+        if latency_us > self.timeouts.deadline_us {
             self.deadline_misses = self.deadline_misses.saturating_add(1);
             self.overrun_pending = true;
         }

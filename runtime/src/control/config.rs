@@ -266,7 +266,7 @@ mod tests {
 
     #[test]
     fn the_shipped_file_documents_exactly_the_defaults() {
-        let c = VehicleConfig::parse(include_str!("../vehicle.toml")).unwrap();
+        let c = VehicleConfig::parse(include_str!("../../vehicle.toml")).unwrap();
         assert_eq!(c, VehicleConfig::default());
     }
 

@@ -1,7 +1,7 @@
 //! Open a model bundle: manifest, hashes, ONNX graph I/O, then tract plans.
 //!
 //! Owns the start-up checks that decide whether a bundle may drive: the
-//! manifest is parsed and validated ([`crate::manifest`]), every file is read
+//! manifest is parsed and validated ([`crate::model::manifest`]), every file is read
 //! once, its size and sha256 compared with the manifest, its ONNX graph
 //! parsed and its declared input/output names and shapes compared with the
 //! contract; then each part is typed with its fixed shapes, optimised and
@@ -16,8 +16,8 @@ use sha2::{Digest, Sha256};
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
-use crate::contract::{Command, Role, TensorSpec, part_io};
-use crate::manifest::{Manifest, ManifestError, PartRef};
+use crate::model::contract::{Command, Role, TensorSpec, part_io};
+use crate::model::manifest::{Manifest, ManifestError, PartRef};
 
 /// A tract plan ready to spawn states from.
 pub type Plan = Arc<TypedSimplePlan>;

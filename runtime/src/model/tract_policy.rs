@@ -13,18 +13,19 @@
 //! ([`VehicleState::check_finite`]). The parts are timed with the monotonic clock for telemetry; the
 //! times never feed a decision. Never panics: engine failures are errors.
 
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
 use tract_onnx::prelude::*;
 
-use crate::bundle::{PlannedPart, Plans};
-use crate::contract::{
+use crate::model::bundle::{Bundle, BundleError, PlannedPart, Plans};
+use crate::model::contract::{
     CONTROL_LEN, Command, IMAGE_HEIGHT, IMAGE_WIDTH, Role, STOP_LEN, TOKENS, part_io,
 };
-use crate::manifest::PreprocessingSpec;
-use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput, VehicleState};
-use crate::preprocess::{Frame, Preprocessor};
+use crate::model::manifest::PreprocessingSpec;
+use crate::model::policy::{Policy, PolicyError, PolicyInput, PolicyOutput, VehicleState};
+use crate::model::preprocess::{Frame, Preprocessor};
 
 /// Called with `true` before and `false` after each engine run; lets a test
 /// attribute allocations to tract rather than to our code. A no-op by default.
@@ -161,7 +162,38 @@ pub struct TractPolicy {
     hook: EngineHook,
 }
 
+/// A bundle that did not load into a policy.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The bundle failed a check or could not be planned.
+    #[error(transparent)]
+    Bundle(#[from] BundleError),
+    /// A part's state could not be spawned, or the camera size is unusable.
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+}
+
 impl TractPolicy {
+    /// Open the bundle at `dir` (every check of [`Bundle::open`]), plan it
+    /// and spawn a policy for camera frames of `camera_width ×
+    /// camera_height`: what every tool that runs one bundle does. The
+    /// bundle comes back too, for its manifest.
+    pub fn load(
+        dir: impl AsRef<Path>,
+        camera_width: usize,
+        camera_height: usize,
+    ) -> Result<(Bundle, TractPolicy), LoadError> {
+        let bundle = Bundle::open(dir)?;
+        let plans = bundle.plan()?;
+        let policy = TractPolicy::new(
+            &plans,
+            &bundle.manifest().preprocessing,
+            camera_width,
+            camera_height,
+        )?;
+        Ok((bundle, policy))
+    }
+
     /// Spawn every part's state and allocate every buffer, for frames of
     /// `camera_width × camera_height`.
     pub fn new(

@@ -1,5 +1,5 @@
 //! CAN backends for the live loop: SocketCAN, and the interface every
-//! backend (and the tests' fake socket) implements.
+//! backend implements (the unit tests script a fake one).
 //!
 //! Owns [`RawBus`] (read with a timeout, write, reopen), its SocketCAN
 //! implementation ([`SocketCanBus`]: kernel filters for the mapped IDs,
@@ -20,7 +20,7 @@ use std::time::Duration;
 use heapless::spsc::{Consumer, Producer, Queue};
 use statedrive_can::frame::CanFrame;
 
-use crate::clock::{MonotonicClock, now_us};
+use crate::control::clock::{MonotonicClock, now_us};
 
 /// Received frames the queue holds (one less than its capacity, heapless's rule).
 pub const RX_QUEUE_CAPACITY: usize = 512;
@@ -326,53 +326,53 @@ impl RawBus for SocketCanBus {
     }
 }
 
-/// A scripted bus for tests: events to read, frames written.
-#[derive(Debug, Default)]
-pub struct FakeBus {
-    /// Events `read` returns in order (then timeouts).
-    pub script: std::collections::VecDeque<Result<Option<BusEvent>, BusError>>,
-    /// Frames written.
-    pub written: Arc<std::sync::Mutex<Vec<CanFrame>>>,
-    /// Reopens asked for.
-    pub reopened: Arc<AtomicU64>,
-    /// Whether writes fail.
-    pub fail_writes: bool,
-}
-
-impl RawBus for FakeBus {
-    fn read(&mut self, timeout: Duration) -> Result<Option<BusEvent>, BusError> {
-        match self.script.pop_front() {
-            Some(r) => r,
-            None => {
-                std::thread::sleep(timeout.min(Duration::from_millis(1)));
-                Ok(None)
-            }
-        }
-    }
-
-    fn write(&mut self, frame: &CanFrame) -> Result<(), BusError> {
-        if self.fail_writes {
-            return Err(BusError::Io {
-                iface: "fake0".into(),
-                op: "write",
-                reason: "No buffer space available".into(),
-            });
-        }
-        if let Ok(mut w) = self.written.lock() {
-            w.push(*frame);
-        }
-        Ok(())
-    }
-
-    fn reopen(&mut self) -> Result<(), BusError> {
-        self.reopened.fetch_add(1, Ordering::Relaxed);
-        Ok(())
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A scripted bus for tests: events to read, frames written.
+    #[derive(Debug, Default)]
+    pub struct FakeBus {
+        /// Events `read` returns in order (then timeouts).
+        pub script: std::collections::VecDeque<Result<Option<BusEvent>, BusError>>,
+        /// Frames written.
+        pub written: Arc<std::sync::Mutex<Vec<CanFrame>>>,
+        /// Reopens asked for.
+        pub reopened: Arc<AtomicU64>,
+        /// Whether writes fail.
+        pub fail_writes: bool,
+    }
+
+    impl RawBus for FakeBus {
+        fn read(&mut self, timeout: Duration) -> Result<Option<BusEvent>, BusError> {
+            match self.script.pop_front() {
+                Some(r) => r,
+                None => {
+                    std::thread::sleep(timeout.min(Duration::from_millis(1)));
+                    Ok(None)
+                }
+            }
+        }
+
+        fn write(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+            if self.fail_writes {
+                return Err(BusError::Io {
+                    iface: "fake0".into(),
+                    op: "write",
+                    reason: "No buffer space available".into(),
+                });
+            }
+            if let Ok(mut w) = self.written.lock() {
+                w.push(*frame);
+            }
+            Ok(())
+        }
+
+        fn reopen(&mut self) -> Result<(), BusError> {
+            self.reopened.fetch_add(1, Ordering::Relaxed);
+            Ok(())
+        }
+    }
 
     fn frame(id: u32) -> BusEvent {
         BusEvent::Frame(CanFrame::new(id, false, &[1, 2, 3]).unwrap())

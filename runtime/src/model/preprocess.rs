@@ -20,8 +20,8 @@
 //! The exporter computes in float64; here the taps are computed in f64 and the
 //! sums run in f32, which differs by about 1e-7 (the parity test bounds it).
 
-use crate::contract::{IMAGE_HEIGHT, IMAGE_LEN, IMAGE_WIDTH};
-use crate::manifest::PreprocessingSpec;
+use crate::model::contract::{IMAGE_HEIGHT, IMAGE_LEN, IMAGE_WIDTH};
+use crate::model::manifest::PreprocessingSpec;
 
 /// A frame or camera size that the preprocessor cannot take.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -248,7 +248,7 @@ impl Preprocessor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::manifest::ResizeSpec;
+    use crate::model::manifest::ResizeSpec;
 
     fn spec(crop_box: [u32; 4]) -> PreprocessingSpec {
         PreprocessingSpec {

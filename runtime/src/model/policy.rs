@@ -2,15 +2,15 @@
 //! in, the commanded branch's stop signals, controls and attention maps out.
 //!
 //! Owns the [`Policy`] trait and its plain-data input and output types, so the
-//! control loop can run on the tract backend ([`crate::tract_policy`]), on a
+//! control loop can run on the tract backend ([`crate::model::tract_policy`]), on a
 //! scripted policy in tests, or in benches without I/O. Implementations write
 //! into a caller's [`PolicyOutput`] (fixed arrays, no allocation by the
 //! caller's side) and return errors rather than panic.
 
 use core::time::Duration;
 
-use crate::contract::{Command, STATE_LEN, STATE_ORDER, STOP_LEN, TOKENS};
-use crate::preprocess::{Frame, PreprocessError};
+use crate::model::contract::{Command, STATE_LEN, STATE_ORDER, STOP_LEN, TOKENS};
+use crate::model::preprocess::{Frame, PreprocessError};
 
 /// The state token's four scalars: the vehicle speed now and the controls
 /// applied at the previous tick (the paper's t − 1).

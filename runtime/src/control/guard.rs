@@ -32,7 +32,7 @@
 //! `inertia_seconds` while stage 1 says go is counted as an event
 //! (telemetry only).
 
-use crate::config::VehicleConfig;
+use crate::control::config::VehicleConfig;
 
 /// Engagement state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -153,6 +153,39 @@ pub enum Reason {
     SoftDisableComplete,
     /// The process is shutting down.
     Shutdown,
+}
+
+impl Reason {
+    /// A short name for logs and reports (`fault` for any fault: the
+    /// [`Display`](core::fmt::Display) form names the faults).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Reason::EngageRequested => "engage_requested",
+            Reason::DriverOverride => "driver_override",
+            Reason::Fault(_) => "fault",
+            Reason::SoftDisableComplete => "soft_disable_complete",
+            Reason::Shutdown => "shutdown",
+        }
+    }
+}
+
+/// The name, or for a fault the fault names joined by `+`
+/// (`speed_stale+rx_rejected`).
+impl core::fmt::Display for Reason {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Reason::Fault(faults) => {
+                for (i, name) in faults.names().enumerate() {
+                    if i > 0 {
+                        f.write_str("+")?;
+                    }
+                    f.write_str(name)?;
+                }
+                Ok(())
+            }
+            other => f.write_str(other.name()),
+        }
+    }
 }
 
 /// One state change.

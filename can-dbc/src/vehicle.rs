@@ -1,0 +1,374 @@
+//! The vehicle's side of the interface: the frames a vehicle sends the
+//! runtime (speed, driver overrides, navigation command), each message at
+//! its DBC cycle time with its counter and checksum, every value encoded
+//! through the [`VehicleMapping`].
+//!
+//! Owns [`VehicleSender`], the one sender of vehicle frames: `statedrive
+//! replay` (the recorded speed and command), the HIL simulator and the
+//! tests all use it. The schedule is per *message*, not per signal: a
+//! message that carries several of the runtime's inputs (three override
+//! bits in one `PEDALS` frame) goes out as one frame with all of them. Time
+//! is passed in (µs); nothing here reads a clock, does I/O, allocates after
+//! construction or panics.
+//!
+//! **Schedule**: every message is first due at 0, then every period on a
+//! fixed grid. A sender polled late (a stalled process) sends each late
+//! message once, not a burst of the missed ones, and goes on with the next
+//! slot of its grid after that time.
+
+use crate::database::Database;
+use crate::e2e;
+use crate::frame::CanFrame;
+use crate::mapping::{Binding, VehicleMapping};
+
+/// What the vehicle reports, in the runtime's units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehicleSignals {
+    /// Forward speed, m/s.
+    pub speed: f64,
+    /// Brake pedal pressed.
+    pub brake_pedal: bool,
+    /// Accelerator pressed.
+    pub accel_pedal: bool,
+    /// The driver steers.
+    pub steer_override: bool,
+    /// Navigation command, CARLA code (2 follow lane, 3 left, 4 right, 5
+    /// straight); any other code leaves the signal at raw 0.
+    pub nav: u8,
+}
+
+impl Default for VehicleSignals {
+    fn default() -> Self {
+        VehicleSignals {
+            speed: 0.0,
+            brake_pedal: false,
+            accel_pedal: false,
+            steer_override: false,
+            nav: 2,
+        }
+    }
+}
+
+/// What to do to one message's next frame (the simulator's faults).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Tamper {
+    /// Do not send it (its counter does not move: the sender is silent).
+    pub drop: bool,
+    /// Send it with a wrong checksum.
+    pub corrupt_checksum: bool,
+    /// Send it with the counter it had last time.
+    pub freeze_counter: bool,
+}
+
+/// The first slot of the grid `due + k × period` (k ≥ 1) after `now`: where
+/// a periodic sender that was due at `due` and sent at `now` goes next.
+pub fn next_on_grid(due: u64, period: u64, now: u64) -> u64 {
+    let period = period.max(1);
+    let k = now.saturating_sub(due) / period + 1;
+    due.saturating_add(k.saturating_mul(period))
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    message: usize,
+    period_us: u64,
+    next_us: u64,
+    counter: u8,
+}
+
+/// The vehicle's transmitter: one slot per message the runtime receives.
+#[derive(Debug, Clone)]
+pub struct VehicleSender {
+    db: Database,
+    map: VehicleMapping,
+    slots: Vec<Slot>,
+}
+
+fn write_bool(b: &Binding, db: &Database, data: &mut [u8], v: bool) {
+    // Clamping cannot happen for 0 and 1 on a 1-bit signal; a wider or
+    // scaled signal is clamped by the codec, never wrapped.
+    let _ = b.write(db, data, if v { 1.0 } else { 0.0 });
+}
+
+impl VehicleSender {
+    /// A sender of every message `map` reads from `db`, all first due at 0.
+    pub fn new(db: Database, map: VehicleMapping) -> VehicleSender {
+        let slots = map
+            .rx_messages()
+            .into_iter()
+            .map(|message| Slot {
+                message,
+                period_us: db.messages()[message].period_us(),
+                next_us: 0,
+                counter: 0,
+            })
+            .collect();
+        VehicleSender { db, map, slots }
+    }
+
+    /// The DBC.
+    pub fn database(&self) -> &Database {
+        &self.db
+    }
+
+    /// The mapping.
+    pub fn mapping(&self) -> &VehicleMapping {
+        &self.map
+    }
+
+    /// When the next frame is due, µs.
+    pub fn next_due_us(&self) -> u64 {
+        self.slots
+            .iter()
+            .map(|s| s.next_us)
+            .min()
+            .unwrap_or(u64::MAX)
+    }
+
+    /// One frame of message `message` carrying `signals`, with this counter
+    /// (and a checksum, wrong when `corrupt`). `None` for a message index
+    /// outside the DBC.
+    pub fn encode(
+        &self,
+        message: usize,
+        signals: &VehicleSignals,
+        counter: u8,
+        corrupt: bool,
+    ) -> Option<CanFrame> {
+        let (db, map) = (&self.db, &self.map);
+        let m = db.messages().get(message)?;
+        let mut data = [0u8; 8];
+        let payload = data.get_mut(..usize::from(m.dlc))?;
+        if map.speed.message == message {
+            let _ = map.speed.write(db, payload, signals.speed);
+        }
+        for (b, v) in [
+            (&map.brake_pedal, signals.brake_pedal),
+            (&map.accel_pedal, signals.accel_pedal),
+            (&map.steer_override, signals.steer_override),
+        ] {
+            if b.message == message {
+                write_bool(b, db, payload, v);
+            }
+        }
+        if map.nav_command.message == message
+            && let Some(v) = map.nav_value(signals.nav)
+        {
+            let _ = map.nav_command.write_dbc(db, payload, v as f64);
+        }
+        e2e::protect(m, payload, counter);
+        if corrupt && let Some(ci) = m.checksum {
+            let byte = usize::from(m.signals[ci].start_bit / 8);
+            if let Some(b) = payload.get_mut(byte) {
+                *b ^= 0x5A;
+            }
+        }
+        CanFrame::new(m.id, m.extended, payload)
+    }
+
+    fn send(&mut self, slot: usize, signals: &VehicleSignals, tamper: Tamper) -> Option<CanFrame> {
+        let s = self.slots[slot];
+        if tamper.drop {
+            return None;
+        }
+        let f = self.encode(s.message, signals, s.counter, tamper.corrupt_checksum);
+        if !tamper.freeze_counter {
+            self.slots[slot].counter = s.counter.wrapping_add(1);
+        }
+        f
+    }
+
+    /// Every message due at `now` (µs): its frame, with `tamper(message)`
+    /// applied, into `out`, in message order.
+    pub fn poll(
+        &mut self,
+        now: u64,
+        signals: &VehicleSignals,
+        mut tamper: impl FnMut(usize) -> Tamper,
+        out: &mut impl FnMut(CanFrame),
+    ) {
+        for i in 0..self.slots.len() {
+            let s = self.slots[i];
+            if now < s.next_us {
+                continue;
+            }
+            self.slots[i].next_us = next_on_grid(s.next_us, s.period_us, now);
+            if let Some(f) = self.send(i, signals, tamper(s.message)) {
+                out(f);
+            }
+        }
+    }
+
+    /// The next frame of `message` now, out of its schedule (its counter
+    /// moves on as for a scheduled one): for a test that alters a frame by
+    /// hand. `None` when the runtime does not read that message.
+    pub fn frame_now(&mut self, message: usize, signals: &VehicleSignals) -> Option<CanFrame> {
+        let slot = self.slots.iter().position(|s| s.message == message)?;
+        self.send(slot, signals, Tamper::default())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sender(dbc: &str, mapping: &str) -> VehicleSender {
+        let db = Database::parse(dbc).unwrap();
+        let map = VehicleMapping::parse(mapping, &db).unwrap();
+        VehicleSender::new(db, map)
+    }
+
+    fn statedrive() -> VehicleSender {
+        sender(crate::STATEDRIVE_DBC, crate::STATEDRIVE_MAPPING)
+    }
+
+    #[test]
+    fn each_message_goes_out_on_its_cycle_with_counters_and_checksums() {
+        let mut s = statedrive();
+        let signals = VehicleSignals {
+            speed: 4.2,
+            nav: 4,
+            ..VehicleSignals::default()
+        };
+        let mut seen: Vec<(u64, CanFrame)> = Vec::new();
+        let mut t = 0;
+        while t < 1_000_000 {
+            s.poll(t, &signals, |_| Tamper::default(), &mut |f| {
+                seen.push((t, f))
+            });
+            t = s.next_due_us();
+        }
+        let count = |id: u32| seen.iter().filter(|(_, f)| f.id == id).count();
+        // VEHICLE_SPEED 10 ms, DRIVER_OVERRIDES 20 ms, NAV_COMMAND 100 ms.
+        assert_eq!((count(0x1A0), count(0x1A4), count(0x1B0)), (100, 50, 10));
+        let db = s.database().clone();
+        let map = s.mapping().clone();
+        for (t, f) in &seen {
+            let (mi, m) = db.by_id(f.id, f.extended).unwrap();
+            assert_eq!(t % m.period_us(), 0, "on the grid");
+            assert_eq!(e2e::checksum_ok(m, f.payload()), Some(true));
+            if mi == map.speed.message {
+                let v = map.speed.read(&db, f.payload()).unwrap().unwrap();
+                assert!((v - 4.2).abs() < 0.006);
+            }
+            if mi == map.nav_command.message {
+                let raw = map.nav_command.read(&db, f.payload()).unwrap().unwrap();
+                assert_eq!(map.nav_code(raw as i64), Some(4));
+            }
+        }
+        let speed: Vec<u8> = seen
+            .iter()
+            .filter(|(_, f)| f.id == 0x1A0)
+            .map(|(_, f)| e2e::counter(db.by_id(0x1A0, false).unwrap().1, f.payload()).unwrap())
+            .collect();
+        assert!(speed.windows(2).all(|w| w[1] == (w[0] + 1) % 16));
+    }
+
+    #[test]
+    fn a_message_with_several_inputs_is_one_frame_with_all_of_them() {
+        // production_example puts the three override bits in PEDALS.
+        let mut s = sender(
+            include_str!("../production_example.dbc"),
+            include_str!("../mappings/production_example.toml"),
+        );
+        let signals = VehicleSignals {
+            brake_pedal: true,
+            steer_override: true,
+            ..VehicleSignals::default()
+        };
+        let mut frames = Vec::new();
+        s.poll(0, &signals, |_| Tamper::default(), &mut |f| frames.push(f));
+        let (db, map) = (s.database().clone(), s.mapping().clone());
+        let pedals: Vec<&CanFrame> = frames
+            .iter()
+            .filter(|f| db.by_id(f.id, f.extended).unwrap().0 == map.brake_pedal.message)
+            .collect();
+        assert_eq!(pedals.len(), 1, "one PEDALS frame, not one per override");
+        let read = |b: &Binding| b.read(&db, pedals[0].payload()).unwrap().unwrap();
+        assert_eq!(
+            (
+                read(&map.brake_pedal),
+                read(&map.accel_pedal),
+                read(&map.steer_override)
+            ),
+            (1.0, 0.0, 1.0)
+        );
+        assert_eq!(frames.len(), map.rx_messages().len());
+    }
+
+    #[test]
+    fn a_late_poll_sends_once_and_keeps_its_grid() {
+        let mut s = statedrive();
+        let sig = VehicleSignals::default();
+        let mut n = 0;
+        s.poll(0, &sig, |_| Tamper::default(), &mut |_| n += 1);
+        assert_eq!(n, 3);
+        n = 0;
+        // 95 ms late for the 10 ms speed message: one frame, then the next
+        // slot of its grid, 110 ms.
+        s.poll(105_000, &sig, |_| Tamper::default(), &mut |_| n += 1);
+        assert_eq!(n, 3, "speed, overrides and nav once each");
+        assert_eq!(s.next_due_us(), 110_000);
+        assert_eq!(next_on_grid(0, 50, 0), 50);
+        assert_eq!(next_on_grid(100, 50, 260), 300);
+        assert_eq!(next_on_grid(100, 50, 299), 300);
+        assert_eq!(next_on_grid(100, 50, 300), 350);
+    }
+
+    #[test]
+    fn tampering_drops_corrupts_and_freezes() {
+        let mut s = statedrive();
+        let sig = VehicleSignals::default();
+        let speed = s.mapping().speed.message;
+        let db = s.database().clone();
+        let m = db.messages()[speed].clone();
+        let mut got = Vec::new();
+        for (t, tamper) in [
+            (0, Tamper::default()),
+            (
+                10_000,
+                Tamper {
+                    drop: true,
+                    ..Tamper::default()
+                },
+            ),
+            (
+                20_000,
+                Tamper {
+                    corrupt_checksum: true,
+                    freeze_counter: true,
+                    ..Tamper::default()
+                },
+            ),
+            (30_000, Tamper::default()),
+        ] {
+            s.poll(
+                t,
+                &sig,
+                |mi| {
+                    if mi == speed {
+                        tamper
+                    } else {
+                        Tamper::default()
+                    }
+                },
+                &mut |f| {
+                    if f.id == m.id {
+                        got.push(f)
+                    }
+                },
+            );
+        }
+        assert_eq!(got.len(), 3, "the dropped frame is not sent");
+        let counters: Vec<u8> = got
+            .iter()
+            .map(|f| e2e::counter(&m, f.payload()).unwrap())
+            .collect();
+        // 0, then (dropped: no step) 1 corrupted and frozen, then 1 again.
+        assert_eq!(counters, [0, 1, 1]);
+        assert_eq!(e2e::checksum_ok(&m, got[1].payload()), Some(false));
+        assert_eq!(e2e::checksum_ok(&m, got[2].payload()), Some(true));
+        let f = s.frame_now(speed, &sig).unwrap();
+        assert_eq!(e2e::counter(&m, f.payload()), Some(2));
+    }
+}

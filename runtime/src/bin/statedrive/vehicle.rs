@@ -1,0 +1,74 @@
+//! The vehicle's config and CAN interface as the commands take them
+//! (`--config`, `--dbc`, `--mapping`; the embedded defaults without them),
+//! shared by `run`, `replay` and `sim`. Start-up file I/O only.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+use statedrive::control::config::VehicleConfig;
+use statedrive_can::database::Database;
+use statedrive_can::mapping::VehicleMapping;
+
+/// The vehicle's config and CAN interface, shared by `run`, `replay` and `sim`.
+#[derive(clap::Args)]
+pub struct VehicleArgs {
+    /// Vehicle config (TOML); default: the documented defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// DBC of the vehicle; default: the embedded statedrive.dbc.
+    #[arg(long, requires = "mapping")]
+    pub dbc: Option<PathBuf>,
+    /// Mapping file for that DBC; default: the embedded statedrive mapping.
+    #[arg(long, requires = "dbc")]
+    pub mapping: Option<PathBuf>,
+}
+
+impl VehicleArgs {
+    /// The config, DBC and mapping these arguments name (or the defaults).
+    pub fn load(&self) -> Result<(VehicleConfig, Database, VehicleMapping)> {
+        let cfg = load_config(self.config.as_deref())?;
+        let (db, map) = load_interface(self.dbc.as_deref(), self.mapping.as_deref())?;
+        Ok((cfg, db, map))
+    }
+}
+
+fn load_interface(
+    dbc: Option<&Path>,
+    mapping: Option<&Path>,
+) -> Result<(Database, VehicleMapping)> {
+    let dbc_text = match dbc {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?
+        }
+        None => statedrive_can::STATEDRIVE_DBC.to_string(),
+    };
+    let db = Database::parse(&dbc_text).with_context(|| {
+        dbc.map_or("embedded statedrive.dbc".into(), |p| {
+            p.display().to_string()
+        })
+    })?;
+    let map_text = match mapping {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?
+        }
+        None => statedrive_can::STATEDRIVE_MAPPING.to_string(),
+    };
+    let map = VehicleMapping::parse(&map_text, &db).with_context(|| {
+        mapping.map_or("embedded mappings/statedrive.toml".into(), |p| {
+            p.display().to_string()
+        })
+    })?;
+    Ok((db, map))
+}
+
+fn load_config(path: Option<&Path>) -> Result<VehicleConfig> {
+    match path {
+        None => Ok(VehicleConfig::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("{}: cannot read", p.display()))?;
+            VehicleConfig::parse(&text).with_context(|| p.display().to_string())
+        }
+    }
+}

@@ -1,0 +1,448 @@
+//! The CAN RX and TX paths, independent of the backend (file log,
+//! SocketCAN): received frames become the control core's
+//! [`VehicleInputs`]; guarded commands become frames.
+//!
+//! Owns [`RxStore`], whose RX-check table (in the spirit of panda's) has one
+//! declared row per message the runtime reads ([`RxCheck`]: ID, DLC,
+//! checksum, counter, timeout), checks every received frame against its row,
+//! counts each rejection by reason and keeps the newest accepted value of
+//! speed, each override signal and the navigation command with its receive
+//! time; and [`TxEncoder`] (encodes only a [`SafeCommand`], fills counter
+//! and checksum). Timeouts are resolved here, once, from the DBC's cycle
+//! times and the config ([`InputTimeouts`]). A message silent for longer
+//! than its timeout resynchronises its counter on the next frame (the
+//! first frame after a gap is not a counter jump). Built at start; per frame
+//! nothing allocates, reads a clock (times are passed in) or panics.
+
+use statedrive_can::database::Database;
+use statedrive_can::e2e::{self, CounterCheck, CounterStep, Reject, RejectCounts};
+use statedrive_can::frame::CanFrame;
+use statedrive_can::mapping::{Binding, VehicleMapping};
+
+use crate::control::config::Timeouts;
+use crate::control::guard::{Faults, Mode, SafeCommand};
+use crate::control::{InputTimeouts, Stamped, VehicleInputs};
+
+/// One row of the RX-check table: a message the runtime reads and how each
+/// of its frames is checked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RxCheck {
+    /// Index of the message in the DBC.
+    pub message: usize,
+    /// CAN ID.
+    pub id: u32,
+    /// 29-bit ID.
+    pub extended: bool,
+    /// Payload length every frame must have.
+    pub dlc: u8,
+    /// Whether the message carries a checksum (checked on every frame).
+    pub checksum: bool,
+    /// The counter check, when the message carries a counter.
+    pub counter: Option<CounterCheck>,
+    /// Stale after this long without an accepted frame, µs: the shortest
+    /// timeout of the inputs it carries. The first frame after that
+    /// resynchronises the counter.
+    pub timeout_us: u64,
+    /// Receive time of the last accepted frame, µs.
+    pub last_us: Option<u64>,
+    /// Frames accepted.
+    pub accepted: u64,
+    /// Counter resynchronisations after a timeout.
+    pub resyncs: u64,
+}
+
+/// The latest accepted vehicle inputs, checked frame by frame.
+#[derive(Debug, Clone)]
+pub struct RxStore {
+    db: Database,
+    map: VehicleMapping,
+    table: Vec<RxCheck>,
+    timeouts: InputTimeouts,
+    inputs: VehicleInputs,
+    /// Rejected frames by reason, since start.
+    pub rejects: RejectCounts,
+    /// Frames accepted, since start.
+    pub accepted: u64,
+}
+
+/// Timeout (µs) of an input carried by `message`: the config's override when
+/// set (> 0), else `stale_periods` cycle times of the message.
+fn input_timeout(db: &Database, message: usize, override_ms: u32, stale_periods: u32) -> u64 {
+    if override_ms > 0 {
+        return u64::from(override_ms) * 1000;
+    }
+    db.messages()[message].period_us() * u64::from(stale_periods)
+}
+
+fn read_bool(b: &Binding, db: &Database, data: &[u8]) -> Option<bool> {
+    b.read(db, data).ok().flatten().map(|v| v >= 0.5)
+}
+
+impl RxStore {
+    /// A store for the mapped RX messages of `db`, with the timeouts of
+    /// `cfg` (0 = from the DBC's cycle times).
+    pub fn new(db: Database, map: VehicleMapping, cfg: &Timeouts) -> RxStore {
+        let overrides = [map.brake_pedal, map.accel_pedal, map.steer_override];
+        let timeouts = InputTimeouts {
+            speed_us: input_timeout(&db, map.speed.message, cfg.speed_ms, cfg.stale_periods),
+            nav_us: input_timeout(&db, map.nav_command.message, cfg.nav_ms, cfg.stale_periods),
+            overrides_us: overrides
+                .map(|b| input_timeout(&db, b.message, cfg.overrides_ms, cfg.stale_periods)),
+            camera_us: u64::from(cfg.camera_ms) * 1000,
+            deadline_us: u64::from(cfg.deadline_ms) * 1000,
+        };
+        let carried = |mi: usize| {
+            let mut t = Vec::new();
+            if map.speed.message == mi {
+                t.push(timeouts.speed_us);
+            }
+            if map.nav_command.message == mi {
+                t.push(timeouts.nav_us);
+            }
+            for (b, us) in overrides.iter().zip(timeouts.overrides_us) {
+                if b.message == mi {
+                    t.push(us);
+                }
+            }
+            t.into_iter().min().unwrap_or(u64::MAX)
+        };
+        let table = map
+            .rx_messages()
+            .into_iter()
+            .map(|mi| {
+                let m = &db.messages()[mi];
+                RxCheck {
+                    message: mi,
+                    id: m.id,
+                    extended: m.extended,
+                    dlc: m.dlc,
+                    checksum: m.checksum.is_some(),
+                    counter: m.counter.map(|c| CounterCheck::new(m.signals[c].size, 1)),
+                    timeout_us: carried(mi),
+                    last_us: None,
+                    accepted: 0,
+                    resyncs: 0,
+                }
+            })
+            .collect();
+        RxStore {
+            db,
+            map,
+            table,
+            timeouts,
+            inputs: VehicleInputs::default(),
+            rejects: RejectCounts::default(),
+            accepted: 0,
+        }
+    }
+
+    /// The DBC.
+    pub fn database(&self) -> &Database {
+        &self.db
+    }
+
+    /// The mapping.
+    pub fn mapping(&self) -> &VehicleMapping {
+        &self.map
+    }
+
+    /// The RX-check table, one row per message read.
+    pub fn table(&self) -> &[RxCheck] {
+        &self.table
+    }
+
+    /// Every input's timeout, resolved at construction.
+    pub fn timeouts(&self) -> InputTimeouts {
+        self.timeouts
+    }
+
+    /// The newest accepted inputs with their receive times.
+    pub fn inputs(&self) -> &VehicleInputs {
+        &self.inputs
+    }
+
+    /// Check one received frame against its row (ID, DLC, checksum, counter,
+    /// resynchronising the counter after a timeout); count it as accepted or
+    /// rejected by reason; when accepted, update the inputs it carries.
+    pub fn handle(&mut self, frame: &CanFrame, at_us: u64) -> Result<(), Reject> {
+        match self.check(frame, at_us) {
+            Ok(row) => {
+                self.accepted += 1;
+                let r = &mut self.table[row];
+                r.accepted += 1;
+                r.last_us = Some(at_us);
+                let message = r.message;
+                self.apply(message, frame, at_us);
+                Ok(())
+            }
+            Err(reason) => {
+                self.rejects.add(reason);
+                self.inputs.rejected = self.rejects.total();
+                Err(reason)
+            }
+        }
+    }
+
+    /// The frame's row, if the frame passes every check.
+    fn check(&mut self, frame: &CanFrame, at_us: u64) -> Result<usize, Reject> {
+        let row = self
+            .table
+            .iter()
+            .position(|r| r.id == frame.id && r.extended == frame.extended)
+            .ok_or(Reject::UnknownId)?;
+        let r = &mut self.table[row];
+        let data = frame.payload();
+        if data.len() != usize::from(r.dlc) {
+            return Err(Reject::WrongDlc);
+        }
+        let m = &self.db.messages()[r.message];
+        if r.checksum && e2e::checksum_ok(m, data) != Some(true) {
+            return Err(Reject::BadChecksum);
+        }
+        if let (Some(value), Some(check)) = (e2e::counter(m, data), r.counter.as_mut()) {
+            if r.last_us
+                .is_some_and(|last| at_us.saturating_sub(last) > r.timeout_us)
+            {
+                // Timed out: the sender may have restarted its counter.
+                check.reset();
+                r.resyncs += 1;
+            }
+            match check.check(value) {
+                CounterStep::Accepted { lost } => self.rejects.lost += u64::from(lost),
+                CounterStep::Rejected(reason) => return Err(reason),
+            }
+        }
+        Ok(row)
+    }
+
+    /// Take the values of an accepted frame of message `mi`.
+    fn apply(&mut self, mi: usize, frame: &CanFrame, at_us: u64) {
+        let data = frame.payload();
+        let (db, map) = (&self.db, &self.map);
+        if map.speed.message == mi
+            && let Ok(Some(v)) = map.speed.read(db, data)
+        {
+            self.inputs.speed = Some(Stamped {
+                value: v as f32,
+                at_us,
+            });
+        }
+        if map.nav_command.message == mi
+            && let Ok(Some(v)) = map.nav_command.read(db, data)
+        {
+            let raw = ((v - map.nav_command.offset) / map.nav_command.scale).round() as i64;
+            self.inputs.nav = Some(Stamped {
+                value: map.nav_code(raw),
+                at_us,
+            });
+        }
+        let bindings = [map.brake_pedal, map.accel_pedal, map.steer_override];
+        for (slot, b) in self.inputs.overrides.iter_mut().zip(bindings) {
+            if b.message == mi
+                && let Some(value) = read_bool(&b, db, data)
+            {
+                *slot = Some(Stamped { value, at_us });
+            }
+        }
+    }
+}
+
+/// What the status heartbeat reports.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Status {
+    /// Guard state.
+    pub mode_code: u8,
+    /// Active faults.
+    pub faults: Faults,
+    /// Last tick's latency, ms.
+    pub tick_latency_ms: f32,
+    /// Deadline misses since start.
+    pub deadline_misses: u32,
+}
+
+impl Status {
+    /// A status for this mode and these faults.
+    pub fn new(mode: Mode, faults: Faults, tick_latency_ms: f32, deadline_misses: u32) -> Status {
+        Status {
+            mode_code: mode.code(),
+            faults,
+            tick_latency_ms,
+            deadline_misses,
+        }
+    }
+}
+
+/// Encodes the drive command and the status heartbeat.
+#[derive(Debug, Clone)]
+pub struct TxEncoder {
+    drive_counter: u8,
+    status_counter: u8,
+}
+
+impl Default for TxEncoder {
+    fn default() -> Self {
+        TxEncoder::new()
+    }
+}
+
+fn encode(db: &Database, bindings: &[Binding], values: &[f64], counter: u8) -> Option<CanFrame> {
+    let mi = bindings.first()?.message;
+    let m = &db.messages()[mi];
+    let mut data = [0u8; 8];
+    let payload = &mut data[..usize::from(m.dlc)];
+    for (b, &v) in bindings.iter().zip(values) {
+        // Clamping is reported by the codec; the guard already keeps the
+        // values inside the limits, so it never triggers for commands.
+        let _ = b.write(db, payload, v);
+    }
+    e2e::protect(m, payload, counter);
+    CanFrame::new(m.id, m.extended, payload)
+}
+
+impl TxEncoder {
+    /// Counters start at 0.
+    pub fn new() -> TxEncoder {
+        TxEncoder {
+            drive_counter: 0,
+            status_counter: 0,
+        }
+    }
+
+    /// The drive command frame. Only a guard-made [`SafeCommand`] is accepted.
+    pub fn drive(
+        &mut self,
+        db: &Database,
+        map: &VehicleMapping,
+        cmd: &SafeCommand,
+    ) -> Option<CanFrame> {
+        let s = cmd.stop();
+        let b = |v: bool| if v { 1.0 } else { 0.0 };
+        let values = [
+            f64::from(cmd.steer()),
+            f64::from(cmd.throttle()),
+            f64::from(cmd.brake()),
+            b(cmd.engaged()),
+            b(s[0]),
+            b(s[1]),
+            b(s[2]),
+        ];
+        let f = encode(db, &map.drive, &values, self.drive_counter);
+        self.drive_counter = self.drive_counter.wrapping_add(1);
+        f
+    }
+
+    /// The status heartbeat frame.
+    pub fn status(&mut self, db: &Database, map: &VehicleMapping, st: &Status) -> Option<CanFrame> {
+        let values = [
+            f64::from(st.mode_code),
+            f64::from(st.faults.0),
+            f64::from(st.tick_latency_ms),
+            f64::from(st.deadline_misses),
+        ];
+        let f = encode(db, &map.status, &values, self.status_counter);
+        self.status_counter = self.status_counter.wrapping_add(1);
+        f
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn store() -> RxStore {
+        let db = Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
+        let map = VehicleMapping::parse(statedrive_can::STATEDRIVE_MAPPING, &db).unwrap();
+        RxStore::new(db, map, &Timeouts::default())
+    }
+
+    fn speed_frame(rx: &RxStore, counter: u8) -> CanFrame {
+        let (db, map) = (rx.database(), rx.mapping());
+        let m = &db.messages()[map.speed.message];
+        let mut data = [0u8; 4];
+        map.speed.write(db, &mut data, 5.0).unwrap();
+        e2e::protect(m, &mut data, counter);
+        CanFrame::new(m.id, m.extended, &data).unwrap()
+    }
+
+    #[test]
+    fn the_table_has_one_row_per_message_read_with_its_checks_and_timeout() {
+        let rx = store();
+        let rows: Vec<(u32, u8, bool, bool, u64)> = rx
+            .table()
+            .iter()
+            .map(|r| (r.id, r.dlc, r.checksum, r.counter.is_some(), r.timeout_us))
+            .collect();
+        // 10 cycle times each: 10 ms, 20 ms, 100 ms.
+        assert_eq!(
+            rows,
+            [
+                (0x1A0, 4, true, true, 100_000),
+                (0x1A4, 4, true, true, 200_000),
+                (0x1B0, 3, true, true, 1_000_000)
+            ]
+        );
+        let t = rx.timeouts();
+        assert_eq!(
+            (t.speed_us, t.nav_us, t.overrides_us),
+            (100_000, 1_000_000, [200_000; 3])
+        );
+        let cfg = Timeouts {
+            speed_ms: 30,
+            overrides_ms: 70,
+            ..Timeouts::default()
+        };
+        let rx = RxStore::new(rx.database().clone(), rx.mapping().clone(), &cfg);
+        assert_eq!(rx.timeouts().speed_us, 30_000);
+        assert_eq!(rx.timeouts().overrides_us, [70_000; 3]);
+        assert_eq!(rx.table()[0].timeout_us, 30_000);
+    }
+
+    #[test]
+    fn a_message_silent_past_its_timeout_resynchronises_its_counter() {
+        for (gap_us, expect) in [
+            // Within the 100 ms timeout a jump is a jump.
+            (50_000, Err(Reject::CounterJump)),
+            // After it, the sender may have restarted: resynchronise.
+            (150_000, Ok(())),
+        ] {
+            let mut rx = store();
+            for (i, t) in [0u64, 10_000, 20_000].into_iter().enumerate() {
+                let f = speed_frame(&rx, i as u8);
+                rx.handle(&f, t).unwrap();
+            }
+            let f = speed_frame(&rx, 9);
+            assert_eq!(rx.handle(&f, 20_000 + gap_us), expect, "gap {gap_us}");
+            let row = rx.table()[0];
+            assert_eq!(row.resyncs, u64::from(expect.is_ok()), "gap {gap_us}");
+            if expect.is_ok() {
+                assert_eq!(row.last_us, Some(20_000 + gap_us));
+                assert_eq!(rx.inputs().speed.unwrap().at_us, 20_000 + gap_us);
+                // The counter goes on from the new value.
+                let f = speed_frame(&rx, 10);
+                assert_eq!(rx.handle(&f, 30_000 + gap_us), Ok(()));
+            } else {
+                assert_eq!(rx.inputs().rejected, 1);
+                assert_eq!(rx.inputs().speed.unwrap().at_us, 20_000);
+            }
+        }
+    }
+
+    #[test]
+    fn unknown_ids_wrong_lengths_and_bad_checksums_are_rejected_by_reason() {
+        let mut rx = store();
+        let f = CanFrame::new(0x7FF, false, &[0; 8]).unwrap();
+        assert_eq!(rx.handle(&f, 0), Err(Reject::UnknownId));
+        // DRIVE_COMMAND is in the DBC but the runtime sends it: not read.
+        let f = CanFrame::new(0x200, false, &[0; 8]).unwrap();
+        assert_eq!(rx.handle(&f, 0), Err(Reject::UnknownId));
+        let f = CanFrame::new(0x1A0, false, &[0; 5]).unwrap();
+        assert_eq!(rx.handle(&f, 0), Err(Reject::WrongDlc));
+        let mut f = speed_frame(&rx, 0);
+        f.data[3] ^= 1;
+        assert_eq!(rx.handle(&f, 0), Err(Reject::BadChecksum));
+        assert_eq!(rx.rejects.get(Reject::UnknownId), 2);
+        assert_eq!(rx.inputs().rejected, 4);
+        assert_eq!(rx.accepted, 0);
+        assert!(rx.inputs().speed.is_none());
+    }
+}

@@ -1,0 +1,345 @@
+//! A vehicle simulator for hardware-in-the-loop tests: the other end of the
+//! runtime's CAN bus. Behind the `sim` feature: it is a test tool, not part
+//! of the vehicle binary.
+//!
+//! Owns [`VehicleSim`]: it sends vehicle speed, driver overrides and the
+//! navigation command through the one vehicle-side sender
+//! ([`statedrive_can::vehicle::VehicleSender`]: each message at its DBC
+//! cycle time, counters and checksums, values encoded through the vehicle
+//! mapping), reads the runtime's drive commands and status heartbeats
+//! (checking their checksums, counters and periods), and integrates a
+//! simple vehicle model: `a = 3.5·throttle − 7·brake − 0.02·v` (m/s²) and
+//! yaw rate `v·tan(steer·35°)/2.7 m` while the runtime is engaged; a driver
+//! holding `cruise` m/s otherwise. Faults are injected on a schedule
+//! ([`Fault`]). Time is passed in (µs); the simulator reads no clock and
+//! does no I/O: the `statedrive sim` command and the HIL harness put it on
+//! a socket, the tests (`tests/sim.rs`) on a manual clock against the
+//! [`crate::Runtime`].
+
+use statedrive_can::database::Database;
+use statedrive_can::e2e::{self, CounterCheck, CounterStep};
+use statedrive_can::frame::CanFrame;
+use statedrive_can::mapping::{Binding, VehicleMapping};
+use statedrive_can::vehicle::{Tamper, VehicleSender, VehicleSignals};
+
+/// Which vehicle message a fault applies to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Message {
+    /// Vehicle speed.
+    Speed,
+    /// Driver overrides.
+    Overrides,
+    /// Navigation command.
+    Nav,
+}
+
+/// An injected fault, active in `[from_us, to_us)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fault {
+    /// What happens.
+    pub kind: FaultKind,
+    /// Start, µs.
+    pub from_us: u64,
+    /// End, µs.
+    pub to_us: u64,
+}
+
+impl Fault {
+    /// Whether the fault is active at `now` (µs).
+    pub fn covers(&self, now: u64) -> bool {
+        now >= self.from_us && now < self.to_us
+    }
+}
+
+/// The kinds of fault.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FaultKind {
+    /// Do not send this message.
+    Drop(Message),
+    /// Send it with a wrong checksum.
+    CorruptChecksum(Message),
+    /// Send it with the counter stuck.
+    FreezeCounter(Message),
+    /// Send nothing at all.
+    Silence,
+    /// The driver presses the brake pedal.
+    DriverOverride,
+    /// Extra frames with bad checksums, `per_ms` of them every millisecond.
+    Flood {
+        /// Frames per millisecond.
+        per_ms: u32,
+    },
+}
+
+/// What the simulator saw of the runtime.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RuntimeView {
+    /// Drive command frames received (valid checksum).
+    pub drive_frames: u64,
+    /// Receive times of the drive commands, µs (for periods).
+    pub drive_times_us: Vec<u64>,
+    /// Drive commands with a bad checksum.
+    pub bad_checksums: u64,
+    /// Drive and status counter steps other than +1.
+    pub counter_errors: u64,
+    /// Status heartbeats received.
+    pub status_frames: u64,
+    /// Last heartbeat time, µs.
+    pub last_status_us: Option<u64>,
+    /// Last drive command: steer, throttle, brake, engaged.
+    pub last_drive: Option<[f64; 4]>,
+    /// First time a braking, disengaging or non-throttle command arrived
+    /// after `watch_from_us` (see [`VehicleSim::watch`]).
+    pub first_brake_after_us: Option<u64>,
+    /// Drive commands with throttle > 0 while not engaged.
+    pub throttle_while_disengaged: u64,
+    /// Drive commands with throttle > 0 after `first_brake_after_us`: the
+    /// runtime must not throttle again until it is re-engaged, and the
+    /// simulator never re-engages it after a watch.
+    pub throttle_after_brake: u64,
+    /// Last guard state code from the heartbeat.
+    pub guard_state: Option<u8>,
+    /// First time the commanded steer changed after `watch_from_us`.
+    pub first_steer_change_after_us: Option<u64>,
+    /// Steer of the last drive command before `watch_from_us`: what the
+    /// steer changes from. (The first command after the change may already
+    /// carry the new steer, when the runtime answers within one TX slot.)
+    pub steer_before_watch: Option<f64>,
+    /// Whether the last drive command before `watch_from_us` was engaged:
+    /// a scenario that watches a change must start it engaged.
+    pub engaged_before_watch: Option<bool>,
+}
+
+/// The simulated vehicle.
+#[derive(Debug, Clone)]
+pub struct VehicleSim {
+    db: Database,
+    map: VehicleMapping,
+    /// Forward speed, m/s.
+    pub speed: f64,
+    /// Heading, rad.
+    pub yaw: f64,
+    /// The driver's speed when the runtime is not engaged.
+    pub cruise: f64,
+    /// The navigation command (CARLA code).
+    pub nav: u8,
+    faults: Vec<Fault>,
+    sender: VehicleSender,
+    drive_check: CounterCheck,
+    status_check: CounterCheck,
+    watch_from_us: Option<u64>,
+    /// Scheduled navigation changes `(at_us, code)`, in time order.
+    nav_changes: Vec<(u64, u8)>,
+    /// What the runtime did.
+    pub view: RuntimeView,
+}
+
+fn binding(map: &VehicleMapping, m: Message) -> Binding {
+    match m {
+        Message::Speed => map.speed,
+        Message::Overrides => map.brake_pedal,
+        Message::Nav => map.nav_command,
+    }
+}
+
+const MESSAGES: [Message; 3] = [Message::Speed, Message::Overrides, Message::Nav];
+
+impl VehicleSim {
+    /// A vehicle at `speed` m/s on this interface.
+    pub fn new(db: Database, map: VehicleMapping, speed: f64) -> VehicleSim {
+        let bits = |i: usize| {
+            let m = &db.messages()[i];
+            m.counter.map_or(4, |c| m.signals[c].size)
+        };
+        let (d, s) = (bits(map.drive_message()), bits(map.status_message()));
+        VehicleSim {
+            speed,
+            yaw: 0.0,
+            cruise: speed,
+            nav: 2,
+            faults: Vec::new(),
+            sender: VehicleSender::new(db.clone(), map.clone()),
+            drive_check: CounterCheck::new(d, 0),
+            status_check: CounterCheck::new(s, 0),
+            watch_from_us: None,
+            nav_changes: Vec::new(),
+            view: RuntimeView::default(),
+            db,
+            map,
+        }
+    }
+
+    /// When the next vehicle frame is due, µs.
+    pub fn next_due_us(&self) -> u64 {
+        self.sender.next_due_us()
+    }
+
+    /// Schedule a fault.
+    pub fn inject(&mut self, fault: Fault) {
+        self.faults.push(fault);
+    }
+
+    /// Change the navigation command (CARLA code) to `code` at `at_us`.
+    pub fn change_nav(&mut self, at_us: u64, code: u8) {
+        self.nav_changes.push((at_us, code));
+        self.nav_changes.sort_unstable();
+    }
+
+    /// Record the first braking command from `t_us` on (e.g. the last speed frame).
+    pub fn watch(&mut self, t_us: u64) {
+        self.watch_from_us = Some(t_us);
+        self.view.first_brake_after_us = None;
+        self.view.throttle_after_brake = 0;
+        self.view.first_steer_change_after_us = None;
+        self.view.steer_before_watch = None;
+        self.view.engaged_before_watch = None;
+    }
+
+    fn active(&self, now: u64, pred: impl Fn(&FaultKind) -> bool) -> bool {
+        self.faults.iter().any(|f| f.covers(now) && pred(&f.kind))
+    }
+
+    /// Every vehicle frame due at `now` (µs), faults applied, into `out`.
+    pub fn due_frames(&mut self, now: u64, out: &mut impl FnMut(CanFrame)) {
+        while let Some(&(at, code)) = self.nav_changes.first()
+            && at <= now
+        {
+            self.nav = code;
+            self.nav_changes.remove(0);
+        }
+        let signals = VehicleSignals {
+            speed: self.speed.max(0.0),
+            brake_pedal: self.active(now, |k| matches!(k, FaultKind::DriverOverride)),
+            accel_pedal: false,
+            steer_override: false,
+            nav: self.nav.clamp(2, 5),
+        };
+        let silent = self.active(now, |k| matches!(k, FaultKind::Silence));
+        let messages = MESSAGES.map(|m| (m, binding(&self.map, m).message));
+        let faults = &self.faults;
+        let tamper = |mi: usize| {
+            let on = |kind: &dyn Fn(Message) -> FaultKind| {
+                messages
+                    .iter()
+                    .filter(|(_, i)| *i == mi)
+                    .any(|(m, _)| faults.iter().any(|f| f.covers(now) && f.kind == kind(*m)))
+            };
+            Tamper {
+                drop: silent || on(&FaultKind::Drop),
+                corrupt_checksum: on(&FaultKind::CorruptChecksum),
+                freeze_counter: on(&FaultKind::FreezeCounter),
+            }
+        };
+        self.sender.poll(now, &signals, tamper, out);
+        let flood: u32 = self
+            .faults
+            .iter()
+            .filter(|f| f.covers(now))
+            .filter_map(|f| match f.kind {
+                FaultKind::Flood { per_ms } => Some(per_ms),
+                _ => None,
+            })
+            .sum();
+        for _ in 0..flood {
+            if let Some(f) = self
+                .sender
+                .encode(self.map.speed.message, &signals, 0, true)
+            {
+                out(f);
+            }
+        }
+    }
+
+    /// Take one frame from the runtime.
+    pub fn on_frame(&mut self, f: &CanFrame, now: u64) {
+        let Some((mi, msg)) = self.db.by_id(f.id, f.extended) else {
+            return;
+        };
+        let data = f.payload();
+        if data.len() != usize::from(msg.dlc) {
+            return;
+        }
+        let cs_ok = e2e::checksum_ok(msg, data) != Some(false);
+        let counter = e2e::counter(msg, data);
+        if mi == self.map.drive_message() {
+            if !cs_ok {
+                self.view.bad_checksums += 1;
+                return;
+            }
+            if let Some(c) = counter
+                && !matches!(self.drive_check.check(c), CounterStep::Accepted { .. })
+            {
+                self.view.counter_errors += 1;
+            }
+            let read = |b: &Binding| b.read(&self.db, data).ok().flatten().unwrap_or(f64::NAN);
+            let d = [
+                read(&self.map.drive[0]),
+                read(&self.map.drive[1]),
+                read(&self.map.drive[2]),
+                read(&self.map.drive[3]),
+            ];
+            self.view.drive_frames += 1;
+            self.view.drive_times_us.push(now);
+            if d[3] < 0.5 && d[1] > 0.0 {
+                self.view.throttle_while_disengaged += 1;
+            }
+            match self.watch_from_us {
+                Some(from) if now < from => {
+                    self.view.engaged_before_watch = Some(d[3] >= 0.5);
+                    self.view.steer_before_watch = Some(d[0]);
+                }
+                Some(_) => {
+                    if let Some(s0) = self.view.steer_before_watch
+                        && (d[0] - s0).abs() > 1e-3
+                        && self.view.first_steer_change_after_us.is_none()
+                    {
+                        self.view.first_steer_change_after_us = Some(now);
+                    }
+                }
+                None => {}
+            }
+            if self.view.first_brake_after_us.is_some() && d[1] > 0.0 {
+                self.view.throttle_after_brake += 1;
+            }
+            if let Some(from) = self.watch_from_us
+                && now >= from
+                && self.view.first_brake_after_us.is_none()
+                && d[1] == 0.0
+                && (d[2] > 0.0 || d[3] < 0.5)
+            {
+                self.view.first_brake_after_us = Some(now);
+            }
+            self.view.last_drive = Some(d);
+        } else if mi == self.map.status_message() && cs_ok {
+            if let Some(c) = counter
+                && !matches!(self.status_check.check(c), CounterStep::Accepted { .. })
+            {
+                self.view.counter_errors += 1;
+            }
+            self.view.status_frames += 1;
+            self.view.last_status_us = Some(now);
+            self.view.guard_state = self.map.status[0]
+                .read(&self.db, data)
+                .ok()
+                .flatten()
+                .map(|v| v as u8);
+        }
+    }
+
+    /// Move the vehicle `dt` seconds on.
+    pub fn integrate(&mut self, dt: f64) {
+        let engaged = self.view.last_drive.is_some_and(|d| d[3] >= 0.5);
+        match self.view.last_drive {
+            Some([steer, throttle, brake, _]) if engaged => {
+                let a = 3.5 * throttle - 7.0 * brake - 0.02 * self.speed;
+                self.speed = (self.speed + a * dt).max(0.0);
+                self.yaw += self.speed * (steer * 35f64.to_radians()).tan() / 2.7 * dt;
+            }
+            _ => {
+                // The driver: back to cruise at 1 m/s².
+                let dv = (self.cruise - self.speed).clamp(-dt, dt);
+                self.speed += dv;
+            }
+        }
+    }
+}
