@@ -32,27 +32,7 @@ for r in $(seq 1 "$rounds"); do
 done
 
 echo "== one command's pipeline, batch 1, one thread; $rounds rounds x $frames frames per engine, alternating"
-"$venv/bin/python" - "$work" "$rounds" <<'PY'
-import json, sys
-import numpy as np
-work, rounds = sys.argv[1], int(sys.argv[2])
-def load(engine):
-    out = {}
-    for r in range(1, rounds + 1):
-        for k, v in json.load(open(f"{work}/{engine}-{r}.json"))["samples"].items():
-            out.setdefault(k, []).extend(v)
-    return {k: np.array(v) for k, v in out.items()}
-ort, tract = load("ort"), load("tract")
-print(f"{'part':<12} {'ort p50':>9} {'ort p99':>9} {'tract p50':>10} {'tract p99':>10} {'tract/ort p50':>14}")
-for part in ("backbone", "stage1", "stage2", "pipeline"):
-    o, t = ort[part], tract[part]
-    po, pt = np.percentile(o, 50), np.percentile(t, 50)
-    print(f"{part:<12} {po:9.0f} {np.percentile(o, 99):9.0f} {pt:10.0f} {np.percentile(t, 99):10.0f} {pt / po:14.2f}")
-for part in ("preprocess", "step"):
-    t = tract[part]
-    print(f"{part:<12} {'':>9} {'':>9} {np.percentile(t, 50):10.0f} {np.percentile(t, 99):10.0f}")
-print("(microseconds; 'pipeline' = backbone + stage 1 + stage 2; 'step' adds preprocessing of the 800x600 frame)")
-PY
+"$venv/bin/python" -m statedrive_export.benchtable "$work" "$rounds"
 
 if [ -z "${NO_CRITERION:-}" ]; then
   echo "== criterion benches (benches/policy.rs)"

@@ -12,7 +12,7 @@
 #   then write the tract kernels the binary selects to
 #   out/cross/<triple>/kernels.txt.
 #
-# The toolchain (ENVIRONMENT.md): rustup cannot add targets here, so the
+# The toolchain (docs/environment.md): rustup cannot add targets here, so the
 # compiler is Debian bookworm's rustc-web 1.96.0 with the target's standard
 # library (libstd-rust-web-dev:<arch>), all pinned to one Debian version
 # ($RUST_DEB, below; a mismatch gives E0514), linked into rustup as the
@@ -60,7 +60,7 @@ case $target in
   armv7)
     triple=armv7-unknown-linux-gnueabihf; debarch=armhf; gnu=arm-linux-gnueabihf
     qemu=qemu-arm-static; cpu=cortex-a15
-    # tract's NEON kernels on armv7 are opt-in (ENVIRONMENT.md).
+    # tract's NEON kernels on armv7 are opt-in (docs/environment.md).
     export TRACT_CPU_ARM32_NEON=true ;;
   *) echo "cross: unknown target '$target' (expected aarch64 or armv7)" >&2; exit 2 ;;
 esac

@@ -32,6 +32,9 @@ echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 echo "== vehicle side: cargo test (workspace, release, with the exporter tests and the simulator)"
 cargo test --release --workspace --features statedrive/exporter-tests,statedrive/sim
 
+echo "== latency benchmark, tiny (scripts/bench.sh with 5 frames, 1 round, no criterion: the full one is a command, not a CI step)"
+FRAMES=5 ROUNDS=1 NO_CRITERION=1 scripts/bench.sh
+
 echo "== hardware in the loop: the runtime and the vehicle simulator on vcan (native vcan0, else a qemu guest)"
 HIL_OUT=${HIL_OUT:-$root/out/hil} bash tests/hil/run.sh --install
 

@@ -219,75 +219,31 @@ fn the_tx_path_encodes_the_guarded_command() {
 
 /// The default interface with the three override signals in three messages
 /// of their own cycle times (20, 50, 100 ms), as some vehicles send them.
-const SPLIT_OVERRIDES_DBC: &str = r#"VERSION ""
-
-NS_ :
-	BA_DEF_
-	BA_
-	BA_DEF_DEF_
-
-BS_:
-
-BU_: VEHICLE RUNTIME
-
-BO_ 416 VEHICLE_SPEED: 4 VEHICLE
- SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
- SG_ SPEED : 16|16@1+ (0.01,0) [0|655.35] "m/s" RUNTIME
-
-BO_ 420 BRAKE: 2 VEHICLE
- SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
- SG_ BRAKE_PEDAL : 12|1@1+ (1,0) [0|1] "" RUNTIME
-
-BO_ 421 GAS: 2 VEHICLE
- SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
- SG_ ACCEL_PEDAL : 12|1@1+ (1,0) [0|1] "" RUNTIME
-
-BO_ 422 EPS: 2 VEHICLE
- SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
- SG_ STEER_OVERRIDE : 12|1@1+ (1,0) [0|1] "" RUNTIME
-
-BO_ 432 NAV_COMMAND: 3 VEHICLE
- SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" RUNTIME
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" RUNTIME
- SG_ COMMAND : 16|8@1+ (1,0) [2|5] "" RUNTIME
-
-BO_ 512 DRIVE_COMMAND: 8 RUNTIME
- SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" VEHICLE
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" VEHICLE
- SG_ ENGAGED : 12|1@1+ (1,0) [0|1] "" VEHICLE
- SG_ STOP_TRAFFIC_LIGHT : 13|1@1+ (1,0) [0|1] "" VEHICLE
- SG_ STOP_PEDESTRIAN : 14|1@1+ (1,0) [0|1] "" VEHICLE
- SG_ STOP_VEHICLE : 15|1@1+ (1,0) [0|1] "" VEHICLE
- SG_ STEER : 16|16@1- (0.0001,0) [-1|1] "" VEHICLE
- SG_ THROTTLE : 32|16@1+ (0.0001,0) [0|1] "" VEHICLE
- SG_ BRAKE : 48|16@1+ (0.0001,0) [0|1] "" VEHICLE
-
-BO_ 528 RUNTIME_STATUS: 8 RUNTIME
- SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] "" VEHICLE
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" VEHICLE
- SG_ GUARD_STATE : 12|4@1+ (1,0) [0|3] "" VEHICLE
- SG_ FAULTS : 16|16@1+ (1,0) [0|65535] "" VEHICLE
- SG_ TICK_LATENCY : 32|16@1+ (0.01,0) [0|655.35] "ms" VEHICLE
- SG_ DEADLINE_MISSES : 48|16@1+ (1,0) [0|65535] "" VEHICLE
-
-BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
-BA_DEF_DEF_ "GenMsgCycleTime" 0;
-BA_ "GenMsgCycleTime" BO_ 416 10;
-BA_ "GenMsgCycleTime" BO_ 420 20;
-BA_ "GenMsgCycleTime" BO_ 421 50;
-BA_ "GenMsgCycleTime" BO_ 422 100;
-BA_ "GenMsgCycleTime" BO_ 432 100;
-BA_ "GenMsgCycleTime" BO_ 512 50;
-BA_ "GenMsgCycleTime" BO_ 528 100;
-"#;
-
-#[test]
-fn every_override_message_counts_for_the_override_timeout() {
-    let db = statedrive_can::database::Database::parse(SPLIT_OVERRIDES_DBC).unwrap();
+fn split_overrides() -> (
+    statedrive_can::database::Database,
+    statedrive_can::mapping::VehicleMapping,
+) {
+    let one = |id: u32, name: &str, signal: &str| {
+        format!(
+            "BO_ {id} {name}: 2 VEHICLE\n SG_ CHECKSUM : 0|8@1+ (1,0) [0|255] \"\" RUNTIME\n \
+             SG_ COUNTER : 8|4@1+ (1,0) [0|15] \"\" RUNTIME\n \
+             SG_ {signal} : 12|1@1+ (1,0) [0|1] \"\" RUNTIME\n"
+        )
+    };
+    let dbc = statedrive_can::STATEDRIVE_DBC;
+    let (start, end) = (
+        dbc.find("BO_ 420 DRIVER_OVERRIDES").unwrap(),
+        dbc.find("BO_ 432 NAV_COMMAND").unwrap(),
+    );
+    let dbc = format!(
+        "{}{}\n{}\n{}\n{}BA_ \"GenMsgCycleTime\" BO_ 421 50;\nBA_ \"GenMsgCycleTime\" BO_ 422 100;\n",
+        &dbc[..start],
+        one(420, "BRAKE", "BRAKE_PEDAL"),
+        one(421, "GAS", "ACCEL_PEDAL"),
+        one(422, "EPS", "STEER_OVERRIDE"),
+        &dbc[end..]
+    );
+    let db = statedrive_can::database::Database::parse(&dbc).unwrap();
     let mapping = statedrive_can::STATEDRIVE_MAPPING
         .replace(
             "message = \"DRIVER_OVERRIDES\"\nsignal = \"ACCEL_PEDAL\"",
@@ -299,6 +255,12 @@ fn every_override_message_counts_for_the_override_timeout() {
         )
         .replace("DRIVER_OVERRIDES", "BRAKE");
     let map = statedrive_can::mapping::VehicleMapping::parse(&mapping, &db).unwrap();
+    (db, map)
+}
+
+#[test]
+fn every_override_message_counts_for_the_override_timeout() {
+    let (db, map) = split_overrides();
     for (message, timeout) in [("BRAKE", 200_000), ("GAS", 500_000), ("EPS", 1_000_000)] {
         let mut r = Lockstep::with(
             ScriptedPolicy::new(go as Script),

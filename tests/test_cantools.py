@@ -74,7 +74,7 @@ def test_decode_agrees_with_cantools(dbc: Path, tmp_path: Path):
     rng = random.Random(1234)
     lines, frames = [], []
     for msg in db.messages:
-        for k in range(40):
+        for _ in range(40):
             data = random_payload(rng, msg)
             ident = f"{msg.frame_id:08X}" if msg.is_extended_frame else f"{msg.frame_id:03X}"
             lines.append(f"(1700000000.{len(lines):06d}) vcan0 {ident}#{data.hex().upper()}")

@@ -95,7 +95,7 @@ def parts(cfg: ModelConfig) -> list[tuple[str, str, str | None]]:
     return out
 
 
-def part_module(agent: Agent, role: str, command: str | None) -> "nn.Module":
+def part_module(agent: Agent, role: str, command: str | None) -> nn.Module:
     """The torch module behind one part."""
     if role == "backbone":
         return agent.backbone
@@ -151,7 +151,7 @@ def versions() -> dict[str, str]:
     return out
 
 
-def _export_part(module: "nn.Module", cfg: ModelConfig, role: str, path: Path) -> None:
+def _export_part(module: nn.Module, cfg: ModelConfig, role: str, path: Path) -> None:
     import torch
 
     inputs, outputs = part_io(cfg, role)
@@ -199,9 +199,7 @@ def onnx_io(path: Path) -> tuple[list[TensorSpec], list[TensorSpec]]:
     return specs([i for i in model.graph.input if i.name not in inits], "input"), specs(model.graph.output, "output")
 
 
-def build_manifest(
-    agent: Agent, files: dict[str, dict[str, Any]], provenance: dict[str, Any], pre: Preprocessing
-) -> dict[str, Any]:
+def build_manifest(agent: Agent, files: dict[str, dict[str, Any]], provenance: dict[str, Any], pre: Preprocessing) -> dict[str, Any]:
     cfg = agent.cfg
     return {
         "format": FORMAT,
@@ -232,9 +230,7 @@ def build_manifest(
     }
 
 
-def write_bundle(
-    agent: Agent, out: Path, provenance: dict[str, Any], pre: Preprocessing | None = None
-) -> dict[str, Any]:
+def write_bundle(agent: Agent, out: Path, provenance: dict[str, Any], pre: Preprocessing | None = None) -> dict[str, Any]:
     """Export every part of ``agent`` into the bundle folder ``out``, atomically.
 
     Returns the manifest. ``out`` may be absent, empty or an existing bundle

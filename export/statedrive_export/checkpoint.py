@@ -50,8 +50,7 @@ def load(path: Path) -> Agent:
     if "state_dict" in payload:
         if payload.get("format") != FORMAT or payload.get("version") != VERSION:
             raise CheckpointError(
-                f"{path}: field 'format'/'version' is {payload.get('format')!r}/{payload.get('version')!r}, "
-                f"expected {FORMAT!r}/{VERSION}"
+                f"{path}: field 'format'/'version' is {payload.get('format')!r}/{payload.get('version')!r}, expected {FORMAT!r}/{VERSION}"
             )
         try:
             cfg = ModelConfig.from_dict(payload.get("config", {}))
@@ -74,9 +73,7 @@ def load(path: Path) -> Agent:
     for name, tensor in want.items():
         got = state[name]
         if tuple(got.shape) != tuple(tensor.shape):
-            raise CheckpointError(
-                f"{path}: tensor {name!r} has shape {list(got.shape)}, the config needs {list(tensor.shape)}"
-            )
+            raise CheckpointError(f"{path}: tensor {name!r} has shape {list(got.shape)}, the config needs {list(tensor.shape)}")
         if not torch.isfinite(got).all():
             raise CheckpointError(f"{path}: tensor {name!r} holds non-finite values")
     agent.load_state_dict({k: v.to(torch.float32) for k, v in state.items()})

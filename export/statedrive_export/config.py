@@ -16,7 +16,7 @@ What the paper leaves open, and what we chose (and why):
   own width (inner 3 × 64 = 192, projected back to 64), as in vit-pytorch,
   which the authors' ViT lineage uses.
 - ``mlp_dim = 128`` (2 × D) with GELU: the MAC count measured for this design
-  (27.3 M per stage, DESIGN.md) is met exactly by 128; GELU is the ViT default.
+  (27.3 M per stage, the design figure in docs/model.md) is met exactly by 128; GELU is the ViT default.
 - pre-norm encoder layers, a final LayerNorm per stage, no bias on the fused
   QKV projection (vit-pytorch's layout).
 - heads (FFN on token 0, already normalised by the stage's final LayerNorm):
@@ -144,7 +144,7 @@ class ModelConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -166,9 +166,13 @@ class ModelConfig:
         layer = (
             2 * d  # attention pre-norm
             + d * 3 * inner  # fused QKV, no bias
-            + inner * d + d  # output projection
+            + inner * d
+            + d  # output projection
             + 2 * d  # MLP pre-norm
-            + d * m + m + m * d + d  # MLP
+            + d * m
+            + m
+            + m * d
+            + d  # MLP
         )
         return self.depth * layer + 2 * d  # + final LayerNorm
 

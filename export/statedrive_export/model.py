@@ -108,9 +108,7 @@ class Encoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        self.layers = nn.ModuleList(
-            nn.ModuleList([Attention(cfg), FeedForward(cfg)]) for _ in range(cfg.depth)
-        )
+        self.layers = nn.ModuleList(nn.ModuleList([Attention(cfg), FeedForward(cfg)]) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.dim)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:

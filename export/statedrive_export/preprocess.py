@@ -119,18 +119,18 @@ class Preprocessing:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Preprocessing":
+    def from_dict(cls, d: dict[str, Any]) -> Preprocessing:
         try:
             rw, rh = d["reference_size"]
-            l, t, r, b = d["crop_box"]
+            left, top, right, bottom = d["crop_box"]
             resize = d["resize"]
             p = cls(
                 reference_width=int(rw),
                 reference_height=int(rh),
-                crop_left=int(l),
-                crop_top=int(t),
-                crop_right=int(r),
-                crop_bottom=int(b),
+                crop_left=int(left),
+                crop_top=int(top),
+                crop_right=int(right),
+                crop_bottom=int(bottom),
                 resize_method=str(resize["method"]),
                 out_width=int(resize["width"]),
                 out_height=int(resize["height"]),

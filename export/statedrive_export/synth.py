@@ -165,7 +165,12 @@ def render(drive: Drive) -> np.ndarray:
         quad = [_project(c0 - ROAD_HALF, z0), _project(c0 + ROAD_HALF, z0), _project(c1 + ROAD_HALF, z1), _project(c1 - ROAD_HALF, z1)]
         draw.polygon(quad, fill=(72, 72, 76))
         for edge in (-ROAD_HALF + 0.2, ROAD_HALF - 0.2):
-            line = [_project(c0 + edge - 0.08, z0), _project(c0 + edge + 0.08, z0), _project(c1 + edge + 0.08, z1), _project(c1 + edge - 0.08, z1)]
+            line = [
+                _project(c0 + edge - 0.08, z0),
+                _project(c0 + edge + 0.08, z0),
+                _project(c1 + edge + 0.08, z1),
+                _project(c1 + edge - 0.08, z1),
+            ]
             draw.polygon(line, fill=(235, 235, 235))
         if ((drive.s + z0) % 6.0) < 3.0:  # dashed centre line moving with the car
             line = [_project(c0 - 0.08, z0), _project(c0 + 0.08, z0), _project(c1 + 0.08, z1), _project(c1 - 0.08, z1)]
@@ -190,7 +195,15 @@ def render(drive: Drive) -> np.ndarray:
         zl = z - 3.0
         if zl > 1.5:
             cl = centre(zl)
-            draw.polygon([_project(cl - ROAD_HALF, zl), _project(cl + ROAD_HALF, zl), _project(cl + ROAD_HALF, zl + 0.4), _project(cl - ROAD_HALF, zl + 0.4)], fill=(245, 245, 245))
+            draw.polygon(
+                [
+                    _project(cl - ROAD_HALF, zl),
+                    _project(cl + ROAD_HALF, zl),
+                    _project(cl + ROAD_HALF, zl + 0.4),
+                    _project(cl - ROAD_HALF, zl + 0.4),
+                ],
+                fill=(245, 245, 245),
+            )
     return np.asarray(im, dtype=np.uint8)
 
 

@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from statedrive_export.bundle import write_bundle
 from statedrive_export.config import ModelConfig
 from statedrive_export.model import build
@@ -18,9 +17,7 @@ SEED = 7
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     """Run ``statedrive-export`` in a subprocess, as a user would."""
-    return subprocess.run(
-        [sys.executable, "-m", "statedrive_export.cli", *args], capture_output=True, text=True, timeout=300
-    )
+    return subprocess.run([sys.executable, "-m", "statedrive_export.cli", *args], capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="session")

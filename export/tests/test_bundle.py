@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from statedrive_export import bundle as bundle_mod
 from statedrive_export import checkpoint
 from statedrive_export.bundle import FORMAT_VERSION, check_files, load_manifest, parts, sample_inputs, sha256_file, write_bundle

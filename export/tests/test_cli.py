@@ -14,7 +14,17 @@ def test_init_verify_reference(tmp_path, episode_dir):
     r = run_cli("verify", str(out))
     assert r.returncode == 0, r.stderr
     assert "hashes ok" in r.stdout and "init seed 5" in r.stdout
-    r = run_cli("reference", "--bundle", str(out), "--image", str(episode_dir / "CentralRGB_00010.png"), "--command", "right", "--state", "5.0,0.1,0.4,0.0")
+    r = run_cli(
+        "reference",
+        "--bundle",
+        str(out),
+        "--image",
+        str(episode_dir / "CentralRGB_00010.png"),
+        "--command",
+        "right",
+        "--state",
+        "5.0,0.1,0.4,0.0",
+    )
     assert r.returncode == 0, r.stderr
     ref = json.loads(r.stdout)
     assert len(ref["stop"]) == 3 and len(ref["attention1"]) == 72 and len(ref["attention2"]) == 72

@@ -8,10 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from statedrive_export.episode import Episode, EpisodeWriter, Measurement, load_rgb
 from statedrive_export.errors import EpisodeError
-from statedrive_export.preprocess import Preprocessing, PreprocessError, area_weights
+from statedrive_export.preprocess import PreprocessError, Preprocessing, area_weights
 
 
 def test_generated_episode_uses_carla100_names_and_sizes(episode_dir):
@@ -42,8 +41,12 @@ def test_generated_drive_is_plausible(episode_dir):
 
 def test_write_read_round_trip(tmp_path):
     written = [
-        Measurement(steer=-0.25, throttle=0.5, brake=0.0, speed=3.5, directions=3, stop_pedestrian=1.0, stop_vehicle=0.0, stop_traffic_lights=1.0),
-        Measurement(steer=0.0, throttle=0.0, brake=1.0, speed=0.0, directions=5, stop_pedestrian=0.25, stop_vehicle=1.0, stop_traffic_lights=0.0),
+        Measurement(
+            steer=-0.25, throttle=0.5, brake=0.0, speed=3.5, directions=3, stop_pedestrian=1.0, stop_vehicle=0.0, stop_traffic_lights=1.0
+        ),
+        Measurement(
+            steer=0.0, throttle=0.0, brake=1.0, speed=0.0, directions=5, stop_pedestrian=0.25, stop_vehicle=1.0, stop_traffic_lights=0.0
+        ),
     ]
     w = EpisodeWriter(tmp_path / "ep", {"fps": 20.0})
     rgb = np.random.default_rng(0).integers(0, 256, (600, 800, 3), dtype=np.uint8)

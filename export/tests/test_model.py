@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from statedrive_export.config import COMMAND_CODES, COMMAND_NAMES, ConfigError, ModelConfig
 from statedrive_export.model import Agent, build, count_parameters
 
@@ -37,7 +36,7 @@ def test_parameter_counts_match_the_formula(agent):
         assert count_parameters(branch.stage1) == cfg.stage1_parameters()
         assert count_parameters(branch.stage2) == cfg.stage2_parameters()
     assert count_parameters(agent) == cfg.total_parameters()
-    # DESIGN.md measured about 2.30 M parameters for this design.
+    # The design measured about 2.30 M parameters (docs/model.md).
     assert 2.2e6 < cfg.total_parameters() < 2.4e6
 
 

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Build (or reuse) a small Linux guest with vcan, for the hardware-in-the-loop
-# tests: this machine's kernel has no CAN (ENVIRONMENT.md), so the scenarios
+# tests: this machine's kernel has no CAN (docs/environment.md), so the scenarios
 # run inside qemu. Prints the folder holding `vmlinux` and `modules/`.
 #
 # Needs (apt, --no-install-recommends): qemu-system-x86 busybox-static

@@ -106,18 +106,24 @@ impl<P: Policy> Lockstep<P> {
     /// each vehicle frame and each poll.
     pub fn run_until(&mut self, until_us: u64, mut on: impl FnMut(u64, Event<'_>)) {
         loop {
-            let camera = self
-                .camera_period_us
-                .map_or(u64::MAX, |_| self.next_frame_us);
-            let t = camera
-                .min(self.vehicle.next_due_us())
-                .min(self.rt.poll_at().max(self.now));
+            let t = self.next_event();
             if t > until_us {
                 self.now = until_us;
                 return;
             }
             self.step(t, &mut on);
         }
+    }
+
+    /// The time of the next event: a camera frame, a vehicle frame or a
+    /// poll the runtime asks for.
+    fn next_event(&self) -> u64 {
+        let camera = self
+            .camera_period_us
+            .map_or(u64::MAX, |_| self.next_frame_us);
+        camera
+            .min(self.vehicle.next_due_us())
+            .min(self.rt.poll_at().max(self.now))
     }
 
     fn step(&mut self, t: u64, on: &mut impl FnMut(u64, Event<'_>)) {
@@ -158,12 +164,7 @@ impl<P: Policy> Lockstep<P> {
         self.engage = engage;
         let mut out = None;
         while out.is_none() {
-            let camera = self
-                .camera_period_us
-                .map_or(u64::MAX, |_| self.next_frame_us);
-            let t = camera
-                .min(self.vehicle.next_due_us())
-                .min(self.rt.poll_at().max(self.now));
+            let t = self.next_event();
             assert!(t < u64::MAX, "nothing will ever tick");
             self.step(t, &mut |_, e| {
                 if let Event::Poll(p) = e

@@ -33,7 +33,10 @@ pub struct FixedHeap {
     overflows: AtomicU64,
 }
 
-// SAFETY: the TLSF state is only touched while `lock` is held.
+// SAFETY: the only non-`Sync` field is the TLSF state in its `UnsafeCell`,
+// and it is only touched inside `with_pool`, while the spin lock `lock` is
+// held (acquired with `Acquire`, released with `Release`), so no two
+// threads ever reach it at once; every other field is an atomic.
 unsafe impl Sync for FixedHeap {}
 
 /// The heap could not be reserved.
@@ -157,6 +160,13 @@ impl FixedHeap {
     }
 }
 
+// SAFETY: `alloc` returns either a block the TLSF pool carved from the
+// reserved region with the caller's size and alignment, or the system
+// allocator's answer for the same layout; `dealloc` hands a pointer back to
+// whichever gave it (`owns` tells the region's address range from the
+// system's, and the range is fixed once reserved), with the layout the
+// caller allocated it with. Neither path allocates or panics, so the
+// allocator never re-enters itself.
 unsafe impl GlobalAlloc for FixedHeap {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         if self.end.load(Ordering::Acquire) != 0 {

@@ -12,7 +12,7 @@
 //! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
 //! statedrive can log --dbc FILE LOG
 //! statedrive run --bundle DIR --camera SOURCE [--can IFACE] [--config FILE] [--engage] [--mlock] [--fifo P] [--cpu N] [--flush-denormals]
-//! statedrive sim --can IFACE [--speed V] [--duration S] [--nav T:CODE] [--drop|--corrupt|--freeze MSG:FROM-TO] [--silence|--override FROM-TO] [--flood N:FROM-TO] [--camera-out FIFO]
+//! statedrive sim --can IFACE (feature `sim`) [--speed V] [--duration S] [--nav T:CODE] [--drop|--corrupt|--freeze MSG:FROM-TO] [--silence|--override FROM-TO] [--flood N:FROM-TO] [--camera-out FIFO]
 //! statedrive replay --bundle DIR --episode DIR --out DIR [--config FILE] [--dbc FILE --mapping FILE]
 //! ```
 

@@ -1,0 +1,69 @@
+"""The side-by-side latency table of ``scripts/bench.sh``: onnxruntime and
+tract timed on the same bundle and frame, alternating in rounds.
+
+Reads ``WORK/ort-R.json`` and ``WORK/tract-R.json`` for rounds R = 1..N (the
+JSON ``statedrive-export bench`` and ``statedrive bench`` print: per part a
+list of microsecond samples), pools the rounds per engine and prints p50,
+p99 and the tract / onnxruntime ratio of the p50s per part.
+
+    python -m statedrive_export.benchtable WORK ROUNDS
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+COMPARED = ("backbone", "stage1", "stage2", "pipeline")
+"""Parts both engines time."""
+TRACT_ONLY = ("preprocess", "step")
+"""Parts only the runtime times (preprocessing is not part of the bundle)."""
+
+
+def load(work: Path, engine: str, rounds: int) -> dict[str, np.ndarray]:
+    """Every round's samples of one engine, pooled per part."""
+    pooled: dict[str, list[float]] = {}
+    for r in range(1, rounds + 1):
+        path = work / f"{engine}-{r}.json"
+        try:
+            samples = json.loads(path.read_text())["samples"]
+        except (OSError, json.JSONDecodeError, KeyError) as e:
+            raise ValueError(f"{path}: not a bench result ({e})") from None
+        for part, values in samples.items():
+            pooled.setdefault(part, []).extend(values)
+    return {part: np.asarray(v, dtype=float) for part, v in pooled.items()}
+
+
+def table(ort: dict[str, np.ndarray], tract: dict[str, np.ndarray]) -> list[str]:
+    """The table's lines (microseconds)."""
+    lines = [f"{'part':<12} {'ort p50':>9} {'ort p99':>9} {'tract p50':>10} {'tract p99':>10} {'tract/ort p50':>14}"]
+    for part in COMPARED:
+        o, t = ort[part], tract[part]
+        po, pt = np.percentile(o, 50), np.percentile(t, 50)
+        lines.append(f"{part:<12} {po:9.0f} {np.percentile(o, 99):9.0f} {pt:10.0f} {np.percentile(t, 99):10.0f} {pt / po:14.2f}")
+    for part in TRACT_ONLY:
+        t = tract[part]
+        lines.append(f"{part:<12} {'':>9} {'':>9} {np.percentile(t, 50):10.0f} {np.percentile(t, 99):10.0f}")
+    lines.append("(microseconds; 'pipeline' = backbone + stage 1 + stage 2; 'step' adds preprocessing of the camera frame)")
+    return lines
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 3:
+        print("usage: python -m statedrive_export.benchtable WORK ROUNDS", file=sys.stderr)
+        return 2
+    work, rounds = Path(argv[1]), int(argv[2])
+    try:
+        ort, tract = load(work, "ort", rounds), load(work, "tract", rounds)
+        print("\n".join(table(ort, tract)))
+    except (ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

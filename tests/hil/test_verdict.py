@@ -1,0 +1,185 @@
+"""Tests of the HIL verdict (verdict.py): bounds from the DBC, the config and
+the scenario list; each scenario's checks pass on good figures and fail,
+naming the problem, on bad ones."""
+
+import json
+from pathlib import Path
+
+import cantools
+import pytest
+import verdict
+
+HERE = Path(__file__).parent
+DBC = HERE.parent.parent / "can-dbc" / "statedrive.dbc"
+
+
+@pytest.fixture(scope="module")
+def db():
+    return cantools.database.load_file(DBC)
+
+
+@pytest.fixture(scope="module")
+def plan():
+    return verdict.load_plan(HERE / "scenarios.txt")
+
+
+def drive_line(db, t: float, engaged: int, throttle: float, brake: float = 0.0) -> str:
+    msg = db.get_message_by_name("DRIVE_COMMAND")
+    data = msg.encode(
+        {
+            "CHECKSUM": 0,
+            "COUNTER": 0,
+            "ENGAGED": engaged,
+            "STOP_TRAFFIC_LIGHT": 0,
+            "STOP_PEDESTRIAN": 0,
+            "STOP_VEHICLE": 0,
+            "STEER": 0.0,
+            "THROTTLE": throttle,
+            "BRAKE": brake,
+        }
+    )
+    return f"({t:.6f}) vcan0 {msg.frame_id:03X}#{data.hex().upper()}"
+
+
+def good_report(name: str) -> dict:
+    r = {
+        "bad_checksums": 0,
+        "counter_errors": 0,
+        "drive_frames": 290,
+        "drive_period_ms": {"median": 50.4, "worst": 70.0, "best": 40.0, "jitter": 19.6},
+        "guard_state": 1,
+        "throttle_after_brake": 0,
+        "engaged_before_watch": True,
+        "first_brake_after_s": None,
+        "first_steer_change_after_s": None,
+        "heartbeat_lost_at_s": None,
+        "last_status_s": 9.9,
+    }
+    if name == "speed_lost":
+        r["first_brake_after_s"] = 6.3
+    if name == "override":
+        r["first_brake_after_s"] = 6.1
+        r["guard_state"] = 0
+    if name == "corrupted":
+        r["guard_state"] = 3
+    if name == "nav_change":
+        r["first_steer_change_after_s"] = 6.15
+    if name == "killed":
+        r["heartbeat_lost_at_s"], r["last_status_s"] = 6.5, 6.0
+    return r
+
+
+def write_run(out: Path, db, plan, edit=None) -> None:
+    """Good figures for every scenario of the list, then `edit(name, report,
+    capture_lines)` to break some."""
+    for s in plan.scenarios:
+        r = good_report(s.name)
+        engaged = 0 if s.name == "silent_start" else 1
+        lines = [drive_line(db, 1.0 + 0.05 * i, engaged, 0.3 * engaged) for i in range(5)]
+        if edit:
+            edit(s.name, r, lines)
+        if r is not None:
+            (out / f"{s.name}.json").write_text(json.dumps(r))
+        (out / f"{s.name}.log").write_text("\n".join(lines) + "\n")
+
+
+GUEST = {"mode": "guest"}
+_DB = cantools.database.load_file(DBC)
+
+
+def drive_line_engaged() -> str:
+    """An engaged, throttling drive command (for a capture a check must catch)."""
+    return drive_line(_DB, 2.0, 1, 0.3)
+
+
+def test_the_list_is_read_once_with_its_camera_rate_and_watch_times(plan):
+    assert plan.fps == 10
+    names = [s.name for s in plan.scenarios]
+    assert names == ["nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed"]
+    by = {s.name: s for s in plan.scenarios}
+    assert by["speed_lost"].watch_s == 6.0
+    assert by["nominal"].watch_s is None
+    assert by["killed"].frames == 300
+
+
+def test_bad_lists_name_the_line(tmp_path):
+    p = tmp_path / "s.txt"
+    p.write_text("camera 10\nscenaro x 1\n")
+    with pytest.raises(ValueError, match="s.txt:2"):
+        verdict.load_plan(p)
+
+
+def test_bounds_come_from_the_dbc_the_config_and_the_camera_rate(db):
+    guest = verdict.bounds(db, {"timeouts": {"stale_periods": 30}}, 10, "guest")
+    # 30 cycle times of the 10 ms VEHICLE_SPEED, a 100 ms tick, a 50 ms slot.
+    assert guest.design("speed_lost") == 300 + 100 + 50
+    assert guest.design("override") == 20 + 100 + 50
+    assert guest.design("nav_change") == 100 + 100 + 50
+    assert guest.design("nominal") is None
+    assert guest.allowance_ms == 250
+    native = verdict.bounds(db, {}, 20, "native")
+    assert native.design("speed_lost") == 100 + 50 + 50
+    assert native.allowance_ms == 50
+    assert verdict.bounds(db, {"timeouts": {"speed_ms": 70}}, 10, "native").speed_timeout_ms == 70
+
+
+def test_good_figures_pass_and_the_report_has_them(tmp_path, db, plan):
+    write_run(tmp_path, db, plan)
+    report, problems, lines = verdict.judge(tmp_path, db, {"timeouts": {"stale_periods": 30}}, plan, GUEST)
+    assert problems == []
+    assert report["design_bounds_ms"] == {"speed_lost": 450, "override": 170, "nav_change": 250}
+    assert report["scenarios"]["speed_lost"]["last_speed_to_first_brake_ms"] == 300.0
+    assert report["scenarios"]["nominal"]["capture_by_message"] == {"DRIVE_COMMAND": 5}
+    assert any("override: disengaged on the bus 100.0 ms" in line for line in lines)
+
+
+@pytest.mark.parametrize(
+    "breaks, expect",
+    [
+        (lambda n, r, c: n == "speed_lost" and r.update(first_brake_after_s=6.8), "last_speed_to_first_brake_ms: 800.0 ms (> 450 + 250)"),
+        (lambda n, r, c: n == "override" and r.update(engaged_before_watch=False), "override: not engaged before the change at 6.0 s"),
+        (lambda n, r, c: n == "nav_change" and r.update(first_steer_change_after_s=None), "never showed"),
+        (
+            lambda n, r, c: n == "speed_lost" and r.update(throttle_after_brake=2),
+            "throttle sent after the first braking command (2 frames)",
+        ),
+        (lambda n, r, c: n == "corrupted" and r.update(guard_state=1), "did not move the guard"),
+        (lambda n, r, c: n == "nominal" and r["drive_period_ms"].update(median=60.0), "drive period median 60.0 ms, configured 50"),
+        (lambda n, r, c: n == "killed" and r.update(heartbeat_lost_at_s=None), "never saw the heartbeat stop"),
+        (lambda n, r, c: n == "silent_start" and c.append(drive_line_engaged()), "silent_start: the runtime engaged (1 frames)"),
+        (lambda n, r, c: n == "nominal" and r.update(counter_errors=3), "nominal: 0 bad checksums, 3 counter errors"),
+    ],
+)
+def test_each_check_fails_naming_the_problem(tmp_path, db, plan, breaks, expect):
+    write_run(tmp_path, db, plan, breaks)
+    _, problems, _ = verdict.judge(tmp_path, db, {"timeouts": {"stale_periods": 30}}, plan, GUEST)
+    assert any(expect in p for p in problems), problems
+    assert len(problems) == 1, problems
+
+
+def test_throttle_while_disengaged_and_missing_reports_are_problems(tmp_path, db, plan):
+    def edit(name, r, lines):
+        if name == "override":
+            lines.append(drive_line(db, 3.0, 0, 0.2))
+        if name == "corrupted":
+            (tmp_path / "corrupted.json").unlink(missing_ok=True)
+            r.clear()
+
+    write_run(tmp_path, db, plan, edit)
+    (tmp_path / "corrupted.json").write_text("not json")
+    _, problems, _ = verdict.judge(tmp_path, db, {}, plan, {"mode": "native"})
+    assert "override: throttle while disengaged at 3.0" in problems
+    assert "corrupted: no report" in problems
+
+
+def test_main_writes_the_report_and_fails_on_a_problem(tmp_path, db, plan):
+    write_run(tmp_path, db, plan, lambda n, r, c: n == "override" and r.update(guard_state=2))
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text("[timeouts]\nstale_periods = 10\n")
+    args = ["verdict.py", str(tmp_path), str(DBC), str(cfg), str(HERE / "scenarios.txt"), json.dumps({"mode": "native"})]
+    assert verdict.main(args) == 1
+    report = json.loads((tmp_path / "hil-report.json").read_text())
+    assert report["design_bounds_ms"]["speed_lost"] == 100 + 100 + 50
+    assert report["scheduling_allowance_ms"] == 50
+    write_run(tmp_path, db, plan)
+    assert verdict.main(args) == 0
