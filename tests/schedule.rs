@@ -78,7 +78,12 @@ fn drive_every_50_ms_and_status_every_100_ms_whatever_the_camera_rate() {
         assert_eq!((drive.len(), status.len()), (61, 31), "camera {camera_us}");
         assert_eq!(ticks, 3_000_000 / camera_us + 1, "one tick per frame");
         assert_eq!(r.rt.mode(), Mode::Engaged, "camera {camera_us}");
-        assert_eq!(r.rt.tx_stats().skipped_slots, 0);
+        let st = r.rt.tx_stats();
+        assert_eq!(st.skipped_slots, 0);
+        assert_eq!(
+            (st.drive_frames, st.status_frames),
+            (drive.len() as u64, status.len() as u64)
+        );
     }
 }
 

@@ -84,7 +84,6 @@ pub struct Poll {
 struct Slot {
     period_us: u64,
     next_us: Option<u64>,
-    sent: u64,
     skipped: u64,
 }
 
@@ -93,7 +92,6 @@ impl Slot {
         Slot {
             period_us,
             next_us: None,
-            sent: 0,
             skipped: 0,
         }
     }
@@ -107,7 +105,6 @@ impl Slot {
         let due = self.next_us.unwrap_or(now);
         let next = next_on_grid(due, self.period_us, now);
         self.skipped += (next - due) / self.period_us.max(1) - 1;
-        self.sent += 1;
         self.next_us = Some(next);
     }
 }
@@ -134,7 +131,7 @@ pub struct Runtime<P: Policy> {
     cfg: VehicleConfig,
     drive: Slot,
     status: Slot,
-    encode_failures: u64,
+    stats: TxStats,
     width: usize,
     height: usize,
     frame: Vec<u8>,
@@ -153,7 +150,9 @@ pub struct Runtime<P: Policy> {
 
 impl<P: Policy> Runtime<P> {
     /// A runtime for this policy and vehicle, for camera frames of
-    /// `width × height` RGB24. Allocates the camera buffer; nothing after.
+    /// `width × height` RGB24. `map` is the mapping resolved against `db`
+    /// ([`VehicleMapping::parse`]). Allocates the camera buffer; nothing
+    /// after.
     pub fn new(
         policy: P,
         cfg: VehicleConfig,
@@ -172,7 +171,7 @@ impl<P: Policy> Runtime<P> {
             cfg,
             drive,
             status,
-            encode_failures: 0,
+            stats: TxStats::default(),
             width,
             height,
             frame: vec![0; width.saturating_mul(height).saturating_mul(3)],
@@ -305,10 +304,12 @@ impl<P: Policy> Runtime<P> {
             && self.drive.due(now)
         {
             match self.tx.drive(db, map, &cmd) {
+                // Capacity 2, and at most the drive and the status go in.
                 Some(f) => {
                     let _ = out.tx.push(f);
+                    self.stats.drive_frames += 1;
                 }
-                None => self.encode_failures += 1,
+                None => self.stats.encode_failures += 1,
             }
             self.drive.sent_at(now);
         }
@@ -322,8 +323,9 @@ impl<P: Policy> Runtime<P> {
             match self.tx.status(db, map, &st) {
                 Some(f) => {
                     let _ = out.tx.push(f);
+                    self.stats.status_frames += 1;
                 }
-                None => self.encode_failures += 1,
+                None => self.stats.encode_failures += 1,
             }
             self.status.sent_at(now);
         }
@@ -363,10 +365,8 @@ impl<P: Policy> Runtime<P> {
     /// What the TX schedule sent and skipped.
     pub fn tx_stats(&self) -> TxStats {
         TxStats {
-            drive_frames: self.drive.sent,
-            status_frames: self.status.sent,
             skipped_slots: self.drive.skipped + self.status.skipped,
-            encode_failures: self.encode_failures,
+            ..self.stats
         }
     }
 }

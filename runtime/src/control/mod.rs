@@ -39,9 +39,6 @@ pub struct Stamped<T> {
     pub at_us: u64,
 }
 
-/// The driver override signals, in [`VehicleInputs::overrides`] order.
-pub const OVERRIDE_SIGNALS: [&str; 3] = ["brake_pedal", "accel_pedal", "steer_override"];
-
 /// The vehicle's inputs as the control core needs them: the newest accepted
 /// value of each, with its receive time (`None` until one arrived).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -253,10 +253,18 @@ fn drive<P: Policy>(
             Duration::from_micros(rt.poll_at().saturating_sub(now_us(&clock))).min(camera_timeout);
         if camera_failure.is_none() {
             match cam.next_frame(wait) {
-                Ok(Some(f)) => {
-                    rt.camera_frame(f.rgb, f.seq, now_us(&clock))?;
-                    frames += 1;
-                }
+                Ok(Some(f)) => match rt.camera_frame(f.rgb, f.seq, now_us(&clock)) {
+                    Ok(()) => frames += 1,
+                    // Sources check their frame size; should one not, it is a
+                    // failed camera, and the guard leaves control.
+                    Err(e) => {
+                        log::error!("{e}: the guard leaves control");
+                        camera_failure = Some(CameraError::Source {
+                            source_name: a.camera.clone(),
+                            problem: e.to_string(),
+                        });
+                    }
+                },
                 Ok(None) => {}
                 Err(e) => {
                     log::error!("{e}: the guard leaves control");
