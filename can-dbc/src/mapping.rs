@@ -278,18 +278,19 @@ impl VehicleMapping {
         self.nav_values.get(i).copied()
     }
 
+    /// The driver override signals: brake pedal, accelerator, steering (the
+    /// order of the runtime's override inputs).
+    pub fn overrides(&self) -> [Binding; 3] {
+        [self.brake_pedal, self.accel_pedal, self.steer_override]
+    }
+
     /// Messages the runtime receives (for kernel filters), deduplicated.
     pub fn rx_messages(&self) -> Vec<usize> {
-        let mut v: Vec<usize> = [
-            self.speed,
-            self.brake_pedal,
-            self.accel_pedal,
-            self.steer_override,
-            self.nav_command,
-        ]
-        .iter()
-        .map(|b| b.message)
-        .collect();
+        let mut v: Vec<usize> = [self.speed, self.nav_command]
+            .into_iter()
+            .chain(self.overrides())
+            .map(|b| b.message)
+            .collect();
         v.sort_unstable();
         v.dedup();
         v

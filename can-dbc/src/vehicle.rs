@@ -142,11 +142,12 @@ impl VehicleSender {
         if map.speed.message == message {
             let _ = map.speed.write(db, payload, signals.speed);
         }
-        for (b, v) in [
-            (&map.brake_pedal, signals.brake_pedal),
-            (&map.accel_pedal, signals.accel_pedal),
-            (&map.steer_override, signals.steer_override),
-        ] {
+        let pressed = [
+            signals.brake_pedal,
+            signals.accel_pedal,
+            signals.steer_override,
+        ];
+        for (b, v) in map.overrides().iter().zip(pressed) {
             if b.message == message {
                 write_bool(b, db, payload, v);
             }

@@ -357,6 +357,11 @@ impl<P: Policy> Runtime<P> {
         self.mode
     }
 
+    /// The drive command's and the status's periods, µs (from the DBC).
+    pub fn tx_periods_us(&self) -> (u64, u64) {
+        (self.drive.period_us, self.status.period_us)
+    }
+
     /// The camera frame size the runtime was built for.
     pub fn camera_size(&self) -> (usize, usize) {
         (self.width, self.height)

@@ -82,7 +82,7 @@ impl RxStore {
     /// A store for the mapped RX messages of `db`, with the timeouts of
     /// `cfg` (0 = from the DBC's cycle times).
     pub fn new(db: Database, map: VehicleMapping, cfg: &Timeouts) -> RxStore {
-        let overrides = [map.brake_pedal, map.accel_pedal, map.steer_override];
+        let overrides = map.overrides();
         let timeouts = InputTimeouts {
             speed_us: input_timeout(&db, map.speed.message, cfg.speed_ms, cfg.stale_periods),
             nav_us: input_timeout(&db, map.nav_command.message, cfg.nav_ms, cfg.stale_periods),
@@ -91,20 +91,21 @@ impl RxStore {
             camera_us: u64::from(cfg.camera_ms) * 1000,
             deadline_us: u64::from(cfg.deadline_ms) * 1000,
         };
+        // Every input with its timeout; a message's row takes the shortest of
+        // the inputs it carries.
+        let inputs = [
+            (map.speed, timeouts.speed_us),
+            (map.nav_command, timeouts.nav_us),
+        ]
+        .into_iter()
+        .chain(overrides.into_iter().zip(timeouts.overrides_us));
         let carried = |mi: usize| {
-            let mut t = Vec::new();
-            if map.speed.message == mi {
-                t.push(timeouts.speed_us);
-            }
-            if map.nav_command.message == mi {
-                t.push(timeouts.nav_us);
-            }
-            for (b, us) in overrides.iter().zip(timeouts.overrides_us) {
-                if b.message == mi {
-                    t.push(us);
-                }
-            }
-            t.into_iter().min().unwrap_or(u64::MAX)
+            inputs
+                .clone()
+                .filter(|(b, _)| b.message == mi)
+                .map(|(_, us)| us)
+                .min()
+                .unwrap_or(u64::MAX)
         };
         let table = map
             .rx_messages()
@@ -236,8 +237,7 @@ impl RxStore {
                 at_us,
             });
         }
-        let bindings = [map.brake_pedal, map.accel_pedal, map.steer_override];
-        for (slot, b) in self.inputs.overrides.iter_mut().zip(bindings) {
+        for (slot, b) in self.inputs.overrides.iter_mut().zip(map.overrides()) {
             if b.message == mi
                 && let Some(value) = read_bool(&b, db, data)
             {
@@ -348,6 +348,7 @@ impl TxEncoder {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use statedrive_can::vehicle::{VehicleSender, VehicleSignals};
 
     fn store() -> RxStore {
         let db = Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
@@ -356,12 +357,14 @@ mod tests {
     }
 
     fn speed_frame(rx: &RxStore, counter: u8) -> CanFrame {
-        let (db, map) = (rx.database(), rx.mapping());
-        let m = &db.messages()[map.speed.message];
-        let mut data = [0u8; 4];
-        map.speed.write(db, &mut data, 5.0).unwrap();
-        e2e::protect(m, &mut data, counter);
-        CanFrame::new(m.id, m.extended, &data).unwrap()
+        let vehicle = VehicleSender::new(rx.database().clone(), rx.mapping().clone());
+        let signals = VehicleSignals {
+            speed: 5.0,
+            ..VehicleSignals::default()
+        };
+        vehicle
+            .encode(rx.mapping().speed.message, &signals, counter, false)
+            .unwrap()
     }
 
     #[test]

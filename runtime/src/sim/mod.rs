@@ -113,8 +113,6 @@ pub struct RuntimeView {
 /// The simulated vehicle.
 #[derive(Debug, Clone)]
 pub struct VehicleSim {
-    db: Database,
-    map: VehicleMapping,
     /// Forward speed, m/s.
     pub speed: f64,
     /// Heading, rad.
@@ -158,20 +156,13 @@ impl VehicleSim {
             cruise: speed,
             nav: 2,
             faults: Vec::new(),
-            sender: VehicleSender::new(db.clone(), map.clone()),
+            sender: VehicleSender::new(db, map),
             drive_check: CounterCheck::new(d, 0),
             status_check: CounterCheck::new(s, 0),
             watch_from_us: None,
             nav_changes: Vec::new(),
             view: RuntimeView::default(),
-            db,
-            map,
         }
-    }
-
-    /// When the next vehicle frame is due, µs.
-    pub fn next_due_us(&self) -> u64 {
-        self.sender.next_due_us()
     }
 
     /// Schedule a fault.
@@ -215,7 +206,9 @@ impl VehicleSim {
             nav: self.nav.clamp(2, 5),
         };
         let silent = self.active(now, |k| matches!(k, FaultKind::Silence));
-        let messages = MESSAGES.map(|m| (m, binding(&self.map, m).message));
+        let map = self.sender.mapping();
+        let messages = MESSAGES.map(|m| (m, binding(map, m).message));
+        let speed_message = map.speed.message;
         let faults = &self.faults;
         let tamper = |mi: usize| {
             let on = |kind: &dyn Fn(Message) -> FaultKind| {
@@ -241,10 +234,7 @@ impl VehicleSim {
             })
             .sum();
         for _ in 0..flood {
-            if let Some(f) = self
-                .sender
-                .encode(self.map.speed.message, &signals, 0, true)
-            {
+            if let Some(f) = self.sender.encode(speed_message, &signals, 0, true) {
                 out(f);
             }
         }
@@ -252,7 +242,8 @@ impl VehicleSim {
 
     /// Take one frame from the runtime.
     pub fn on_frame(&mut self, f: &CanFrame, now: u64) {
-        let Some((mi, msg)) = self.db.by_id(f.id, f.extended) else {
+        let (db, map) = (self.sender.database(), self.sender.mapping());
+        let Some((mi, msg)) = db.by_id(f.id, f.extended) else {
             return;
         };
         let data = f.payload();
@@ -261,7 +252,7 @@ impl VehicleSim {
         }
         let cs_ok = e2e::checksum_ok(msg, data) != Some(false);
         let counter = e2e::counter(msg, data);
-        if mi == self.map.drive_message() {
+        if mi == map.drive_message() {
             if !cs_ok {
                 self.view.bad_checksums += 1;
                 return;
@@ -271,12 +262,12 @@ impl VehicleSim {
             {
                 self.view.counter_errors += 1;
             }
-            let read = |b: &Binding| b.read(&self.db, data).ok().flatten().unwrap_or(f64::NAN);
+            let read = |b: &Binding| b.read(db, data).ok().flatten().unwrap_or(f64::NAN);
             let d = [
-                read(&self.map.drive[0]),
-                read(&self.map.drive[1]),
-                read(&self.map.drive[2]),
-                read(&self.map.drive[3]),
+                read(&map.drive[0]),
+                read(&map.drive[1]),
+                read(&map.drive[2]),
+                read(&map.drive[3]),
             ];
             self.view.drive_frames += 1;
             self.view.drive_times_us.push(now);
@@ -310,7 +301,7 @@ impl VehicleSim {
                 self.view.first_brake_after_us = Some(now);
             }
             self.view.last_drive = Some(d);
-        } else if mi == self.map.status_message() && cs_ok {
+        } else if mi == map.status_message() && cs_ok {
             if let Some(c) = counter
                 && !matches!(self.status_check.check(c), CounterStep::Accepted { .. })
             {
@@ -318,11 +309,7 @@ impl VehicleSim {
             }
             self.view.status_frames += 1;
             self.view.last_status_us = Some(now);
-            self.view.guard_state = self.map.status[0]
-                .read(&self.db, data)
-                .ok()
-                .flatten()
-                .map(|v| v as u8);
+            self.view.guard_state = map.status[0].read(db, data).ok().flatten().map(|v| v as u8);
         }
     }
 

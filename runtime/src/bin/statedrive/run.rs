@@ -202,16 +202,10 @@ fn drive<P: Policy>(
 ) -> Result<()> {
     let (w, h) = cam.size();
     let clock = MonotonicClock::new();
-    let filters: Vec<(u32, bool)> = map
-        .rx_messages()
-        .into_iter()
-        .map(|m| (db.messages()[m].id, db.messages()[m].extended))
-        .collect();
-    let (drive_ms, status_ms) = (
-        db.messages()[map.drive_message()].period_us() / 1000,
-        db.messages()[map.status_message()].period_us() / 1000,
-    );
     let mut rt = Runtime::new(policy, cfg, db, map, (w, h));
+    // Kernel filters for exactly the messages of the RX-check table.
+    let filters: Vec<(u32, bool)> = rt.rx().table().iter().map(|r| (r.id, r.extended)).collect();
+    let (drive_us, status_us) = rt.tx_periods_us();
     let (mut rx_thread, mut tx) = match &a.can {
         Some(iface) => {
             let rx_bus = SocketCanBus::open(iface, &filters, Duration::from_millis(5))?;
@@ -234,8 +228,10 @@ fn drive<P: Policy>(
     };
     let camera_timeout = Duration::from_millis(u64::from(cfg.timeouts.camera_ms));
     log::info!(
-        "loop: camera {w}x{h} from {}, drive every {drive_ms} ms, status every {status_ms} ms",
-        a.camera
+        "loop: camera {w}x{h} from {}, drive every {} ms, status every {} ms",
+        a.camera,
+        drive_us / 1000,
+        status_us / 1000
     );
 
     let mut camera_failure: Option<CameraError> = None;
