@@ -5,47 +5,11 @@
 
 mod support;
 
-use std::path::{Path, PathBuf};
-
-use serde_json::Value;
 use statedrive::model::bundle::{Bundle, BundleError};
 use statedrive::model::manifest::ManifestError;
 use support::{bundle, scratch};
 
-fn copy(name: &str) -> PathBuf {
-    let dst = scratch().join(name);
-    support::copy_dir(bundle(), &dst);
-    dst
-}
-
-fn edit_manifest(dir: &Path, f: impl FnOnce(&mut Value)) {
-    let path = dir.join("manifest.json");
-    let mut m: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    f(&mut m);
-    std::fs::write(path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
-}
-
-fn rehash(dir: &Path, rel: &str) {
-    use sha2::Digest;
-    let bytes = std::fs::read(dir.join(rel)).unwrap();
-    let digest = hex::encode(sha2::Sha256::digest(&bytes));
-    edit_manifest(dir, |m| {
-        m["files"][rel]["sha256"] = digest.into();
-        m["files"][rel]["bytes"] = bytes.len().into();
-    });
-}
-
-fn check_bundle(dir: &Path) -> (bool, String) {
-    let out = support::statedrive()
-        .arg("check-bundle")
-        .arg(dir)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use support::{check_bundle, copy_bundle as copy, edit_manifest, rehash};
 
 #[test]
 fn a_good_bundle_checks_and_plans() {

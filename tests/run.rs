@@ -16,20 +16,14 @@ fn statedrive() -> Command {
 }
 
 fn drive_frames(log: &str) -> Vec<[f64; 4]> {
-    let db = statedrive_can::database::Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
-    let (_, m) = db.by_name("DRIVE_COMMAND").unwrap();
-    log.lines()
-        .map(|l| statedrive_can::candump::parse_line(l).unwrap())
-        .filter(|f| f.id == m.id)
-        .map(|f| {
-            let get = |n: &str| {
-                m.decode_signal(m.signal_index(n).unwrap(), f.payload())
-                    .unwrap()
-                    .unwrap()
-            };
-            [get("STEER"), get("THROTTLE"), get("BRAKE"), get("ENGAGED")]
-        })
-        .collect()
+    support::logged(
+        log,
+        "DRIVE_COMMAND",
+        &["STEER", "THROTTLE", "BRAKE", "ENGAGED"],
+    )
+    .into_iter()
+    .map(|v| [v[0], v[1], v[2], v[3]])
+    .collect()
 }
 
 #[test]

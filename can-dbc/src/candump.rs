@@ -4,10 +4,21 @@
 //! Owns parsing one line into a [`LogFrame`] that borrows the interface name
 //! (no allocation) and writing one back, losslessly: a line in candump's
 //! canonical form (6-digit microseconds, 3 hex digits for a standard ID, 8
-//! for an extended one, uppercase data) round-trips byte for byte. Remote
-//! frames (`123#R`, `123#R5`) are read and written. CAN FD lines
-//! (`123##1...`) are refused with [`LogError::CanFd`]: the codec handles
-//! classic CAN only. Never panics.
+//! for an extended one, uppercase data) round-trips byte for byte.
+//!
+//! Every line is one of three kinds ([`FrameKind`]), and only a data frame
+//! carries a payload to decode ([`LogFrame::data_frame`]):
+//! - **data**: `123#0011…`, at most 8 bytes (16 hex digits);
+//! - **remote** (RTR): `123#R` or `123#R5` (the requested length, 0 to 8):
+//!   no payload ([`LogFrame::payload`] is empty), never four zero bytes;
+//! - **error frame**: an 8-digit ID with the error flag `0x20000000`
+//!   (`20000080#0000000000000000`, as candump logs them): the ID is the
+//!   error class, the bytes its details, not a message of any DBC.
+//!
+//! Refused, each by its own [`LogError`]: CAN FD lines (`123##1…`, the codec
+//! handles classic CAN only), more than 8 data bytes, an odd number of hex
+//! digits or anything but hex after `#`, a remote length above 8, IDs of
+//! other lengths or with other flag bits. Never panics.
 
 use core::fmt;
 
@@ -16,6 +27,21 @@ use crate::layout::MAX_DLC;
 
 /// Largest timestamp, in seconds, whose microseconds fit in a `u64`.
 pub const MAX_SECONDS: u64 = (u64::MAX - 999_999) / 1_000_000;
+
+/// The error flag of an error frame's ID in a candump line (`CAN_ERR_FLAG`).
+pub const ERROR_FLAG: u32 = 0x2000_0000;
+
+/// What a candump line carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameKind {
+    /// A data frame: the payload is its data.
+    Data,
+    /// A remote transmission request: no payload, `len` is the requested length.
+    Remote,
+    /// An error frame: the ID is the error class (without [`ERROR_FLAG`]),
+    /// the payload the error's details.
+    Error,
+}
 
 /// One frame of a candump log.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -28,11 +54,11 @@ pub struct LogFrame<'a> {
     pub interface: &'a str,
     /// CAN ID.
     pub id: u32,
-    /// Whether the ID is extended (29 bits).
+    /// Whether the ID is extended (29 bits); `false` for an error frame.
     pub extended: bool,
-    /// A remote transmission request.
-    pub remote: bool,
-    /// Payload length.
+    /// Data, remote or error frame.
+    pub kind: FrameKind,
+    /// Payload length (a remote frame's requested length).
     pub len: u8,
     /// Payload (the first `len` bytes).
     pub data: [u8; MAX_DLC],
@@ -48,15 +74,30 @@ impl<'a> LogFrame<'a> {
             interface,
             id: frame.id,
             extended: frame.extended,
-            remote: false,
+            kind: FrameKind::Data,
             len: frame.len,
             data: frame.data,
         }
     }
 
-    /// The payload.
+    /// The payload: empty for a remote frame (its `len` is the length it
+    /// requests, not data), the error's details for an error frame.
     pub fn payload(&self) -> &[u8] {
-        &self.data[..usize::from(self.len)]
+        match self.kind {
+            FrameKind::Remote => &[],
+            FrameKind::Data | FrameKind::Error => {
+                self.data.get(..usize::from(self.len)).unwrap_or(&self.data)
+            }
+        }
+    }
+
+    /// The frame as a data frame to decode; `None` for a remote or error
+    /// frame, which carries no message data.
+    pub fn data_frame(&self) -> Option<CanFrame> {
+        match self.kind {
+            FrameKind::Data => CanFrame::new(self.id, self.extended, self.payload()),
+            FrameKind::Remote | FrameKind::Error => None,
+        }
     }
 
     /// Timestamp in microseconds since the epoch (the parser refuses
@@ -75,9 +116,11 @@ pub enum LogError {
     Shape,
     /// The timestamp is not `digits.digits` with 1 to 6 fraction digits.
     Timestamp,
-    /// The ID is not 3 or 8 hex digits, or too large.
+    /// The ID is not 3 or 8 hex digits, or too large, or has flag bits
+    /// other than the error flag.
     Id,
-    /// The data is not an even number of hex digits, or more than 8 bytes.
+    /// The data is not an even number of hex digits, or more than 8 bytes,
+    /// or a remote length above 8, or a remote error frame.
     Data,
     /// A CAN FD frame (`##`), which this codec does not handle.
     CanFd,
@@ -89,9 +132,13 @@ impl fmt::Display for LogError {
             LogError::Shape => "not a candump line: expected `(SECONDS.MICROS) IFACE ID#DATA`",
             LogError::Timestamp => "bad timestamp: expected `(SECONDS.MICROS)`",
             LogError::Id => {
-                "bad CAN ID: expected 3 hex digits (standard) or 8 (extended, < 0x20000000)"
+                "bad CAN ID: expected 3 hex digits (standard, <= 0x7FF) or 8 (extended, \
+                 < 0x20000000; 2xxxxxxx is an error frame)"
             }
-            LogError::Data => "bad data: expected an even number of hex digits, at most 8 bytes",
+            LogError::Data => {
+                "bad data: expected an even number of hex digits, at most 8 bytes, or R \
+                 with a length of 0 to 8 (a remote frame)"
+            }
             LogError::CanFd => "CAN FD frames (`##`) are not supported",
         })
     }
@@ -152,17 +199,23 @@ pub fn parse_line(line: &str) -> Result<LogFrame<'_>, LogError> {
     for b in id_text.bytes() {
         id = (id << 4) | u32::from(hex(b).ok_or(LogError::Id)?);
     }
-    if (extended && id > 0x1FFF_FFFF) || (!extended && id > 0x7FF) {
+    let error_frame = extended && id & !0x1FFF_FFFF == ERROR_FLAG;
+    if error_frame {
+        id &= 0x1FFF_FFFF;
+    } else if (extended && id > 0x1FFF_FFFF) || (!extended && id > 0x7FF) {
         return Err(LogError::Id);
     }
     let mut data = [0u8; MAX_DLC];
-    let (remote, len) = if let Some(r) = rest.strip_prefix('R') {
+    let (kind, len) = if let Some(r) = rest.strip_prefix('R') {
         let len = match r.as_bytes() {
             [] => 0,
             [d] if d.is_ascii_digit() && *d <= b'8' => d - b'0',
             _ => return Err(LogError::Data),
         };
-        (true, len)
+        if error_frame {
+            return Err(LogError::Data);
+        }
+        (FrameKind::Remote, len)
     } else {
         let bytes = rest.as_bytes();
         if bytes.len() % 2 != 0 || bytes.len() > 2 * MAX_DLC {
@@ -173,15 +226,20 @@ pub fn parse_line(line: &str) -> Result<LogFrame<'_>, LogError> {
             let lo = hex(pair[1]).ok_or(LogError::Data)?;
             data[i] = (hi << 4) | lo;
         }
-        (false, (bytes.len() / 2) as u8)
+        let kind = if error_frame {
+            FrameKind::Error
+        } else {
+            FrameKind::Data
+        };
+        (kind, (bytes.len() / 2) as u8)
     };
     Ok(LogFrame {
         seconds,
         micros,
         interface,
         id,
-        extended,
-        remote,
+        extended: extended && !error_frame,
+        kind,
         len,
         data,
     })
@@ -194,12 +252,14 @@ pub fn write_line(f: &mut impl fmt::Write, frame: &LogFrame<'_>) -> fmt::Result 
         "({}.{:06}) {} ",
         frame.seconds, frame.micros, frame.interface
     )?;
-    if frame.extended {
+    if frame.kind == FrameKind::Error {
+        write!(f, "{:08X}#", (frame.id & 0x1FFF_FFFF) | ERROR_FLAG)?;
+    } else if frame.extended {
         write!(f, "{:08X}#", frame.id)?;
     } else {
         write!(f, "{:03X}#", frame.id)?;
     }
-    if frame.remote {
+    if frame.kind == FrameKind::Remote {
         f.write_char('R')?;
         if frame.len > 0 {
             write!(f, "{}", frame.len)?;
@@ -256,8 +316,8 @@ mod tests {
             (1_700_000_000, 123_456, "vcan0")
         );
         assert_eq!(
-            (f.id, f.extended, f.remote, f.len),
-            (0x1F0, false, false, 8)
+            (f.id, f.extended, f.kind, f.len),
+            (0x1F0, false, FrameKind::Data, 8)
         );
         assert_eq!(f.payload(), &[0, 0x11, 0x22, 0x33, 0x44, 0x55, 0x66, 0x77]);
         assert_eq!(f.timestamp_us(), 1_700_000_000_123_456);
@@ -281,13 +341,61 @@ mod tests {
             ("(1.0) vcan0 12#00", Id),
             ("(1.0) vcan0 800#00", Id),
             ("(1.0) vcan0 G23#00", Id),
-            ("(1.0) vcan0 3FFFFFFF#00", Id),
+            // 0x40000000 is not a flag of a candump line (0x20000000, the
+            // error flag, is: 3FFFFFFF is an error frame).
+            ("(1.0) vcan0 7FFFFFFF#00", Id),
             ("(1.0) vcan0 123#0", Data),
             ("(1.0) vcan0 123#0G", Data),
             ("(1.0) vcan0 123#000102030405060708", Data),
             ("(1.0) vcan0 123#R9", Data),
             ("(1.0) vcan0 123##10011", CanFd),
             ("(1.0) vcan0 123", Shape),
+        ] {
+            assert_eq!(parse_line(line), Err(want), "{line:?}");
+        }
+    }
+
+    #[test]
+    fn remote_frames_carry_no_data() {
+        for (line, len) in [
+            ("(1700000000.500000) vcan0 123#R", 0),
+            ("(1700000000.500000) vcan0 123#R4", 4),
+            ("(1700000000.500000) vcan0 1ABCDEF0#R8", 8),
+        ] {
+            let f = parse_line(line).unwrap();
+            assert_eq!((f.kind, f.len), (FrameKind::Remote, len), "{line}");
+            // Never four (or any) zero bytes to decode.
+            assert_eq!(f.payload(), &[] as &[u8], "{line}");
+            assert_eq!(f.data_frame(), None, "{line}");
+            assert_eq!(f.to_string(), line);
+        }
+        let data = parse_line("(1.0) vcan0 123#00000000").unwrap();
+        assert_eq!(data.kind, FrameKind::Data);
+        assert_eq!(
+            data.data_frame(),
+            Some(CanFrame::new(0x123, false, &[0; 4]).unwrap())
+        );
+    }
+
+    #[test]
+    fn error_frames_are_their_own_kind() {
+        let line = "(1700000000.000100) vcan0 20000080#0000000000000000";
+        let f = parse_line(line).unwrap();
+        assert_eq!((f.kind, f.id, f.extended), (FrameKind::Error, 0x80, false));
+        assert_eq!(f.payload(), &[0; 8]);
+        assert_eq!(f.data_frame(), None);
+        assert_eq!(f.to_string(), line);
+        for (line, want) in [
+            // Other flag bits are not a CAN ID.
+            ("(1.0) vcan0 40000123#00", LogError::Id),
+            ("(1.0) vcan0 A0000123#00", LogError::Id),
+            // An error frame is not a remote frame.
+            ("(1.0) vcan0 20000080#R", LogError::Data),
+            // Still at most 8 bytes, and FD is FD.
+            ("(1.0) vcan0 20000080#000000000000000000", LogError::Data),
+            ("(1.0) vcan0 123##1001122", LogError::CanFd),
+            ("(1.0) vcan0 123#R4AB", LogError::Data),
+            ("(1.0) vcan0 123#1122_9", LogError::Data),
         ] {
             assert_eq!(parse_line(line), Err(want), "{line:?}");
         }

@@ -87,16 +87,20 @@ pub enum Reject {
     CounterFrozen,
     /// The counter jumped by more than the tolerance.
     CounterJump,
+    /// A value the frame carries is outside what the receiver accepts (a
+    /// speed beyond its plausible range, or one no f32 can hold).
+    OutOfRange,
 }
 
 impl Reject {
     /// Every reason, in counting order.
-    pub const ALL: [Reject; 5] = [
+    pub const ALL: [Reject; 6] = [
         Reject::UnknownId,
         Reject::WrongDlc,
         Reject::BadChecksum,
         Reject::CounterFrozen,
         Reject::CounterJump,
+        Reject::OutOfRange,
     ];
 
     /// A short name for logs and reports.
@@ -107,6 +111,7 @@ impl Reject {
             Reject::BadChecksum => "bad_checksum",
             Reject::CounterFrozen => "counter_frozen",
             Reject::CounterJump => "counter_jump",
+            Reject::OutOfRange => "out_of_range",
         }
     }
 }
@@ -114,7 +119,7 @@ impl Reject {
 /// Rejected frames by reason, and frames lost according to counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct RejectCounts {
-    counts: [u64; 5],
+    counts: [u64; Reject::ALL.len()],
     /// Frames missing between accepted ones (counter steps of 2 or more).
     pub lost: u64,
 }

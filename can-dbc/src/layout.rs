@@ -15,8 +15,10 @@
 //!   half to even; the two differ only on exact halves.)
 //! - **Clamping** (encode): a value outside the signal's `[min, max]` (when
 //!   the DBC gives a range, i.e. `min < max`) is clamped to it, then the raw
-//!   value is clamped to what the bits can hold; either is reported as
-//!   [`Clamp::Low`] or [`Clamp::High`]. Nothing ever wraps.
+//!   value is clamped to what the bits can hold (for an IEEE float or
+//!   double signal: ±`f32::MAX` / ±`f64::MAX`, never an infinity); either is
+//!   reported as [`Clamp::Low`] or [`Clamp::High`]. Nothing ever wraps. NaN
+//!   and infinities are refused ([`CodecError::NonFinite`]), never encoded.
 //! - **Multiplexing**: one multiplexor signal per message; a multiplexed
 //!   signal decodes to `None` unless the multiplexor holds its value.
 
@@ -79,6 +81,11 @@ pub enum Clamp {
     Low,
     /// Clamped down to the maximum.
     High,
+}
+
+/// The first clamp of an encode is the one reported.
+fn merge(first: Clamp, then: Clamp) -> Clamp {
+    if first == Clamp::None { then } else { first }
 }
 
 /// A codec failure on one frame or value.
@@ -316,37 +323,50 @@ impl SignalLayout {
             }
         }
         let scaled = (v - self.offset) / self.factor;
+        // A physical clamp direction turns around with a negative factor.
+        let (below, above) = if self.factor > 0.0 {
+            (Clamp::Low, Clamp::High)
+        } else {
+            (Clamp::High, Clamp::Low)
+        };
         let raw = match self.kind {
-            ValueKind::Float32 => u64::from((scaled as f32).to_bits()),
-            ValueKind::Float64 => scaled.to_bits(),
+            ValueKind::Float32 | ValueKind::Float64 => {
+                // What the IEEE type holds: beyond it the conversion would
+                // give an infinity (f32), or the division overflowed (f64).
+                let limit = if self.kind == ValueKind::Float32 {
+                    f64::from(f32::MAX)
+                } else {
+                    f64::MAX
+                };
+                let r = if scaled < -limit {
+                    clamp = merge(clamp, below);
+                    -limit
+                } else if scaled > limit {
+                    clamp = merge(clamp, above);
+                    limit
+                } else if scaled.is_nan() {
+                    return Err(CodecError::NonFinite);
+                } else {
+                    scaled
+                };
+                if self.kind == ValueKind::Float32 {
+                    u64::from((r as f32).to_bits())
+                } else {
+                    r.to_bits()
+                }
+            }
             ValueKind::Unsigned | ValueKind::Signed => {
                 let (lo, hi) = self.raw_range();
                 let r = (scaled + 0.5).floor();
-                // A negative factor turns a physical clamp direction around.
-                let (r, c) = if r < lo {
-                    (
-                        lo,
-                        if self.factor > 0.0 {
-                            Clamp::Low
-                        } else {
-                            Clamp::High
-                        },
-                    )
+                let r = if r < lo {
+                    clamp = merge(clamp, below);
+                    lo
                 } else if r > hi {
-                    (
-                        hi,
-                        if self.factor > 0.0 {
-                            Clamp::High
-                        } else {
-                            Clamp::Low
-                        },
-                    )
+                    clamp = merge(clamp, above);
+                    hi
                 } else {
-                    (r, Clamp::None)
+                    r
                 };
-                if clamp == Clamp::None {
-                    clamp = c;
-                }
                 if self.kind == ValueKind::Signed {
                     (r as i64 as u64) & self.mask()
                 } else {

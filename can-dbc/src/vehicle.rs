@@ -15,11 +15,67 @@
 //! fixed grid. A sender polled late (a stalled process) sends each late
 //! message once, not a burst of the missed ones, and goes on with the next
 //! slot of its grid after that time.
+//!
+//! **Values**: a value outside what its signal carries (a speed of 1e39
+//! m/s on a 16-bit signal, or beyond `f32::MAX` on a float one) is clamped
+//! to the signal's range and the clamp reported ([`Encoded::clamped`],
+//! [`SenderStats::clamped`]); a NaN or infinite value is refused
+//! ([`VehicleError::NonFinite`]): that message's frame is not sent (its
+//! counter does not move, as for a dropped frame) and the refusal is
+//! counted ([`SenderStats::refused`]), never sent as some other value (an
+//! unencodable speed used to go out as 0 m/s).
 
 use crate::database::Database;
 use crate::e2e;
 use crate::frame::CanFrame;
+use crate::layout::{Clamp, CodecError};
 use crate::mapping::{Binding, VehicleMapping};
+
+/// Why a vehicle frame was not encoded.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum VehicleError {
+    /// The message index is outside the DBC.
+    #[error("message index {0} is outside the DBC")]
+    UnknownMessage(usize),
+    /// A value is NaN or infinite: the frame is refused, not sent.
+    #[error("{logical}: {value} is not a finite value; the frame is not sent")]
+    NonFinite {
+        /// The logical signal (`rx.speed`).
+        logical: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// The codec refused a value (a payload of the wrong length).
+    #[error("{logical}: {source}")]
+    Codec {
+        /// The logical signal.
+        logical: &'static str,
+        /// What the codec said.
+        source: CodecError,
+    },
+}
+
+/// One encoded vehicle frame and the first value it had to clamp.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Encoded {
+    /// The frame.
+    pub frame: CanFrame,
+    /// The first logical signal clamped to its signal's range, and how.
+    pub clamped: Option<(&'static str, Clamp)>,
+}
+
+/// What the sender did since it was made.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SenderStats {
+    /// Frames sent.
+    pub sent: u64,
+    /// Frames sent with a value clamped to its signal's range.
+    pub clamped: u64,
+    /// Frames refused (a non-finite value): not sent.
+    pub refused: u64,
+    /// The latest refusal.
+    pub last_error: Option<VehicleError>,
+}
 
 /// What the vehicle reports, in the runtime's units.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -82,12 +138,28 @@ pub struct VehicleSender {
     db: Database,
     map: VehicleMapping,
     slots: Vec<Slot>,
+    stats: SenderStats,
 }
 
-fn write_bool(b: &Binding, db: &Database, data: &mut [u8], v: bool) {
-    // Clamping cannot happen for 0 and 1 on a 1-bit signal; a wider or
-    // scaled signal is clamped by the codec, never wrapped.
-    let _ = b.write(db, data, if v { 1.0 } else { 0.0 });
+/// Write one runtime value, keeping the first clamp.
+fn write(
+    b: &Binding,
+    db: &Database,
+    data: &mut [u8],
+    logical: &'static str,
+    value: f64,
+    clamped: &mut Option<(&'static str, Clamp)>,
+) -> Result<(), VehicleError> {
+    if !value.is_finite() {
+        return Err(VehicleError::NonFinite { logical, value });
+    }
+    let c = b
+        .write(db, data, value)
+        .map_err(|source| VehicleError::Codec { logical, source })?;
+    if c != Clamp::None && clamped.is_none() {
+        *clamped = Some((logical, c));
+    }
+    Ok(())
 }
 
 impl VehicleSender {
@@ -103,7 +175,17 @@ impl VehicleSender {
                 counter: 0,
             })
             .collect();
-        VehicleSender { db, map, slots }
+        VehicleSender {
+            db,
+            map,
+            slots,
+            stats: SenderStats::default(),
+        }
+    }
+
+    /// Frames sent, clamped and refused since construction.
+    pub fn stats(&self) -> SenderStats {
+        self.stats
     }
 
     /// The DBC.
@@ -126,8 +208,8 @@ impl VehicleSender {
     }
 
     /// One frame of message `message` carrying `signals`, with this counter
-    /// (and a checksum, wrong when `corrupt`). `None` for a message index
-    /// outside the DBC.
+    /// (and a checksum, wrong when `corrupt`). `None` when
+    /// [`VehicleSender::try_encode`] refuses it.
     pub fn encode(
         &self,
         message: usize,
@@ -135,27 +217,65 @@ impl VehicleSender {
         counter: u8,
         corrupt: bool,
     ) -> Option<CanFrame> {
+        self.try_encode(message, signals, counter, corrupt)
+            .ok()
+            .map(|e| e.frame)
+    }
+
+    /// [`VehicleSender::encode`], saying why a frame is refused (a message
+    /// outside the DBC, a NaN or infinite value) and which value was clamped.
+    pub fn try_encode(
+        &self,
+        message: usize,
+        signals: &VehicleSignals,
+        counter: u8,
+        corrupt: bool,
+    ) -> Result<Encoded, VehicleError> {
         let (db, map) = (&self.db, &self.map);
-        let m = db.messages().get(message)?;
+        let m = db
+            .messages()
+            .get(message)
+            .ok_or(VehicleError::UnknownMessage(message))?;
         let mut data = [0u8; 8];
-        let payload = data.get_mut(..usize::from(m.dlc))?;
+        let payload = data
+            .get_mut(..usize::from(m.dlc))
+            .ok_or(VehicleError::UnknownMessage(message))?;
+        let mut clamped = None;
         if map.speed.message == message {
-            let _ = map.speed.write(db, payload, signals.speed);
+            write(
+                &map.speed,
+                db,
+                payload,
+                "rx.speed",
+                signals.speed,
+                &mut clamped,
+            )?;
         }
         let pressed = [
-            signals.brake_pedal,
-            signals.accel_pedal,
-            signals.steer_override,
+            ("rx.brake_pedal", signals.brake_pedal),
+            ("rx.accel_pedal", signals.accel_pedal),
+            ("rx.steer_override", signals.steer_override),
         ];
-        for (b, v) in map.overrides().iter().zip(pressed) {
+        for (b, (logical, v)) in map.overrides().iter().zip(pressed) {
             if b.message == message {
-                write_bool(b, db, payload, v);
+                let v = if v { 1.0 } else { 0.0 };
+                write(b, db, payload, logical, v, &mut clamped)?;
             }
         }
         if map.nav_command.message == message
             && let Some(v) = map.nav_value(signals.nav)
         {
-            let _ = map.nav_command.write_dbc(db, payload, v as f64);
+            // The mapping checked at load that the signal holds each value.
+            let c = map
+                .nav_command
+                .write_dbc(db, payload, v as f64)
+                .map_err(|source| VehicleError::Codec {
+                    logical: "rx.nav_command",
+                    source,
+                })?;
+            if c != Clamp::None && clamped.is_none() {
+                clamped = Some(("rx.nav_command", c));
+            }
         }
         e2e::protect(m, payload, counter);
         if corrupt && let Some(ci) = m.checksum {
@@ -164,7 +284,9 @@ impl VehicleSender {
                 *b ^= 0x5A;
             }
         }
-        CanFrame::new(m.id, m.extended, payload)
+        let frame = CanFrame::new(m.id, m.extended, payload)
+            .ok_or(VehicleError::UnknownMessage(message))?;
+        Ok(Encoded { frame, clamped })
     }
 
     fn send(&mut self, slot: usize, signals: &VehicleSignals, tamper: Tamper) -> Option<CanFrame> {
@@ -172,11 +294,23 @@ impl VehicleSender {
         if tamper.drop {
             return None;
         }
-        let f = self.encode(s.message, signals, s.counter, tamper.corrupt_checksum);
-        if !tamper.freeze_counter {
-            self.slots[slot].counter = s.counter.wrapping_add(1);
+        match self.try_encode(s.message, signals, s.counter, tamper.corrupt_checksum) {
+            Ok(e) => {
+                if !tamper.freeze_counter {
+                    self.slots[slot].counter = s.counter.wrapping_add(1);
+                }
+                self.stats.sent += 1;
+                if e.clamped.is_some() {
+                    self.stats.clamped += 1;
+                }
+                Some(e.frame)
+            }
+            Err(e) => {
+                self.stats.refused += 1;
+                self.stats.last_error = Some(e);
+                None
+            }
         }
-        f
     }
 
     /// Every message due at `now` (µs): its frame, with `tamper(message)`
@@ -371,5 +505,95 @@ mod tests {
         assert_eq!(e2e::checksum_ok(&m, got[2].payload()), Some(true));
         let f = s.frame_now(speed, &sig).unwrap();
         assert_eq!(e2e::counter(&m, f.payload()), Some(2));
+    }
+
+    #[test]
+    fn out_of_range_speeds_clamp_with_a_report_and_non_finite_ones_are_refused() {
+        let mut s = statedrive();
+        let speed = s.mapping().speed.message;
+        let db = s.database().clone();
+        let read = |f: &CanFrame, s: &VehicleSender| {
+            s.mapping().speed.read(&db, f.payload()).unwrap().unwrap()
+        };
+        // 1e39 m/s on the 16-bit [0, 655.35] signal: its maximum, reported.
+        let fast = VehicleSignals {
+            speed: 1e39,
+            ..VehicleSignals::default()
+        };
+        let e = s.try_encode(speed, &fast, 0, false).unwrap();
+        assert_eq!(e.clamped, Some(("rx.speed", Clamp::High)));
+        assert!((read(&e.frame, &s) - 655.35).abs() < 1e-9);
+        // NaN and infinities: refused, never 0 m/s on the bus.
+        for bad in [
+            f64::NAN,
+            f64::INFINITY,
+            f64::from(f32::MAX) * 10.0 * f64::INFINITY,
+        ] {
+            let sig = VehicleSignals {
+                speed: bad,
+                ..VehicleSignals::default()
+            };
+            assert!(matches!(
+                s.try_encode(speed, &sig, 0, false),
+                Err(VehicleError::NonFinite {
+                    logical: "rx.speed",
+                    ..
+                })
+            ));
+            assert_eq!(s.encode(speed, &sig, 0, false), None);
+        }
+        // Scheduled: the speed frame is not sent, the others are; counted.
+        let inf = VehicleSignals {
+            speed: f64::INFINITY,
+            ..VehicleSignals::default()
+        };
+        let mut ids = Vec::new();
+        s.poll(0, &inf, |_| Tamper::default(), &mut |f| ids.push(f.id));
+        assert_eq!(ids, [0x1A4, 0x1B0]);
+        let st = s.stats();
+        assert_eq!((st.sent, st.clamped, st.refused), (2, 0, 1));
+        s.poll(10_000, &fast, |_| Tamper::default(), &mut |f| {
+            ids.push(f.id)
+        });
+        assert_eq!(s.stats().clamped, 1);
+        // The refused frame did not step the counter: 0 went out at 10 ms.
+        let f = s.frame_now(speed, &VehicleSignals::default()).unwrap();
+        assert_eq!(e2e::counter(&db.messages()[speed], f.payload()), Some(1));
+    }
+
+    #[test]
+    fn a_speed_beyond_f32_on_a_float_signal_clamps_instead_of_infinity() {
+        let dbc = crate::STATEDRIVE_DBC
+            .replace(
+                "BO_ 416 VEHICLE_SPEED: 4 VEHICLE",
+                "BO_ 416 VEHICLE_SPEED: 8 VEHICLE",
+            )
+            .replace(
+                "SG_ SPEED : 16|16@1+ (0.01,0) [0|655.35]",
+                "SG_ SPEED : 32|32@1- (1,0) [0|0]",
+            )
+            .replace(
+                "VAL_ 432 COMMAND",
+                "SIG_VALTYPE_ 416 SPEED : 1;\nVAL_ 432 COMMAND",
+            );
+        let s = sender(&dbc, crate::STATEDRIVE_MAPPING);
+        let speed = s.mapping().speed.message;
+        assert_eq!(
+            s.database().messages()[speed].signals[s.mapping().speed.signal].kind,
+            crate::layout::ValueKind::Float32
+        );
+        let sig = VehicleSignals {
+            speed: 1e39,
+            ..VehicleSignals::default()
+        };
+        let e = s.try_encode(speed, &sig, 0, false).unwrap();
+        assert_eq!(e.clamped, Some(("rx.speed", Clamp::High)));
+        let v = s
+            .mapping()
+            .speed
+            .read(s.database(), e.frame.payload())
+            .unwrap()
+            .unwrap();
+        assert_eq!(v, f64::from(f32::MAX));
     }
 }

@@ -166,7 +166,7 @@ fn checksum_and_counter_on_transmit_and_receive() {
     let (_, o) = db.by_name("DRIVER_OVERRIDES").unwrap();
     let data = [0u8, 0x13, 0x01, 0x00];
     assert_ne!(e2e::checksum(m, &data), e2e::checksum(o, &data));
-    assert_eq!(Reject::ALL.len(), 5);
+    assert_eq!(Reject::ALL.len(), 6);
     // A message without a checksum or counter has no verdict and no value.
     let hard = hard();
     let (_, plain) = hard.by_name("SIGNED_WIDTHS").unwrap();
@@ -235,6 +235,187 @@ fn unsupported_dbcs_are_refused_naming_message_and_signal() {
         let e = layout_err(&format!("{head}{body}")).to_string();
         assert!(e.contains(want), "expected {want:?}, got {e:?}");
     }
+}
+
+#[test]
+fn cycle_times_honour_the_attribute_range_and_the_runtimes_bounds() {
+    let head = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n\
+                BO_ 416 SPEED: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\n";
+    let with = |def: &str, attrs: &str| format!("{head}{def}\n{attrs}\n");
+    let declared = "BA_DEF_ BO_ \"GenMsgCycleTime\" INT 0 65535;";
+    let undeclared = "BA_DEF_ BO_ \"GenMsgCycleTime\" INT 0 0;";
+    // Accepted: inside both ranges; 0 is "not given" (the default cycle).
+    let db = Database::parse(&with(declared, "BA_ \"GenMsgCycleTime\" BO_ 416 20;")).unwrap();
+    assert_eq!(db.messages()[0].cycle_time_ms, Some(20));
+    let db = Database::parse(&with(declared, "BA_ \"GenMsgCycleTime\" BO_ 416 0;")).unwrap();
+    assert_eq!(db.messages()[0].cycle_time_ms, None);
+    let db = Database::parse(&with(
+        declared,
+        "BA_DEF_DEF_ \"GenMsgCycleTime\" 50;\nBA_ \"GenMsgCycleTime\" BO_ 416 0;",
+    ))
+    .unwrap();
+    assert_eq!(db.messages()[0].cycle_time_ms, Some(50));
+    for (text, want) in [
+        // Outside the BA_DEF_ range: message, attribute, value and range named.
+        (
+            with(declared, "BA_ \"GenMsgCycleTime\" BO_ 416 70000;"),
+            "message SPEED: GenMsgCycleTime 70000 is outside the attribute's declared range [0, 65535]",
+        ),
+        (
+            with(declared, "BA_DEF_DEF_ \"GenMsgCycleTime\" 70000;"),
+            "attribute GenMsgCycleTime: default (BA_DEF_DEF_): GenMsgCycleTime 70000 is outside the attribute's declared range [0, 65535]",
+        ),
+        (
+            with(declared, "BA_ \"GenMsgCycleTime\" BO_ 416 -5;"),
+            "outside the attribute's declared range [0, 65535]",
+        ),
+        // Without a declared range, the runtime's own bounds.
+        (
+            with(undeclared, "BA_ \"GenMsgCycleTime\" BO_ 416 4294967295;"),
+            "message SPEED: GenMsgCycleTime 4294967295 ms is outside the cycle times the runtime supports, 1..=10000 ms",
+        ),
+        (
+            with(declared, "BA_ \"GenMsgCycleTime\" BO_ 416 20000;"),
+            "GenMsgCycleTime 20000 ms is outside the cycle times the runtime supports, 1..=10000 ms",
+        ),
+        (
+            with(undeclared, "BA_ \"GenMsgCycleTime\" BO_ 416 12.5;"),
+            "GenMsgCycleTime 12.5 ms is outside",
+        ),
+        (
+            with(undeclared, "BA_ \"GenMsgCycleTime\" BO_ 416 \"fast\";"),
+            "GenMsgCycleTime \"fast\" is not a number",
+        ),
+        (
+            with(
+                undeclared,
+                "BA_ \"GenMsgCycleTime\" BO_ 416 10;\nBA_ \"GenMsgCycleTime\" BO_ 416 20;",
+            ),
+            "message SPEED: GenMsgCycleTime is given twice",
+        ),
+    ] {
+        let e = layout_err(&text).to_string();
+        assert!(e.contains(want), "expected {want:?}, got {e:?}");
+    }
+}
+
+#[test]
+fn overlapping_and_duplicate_signals_and_messages_are_refused() {
+    let head = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n";
+    for (body, want) in [
+        (
+            "BO_ 1 M: 8 A\n SG_ SPEED : 16|16@1+ (1,0) [0|0] \"\" A\n SG_ X : 20|4@1+ (1,0) [0|0] \"\" A\n",
+            "message M, signal X: its bits overlap signal SPEED (payload bit 20, byte 2 bit 4)",
+        ),
+        (
+            // Motorola 7|16 covers bytes 0 and 1; Intel 8|1 is byte 1 bit 0.
+            "BO_ 1 M: 8 A\n SG_ MOT : 7|16@0+ (1,0) [0|0] \"\" A\n SG_ BIT : 8|1@1+ (1,0) [0|0] \"\" A\n",
+            "signal BIT: its bits overlap signal MOT",
+        ),
+        (
+            // A multiplexed signal overlapping a plain one is present with it.
+            "BO_ 1 M: 8 A\n SG_ MUX M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ P m0 : 2|4@1+ (1,0) [0|0] \"\" A\n",
+            "signal P: its bits overlap signal MUX",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ MUX M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ A m1 : 8|8@1+ (1,0) [0|0] \"\" A\n SG_ B m1 : 12|8@1+ (1,0) [0|0] \"\" A\n",
+            "signal B: its bits overlap signal A",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n SG_ X : 8|8@1+ (1,0) [0|0] \"\" A\n",
+            "message M, signal X: defined twice in the message",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\nBO_ 2 M: 8 A\n SG_ Y : 0|8@1+ (1,0) [0|0] \"\" A\n",
+            "message M: the name is used twice (IDs 0x1 and 0x2)",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ P m0 : 8|8@1+ (1,0) [0|0] \"\" A\n",
+            "signal P: multiplexed, but the message has no multiplexor",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ A M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ B M : 4|4@1+ (1,0) [0|0] \"\" A\n",
+            "signal B: a second multiplexor",
+        ),
+    ] {
+        let e = layout_err(&format!("{head}{body}")).to_string();
+        assert!(e.contains(want), "expected {want:?}, got {e:?}");
+    }
+    // Signals of different pages may share bits (the hard-case DBC's MUXED).
+    let db = hard();
+    let (_, muxed) = db.by_name("MUXED").unwrap();
+    assert!(muxed.multiplexor.is_some());
+    // Standard and extended IDs are different messages.
+    let two = format!(
+        "{head}BO_ 1 S: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\nBO_ 2147483649 E: 8 A\n SG_ Y : 0|8@1+ (1,0) [0|0] \"\" A\n"
+    );
+    assert_eq!(Database::parse(&two).unwrap().messages().len(), 2);
+}
+
+#[test]
+fn a_dbc_text_over_the_limit_is_refused_before_parsing() {
+    use statedrive_can::database::MAX_DBC_BYTES;
+    let big = " ".repeat(MAX_DBC_BYTES + 1);
+    assert_eq!(
+        Database::parse(&big),
+        Err(DbcError::TooLarge {
+            bytes: MAX_DBC_BYTES + 1,
+            limit: MAX_DBC_BYTES
+        })
+    );
+    assert!(
+        layout_err(&big)
+            .to_string()
+            .contains("more than the limit of 16777216 bytes")
+    );
+}
+
+#[test]
+fn floats_clamp_to_their_range_and_report_it_never_infinity() {
+    let db = hard();
+    let (_, m) = db.by_name("FLOATS").unwrap();
+    let (f32s, f32m) = (
+        m.signal_index("F32").unwrap(),
+        m.signal_index("F32M").unwrap(),
+    );
+    let mut data = [0u8; 8];
+    for (i, value, clamp, back) in [
+        (f32s, 1e300, Clamp::High, f64::from(f32::MAX)),
+        (f32s, -1e300, Clamp::Low, -f64::from(f32::MAX)),
+        (f32s, 1e39, Clamp::High, f64::from(f32::MAX)),
+        (f32s, 3.5, Clamp::None, 3.5),
+        // factor 2, offset 1: the raw float is (v - 1) / 2.
+        (f32m, 1e300, Clamp::High, f64::from(f32::MAX) * 2.0 + 1.0),
+    ] {
+        assert_eq!(m.encode_signal(&mut data, i, value), Ok(clamp), "{value}");
+        let got = m.decode_signal(i, &data).unwrap().unwrap();
+        assert!(got.is_finite(), "{value} encoded as {got}");
+        assert_eq!(got, back, "{value}");
+    }
+    for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+        assert_eq!(
+            m.encode_signal(&mut data, f32s, bad),
+            Err(CodecError::NonFinite)
+        );
+    }
+    // A double whose raw value overflows (a tiny factor) clamps too.
+    let text = include_str!("../tests_hard_cases.dbc")
+        .replace("SG_ F64 : 0|64@1- (1,0)", "SG_ F64 : 0|64@1- (1e-300,0)");
+    let db = Database::parse(&text).unwrap();
+    let (_, m) = db.by_name("DOUBLE").unwrap();
+    let mut data = [0u8; 8];
+    assert_eq!(m.encode_signal(&mut data, 0, 1e300), Ok(Clamp::High));
+    assert!(m.decode_signal(0, &data).unwrap().unwrap().is_finite());
+    // A DBC range clamps first, as for integers.
+    let text = include_str!("../tests_hard_cases.dbc").replace(
+        "SG_ F32 : 0|32@1- (1,0) [0|0]",
+        "SG_ F32 : 0|32@1- (1,0) [-5|5]",
+    );
+    let db = Database::parse(&text).unwrap();
+    let (_, m) = db.by_name("FLOATS").unwrap();
+    let mut data = [0u8; 8];
+    assert_eq!(m.encode_signal(&mut data, 0, 1e300), Ok(Clamp::High));
+    assert_eq!(m.decode_signal(0, &data).unwrap(), Some(5.0));
 }
 
 /// A physical value on the signal's raw grid, drawn from the raw range.

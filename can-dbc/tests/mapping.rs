@@ -135,3 +135,202 @@ fn bad_mappings_name_the_logical_signal() {
     );
     assert!(VehicleMapping::parse("not toml = = =", &db).is_err());
 }
+
+/// The binding error of a mapping (text) on a DBC (text), or a panic.
+fn binding_error(dbc: &str, map: &str) -> (String, String) {
+    let db = Database::parse(dbc).unwrap();
+    match VehicleMapping::parse(map, &db) {
+        Err(MappingError::Binding { logical, problem }) => (logical, problem),
+        other => panic!("expected a binding error, got {other:?}"),
+    }
+}
+
+/// The statedrive mapping with one binding's lines replaced.
+fn rebind(section: &str, message: &str, signal: &str, extra: &str) -> String {
+    let start = STATEDRIVE_MAP.find(&format!("[{section}]")).unwrap();
+    let end = STATEDRIVE_MAP[start + 1..]
+        .find("\n[")
+        .map_or(STATEDRIVE_MAP.len(), |i| start + 1 + i);
+    format!(
+        "{}[{section}]\nmessage = \"{message}\"\nsignal = \"{signal}\"\n{extra}\n{}",
+        &STATEDRIVE_MAP[..start],
+        &STATEDRIVE_MAP[end..]
+    )
+}
+
+#[test]
+fn bindings_are_checked_for_meaning_not_only_names() {
+    let nav = "values = { follow_lane = 2, left = 3, right = 4, straight = 5 }";
+    let cases: Vec<(String, String, &str, &str)> = vec![
+        // Direction: the vehicle does not send what the runtime transmits.
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("rx.speed", "DRIVE_COMMAND", "STEER", ""),
+            "rx.speed",
+            "message DRIVE_COMMAND is one the runtime transmits (it carries the drive command)",
+        ),
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("rx.brake_pedal", "RUNTIME_STATUS", "FAULTS", ""),
+            "rx.brake_pedal",
+            "message RUNTIME_STATUS is one the runtime transmits (it carries the status)",
+        ),
+        // Counters and checksums belong to the E2E layer.
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("tx.steer", "DRIVE_COMMAND", "COUNTER", ""),
+            "tx.steer",
+            "signal COUNTER of DRIVE_COMMAND is the message's counter",
+        ),
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("rx.speed", "VEHICLE_SPEED", "CHECKSUM", ""),
+            "rx.speed",
+            "is the message's checksum",
+        ),
+        // One binding per signal.
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("tx.brake", "DRIVE_COMMAND", "THROTTLE", ""),
+            "tx.brake",
+            "signal THROTTLE of DRIVE_COMMAND is already bound to tx.throttle",
+        ),
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("rx.accel_pedal", "DRIVER_OVERRIDES", "BRAKE_PEDAL", ""),
+            "rx.accel_pedal",
+            "already bound to rx.brake_pedal",
+        ),
+        // The status group in the drive command's message.
+        (
+            STATEDRIVE_DBC.into(),
+            [
+                ("tx.guard_state", "STOP_VEHICLE"),
+                ("tx.faults", "STOP_PEDESTRIAN"),
+                ("tx.tick_latency", "STOP_TRAFFIC_LIGHT"),
+                ("tx.deadline_misses", "ENGAGED"),
+            ]
+            .iter()
+            .fold(STATEDRIVE_MAP.to_string(), |text, (section, signal)| {
+                let start = text.find(&format!("[{section}]")).unwrap();
+                let end = text[start + 1..]
+                    .find("\n[")
+                    .map_or(text.len(), |i| start + 1 + i);
+                format!(
+                    "{}[{section}]\nmessage = \"DRIVE_COMMAND\"\nsignal = \"{signal}\"\n{}",
+                    &text[..start],
+                    &text[end..]
+                )
+            }),
+            "tx.guard_state",
+            "the status signals must be in another message than the drive command's (both are in DRIVE_COMMAND)",
+        ),
+        // The navigation values.
+        (
+            STATEDRIVE_DBC.into(),
+            STATEDRIVE_MAP.replace("left = 3,", "left = 2,"),
+            "rx.nav_command.values",
+            "follow_lane and left both have value 2",
+        ),
+        (
+            STATEDRIVE_DBC.into(),
+            STATEDRIVE_MAP.replace("left = 3,", "left = 300,"),
+            "rx.nav_command.values",
+            "left = 300 is not a value signal COMMAND of NAV_COMMAND holds (8 unsigned bits, raw 0..=255",
+        ),
+        (
+            // Inside the bits but outside the DBC's [2, 5].
+            STATEDRIVE_DBC.into(),
+            STATEDRIVE_MAP.replace("left = 3,", "left = 7,"),
+            "rx.nav_command.values",
+            "left = 7 is not a value signal COMMAND of NAV_COMMAND holds (8 unsigned bits, raw 0..=255, factor 1 / offset 0, range [2, 5])",
+        ),
+        (
+            STATEDRIVE_DBC.into(),
+            STATEDRIVE_MAP.replace(", straight = 5", ""),
+            "rx.nav_command.values",
+            "missing command \"straight\"",
+        ),
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("tx.steer", "DRIVE_COMMAND", "STEER", nav),
+            "tx.steer",
+            "`values` is only for rx.nav_command",
+        ),
+        // Ranges: what the signal carries must cover the runtime's range.
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("tx.steer", "DRIVE_COMMAND", "STEER", "scale = 0.5"),
+            "tx.steer",
+            "signal STEER of DRIVE_COMMAND carries [-0.5, 0.5] in the runtime's units",
+        ),
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("tx.throttle", "DRIVE_COMMAND", "THROTTLE", "offset = 0.5"),
+            "tx.throttle",
+            "must cover [0, 1]",
+        ),
+        (
+            STATEDRIVE_DBC.into(),
+            rebind("rx.speed", "VEHICLE_SPEED", "SPEED", "offset = 1"),
+            "rx.speed",
+            "the runtime's value must hold 0",
+        ),
+        (
+            // A 12-bit fault field would clamp the 16 fault bits.
+            STATEDRIVE_DBC.replace(
+                "SG_ FAULTS : 16|16@1+ (1,0) [0|65535]",
+                "SG_ FAULTS : 16|12@1+ (1,0) [0|4095]",
+            ),
+            STATEDRIVE_MAP.into(),
+            "tx.faults",
+            "carries [0, 4095] in the runtime's units",
+        ),
+        (
+            // The DBC's range says [0, 1], the bits hold less.
+            STATEDRIVE_DBC.replace(
+                "SG_ BRAKE : 48|16@1+ (0.0001,0) [0|1]",
+                "SG_ BRAKE : 48|12@1+ (0.0001,0) [0|1]",
+            ),
+            STATEDRIVE_MAP.into(),
+            "tx.brake",
+            "carries [0, 0.4095] in the runtime's units",
+        ),
+        (
+            // The runtime does not set a multiplexor.
+            STATEDRIVE_DBC.replace("SG_ ENGAGED : 12|1@1+", "SG_ ENGAGED M : 12|1@1+"),
+            STATEDRIVE_MAP.into(),
+            "tx.engaged",
+            "is multiplexed or the multiplexor",
+        ),
+    ];
+    for (dbc, map, logical, problem) in cases {
+        let (l, p) = binding_error(&dbc, &map);
+        assert_eq!(l, logical, "{p}");
+        assert!(
+            p.contains(problem),
+            "{logical}: expected {problem:?}, got {p:?}"
+        );
+    }
+}
+
+#[test]
+fn a_wrong_type_names_the_key_and_a_huge_mapping_is_refused() {
+    let db = Database::parse(STATEDRIVE_DBC).unwrap();
+    let text = rebind("tx.steer", "DRIVE_COMMAND", "STEER", "scale = \"x\"");
+    let e = VehicleMapping::parse(&text, &db).unwrap_err();
+    assert!(
+        matches!(e, MappingError::Parse(ref s) if s.starts_with("tx.steer.scale: ")),
+        "{e}"
+    );
+    let big = format!(
+        "{STATEDRIVE_MAP}\n#{}",
+        "x".repeat(statedrive_can::mapping::MAX_MAPPING_BYTES)
+    );
+    assert!(matches!(
+        VehicleMapping::parse(&big, &db),
+        Err(MappingError::TooLarge { .. })
+    ));
+    // Both shipped mappings pass every check (both() unwraps them).
+    assert_eq!(both().len(), 2);
+}

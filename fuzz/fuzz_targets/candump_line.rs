@@ -15,6 +15,14 @@ fuzz_target!(|data: &[u8]| {
         assert_eq!(back.id, frame.id);
         assert_eq!(back.payload(), frame.payload());
         assert_eq!(back.timestamp_us(), frame.timestamp_us());
-        assert_eq!((back.extended, back.remote, back.len), (frame.extended, frame.remote, frame.len));
+        assert_eq!(
+            (back.extended, back.kind, back.len),
+            (frame.extended, frame.kind, frame.len)
+        );
+        // Only a data frame is decoded as data.
+        assert_eq!(
+            frame.data_frame().is_some(),
+            frame.kind == statedrive_can::candump::FrameKind::Data
+        );
     }
 });

@@ -15,7 +15,8 @@ fuzz_target!(|data: &[u8]| {
     for m in db.messages() {
         let mut payload = vec![0xA5u8; usize::from(m.dlc)];
         let mut out = vec![None; m.signals.len()];
-        m.decode(&payload, &mut out).expect("a loaded layout decodes its own DLC");
+        m.decode(&payload, &mut out)
+            .expect("a loaded layout decodes its own DLC");
         for i in 0..m.signals.len() {
             let _ = m.encode_signal(&mut payload, i, 1.0);
         }

@@ -17,6 +17,8 @@
 //!   episodes, real-time set-up and the fixed heap;
 //! - [`runtime`]: the loop, [`Runtime`], driven by a caller's clock
 //!   (`poll(clock)` / `poll_at()`), which every binary and test drives;
+//! - [`files`]: the one way a command reads a file it was given (regular
+//!   files only, the size checked first, never blocking on a FIFO);
 //! - [`sim`] (feature `sim`, not in the vehicle binary): the vehicle
 //!   simulator of the HIL tests and the test doubles.
 //!
@@ -30,6 +32,7 @@
 #![deny(unsafe_code)]
 
 pub mod control;
+pub mod files;
 pub mod io;
 pub mod model;
 pub mod runtime;

@@ -19,7 +19,9 @@
 //! - without a new frame, the last frame is ticked again once it is stale
 //!   (older than the camera timeout), then every drive period, so the guard
 //!   sees the stale camera and its soft-disable ramp moves on;
-//! - before the first camera frame nothing ticks;
+//! - before the first camera frame nothing ticks; once the camera timeout
+//!   has passed since the first poll without one, the status reports
+//!   `camera_stale` (a camera that never starts is a fault, not silence);
 //! - the drive command (the latest guarded one) goes out every drive period
 //!   of the DBC (`DRIVE_COMMAND`, 50 ms), from the first tick on, and the
 //!   status heartbeat every status period (100 ms) from the first poll on,
@@ -121,6 +123,9 @@ pub struct TxStats {
     /// Frames that could not be encoded (a DBC whose message cannot hold the
     /// mapped signals; never with a loaded mapping).
     pub encode_failures: u64,
+    /// Frames sent with a value clamped to its signal's range (a tick
+    /// latency beyond its signal; never a command, which the guard bounds).
+    pub clamped_frames: u64,
 }
 
 /// The runtime loop around one policy.
@@ -146,6 +151,7 @@ pub struct Runtime<P: Policy> {
     faults: Faults,
     last_latency_us: u64,
     warmup_reported: bool,
+    first_poll_us: Option<u64>,
 }
 
 impl<P: Policy> Runtime<P> {
@@ -186,6 +192,7 @@ impl<P: Policy> Runtime<P> {
             faults: Faults::NONE,
             last_latency_us: 0,
             warmup_reported: false,
+            first_poll_us: None,
         }
     }
 
@@ -299,6 +306,12 @@ impl<P: Policy> Runtime<P> {
             out.tick = Some(t);
         }
         let now = now_us(clock);
+        let first_poll = *self.first_poll_us.get_or_insert(now);
+        if self.frame_at_us.is_none()
+            && now.saturating_sub(first_poll) > self.rx.timeouts().camera_us
+        {
+            self.faults = self.faults.with(Faults::CAMERA_STALE);
+        }
         let (db, map) = (self.rx.database(), self.rx.mapping());
         if let Some(cmd) = self.command
             && self.drive.due(now)
@@ -357,6 +370,12 @@ impl<P: Policy> Runtime<P> {
         self.mode
     }
 
+    /// The faults the status reports: the last tick's, or `camera_stale`
+    /// when no camera frame has come within the camera timeout.
+    pub fn faults(&self) -> Faults {
+        self.faults
+    }
+
     /// The drive command's and the status's periods, µs (from the DBC).
     pub fn tx_periods_us(&self) -> (u64, u64) {
         (self.drive.period_us, self.status.period_us)
@@ -371,6 +390,7 @@ impl<P: Policy> Runtime<P> {
     pub fn tx_stats(&self) -> TxStats {
         TxStats {
             skipped_slots: self.drive.skipped + self.status.skipped,
+            clamped_frames: self.tx.clamped,
             ..self.stats
         }
     }

@@ -156,3 +156,109 @@ pub fn copy_dir(src: &Path, dst: &Path) {
         }
     }
 }
+
+/// A copy of the seed-11 bundle in the scratch folder, to damage.
+pub fn copy_bundle(name: &str) -> PathBuf {
+    let dst = scratch().join(name);
+    copy_dir(bundle(), &dst);
+    dst
+}
+
+/// Edit a bundle's manifest as JSON.
+pub fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    let path = dir.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    f(&mut m);
+    std::fs::write(path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+}
+
+/// Make the manifest's size and sha256 of `rel` those of the file now there.
+pub fn rehash(dir: &Path, rel: &str) {
+    use sha2::Digest;
+    let bytes = std::fs::read(dir.join(rel)).unwrap();
+    let digest = hex::encode(sha2::Sha256::digest(&bytes));
+    edit_manifest(dir, |m| {
+        m["files"][rel]["sha256"] = digest.into();
+        m["files"][rel]["bytes"] = bytes.len().into();
+    });
+}
+
+/// `statedrive check-bundle DIR`: whether it passed, and its stderr.
+pub fn check_bundle(dir: &Path) -> (bool, String) {
+    let out = statedrive().arg("check-bundle").arg(dir).output().unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Run `cmd` for at most `limit`; its exit status (`None`: still running
+/// at the limit, then killed), stdout and stderr.
+pub fn run_with_limit(
+    cmd: &mut Command,
+    limit: std::time::Duration,
+) -> (Option<std::process::ExitStatus>, String, String) {
+    use std::io::Read;
+    use std::process::Stdio;
+    let mut child = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break Some(s);
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let mut out = String::new();
+    let mut err = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    (status, out, err)
+}
+
+/// Make a FIFO at `path`.
+pub fn mkfifo(path: &Path) {
+    let status = Command::new("mkfifo").arg(path).status().unwrap();
+    assert!(status.success(), "mkfifo {}", path.display());
+}
+
+/// Every frame of `message` (default DBC) in a candump log, as the values
+/// of `signals`; every line must parse.
+pub fn logged(log: &str, message: &str, signals: &[&str]) -> Vec<Vec<f64>> {
+    let db = statedrive_can::database::Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
+    let (_, m) = db.by_name(message).unwrap();
+    log.lines()
+        .map(|l| statedrive_can::candump::parse_line(l).unwrap())
+        .filter(|f| f.id == m.id)
+        .map(|f| {
+            signals
+                .iter()
+                .map(|n| {
+                    m.decode_signal(m.signal_index(n).unwrap(), f.payload())
+                        .unwrap()
+                        .unwrap()
+                })
+                .collect()
+        })
+        .collect()
+}

@@ -96,9 +96,12 @@ impl Faults {
     pub const BUS_ERROR: Faults = Faults(1 << 9);
     /// The camera source failed (closed, cut short, wrong size).
     pub const CAMERA_ERROR: Faults = Faults(1 << 10);
+    /// The Command Coherency Module failed to run on the policy's controls,
+    /// so the coherency check could not be made.
+    pub const CCM_ERROR: Faults = Faults(1 << 11);
 
     /// Every fault with its name, in bit order.
-    pub const ALL: [(Faults, &'static str); 11] = [
+    pub const ALL: [(Faults, &'static str); 12] = [
         (Faults::SPEED_STALE, "speed_stale"),
         (Faults::NAV_STALE, "nav_stale"),
         (Faults::OVERRIDES_STALE, "overrides_stale"),
@@ -110,6 +113,7 @@ impl Faults {
         (Faults::DEADLINE_OVERRUN, "deadline_overrun"),
         (Faults::BUS_ERROR, "bus_error"),
         (Faults::CAMERA_ERROR, "camera_error"),
+        (Faults::CCM_ERROR, "ccm_error"),
     ];
 
     /// No fault.

@@ -246,6 +246,7 @@ impl<P: Policy> Controller<P> {
         let mut raw = None;
         let mut policy = None;
         let mut ccm_next_speed = None;
+        let mut health = health;
         if self.policy.has_branch(command) {
             let pin = PolicyInput {
                 frame: input.frame,
@@ -255,10 +256,25 @@ impl<P: Policy> Controller<P> {
             if self.policy.step(&pin, &mut self.out).is_ok() {
                 self.policy_ticks += 1;
                 let o = self.out;
-                ccm_next_speed = self
-                    .policy
-                    .next_speed(o.steer, o.throttle, o.brake, speed)
-                    .ok();
+                // NaN inside the model: tract's Tanh and Sigmoid turn it into a
+                // finite value, so the controls can look fine; the attention
+                // maps' softmax keeps it.
+                if !o
+                    .attention1
+                    .iter()
+                    .chain(&o.attention2)
+                    .all(|v| v.is_finite())
+                {
+                    health = health.with(Faults::NON_FINITE_OUTPUT);
+                }
+                // A CCM that fails is a fault, never a skipped check. (Non-finite
+                // controls are the guard's `non_finite_output`, not the CCM's.)
+                if [o.steer, o.throttle, o.brake].iter().all(|v| v.is_finite()) {
+                    match self.policy.next_speed(o.steer, o.throttle, o.brake, speed) {
+                        Ok(v) => ccm_next_speed = Some(v),
+                        Err(_) => health = health.with(Faults::CCM_ERROR),
+                    }
+                }
                 raw = Some(RawOutput {
                     stop: o.stop,
                     steer: o.steer,

@@ -14,8 +14,11 @@
 //!   for tests and demos, not for the vehicle), decoded by [`RgbImage::load`],
 //!   the runtime's one image reader.
 //!
-//! The source string (`--camera`): `raw:PATH:WxH@FPS` (PATH `-` is stdin),
-//! `png:DIR@FPS`, `episode:DIR` (the episode's own rate).
+//! The source string (`--camera`, [`CameraSpec::parse`]): `raw:PATH:WxH@FPS`
+//! (PATH `-` is stdin), `png:DIR@FPS`, `episode:DIR` (the episode's own
+//! rate); rates lie in [`FPS_RANGE`], sides in 1..=[`MAX_SIDE`]. A FIFO is
+//! opened by the reader thread, never by the loop: one without a writer
+//! cannot block start-up or shutdown.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -27,9 +30,15 @@ use crate::model::preprocess::Frame;
 /// A camera source that cannot be opened or that failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum CameraError {
-    /// The `--camera` text is not a known source.
-    #[error("--camera {0:?}: expected raw:PATH:WxH@FPS, png:DIR@FPS or episode:DIR")]
-    Spec(String),
+    /// The `--camera` text is not a known source, or a number in it is out
+    /// of range.
+    #[error("--camera {spec:?}: {problem}")]
+    Spec {
+        /// The text.
+        spec: String,
+        /// What is wrong.
+        problem: String,
+    },
     /// The source cannot be opened or read.
     #[error("camera {source_name}: {problem}")]
     Source {
@@ -83,8 +92,12 @@ pub struct RawStream {
     name: String,
 }
 
+/// Opens the stream in the reader thread: a FIFO's `open()` blocks until a
+/// writer comes, and must never block the loop (or its signal handling).
+type Opener = Box<dyn FnOnce() -> Result<Box<dyn Read + Send>, String> + Send>;
+
 fn reader_loop(
-    mut input: Box<dyn Read + Send>,
+    open: Opener,
     len: usize,
     pace: Option<Duration>,
     buffers: Arc<[Mutex<Vec<u8>>; 3]>,
@@ -92,6 +105,19 @@ fn reader_loop(
     name: String,
 ) {
     let (lock, cv) = &*shared;
+    let mut input = match open() {
+        Ok(input) => input,
+        Err(problem) => {
+            if let Ok(mut s) = lock.lock() {
+                s.ended = Some(CameraError::Source {
+                    source_name: name,
+                    problem,
+                });
+                cv.notify_all();
+            }
+            return;
+        }
+    };
     let mut seq = 0u64;
     let started = Instant::now();
     loop {
@@ -173,6 +199,16 @@ impl RawStream {
         pace: Option<Duration>,
         name: &str,
     ) -> Result<RawStream, CameraError> {
+        RawStream::spawn(Box::new(move || Ok(input)), width, height, pace, name)
+    }
+
+    fn spawn(
+        open: Opener,
+        width: usize,
+        height: usize,
+        pace: Option<Duration>,
+        name: &str,
+    ) -> Result<RawStream, CameraError> {
         let len = width
             .checked_mul(height)
             .and_then(|n| n.checked_mul(3))
@@ -199,7 +235,7 @@ impl RawStream {
             let (b, s, n) = (Arc::clone(&buffers), Arc::clone(&shared), name.to_string());
             std::thread::Builder::new()
                 .name("camera".into())
-                .spawn(move || reader_loop(input, len, pace, b, s, n))
+                .spawn(move || reader_loop(open, len, pace, b, s, n))
                 .map_err(|e| CameraError::Source {
                     source_name: name.into(),
                     problem: e.to_string(),
@@ -215,7 +251,11 @@ impl RawStream {
         })
     }
 
-    /// Open a raw stream at `path` (`-` for stdin).
+    /// Open a raw stream at `path` (`-` for stdin). A regular file is
+    /// opened here and paced at `fps`; anything else (a FIFO, a device) is
+    /// opened by the reader thread, so a FIFO that has no writer yet leaves
+    /// the loop running (the guard sees no frame: `camera_stale`) and
+    /// answering signals.
     pub fn open(
         path: &str,
         width: usize,
@@ -229,10 +269,24 @@ impl RawStream {
         if path == "-" {
             return RawStream::new(Box::new(std::io::stdin()), width, height, None, "stdin");
         }
-        let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
-        let regular = file.metadata().map(|m| m.is_file()).unwrap_or(false);
-        let pace = (regular && fps > 0.0).then(|| Duration::from_secs_f64(1.0 / fps));
-        RawStream::new(Box::new(file), width, height, pace, path)
+        // stat, never open, here: opening a FIFO blocks.
+        let meta = std::fs::metadata(path).map_err(|e| err(e.to_string()))?;
+        if meta.is_dir() {
+            return Err(err("is a directory".into()));
+        }
+        if meta.is_file() {
+            let fps = check_fps(fps).map_err(err)?;
+            let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
+            let pace = Some(Duration::from_secs_f64(1.0 / fps));
+            return RawStream::new(Box::new(file), width, height, pace, path);
+        }
+        let owned = PathBuf::from(path);
+        let open: Opener = Box::new(move || {
+            std::fs::File::open(&owned)
+                .map(|f| Box::new(f) as Box<dyn Read + Send>)
+                .map_err(|e| e.to_string())
+        });
+        RawStream::spawn(open, width, height, None, path)
     }
 }
 
@@ -301,12 +355,49 @@ impl RgbImage {
     /// Read an image file (PNG; any colour type is converted to RGB24). The
     /// one image decoder of the runtime: camera folders, episodes, replay
     /// and the command line all read frames through it.
+    ///
+    /// The file must be a regular file of at most [`PNG_LIMIT`] bytes, each
+    /// side at most [`MAX_SIDE`] pixels (checked from the header, before
+    /// decoding), and 8 bits per channel: gray, gray + alpha, RGB, RGBA or
+    /// palette (alpha dropped). A 16-bit image is refused: converting it to
+    /// 8 bits is a choice (scale or clip) the training side would have to
+    /// make the same way, so neither side makes it.
     pub fn load(path: &Path) -> Result<RgbImage, CameraError> {
-        let img = image::open(path)
-            .map_err(|e| CameraError::Source {
-                source_name: path.display().to_string(),
-                problem: format!("not a readable image ({e})"),
-            })?
+        use image::ImageDecoder;
+        let fail = |problem: String| CameraError::Source {
+            source_name: path.display().to_string(),
+            problem,
+        };
+        use crate::files::FileError;
+        let bytes = crate::files::read(path, PNG_LIMIT).map_err(|e| {
+            fail(match e {
+                FileError::Io { source, .. } => source.to_string(),
+                FileError::NotRegular { kind, .. } => format!("not a regular file ({kind})"),
+                FileError::TooLarge { bytes, limit, .. } => {
+                    format!("{bytes} bytes, more than the {limit} bytes an image may have")
+                }
+            })
+        })?;
+        let unreadable = |e: image::ImageError| fail(format!("not a readable image ({e})"));
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_SIDE as u32);
+        limits.max_image_height = Some(MAX_SIDE as u32);
+        let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| fail(format!("not a readable image ({e})")))?;
+        reader.limits(limits);
+        let decoder = reader.into_decoder().map_err(unreadable)?;
+        let (w, h) = decoder.dimensions();
+        let color = decoder.color_type();
+        if color.bytes_per_pixel() / color.channel_count() != 1 {
+            return Err(fail(format!(
+                "a {w}x{h} image with {} bits per channel ({color:?}); only 8-bit gray, \
+                 gray + alpha, RGB, RGBA and palette images are read",
+                8 * color.bytes_per_pixel() / color.channel_count()
+            )));
+        }
+        let img = image::DynamicImage::from_decoder(decoder)
+            .map_err(unreadable)?
             .to_rgb8();
         Ok(RgbImage {
             width: img.width() as usize,
@@ -356,9 +447,10 @@ impl PngSequence {
             source_name: dir.display().to_string(),
             problem: "no PNG files".into(),
         })?;
-        if !(fps > 0.0 && fps.is_finite()) {
-            return Err(CameraError::Spec(format!("{}@{fps}", dir.display())));
-        }
+        check_fps(fps).map_err(|problem| CameraError::Source {
+            source_name: dir.display().to_string(),
+            problem,
+        })?;
         let RgbImage { width, height, .. } = RgbImage::load(first)?;
         Ok(PngSequence {
             paths,
@@ -425,25 +517,125 @@ pub fn parse_size(text: &str) -> Option<(usize, usize)> {
     Some((w.parse().ok()?, h.parse().ok()?))
 }
 
+/// Frame rates a source may have, frames per second.
+pub const FPS_RANGE: core::ops::RangeInclusive<f64> = 0.1..=1000.0;
+
+/// The longest side of a frame or image, pixels.
+pub const MAX_SIDE: usize = 8192;
+
+/// The largest PNG file read.
+pub const PNG_LIMIT: u64 = 64 * crate::files::MIB;
+
+/// A frame rate in [`FPS_RANGE`], or what is wrong with it.
+pub fn check_fps(fps: f64) -> Result<f64, String> {
+    if FPS_RANGE.contains(&fps) {
+        Ok(fps)
+    } else {
+        Err(format!(
+            "frame rate {fps:?} is outside [{}, {}] frames per second",
+            FPS_RANGE.start(),
+            FPS_RANGE.end()
+        ))
+    }
+}
+
+/// A `--camera` source, parsed and range-checked, not yet opened.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CameraSpec {
+    /// `raw:PATH:WxH@FPS`: RGB24 frames from a file, FIFO or stdin (`-`).
+    Raw {
+        /// The path, `-` for stdin.
+        path: String,
+        /// Frame width.
+        width: usize,
+        /// Frame height.
+        height: usize,
+        /// The rate a regular file is paced at.
+        fps: f64,
+    },
+    /// `png:DIR@FPS`: a folder of PNGs.
+    Png {
+        /// The folder.
+        dir: PathBuf,
+        /// The rate.
+        fps: f64,
+    },
+    /// `episode:DIR`: an episode's central camera at its own rate.
+    Episode {
+        /// The episode folder.
+        dir: PathBuf,
+    },
+}
+
+impl CameraSpec {
+    /// Parse a `--camera` string; every number is range-checked here, with
+    /// the range in the error. Opens nothing.
+    pub fn parse(spec: &str) -> Result<CameraSpec, CameraError> {
+        let bad = |problem: String| CameraError::Spec {
+            spec: spec.to_string(),
+            problem,
+        };
+        let form = || bad("expected raw:PATH:WxH@FPS, png:DIR@FPS or episode:DIR".into());
+        let fps = |text: &str| {
+            let v: f64 = text
+                .parse()
+                .map_err(|_| bad(format!("frame rate {text:?} is not a number")))?;
+            check_fps(v).map_err(bad)
+        };
+        if let Some(rest) = spec.strip_prefix("raw:") {
+            let (path, geom) = rest.rsplit_once(':').ok_or_else(form)?;
+            let (size, rate) = geom.split_once('@').ok_or_else(form)?;
+            let (width, height) =
+                parse_size(size).ok_or_else(|| bad(format!("frame size {size:?} is not WxH")))?;
+            let sides = 1..=MAX_SIDE;
+            if !(sides.contains(&width) && sides.contains(&height)) {
+                return Err(bad(format!(
+                    "frame size {width}x{height}: each side must be 1 to {MAX_SIDE} pixels"
+                )));
+            }
+            if path.is_empty() {
+                return Err(bad("no path (use - for stdin)".into()));
+            }
+            return Ok(CameraSpec::Raw {
+                path: path.to_string(),
+                width,
+                height,
+                fps: fps(rate)?,
+            });
+        }
+        if let Some(rest) = spec.strip_prefix("png:") {
+            let (dir, rate) = rest.rsplit_once('@').ok_or_else(form)?;
+            return Ok(CameraSpec::Png {
+                dir: PathBuf::from(dir),
+                fps: fps(rate)?,
+            });
+        }
+        if let Some(dir) = spec.strip_prefix("episode:") {
+            return Ok(CameraSpec::Episode {
+                dir: PathBuf::from(dir),
+            });
+        }
+        Err(form())
+    }
+
+    /// Open the source.
+    pub fn open(&self) -> Result<Box<dyn FrameSource>, CameraError> {
+        Ok(match self {
+            CameraSpec::Raw {
+                path,
+                width,
+                height,
+                fps,
+            } => Box::new(RawStream::open(path, *width, *height, *fps)?),
+            CameraSpec::Png { dir, fps } => Box::new(PngSequence::folder(dir, *fps)?),
+            CameraSpec::Episode { dir } => Box::new(PngSequence::episode(dir)?),
+        })
+    }
+}
+
 /// Open the source a `--camera` string names.
 pub fn open(spec: &str) -> Result<Box<dyn FrameSource>, CameraError> {
-    let bad = || CameraError::Spec(spec.to_string());
-    if let Some(rest) = spec.strip_prefix("raw:") {
-        let (path, geom) = rest.rsplit_once(':').ok_or_else(bad)?;
-        let (size, fps) = geom.split_once('@').ok_or_else(bad)?;
-        let (w, h) = parse_size(size).ok_or_else(bad)?;
-        let fps: f64 = fps.parse().map_err(|_| bad())?;
-        return Ok(Box::new(RawStream::open(path, w, h, fps)?));
-    }
-    if let Some(rest) = spec.strip_prefix("png:") {
-        let (dir, fps) = rest.rsplit_once('@').ok_or_else(bad)?;
-        let fps: f64 = fps.parse().map_err(|_| bad())?;
-        return Ok(Box::new(PngSequence::folder(Path::new(dir), fps)?));
-    }
-    if let Some(dir) = spec.strip_prefix("episode:") {
-        return Ok(Box::new(PngSequence::episode(Path::new(dir))?));
-    }
-    Err(bad())
+    CameraSpec::parse(spec)?.open()
 }
 
 #[cfg(test)]

@@ -11,17 +11,25 @@
 //! and checksum). Timeouts are resolved here, once, from the DBC's cycle
 //! times and the config ([`InputTimeouts`]). A message silent for longer
 //! than its timeout resynchronises its counter on the next frame (the
-//! first frame after a gap is not a counter jump). Built at start; per frame
+//! first frame after a gap is not a counter jump). A frame whose speed is
+//! beyond [`SPEED_LIMIT`] (or no f32 can hold it) is rejected like one with
+//! a bad checksum (`out_of_range`), never read as another speed. Built at
+//! start; per frame
 //! nothing allocates, reads a clock (times are passed in) or panics.
 
 use statedrive_can::database::Database;
 use statedrive_can::e2e::{self, CounterCheck, CounterStep, Reject, RejectCounts};
 use statedrive_can::frame::CanFrame;
+use statedrive_can::layout::Clamp;
 use statedrive_can::mapping::{Binding, VehicleMapping};
 
 use crate::control::config::Timeouts;
 use crate::control::guard::{Faults, Mode, SafeCommand};
 use crate::control::{InputTimeouts, Stamped, VehicleInputs};
+
+/// The largest speed (either direction, m/s) a frame may report: beyond it
+/// the frame is rejected (`out_of_range`), like one with a bad checksum.
+pub const SPEED_LIMIT: f32 = 100.0;
 
 /// One row of the RX-check table: a message the runtime reads and how each
 /// of its frames is checked.
@@ -166,7 +174,10 @@ impl RxStore {
     /// resynchronising the counter after a timeout); count it as accepted or
     /// rejected by reason; when accepted, update the inputs it carries.
     pub fn handle(&mut self, frame: &CanFrame, at_us: u64) -> Result<(), Reject> {
-        match self.check(frame, at_us) {
+        match self
+            .check(frame, at_us)
+            .and_then(|row| self.plausible(row, frame))
+        {
             Ok(row) => {
                 self.accepted += 1;
                 let r = &mut self.table[row];
@@ -182,6 +193,20 @@ impl RxStore {
                 Err(reason)
             }
         }
+    }
+
+    /// The row again if the values the frame carries are plausible: a speed
+    /// within [`SPEED_LIMIT`] (a double signal can hold one no f32 can,
+    /// which would reach the guard as infinity and be read as 0 m/s).
+    fn plausible(&self, row: usize, frame: &CanFrame) -> Result<usize, Reject> {
+        let (db, map) = (&self.db, &self.map);
+        if map.speed.message == self.table[row].message
+            && let Ok(Some(v)) = map.speed.read(db, frame.payload())
+            && (v.is_nan() || v.abs() > f64::from(SPEED_LIMIT))
+        {
+            return Err(Reject::OutOfRange);
+        }
+        Ok(row)
     }
 
     /// The frame's row, if the frame passes every check.
@@ -277,6 +302,8 @@ impl Status {
 pub struct TxEncoder {
     drive_counter: u8,
     status_counter: u8,
+    /// Frames sent with a value clamped to its signal's range.
+    pub clamped: u64,
 }
 
 impl Default for TxEncoder {
@@ -285,18 +312,27 @@ impl Default for TxEncoder {
     }
 }
 
-fn encode(db: &Database, bindings: &[Binding], values: &[f64], counter: u8) -> Option<CanFrame> {
+/// One frame of `bindings`' message with `values`, and whether a value was
+/// clamped to its signal's range; `None` when a value cannot be written
+/// (the frame is not sent, rather than sent with that signal at 0).
+fn encode(
+    db: &Database,
+    bindings: &[Binding],
+    values: &[f64],
+    counter: u8,
+) -> Option<(CanFrame, bool)> {
     let mi = bindings.first()?.message;
     let m = &db.messages()[mi];
     let mut data = [0u8; 8];
     let payload = &mut data[..usize::from(m.dlc)];
+    let mut clamped = false;
     for (b, &v) in bindings.iter().zip(values) {
-        // Clamping is reported by the codec; the guard already keeps the
-        // values inside the limits, so it never triggers for commands.
-        let _ = b.write(db, payload, v);
+        // The guard keeps commands inside the limits, so only telemetry
+        // (a tick latency beyond its signal) clamps in practice.
+        clamped |= b.write(db, payload, v).ok()? != Clamp::None;
     }
     e2e::protect(m, payload, counter);
-    CanFrame::new(m.id, m.extended, payload)
+    CanFrame::new(m.id, m.extended, payload).map(|f| (f, clamped))
 }
 
 impl TxEncoder {
@@ -305,6 +341,7 @@ impl TxEncoder {
         TxEncoder {
             drive_counter: 0,
             status_counter: 0,
+            clamped: 0,
         }
     }
 
@@ -328,7 +365,7 @@ impl TxEncoder {
         ];
         let f = encode(db, &map.drive, &values, self.drive_counter);
         self.drive_counter = self.drive_counter.wrapping_add(1);
-        f
+        self.count(f)
     }
 
     /// The status heartbeat frame.
@@ -341,7 +378,13 @@ impl TxEncoder {
         ];
         let f = encode(db, &map.status, &values, self.status_counter);
         self.status_counter = self.status_counter.wrapping_add(1);
-        f
+        self.count(f)
+    }
+
+    fn count(&mut self, f: Option<(CanFrame, bool)>) -> Option<CanFrame> {
+        let (frame, clamped) = f?;
+        self.clamped += u64::from(clamped);
+        Some(frame)
     }
 }
 
@@ -365,6 +408,24 @@ mod tests {
         vehicle
             .encode(rx.mapping().speed.message, &signals, counter, false)
             .unwrap()
+    }
+
+    #[test]
+    fn an_implausible_speed_is_rejected_not_read() {
+        let mut rx = store();
+        let vehicle = VehicleSender::new(rx.database().clone(), rx.mapping().clone());
+        let at = |speed: f64| VehicleSignals {
+            speed,
+            ..VehicleSignals::default()
+        };
+        let m = rx.mapping().speed.message;
+        let ok = vehicle.encode(m, &at(99.0), 0, false).unwrap();
+        assert_eq!(rx.handle(&ok, 1_000), Ok(()));
+        // 150 m/s fits the DBC's 16-bit signal (to 655.35) but no vehicle.
+        let far = vehicle.encode(m, &at(150.0), 1, false).unwrap();
+        assert_eq!(rx.handle(&far, 2_000), Err(Reject::OutOfRange));
+        assert_eq!(rx.inputs().speed.map(|s| s.value), Some(99.0));
+        assert_eq!(rx.rejects.get(Reject::OutOfRange), 1);
     }
 
     #[test]

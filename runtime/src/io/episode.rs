@@ -3,10 +3,13 @@
 //!
 //! Owns reading an episode folder (`CentralRGB_XXXXX.png`,
 //! `measurements_XXXXX.json` numbered from 00000 without gaps, optional
-//! `metadata.json` with `fps`), with the exporter's rules
-//! (`statedrive_export.episode`): `playerMeasurements.forwardSpeed` in m/s,
-//! missing means 0; `directions` 2–5 (0 reads as follow lane); `stop_*` are
-//! CARLA's speed factors (1 = free). Every error names the file and field.
+//! `metadata.json` with `fps` in 0.1–1000), with the exporter's rules
+//! (`statedrive_export.episode`): `playerMeasurements.forwardSpeed` in m/s
+//! within ±100, missing means 0; `directions` an integer 2–5 (0 reads as
+//! follow lane); steer in [−1, 1], throttle and brake in [0, 1]; `stop_*`
+//! are CARLA's speed factors (1 = free). Each JSON file is a regular file of
+//! at most 1 MiB ([`crate::files`]). Every error names the file and field,
+//! with the range where a number is out of it.
 //! Start-up I/O only; nothing here runs on the tick.
 
 use std::path::{Path, PathBuf};
@@ -79,8 +82,61 @@ fn number(d: &Value, key: &str, path: &Path, default: Option<f64>) -> Result<f64
                 Err(err(format!("field '{key}' is not finite")))
             }
         }
-        Some(other) => Err(err(format!("field '{key}' is not a number ({other})"))),
+        Some(other) => Err(err(format!(
+            "field '{key}' is not a number (a JSON {})",
+            match other {
+                Value::Null => "null",
+                Value::Bool(_) => "boolean",
+                Value::String(_) => "string",
+                Value::Array(_) => "array",
+                _ => "object",
+            }
+        ))),
     }
+}
+
+/// A number in `[lo, hi]` (the range is in the error).
+fn ranged(
+    d: &Value,
+    key: &str,
+    path: &Path,
+    default: Option<f64>,
+    (lo, hi): (f64, f64),
+) -> Result<f64, EpisodeError> {
+    let v = number(d, key, path, default)?;
+    if (lo..=hi).contains(&v) {
+        Ok(v)
+    } else {
+        Err(EpisodeError::Field {
+            path: path.to_path_buf(),
+            problem: format!("field '{key}' is {v:?}, outside [{lo}, {hi}]"),
+        })
+    }
+}
+
+/// The recorded speed's range, m/s (CARLA reports reversing as negative).
+pub const SPEED_RANGE: (f64, f64) = (-100.0, 100.0);
+
+/// The largest `metadata.json` or `measurements_*.json` read.
+pub const JSON_LIMIT: u64 = crate::files::MIB;
+
+fn read_json(path: &Path) -> Result<Value, EpisodeError> {
+    let text = crate::files::read_to_string(path, JSON_LIMIT).map_err(|e| EpisodeError::Field {
+        path: path.to_path_buf(),
+        problem: match e {
+            crate::files::FileError::Io { source, .. } => format!("cannot read: {source}"),
+            crate::files::FileError::NotRegular { kind, .. } => {
+                format!("not a regular file ({kind})")
+            }
+            crate::files::FileError::TooLarge { bytes, limit, .. } => {
+                format!("{bytes} bytes, more than the {limit} bytes read")
+            }
+        },
+    })?;
+    serde_json::from_str(&text).map_err(|e| EpisodeError::Field {
+        path: path.to_path_buf(),
+        problem: format!("not valid JSON ({e})"),
+    })
 }
 
 impl Episode {
@@ -116,25 +172,16 @@ impl Episode {
             });
         };
         let meta = root.join("metadata.json");
-        let fps = if meta.is_file() {
-            let text = std::fs::read_to_string(&meta).map_err(|source| EpisodeError::Io {
-                path: meta.clone(),
-                source,
-            })?;
-            let v: Value = serde_json::from_str(&text).map_err(|e| EpisodeError::Field {
-                path: meta.clone(),
-                problem: format!("not valid JSON ({e})"),
-            })?;
-            number(&v, "fps", &meta, Some(10.0))?
+        let fps = if meta.exists() {
+            let v = read_json(&meta)?;
+            let (lo, hi) = (
+                *crate::io::camera::FPS_RANGE.start(),
+                *crate::io::camera::FPS_RANGE.end(),
+            );
+            ranged(&v, "fps", &meta, Some(10.0), (lo, hi))?
         } else {
             10.0
         };
-        if fps <= 0.0 {
-            return Err(EpisodeError::Field {
-                path: meta,
-                problem: "field 'fps' must be positive".into(),
-            });
-        }
         let mut frames = Vec::with_capacity(last + 1);
         for i in 0..=last {
             let mpath = root.join(format!("measurements_{i:05}.json"));
@@ -147,18 +194,13 @@ impl Episode {
                     });
                 }
             }
-            let text = std::fs::read_to_string(&mpath).map_err(|source| EpisodeError::Io {
-                path: mpath.clone(),
-                source,
-            })?;
-            let d: Value = serde_json::from_str(&text).map_err(|e| EpisodeError::Field {
-                path: mpath.clone(),
-                problem: format!("not valid JSON ({e})"),
-            })?;
+            let d = read_json(&mpath)?;
             let player = d.get("playerMeasurements").cloned().unwrap_or(Value::Null);
             let speed = match player {
                 Value::Null => 0.0,
-                ref p @ Value::Object(_) => number(p, "forwardSpeed", &mpath, Some(0.0))?,
+                ref p @ Value::Object(_) => {
+                    ranged(p, "forwardSpeed", &mpath, Some(0.0), SPEED_RANGE)?
+                }
                 _ => {
                     return Err(EpisodeError::Field {
                         path: mpath,
@@ -167,9 +209,10 @@ impl Episode {
                 }
             };
             let directions = number(&d, "directions", &mpath, None)?;
-            let code = match directions as i64 {
-                0 => 2,
-                c @ 2..=5 if directions.fract() == 0.0 => c as u8,
+            // The fraction first: 0.5 must not truncate to 0 (follow lane).
+            let code = match (directions.fract() == 0.0).then_some(directions as i64) {
+                Some(0) => 2,
+                Some(c @ 2..=5) => c as u8,
                 _ => {
                     return Err(EpisodeError::Field {
                         path: mpath,
@@ -180,9 +223,9 @@ impl Episode {
             frames.push(EpisodeFrame {
                 index: i,
                 image,
-                steer: number(&d, "steer", &mpath, None)? as f32,
-                throttle: number(&d, "throttle", &mpath, None)? as f32,
-                brake: number(&d, "brake", &mpath, None)? as f32,
+                steer: ranged(&d, "steer", &mpath, None, (-1.0, 1.0))? as f32,
+                throttle: ranged(&d, "throttle", &mpath, None, (0.0, 1.0))? as f32,
+                brake: ranged(&d, "brake", &mpath, None, (0.0, 1.0))? as f32,
                 speed: speed as f32,
                 directions: code,
             });

@@ -3,7 +3,7 @@
 //!
 //! Owns the few OS calls the live loop makes at start, each optional and
 //! each reported as a [`Step`] (done, or the OS's reason it was not), and
-//! the SIGINT/SIGTERM flag the loop polls. This is the one module with
+//! the shutdown flag the loop polls (SIGINT, SIGTERM, SIGHUP, SIGQUIT). This is the one module with
 //! `unsafe`: libc calls with checked return values, and the FPU control
 //! register. Called at start only; nothing here runs on the tick except
 //! [`shutdown_requested`] (an atomic load) and [`minor_page_faults`].
@@ -134,7 +134,19 @@ extern "C" fn on_signal(_: libc::c_int) {
     SHUTDOWN.store(true, Ordering::SeqCst);
 }
 
-/// Make SIGINT and SIGTERM set the shutdown flag instead of killing the process.
+/// The signals that end the loop cleanly (final safe command, logs
+/// flushed): a terminal's interrupt, a service manager's stop, a closed
+/// terminal and a quit key, none of which may end the process without the
+/// final command.
+pub const SHUTDOWN_SIGNALS: [(libc::c_int, &str); 4] = [
+    (libc::SIGINT, "SIGINT"),
+    (libc::SIGTERM, "SIGTERM"),
+    (libc::SIGHUP, "SIGHUP"),
+    (libc::SIGQUIT, "SIGQUIT"),
+];
+
+/// Make the [`SHUTDOWN_SIGNALS`] set the shutdown flag instead of killing
+/// the process.
 pub fn install_shutdown_signals() -> Step {
     let handler: extern "C" fn(libc::c_int) = on_signal;
     // SAFETY: installs an async-signal-safe handler (one atomic store); the
@@ -143,20 +155,21 @@ pub fn install_shutdown_signals() -> Step {
         let mut sa: libc::sigaction = std::mem::zeroed();
         sa.sa_sigaction = handler as usize;
         libc::sigemptyset(&mut sa.sa_mask);
-        libc::sigaction(libc::SIGINT, &sa, std::ptr::null_mut()) == 0
-            && libc::sigaction(libc::SIGTERM, &sa, std::ptr::null_mut()) == 0
+        SHUTDOWN_SIGNALS
+            .iter()
+            .all(|&(sig, _)| libc::sigaction(sig, &sa, std::ptr::null_mut()) == 0)
     };
     Step {
         name: "signals",
         result: if ok {
-            Ok("SIGINT and SIGTERM stop the loop cleanly".into())
+            Ok("SIGINT, SIGTERM, SIGHUP and SIGQUIT stop the loop cleanly".into())
         } else {
             Err(os_error())
         },
     }
 }
 
-/// Whether SIGINT or SIGTERM arrived.
+/// Whether one of the [`SHUTDOWN_SIGNALS`] arrived.
 pub fn shutdown_requested() -> bool {
     SHUTDOWN.load(Ordering::Relaxed)
 }

@@ -1,11 +1,16 @@
 //! Open a model bundle: manifest, hashes, ONNX graph I/O, then tract plans.
 //!
 //! Owns the start-up checks that decide whether a bundle may drive: the
-//! manifest is parsed and validated ([`crate::model::manifest`]), every file is read
-//! once, its size and sha256 compared with the manifest, its ONNX graph
+//! manifest is parsed and validated ([`crate::model::manifest`]); every
+//! part must be a regular file inside the bundle folder (symbolic links are
+//! resolved first) whose size is the manifest's before it is read
+//! ([`crate::files`]: no FIFO or device can block or flood the check); it
+//! is read once, its sha256 compared with the manifest, its ONNX graph
 //! parsed and its declared input/output names and shapes compared with the
-//! contract; then each part is typed with its fixed shapes, optimised and
-//! planned once ([`Bundle::plan`]). All of this happens at start and may
+//! contract; then each part is typed with its fixed shapes, the output
+//! shapes tract computes from them are checked against the contract (a
+//! graph may declare one shape and compute another), and it is optimised
+//! and planned once ([`Bundle::plan`]). All of this happens at start and may
 //! allocate; nothing here runs on the tick. Every error names the file and
 //! the field; nothing panics.
 
@@ -16,8 +21,15 @@ use sha2::{Digest, Sha256};
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
+use crate::files::{self, FileError, MIB};
 use crate::model::contract::{Command, Role, TensorSpec, part_io};
 use crate::model::manifest::{Manifest, ManifestError, PartRef};
+
+/// The largest `manifest.json` read (a real one is about 20 KiB).
+pub const MANIFEST_LIMIT: u64 = MIB;
+
+/// The largest part read (the paper's backbone is about 1 MiB).
+pub const PART_LIMIT: u64 = 512 * MIB;
 
 /// A tract plan ready to spawn states from.
 pub type Plan = Arc<TypedSimplePlan>;
@@ -32,6 +44,17 @@ pub enum BundleError {
         path: PathBuf,
         /// Why.
         source: std::io::Error,
+    },
+    /// A file is not a regular file inside the bundle, or is too large.
+    #[error(transparent)]
+    File(#[from] FileError),
+    /// A part resolves (through a symbolic link) outside the bundle folder.
+    #[error("{path}: resolves to {target}, outside the bundle folder")]
+    Outside {
+        /// The part as named by the manifest.
+        path: PathBuf,
+        /// Where it resolves.
+        target: PathBuf,
     },
     /// The manifest is malformed or breaks the contract.
     #[error("{path}: {source}")]
@@ -150,10 +173,7 @@ impl Bundle {
     pub fn open(root: impl AsRef<Path>) -> Result<Bundle, BundleError> {
         let root = root.as_ref().to_path_buf();
         let mpath = root.join("manifest.json");
-        let text = std::fs::read_to_string(&mpath).map_err(|source| BundleError::Io {
-            path: mpath.clone(),
-            source,
-        })?;
+        let text = files::read_to_string(&mpath, MANIFEST_LIMIT)?;
         let manifest = Manifest::parse(&text).map_err(|source| BundleError::Manifest {
             path: mpath.clone(),
             source,
@@ -193,7 +213,12 @@ impl Bundle {
         for (info, proto) in &self.parts {
             let planned = PlannedPart {
                 path: info.path.clone(),
-                plan: plan_part(&self.root.join(&info.path), info.inputs, proto)?,
+                plan: plan_part(
+                    &self.root.join(&info.path),
+                    info.inputs,
+                    info.outputs,
+                    proto,
+                )?,
             };
             match (info.role, info.command) {
                 (Role::Backbone, _) => backbone = Some(planned),
@@ -240,17 +265,26 @@ fn check_file(
             },
         });
     };
-    let bytes = std::fs::read(&path).map_err(|source| BundleError::Io {
+    // Checked before a byte is read: a regular file inside the bundle
+    // folder, of the declared size.
+    let io = |source| BundleError::Io {
         path: path.clone(),
         source,
-    })?;
-    if bytes.len() as u64 != spec.bytes {
+    };
+    let target = path.canonicalize().map_err(io)?;
+    let inside = root.canonicalize().map_err(io)?;
+    if !target.starts_with(&inside) {
+        return Err(BundleError::Outside { path, target });
+    }
+    let (_, actual) = files::open(&path, PART_LIMIT)?;
+    if actual != spec.bytes {
         return Err(BundleError::Size {
             path,
             expected: spec.bytes,
-            actual: bytes.len() as u64,
+            actual,
         });
     }
+    let bytes = files::read(&path, spec.bytes)?;
     let digest = hex::encode(Sha256::digest(&bytes));
     if digest != spec.sha256 {
         return Err(BundleError::Hash {
@@ -358,9 +392,13 @@ fn check_graph_io(
     })
 }
 
+/// Type the part with its fixed input shapes, check that the shapes tract
+/// computes for its outputs are the contract's (a graph can declare one
+/// shape and compute another), then optimise and plan it.
 fn plan_part(
     path: &Path,
     inputs: &[TensorSpec],
+    outputs: &[TensorSpec],
     proto: &pb::ModelProto,
 ) -> Result<Plan, BundleError> {
     let engine = |stage: &'static str| {
@@ -379,6 +417,31 @@ fn plan_part(
             .map_err(engine("typing"))?;
     }
     let typed = model.into_typed().map_err(engine("typing"))?;
+    let computed: Vec<String> = (0..typed.outputs.len())
+        .map(|i| match typed.output_fact(i) {
+            Ok(f) => match f.shape.as_concrete() {
+                Some(d) if f.datum_type == f32::datum_type() => format!("{d:?}"),
+                Some(d) => format!("{d:?} ({:?})", f.datum_type),
+                None => format!("{:?} (not fixed)", f.shape),
+            },
+            Err(e) => format!("unknown ({e})"),
+        })
+        .collect();
+    let expected: Vec<String> = outputs.iter().map(|o| format!("{:?}", o.shape)).collect();
+    if computed != expected {
+        return Err(BundleError::GraphIo {
+            path: path.to_path_buf(),
+            kind: "outputs as computed",
+            found: format!("{computed:?}"),
+            expected: format!(
+                "{:?}",
+                outputs
+                    .iter()
+                    .map(|w| format!("{} {:?}", w.name, w.shape))
+                    .collect::<Vec<_>>()
+            ),
+        });
+    }
     let optimized = typed.into_optimized().map_err(engine("optimising"))?;
     optimized.into_runnable().map_err(engine("planning"))
 }

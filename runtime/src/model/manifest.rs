@@ -235,8 +235,12 @@ impl Manifest {
                 });
             }
         }
+        // serde_path_to_error: a type error names the field it is in.
         let m: Manifest =
-            serde_json::from_value(head).map_err(|e| ManifestError::Syntax(e.to_string()))?;
+            serde_path_to_error::deserialize(head).map_err(|e| ManifestError::Field {
+                field: e.path().to_string(),
+                problem: e.inner().to_string(),
+            })?;
         m.validate()?;
         Ok(m)
     }
@@ -416,10 +420,14 @@ impl Manifest {
                 ),
             ));
         }
-        if !(p.scale.is_finite() && p.scale > 0.0) {
+        // No hash covers the manifest: the fields that drive preprocessing
+        // are checked by value. The paper's (and the exporter's) only scale
+        // is 1/255.
+        let off = (f64::from(p.scale) - 1.0 / 255.0).abs();
+        if off.is_nan() || off > 1e-9 {
             return Err(field(
                 "preprocessing.scale",
-                format!("{} is not a positive number", p.scale),
+                format!("{}; only 1/255 is defined", p.scale),
             ));
         }
         for (name, got, want) in [

@@ -2,19 +2,37 @@
 //!
 //! Owns the command-line side of the CAN codec (`statedrive-can`): reading
 //! the DBC and log files, parsing IDs, hex and `SIGNAL=VALUE` arguments, and
-//! printing JSON. Errors name the file, line, message or signal.
+//! printing JSON. Errors name the file, line, message or signal. Files are
+//! read through [`statedrive::files`] (regular files only, the DBC at most
+//! [`MAX_DBC_BYTES`]); a log is read line by line, each line at most
+//! [`MAX_LINE_BYTES`], so neither is ever read whole from a device or a
+//! FIFO. IDs and payloads are parsed strictly (digits of their base only,
+//! the offending character's position named); nothing here panics on input.
+//! A remote or error frame in a log is reported as such, never decoded as
+//! data.
 
 use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use serde_json::{Map, Value, json};
 
-use statedrive_can::candump::{self, LogFrame};
-use statedrive_can::database::Database;
+use statedrive::files;
+use statedrive_can::candump::{self, FrameKind, LogFrame};
+use statedrive_can::database::{Database, MAX_DBC_BYTES};
 use statedrive_can::e2e::{self, CounterCheck, CounterStep};
 use statedrive_can::layout::{Clamp, MessageLayout};
+
+/// The longest candump line read, bytes: a classic-CAN line is under 80
+/// (a 20-digit timestamp, an interface name of at most 15, 8 ID digits, 16
+/// data digits); CAN FD's longest is about 190.
+pub const MAX_LINE_BYTES: usize = 512;
+
+/// The largest payload `--data` takes: 64 bytes (CAN FD; a classic
+/// message's 8 are checked against its DLC).
+pub const MAX_DATA_BYTES: usize = 64;
 
 /// `statedrive can` subcommands.
 #[derive(Subcommand)]
@@ -54,38 +72,66 @@ pub enum CanCmd {
 }
 
 fn load_dbc(path: &Path) -> Result<Database> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let text = files::read_to_string(path, MAX_DBC_BYTES as u64)?;
     Database::parse(&text).with_context(|| format!("{}", path.display()))
 }
 
-/// `0x1F0`, `1F0h`-free hex with prefix, or decimal.
+/// The first character of `text` (1-based position) that `ok` refuses.
+fn offending(text: &str, ok: impl Fn(char) -> bool) -> Option<(usize, char)> {
+    text.chars()
+        .enumerate()
+        .find(|&(_, c)| !ok(c))
+        .map(|(i, c)| (i + 1, c))
+}
+
+/// `0x1F0` (hex digits after `0x`) or `496` (decimal digits), nothing else:
+/// no sign, no spaces, at most 29 bits.
 fn parse_id(text: &str) -> Result<(u32, bool)> {
-    let t = text.trim();
-    let id = if let Some(h) = t.strip_prefix("0x").or_else(|| t.strip_prefix("0X")) {
-        u32::from_str_radix(h, 16)
+    let (digits, radix, skip) = match text.strip_prefix("0x").or_else(|| text.strip_prefix("0X")) {
+        Some(h) => (h, 16, 2),
+        None => (text, 10, 0),
+    };
+    let what = if radix == 16 {
+        "a hex digit"
     } else {
-        t.parse::<u32>()
+        "a decimal digit (hex IDs start with 0x)"
+    };
+    if digits.is_empty() {
+        bail!("--id: {text:?} is not a CAN ID (hex like 0x1F0, or decimal)");
     }
-    .map_err(|_| anyhow::anyhow!("--id: {text:?} is not a CAN ID (hex like 0x1F0, or decimal)"))?;
-    if id > 0x1FFF_FFFF {
-        bail!("--id: {text:?} exceeds 29 bits");
+    if let Some((at, c)) = offending(digits, |c| c.is_digit(radix)) {
+        bail!(
+            "--id {text:?}: character {} ({c:?}) is not {what}",
+            at + skip
+        );
     }
+    let id = u32::from_str_radix(digits, radix)
+        .ok()
+        .filter(|&id| id <= 0x1FFF_FFFF)
+        .with_context(|| format!("--id {text:?}: exceeds 29 bits (at most 0x1FFFFFFF)"))?;
     Ok((id, id > 0x7FF))
 }
 
+/// Hex digits, optionally separated by spaces (`00 11 22` or `001122`):
+/// an even number of them, at most [`MAX_DATA_BYTES`] bytes.
 fn parse_hex(text: &str) -> Result<Vec<u8>> {
-    let digits: String = text.chars().filter(|c| !c.is_whitespace()).collect();
-    if !digits.len().is_multiple_of(2) {
-        bail!("--data: {text:?} has an odd number of hex digits");
+    if let Some((at, c)) = offending(text, |c| c.is_ascii_hexdigit() || c == ' ') {
+        bail!("--data {text:?}: character {at} ({c:?}) is not a hex digit");
     }
-    (0..digits.len())
-        .step_by(2)
-        .map(|i| {
-            u8::from_str_radix(&digits[i..i + 2], 16)
-                .map_err(|_| anyhow::anyhow!("--data: {:?} is not hex", &digits[i..i + 2]))
-        })
-        .collect()
+    let digits: String = text.chars().filter(|&c| c != ' ').collect();
+    if !digits.len().is_multiple_of(2) {
+        bail!(
+            "--data {text:?}: {} hex digits; a payload is an even number of them",
+            digits.len()
+        );
+    }
+    if digits.len() / 2 > MAX_DATA_BYTES {
+        bail!(
+            "--data {text:?}: {} bytes, more than a CAN payload's {MAX_DATA_BYTES}",
+            digits.len() / 2
+        );
+    }
+    hex::decode(&digits).with_context(|| format!("--data {text:?}: not hex"))
 }
 
 fn lookup(db: &Database, id: u32, extended: bool) -> Option<&MessageLayout> {
@@ -170,23 +216,54 @@ pub fn run(cmd: CanCmd) -> Result<()> {
         }
         CanCmd::Log { dbc, log } => {
             let db = load_dbc(&dbc)?;
-            let text = std::fs::read_to_string(&log)
-                .with_context(|| format!("{}: cannot read", log.display()))?;
+            // Opened as every file (regular, non-blocking), then read line
+            // by line: a log may be large, a line never is.
+            let (file, _) = files::open(&log, u64::MAX)?;
+            let mut reader = BufReader::new(file);
             let mut counters: HashMap<(u32, bool), CounterCheck> = HashMap::new();
-            let mut malformed = 0usize;
-            for (n, line) in text.lines().enumerate() {
+            let (mut malformed, mut not_data) = (0usize, 0usize);
+            let mut buf = Vec::with_capacity(MAX_LINE_BYTES + 1);
+            for n in 1.. {
+                buf.clear();
+                (&mut reader)
+                    .take(MAX_LINE_BYTES as u64 + 1)
+                    .read_until(b'\n', &mut buf)
+                    .with_context(|| format!("{}:{n}: cannot read", log.display()))?;
+                if buf.is_empty() {
+                    break;
+                }
+                if buf.len() > MAX_LINE_BYTES && buf.last() != Some(&b'\n') {
+                    bail!(
+                        "{}:{n}: line longer than {MAX_LINE_BYTES} bytes: not a candump log",
+                        log.display()
+                    );
+                }
+                let Ok(line) = std::str::from_utf8(&buf) else {
+                    eprintln!("{}:{n}: not UTF-8", log.display());
+                    malformed += 1;
+                    continue;
+                };
                 if line.trim().is_empty() {
                     continue;
                 }
                 let frame = match candump::parse_line(line) {
                     Ok(f) => f,
                     Err(e) => {
-                        eprintln!("{}:{}: {e}", log.display(), n + 1);
+                        eprintln!("{}:{n}: {e}", log.display());
                         malformed += 1;
                         continue;
                     }
                 };
-                println!("{}", log_json(&db, &mut counters, n + 1, &frame));
+                if frame.kind != FrameKind::Data {
+                    not_data += 1;
+                }
+                println!("{}", log_json(&db, &mut counters, n, &frame));
+            }
+            if not_data > 0 {
+                eprintln!(
+                    "{}: {not_data} remote or error frame(s): no data, not decoded",
+                    log.display()
+                );
             }
             if malformed > 0 {
                 bail!("{}: {malformed} malformed line(s)", log.display());
@@ -208,6 +285,24 @@ fn log_json(
         "interface": frame.interface,
         "id": format!("{:#x}", frame.id),
     });
+    match frame.kind {
+        FrameKind::Data => {}
+        // A remote frame requests data: it carries none to decode.
+        FrameKind::Remote => {
+            return merge(
+                head,
+                json!({"error": "remote_frame", "remote": true, "dlc": frame.len}),
+            );
+        }
+        // An error frame's ID is the error class, not a message.
+        FrameKind::Error => {
+            let details: String = frame.payload().iter().map(|b| format!("{b:02X}")).collect();
+            return merge(
+                head,
+                json!({"error": "error_frame", "class": format!("{:#x}", frame.id), "details": details}),
+            );
+        }
+    }
     let Some(m) = lookup(db, frame.id, frame.extended) else {
         return merge(head, json!({"error": "unknown_id"}));
     };

@@ -99,12 +99,12 @@ enum Cmd {
         /// The branch to run.
         #[arg(long, default_value = "follow_lane")]
         command: String,
-        /// Timed frames.
-        #[arg(long, default_value_t = 500)]
-        frames: usize,
-        /// Untimed frames first.
-        #[arg(long, default_value_t = 50)]
-        warmup: usize,
+        /// Timed frames (1 to 1000000: the samples are kept in memory).
+        #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+        frames: u64,
+        /// Untimed frames first (0 to 100000).
+        #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(0..=100_000))]
+        warmup: u64,
     },
     /// Drive a recorded CARLA100 episode through the control loop; CAN out to OUT/can.log.
     Replay(replay::ReplayArgs),
@@ -125,10 +125,28 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", one_line(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// An error and its causes on one line, each message once: an error whose
+/// message already includes its source's (most of ours name the file and
+/// then say why) is not followed by the source again.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string().replace('\n', " ");
+        if line.contains(text.as_str()) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -157,7 +175,13 @@ fn run(cli: Cli) -> Result<()> {
             command,
             frames,
             warmup,
-        } => bench(&bundle, image.as_deref(), &command, frames, warmup),
+        } => bench(
+            &bundle,
+            image.as_deref(),
+            &command,
+            frames as usize,
+            warmup as usize,
+        ),
         Cmd::Can(cmd) => can::run(cmd),
         Cmd::Replay(args) => replay::run(args),
         Cmd::Run(args) => run::run(args),
@@ -271,6 +295,35 @@ fn infer(dir: &Path, image: &Path, command: &str, state: VehicleState) -> Result
         command,
     };
     policy.step(&input, &mut out)?;
+    // A NaN from the model is the model's, not a bad flag: say which output.
+    let outputs = [
+        ("stop[traffic_light]", out.stop[0]),
+        ("stop[pedestrian]", out.stop[1]),
+        ("stop[vehicle]", out.stop[2]),
+        ("steer", out.steer),
+        ("throttle", out.throttle),
+        ("brake", out.brake),
+    ];
+    // The attention maps too: tract's Tanh and Sigmoid turn a NaN into a
+    // finite value (-1, 0), so NaN weights can give finite controls; the
+    // attention's softmax keeps the NaN.
+    let maps = [
+        ("attention1", out.attention1.iter().find(|v| !v.is_finite())),
+        ("attention2", out.attention2.iter().find(|v| !v.is_finite())),
+    ];
+    let maps = maps.iter().filter_map(|(n, v)| v.map(|v| (*n, *v)));
+    if let Some((name, v)) = outputs
+        .iter()
+        .copied()
+        .chain(maps)
+        .find(|(_, v)| !v.is_finite())
+    {
+        bail!(
+            "{}: the model's output {name} is {v} for this frame (branch {}); the bundle's weights are broken",
+            dir.display(),
+            command.name()
+        );
+    }
     let t = Instant::now();
     let next_speed = policy.next_speed(out.steer, out.throttle, out.brake, state.speed)?;
     let ccm_us = t.elapsed().as_secs_f64() * 1e6;

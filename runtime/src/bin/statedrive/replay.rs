@@ -16,6 +16,8 @@
 //! the guard allows. Measured latencies (monotonic clock) go to
 //! `OUT/telemetry.jsonl` and the summary, never into the CAN log;
 //! `TICK_LATENCY` in the log is the latency on the episode's clock (0).
+//! `OUT` is written all or nothing ([`OutputDir`]): a replay that fails
+//! leaves an earlier `OUT` as it was.
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -27,6 +29,7 @@ use serde_json::json;
 use statedrive::Runtime;
 use statedrive::control::clock::{ManualClock, MonotonicClock, now_us};
 use statedrive::control::guard::{Faults, Interventions, Mode};
+use statedrive::files::OutputDir;
 use statedrive::io::camera::RgbImage;
 use statedrive::io::episode::Episode;
 use statedrive::model::tract_policy::TractPolicy;
@@ -76,8 +79,9 @@ pub fn run(a: ReplayArgs) -> Result<()> {
     let first = RgbImage::load(&episode.frames[0].image)?;
     let (w, h) = (first.width, first.height);
     let (_bundle, policy) = TractPolicy::load(&a.bundle, w, h)?;
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("{}: cannot create", a.out.display()))?;
+    // All or nothing: written in a temporary sibling, put in place at the end.
+    let out = OutputDir::create(&a.out)?;
+    let dir = out.path().to_path_buf();
 
     let mut rt = Runtime::new(policy, cfg, db.clone(), map.clone(), (w, h));
     let mut vehicle = VehicleSender::new(db, map);
@@ -89,9 +93,8 @@ pub fn run(a: ReplayArgs) -> Result<()> {
 
     let mut can_log = String::new();
     let mut telemetry = std::io::BufWriter::new(
-        std::fs::File::create(a.out.join("telemetry.jsonl")).with_context(|| {
-            format!("{}: cannot create", a.out.join("telemetry.jsonl").display())
-        })?,
+        std::fs::File::create(dir.join("telemetry.jsonl"))
+            .with_context(|| format!("{}: cannot create", dir.join("telemetry.jsonl").display()))?,
     );
     let mut latencies = Vec::with_capacity(n);
     let mut misses = 0u64;
@@ -206,7 +209,7 @@ pub fn run(a: ReplayArgs) -> Result<()> {
         writeln!(telemetry, "{line}").context("telemetry.jsonl: write failed")?;
     }
     telemetry.flush().context("telemetry.jsonl: write failed")?;
-    let log_path = a.out.join("can.log");
+    let log_path = dir.join("can.log");
     std::fs::write(&log_path, &can_log)
         .with_context(|| format!("{}: cannot write", log_path.display()))?;
 
@@ -250,6 +253,20 @@ pub fn run(a: ReplayArgs) -> Result<()> {
         rt.rx().rejects.total(),
         rt.rx().rejects.lost
     );
+    let vs = vehicle.stats();
+    if vs.refused > 0 {
+        anyhow::bail!(
+            "the vehicle side refused {} frame(s) of the recording ({})",
+            vs.refused,
+            vs.last_error
+                .map_or_else(|| "no reason kept".into(), |e| e.to_string())
+        );
+    }
+    let _ = writeln!(
+        s,
+        "  {:<40} {} ({} with a value clamped to its signal)",
+        "CAN vehicle frames", vs.sent, vs.clamped
+    );
     let tx = rt.tx_stats();
     let _ = writeln!(
         s,
@@ -292,11 +309,12 @@ pub fn run(a: ReplayArgs) -> Result<()> {
     let _ = writeln!(
         s,
         "  outputs: {} and {}",
-        log_path.display(),
+        a.out.join("can.log").display(),
         a.out.join("telemetry.jsonl").display()
     );
+    std::fs::write(dir.join("summary.txt"), &s)
+        .with_context(|| format!("{}: cannot write", dir.join("summary.txt").display()))?;
+    out.commit()?;
     print!("{s}");
-    std::fs::write(a.out.join("summary.txt"), &s)
-        .with_context(|| format!("{}: cannot write", a.out.join("summary.txt").display()))?;
     Ok(())
 }

@@ -5,12 +5,17 @@
 //! (the latest guarded one) and the status heartbeat go out at their DBC
 //! cycle times, on a fixed schedule. Without `--can` the file backend is used:
 //! commands are written as a candump log (`--can-log`) and nothing is
-//! received, so the guard never engages. Real-time steps are optional flags,
-//! each reported at start. SIGINT/SIGTERM end the loop, and a final safe
-//! command (disengaged, zeros) is sent before exit. A camera that closes,
-//! errors or stalls and a bus that fails are log lines and guard faults; the
-//! loop then keeps sending safe commands until the guard has left control,
-//! and exits with an error naming the cause.
+//! received, so the guard never engages; each frame is written to the log
+//! as it is sent (unbuffered), so a killed process loses none. Real-time
+//! steps are optional flags, each reported at start. SIGINT, SIGTERM,
+//! SIGHUP and SIGQUIT end the loop; once the bus is open, every way out of
+//! the loop (a signal, a failed camera, a heap that overflowed at warm-up,
+//! any error) sends the final safe command (disengaged, zeros) before exit.
+//! A camera that closes, errors, stalls or never delivers its first frame
+//! and a bus that fails are log lines and guard faults (the fault set is
+//! logged whenever it changes); the loop then keeps sending safe commands
+//! until the guard has left control, and exits with an error naming the
+//! cause.
 
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -88,7 +93,9 @@ pub struct RunArgs {
 
 enum Tx {
     Can(SocketCanBus),
-    File(std::io::BufWriter<std::fs::File>),
+    /// The file backend: one unbuffered write per frame, so a process that
+    /// is killed loses no frame it sent.
+    File(std::fs::File),
 }
 
 impl Tx {
@@ -99,9 +106,11 @@ impl Tx {
                 let t = SystemTime::now()
                     .duration_since(UNIX_EPOCH)
                     .unwrap_or_default();
-                let mut line = heapless::String::<64>::new();
+                let mut line = heapless::String::<80>::new();
                 let _ = candump::write_frame(&mut line, f, t.as_micros() as u64, "file0");
-                writeln!(w, "{line}").context("--can-log: write failed")
+                let _ = line.push('\n');
+                w.write_all(line.as_bytes())
+                    .context("--can-log: write failed")
             }
         }
     }
@@ -205,7 +214,6 @@ fn drive<P: Policy>(
     let mut rt = Runtime::new(policy, cfg, db, map, (w, h));
     // Kernel filters for exactly the messages of the RX-check table.
     let filters: Vec<(u32, bool)> = rt.rx().table().iter().map(|r| (r.id, r.extended)).collect();
-    let (drive_us, status_us) = rt.tx_periods_us();
     let (mut rx_thread, mut tx) = match &a.can {
         Some(iface) => {
             let rx_bus = SocketCanBus::open(iface, &filters, Duration::from_millis(5))?;
@@ -223,9 +231,70 @@ fn drive<P: Policy>(
                 "CAN: file backend, commands to {} (no input: the guard will not engage)",
                 a.can_log.display()
             );
-            (None, Tx::File(std::io::BufWriter::new(f)))
+            (None, Tx::File(f))
         }
     };
+    // From here on the bus is open: whatever ends the loop (a signal, a
+    // failed camera, an error), the final safe command goes out.
+    let mut frames = 0u64;
+    let result = drive_loop(
+        a,
+        &cfg,
+        &mut rt,
+        &mut cam,
+        rx_thread.as_mut(),
+        &mut tx,
+        &clock,
+        &mut frames,
+    );
+
+    // Final safe command: disengaged, zeros.
+    let (last, tr) = rt.shutdown();
+    if let Some(tr) = tr {
+        log::info!("guard: {} -> {} (shutdown)", tr.from.name(), tr.to.name());
+    }
+    let sent = match last {
+        Some(f) => tx.send(&f).context("final safe command"),
+        None => Ok(()),
+    };
+    if let Some(t) = rx_thread.as_mut() {
+        t.shutdown();
+    }
+    let ctl = rt.controller();
+    log::info!(
+        "stopped after {frames} frame(s), {} dropped by the camera, {} deadline miss(es), RX accepted {} rejected {}; \
+         TX {} drive command(s), {} status, {} slot(s) skipped, {} with a value clamped; heap peak {} KiB, {} overflow(s)",
+        cam.dropped(),
+        ctl.deadline_misses,
+        rt.rx().accepted,
+        rt.rx().rejects.total(),
+        rt.tx_stats().drive_frames,
+        rt.tx_stats().status_frames,
+        rt.tx_stats().skipped_slots,
+        rt.tx_stats().clamped_frames,
+        crate::HEAP.peak() >> 10,
+        crate::HEAP.overflows()
+    );
+    // The loop's own error first: it is why the process stops.
+    result.and(sent)
+}
+
+/// The loop proper, until a signal, `--max-frames`, a failed camera once
+/// the guard has left control, or an error; counts camera frames in
+/// `frames`.
+#[allow(clippy::too_many_arguments)]
+fn drive_loop<P: Policy>(
+    a: &RunArgs,
+    cfg: &VehicleConfig,
+    rt: &mut Runtime<P>,
+    cam: &mut Box<dyn camera::FrameSource>,
+    mut rx_thread: Option<&mut RxThread>,
+    tx: &mut Tx,
+    clock: &MonotonicClock,
+    frames: &mut u64,
+) -> Result<()> {
+    let (w, h) = cam.size();
+    let (drive_us, status_us) = rt.tx_periods_us();
     let camera_timeout = Duration::from_millis(u64::from(cfg.timeouts.camera_ms));
     log::info!(
         "loop: camera {w}x{h} from {}, drive every {} ms, status every {} ms",
@@ -236,21 +305,21 @@ fn drive<P: Policy>(
 
     let mut camera_failure: Option<CameraError> = None;
     let mut bus_trouble = 0u64;
-    let mut frames = 0u64;
     let mut ever_engaged = false;
     let mut rejected_logged = 0u64;
+    let mut faults_logged = Faults::NONE;
 
     while !rt::shutdown_requested() {
-        if a.max_frames.is_some_and(|m| frames >= m) {
+        if a.max_frames.is_some_and(|m| *frames >= m) {
             break;
         }
         // Wait for a camera frame until the runtime next needs to run.
         let wait =
-            Duration::from_micros(rt.poll_at().saturating_sub(now_us(&clock))).min(camera_timeout);
+            Duration::from_micros(rt.poll_at().saturating_sub(now_us(clock))).min(camera_timeout);
         if camera_failure.is_none() {
             match cam.next_frame(wait) {
-                Ok(Some(f)) => match rt.camera_frame(f.rgb, f.seq, now_us(&clock)) {
-                    Ok(()) => frames += 1,
+                Ok(Some(f)) => match rt.camera_frame(f.rgb, f.seq, now_us(clock)) {
+                    Ok(()) => *frames += 1,
                     // Sources check their frame size; should one not, it is a
                     // failed camera, and the guard leaves control.
                     Err(e) => {
@@ -270,7 +339,7 @@ fn drive<P: Policy>(
         } else {
             std::thread::sleep(wait);
         }
-        if let Some(t) = rx_thread.as_mut() {
+        if let Some(t) = rx_thread.as_deref_mut() {
             while let Some(r) = t.try_recv() {
                 if let Err(reason) = rt.receive(&r.frame, r.at_us) {
                     let total = rt.rx().rejects.total();
@@ -300,7 +369,7 @@ fn drive<P: Policy>(
         if a.engage && !ever_engaged {
             rt.request_engage();
         }
-        let p = rt.poll(&clock);
+        let p = rt.poll(clock);
         for f in &p.tx {
             if let Err(e) = tx.send(f) {
                 log::warn!("CAN TX {:#x}: {e}", f.id);
@@ -323,40 +392,24 @@ fn drive<P: Policy>(
                 tr.reason
             );
         }
+        if rt.faults() != faults_logged {
+            let names: Vec<&str> = rt.faults().names().collect();
+            if names.is_empty() {
+                log::info!("faults: none");
+            } else {
+                log::warn!("faults: {}", names.join(", "));
+            }
+            faults_logged = rt.faults();
+        }
         ever_engaged |= rt.mode() == Mode::Engaged;
         if camera_failure.is_some() && matches!(rt.mode(), Mode::Disengaged | Mode::Fault) {
             break;
         }
     }
 
-    // Final safe command: disengaged, zeros.
-    let (last, tr) = rt.shutdown();
-    if let Some(tr) = tr {
-        log::info!("guard: {} -> {} (shutdown)", tr.from.name(), tr.to.name());
+    if rt::shutdown_requested() {
+        log::info!("shutdown signal after {frames} camera frame(s)");
     }
-    if let Some(f) = last {
-        tx.send(&f).context("final safe command")?;
-    }
-    if let Tx::File(w) = &mut tx {
-        w.flush().context("--can-log: write failed")?;
-    }
-    if let Some(t) = rx_thread.as_mut() {
-        t.shutdown();
-    }
-    let ctl = rt.controller();
-    log::info!(
-        "stopped after {frames} frame(s), {} dropped by the camera, {} deadline miss(es), RX accepted {} rejected {}; \
-         TX {} drive command(s), {} status, {} slot(s) skipped; heap peak {} KiB, {} overflow(s)",
-        cam.dropped(),
-        ctl.deadline_misses,
-        rt.rx().accepted,
-        rt.rx().rejects.total(),
-        rt.tx_stats().drive_frames,
-        rt.tx_stats().status_frames,
-        rt.tx_stats().skipped_slots,
-        crate::HEAP.peak() >> 10,
-        crate::HEAP.overflows()
-    );
     match camera_failure {
         Some(CameraError::Closed(_)) if a.max_frames.is_none() => bail!("camera ended"),
         Some(e @ CameraError::Source { .. }) => Err(e.into()),

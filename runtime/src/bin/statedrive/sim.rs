@@ -31,11 +31,11 @@ pub struct SimArgs {
     /// The vehicle: config, DBC and mapping.
     #[command(flatten)]
     pub vehicle: VehicleArgs,
-    /// Initial (and the driver's cruise) speed, m/s.
-    #[arg(long, default_value_t = 5.0)]
+    /// Initial (and the driver's cruise) speed, m/s (0 to 100).
+    #[arg(long, default_value_t = 5.0, value_parser = within(0.0, 100.0))]
     pub speed: f64,
-    /// Run for this many seconds.
-    #[arg(long, default_value_t = 10.0)]
+    /// Run for this many seconds (0 to 86400).
+    #[arg(long, default_value_t = 10.0, value_parser = within(0.0, 86_400.0))]
     pub duration: f64,
     /// Navigation command changes, T:CODE (seconds, CARLA code 2-5).
     #[arg(long = "nav", value_name = "T:CODE")]
@@ -58,11 +58,11 @@ pub struct SimArgs {
     /// Flood bad-checksum frames: N:FROM-TO (N per ms).
     #[arg(long = "flood", value_name = "N:FROM-TO")]
     pub flood: Vec<String>,
-    /// Report the first braking command after this time (s).
-    #[arg(long)]
+    /// Report the first braking command after this time (s, 0 to 86400).
+    #[arg(long, value_parser = within(0.0, 86_400.0))]
     pub watch: Option<f64>,
-    /// The runtime's heartbeat is lost after this long without one (ms).
-    #[arg(long, default_value_t = 500)]
+    /// The runtime's heartbeat is lost after this long without one (ms, 1 to 60000).
+    #[arg(long, default_value_t = 500, value_parser = clap::value_parser!(u64).range(1..=60_000))]
     pub heartbeat_timeout_ms: u64,
     /// Write generated camera frames here (a FIFO or file).
     #[arg(long)]
@@ -70,28 +70,39 @@ pub struct SimArgs {
     /// Size of the generated frames, WxH.
     #[arg(long, default_value = "320x240")]
     pub camera_size: String,
-    /// Rate of the generated frames.
-    #[arg(long, default_value_t = 10.0)]
+    /// Rate of the generated frames (0.1 to 1000).
+    #[arg(long, default_value_t = 10.0, value_parser = within(0.1, 1000.0))]
     pub fps: f64,
     /// Write the report here too.
     #[arg(long)]
     pub report: Option<PathBuf>,
 }
 
+/// A clap parser for a number in `[lo, hi]` (the range is in the error).
+fn within(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone {
+    move |text| {
+        let v: f64 = text
+            .parse()
+            .map_err(|_| format!("{text:?} is not a number"))?;
+        if (lo..=hi).contains(&v) {
+            Ok(v)
+        } else {
+            Err(format!("{v:?} is outside [{lo}, {hi}]"))
+        }
+    }
+}
+
+/// A time in seconds on the command line: 0 to a day.
+fn seconds(text: &str, flag: &str, whole: &str) -> Result<u64> {
+    let x = within(0.0, 86_400.0)(text).map_err(|e| anyhow::anyhow!("{flag} {whole:?}: {e}"))?;
+    Ok((x * 1e6) as u64)
+}
+
 fn span(text: &str, flag: &str) -> Result<(u64, u64)> {
     let (a, b) = text
         .split_once('-')
         .with_context(|| format!("{flag} {text:?}: expected FROM-TO in seconds"))?;
-    let s = |v: &str| -> Result<u64> {
-        let x: f64 = v
-            .parse()
-            .with_context(|| format!("{flag} {text:?}: {v:?} is not a number"))?;
-        if !(x.is_finite() && x >= 0.0) {
-            bail!("{flag} {text:?}: {v} is not a time");
-        }
-        Ok((x * 1e6) as u64)
-    };
-    Ok((s(a)?, s(b)?))
+    Ok((seconds(a, flag, text)?, seconds(b, flag, text)?))
 }
 
 fn message(text: &str, flag: &str) -> Result<(Message, u64, u64)> {
@@ -127,6 +138,15 @@ fn frame_image(width: usize, height: usize, distance: f64, buf: &mut [u8]) {
 }
 
 pub fn run(a: SimArgs) -> Result<()> {
+    let max = statedrive::io::camera::MAX_SIDE;
+    let (cw, ch) = statedrive::io::camera::parse_size(&a.camera_size)
+        .filter(|&(w, h)| (1..=max).contains(&w) && (1..=max).contains(&h))
+        .with_context(|| {
+            format!(
+                "--camera-size {:?}: expected WxH, each side 1 to {max} pixels",
+                a.camera_size
+            )
+        })?;
     let (_cfg, db, map) = a.vehicle.load()?;
     let mut sim = VehicleSim::new(db.clone(), map.clone(), a.speed);
     for (flag, list, make) in [
@@ -166,7 +186,9 @@ pub fn run(a: SimArgs) -> Result<()> {
             .with_context(|| format!("--flood {t:?}: expected N:FROM-TO"))?;
         let per_ms: u32 = n
             .parse()
-            .with_context(|| format!("--flood {t:?}: {n:?} is not a count"))?;
+            .ok()
+            .filter(|n| (1..=100).contains(n))
+            .with_context(|| format!("--flood {t:?}: {n:?} is not a count of 1 to 100"))?;
         let (from_us, to_us) = span(rest, "--flood")?;
         sim.inject(Fault {
             kind: FaultKind::Flood { per_ms },
@@ -178,15 +200,13 @@ pub fn run(a: SimArgs) -> Result<()> {
         let (at, code) = t
             .split_once(':')
             .with_context(|| format!("--nav {t:?}: expected T:CODE"))?;
-        let at: f64 = at
-            .parse()
-            .with_context(|| format!("--nav {t:?}: {at:?} is not a time"))?;
+        let at_us = seconds(at, "--nav", t)?;
         let code: u8 = code
             .parse()
             .ok()
             .filter(|c| (2..=5).contains(c))
             .with_context(|| format!("--nav {t:?}: the code must be 2-5"))?;
-        sim.change_nav((at * 1e6) as u64, code);
+        sim.change_nav(at_us, code);
     }
     if let Some(w) = a.watch {
         sim.watch((w * 1e6) as u64);
@@ -198,8 +218,6 @@ pub fn run(a: SimArgs) -> Result<()> {
     let mut rx = SocketCanBus::open(&a.can, &rx_ids, Duration::from_millis(5))?;
     let mut tx = SocketCanBus::open(&a.can, &[], Duration::from_millis(5))?;
 
-    let (cw, ch) = statedrive::io::camera::parse_size(&a.camera_size)
-        .with_context(|| format!("--camera-size {:?}: expected WxH", a.camera_size))?;
     let mut camera = match &a.camera_out {
         Some(p) => Some(
             std::fs::OpenOptions::new()
@@ -212,7 +230,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         None => None,
     };
     let mut image = vec![0u8; cw * ch * 3];
-    let frame_period = (1e6 / a.fps.max(0.1)) as u64;
+    let frame_period = (1e6 / a.fps) as u64;
     let mut next_frame = 0u64;
     let mut distance = 0.0;
 

@@ -6,9 +6,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
-use statedrive::control::config::VehicleConfig;
-use statedrive_can::database::Database;
-use statedrive_can::mapping::VehicleMapping;
+use statedrive::control::config::{MAX_CONFIG_BYTES, VehicleConfig};
+use statedrive::files;
+use statedrive_can::database::{Database, MAX_DBC_BYTES};
+use statedrive_can::mapping::{MAX_MAPPING_BYTES, VehicleMapping};
 
 /// The vehicle's config and CAN interface, shared by `run`, `replay` and `sim`.
 #[derive(clap::Args)]
@@ -38,9 +39,7 @@ fn load_interface(
     mapping: Option<&Path>,
 ) -> Result<(Database, VehicleMapping)> {
     let dbc_text = match dbc {
-        Some(p) => {
-            std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?
-        }
+        Some(p) => files::read_to_string(p, MAX_DBC_BYTES as u64)?,
         None => statedrive_can::STATEDRIVE_DBC.to_string(),
     };
     let db = Database::parse(&dbc_text).with_context(|| {
@@ -49,9 +48,7 @@ fn load_interface(
         })
     })?;
     let map_text = match mapping {
-        Some(p) => {
-            std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?
-        }
+        Some(p) => files::read_to_string(p, MAX_MAPPING_BYTES as u64)?,
         None => statedrive_can::STATEDRIVE_MAPPING.to_string(),
     };
     let map = VehicleMapping::parse(&map_text, &db).with_context(|| {
@@ -66,8 +63,7 @@ fn load_config(path: Option<&Path>) -> Result<VehicleConfig> {
     match path {
         None => Ok(VehicleConfig::default()),
         Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("{}: cannot read", p.display()))?;
+            let text = files::read_to_string(p, MAX_CONFIG_BYTES as u64)?;
             VehicleConfig::parse(&text).with_context(|| p.display().to_string())
         }
     }
