@@ -4,23 +4,31 @@ tract timed on the same bundle and frame, alternating in rounds.
 Reads ``WORK/ort-R.json`` and ``WORK/tract-R.json`` for rounds R = 1..N (the
 JSON ``statedrive-export bench`` and ``statedrive bench`` print: per part a
 list of microsecond samples), pools the rounds per engine and prints p50,
-p99 and the tract / onnxruntime ratio of the p50s per part.
+p99 and the tract / onnxruntime ratio of the p50s per part. Each file is
+read as strict JSON of at most `LIMIT` bytes (`files`); a malformed one is an
+``error:`` line naming it.
 
     python -m statedrive_export.benchtable WORK ROUNDS
 """
 
 from __future__ import annotations
 
-import json
+import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from . import files
+from .errors import ExportError, describe
+
 COMPARED = ("backbone", "stage1", "stage2", "pipeline")
 """Parts both engines time."""
 TRACT_ONLY = ("preprocess", "step")
 """Parts only the runtime times (preprocessing is not part of the bundle)."""
+LIMIT = 256 * files.MIB
+"""The largest bench result read (a million frames of six parts is about 60 MB)."""
+MAX_ROUNDS = 1000
 
 
 def load(work: Path, engine: str, rounds: int) -> dict[str, np.ndarray]:
@@ -29,10 +37,17 @@ def load(work: Path, engine: str, rounds: int) -> dict[str, np.ndarray]:
     for r in range(1, rounds + 1):
         path = work / f"{engine}-{r}.json"
         try:
-            samples = json.loads(path.read_text())["samples"]
-        except (OSError, json.JSONDecodeError, KeyError) as e:
+            samples = files.read_json(path, LIMIT)["samples"]
+        except (ExportError, KeyError, TypeError) as e:
             raise ValueError(f"{path}: not a bench result ({e})") from None
+        if not isinstance(samples, dict):
+            raise ValueError(f"{path}: field 'samples' is {describe(samples)}, expected an object")
         for part, values in samples.items():
+            ok = isinstance(values, list) and all(
+                type(v) is float and math.isfinite(v) or type(v) is int and abs(v) < 2**53 for v in values
+            )
+            if not ok or not values:
+                raise ValueError(f"{path}: samples[{describe(part)}] is not a non-empty list of microseconds")
             pooled.setdefault(part, []).extend(values)
     return {part: np.asarray(v, dtype=float) for part, v in pooled.items()}
 
@@ -55,7 +70,14 @@ def main(argv: list[str]) -> int:
     if len(argv) != 3:
         print("usage: python -m statedrive_export.benchtable WORK ROUNDS", file=sys.stderr)
         return 2
-    work, rounds = Path(argv[1]), int(argv[2])
+    work = Path(argv[1])
+    try:
+        rounds = int(argv[2])
+    except ValueError:
+        rounds = 0
+    if not 1 <= rounds <= MAX_ROUNDS:
+        print(f"error: ROUNDS: {describe(argv[2])} is not a whole number in 1..{MAX_ROUNDS}", file=sys.stderr)
+        return 2
     try:
         ort, tract = load(work, "ort", rounds), load(work, "tract", rounds)
         print("\n".join(table(ort, tract)))

@@ -5,7 +5,10 @@ batch-1 shapes of every ONNX part, and ``manifest.json`` (schema in
 the README, "The model bundle"). A bundle is written into a temporary folder beside the
 target and moved into place only once every part has been exported, checked
 and hashed, so a failed export never leaves a partial bundle where a good one
-was. Reading a bundle checks everything the manifest claims before trusting it.
+was. Reading a bundle checks everything the manifest claims before trusting it,
+refusing at least what the runtime refuses (``runtime/src/model/manifest.rs``,
+``bundle.rs``): field types, orders, shapes, commands, hashes, preprocessing,
+the sizes the runtime is built for, and each file's kind, size and place.
 
 Layout::
 
@@ -31,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import __version__
+from . import __version__, files
 from .config import (
     CCM_INPUT_ORDER,
     COMMAND_CODES,
@@ -39,10 +42,11 @@ from .config import (
     STATE_ORDER,
     STATE_UNITS,
     STOP_ORDER,
+    ConfigError,
     ModelConfig,
 )
-from .errors import BundleError
-from .preprocess import Preprocessing
+from .errors import BundleError, describe, one_line
+from .preprocess import PreprocessError, Preprocessing
 
 if TYPE_CHECKING:  # torch is imported only where a model is exported
     from torch import nn
@@ -53,6 +57,9 @@ FORMAT = "statedrive-bundle"
 FORMAT_VERSION = 1
 OPSET = 18
 MANIFEST = "manifest.json"
+#: The largest manifest read, and the largest part (the runtime's limits).
+MANIFEST_LIMIT = files.MIB
+PART_LIMIT = 512 * files.MIB
 
 
 @dataclass(frozen=True)
@@ -172,14 +179,23 @@ def _export_part(module: nn.Module, cfg: ModelConfig, role: str, path: Path) -> 
     path.write_bytes(buf.getvalue())
 
 
-def onnx_io(path: Path) -> tuple[list[TensorSpec], list[TensorSpec]]:
-    """The graph inputs and outputs declared inside an ONNX file."""
+def onnx_io(path: Path, data: bytes | None = None) -> tuple[list[TensorSpec], list[TensorSpec]]:
+    """The graph inputs and outputs declared inside an ONNX file (its bytes, if read already).
+
+    A part must be self-contained: tensors stored in external files (which
+    the manifest's hash does not cover) are refused.
+    """
     import onnx
 
+    if data is None:
+        data = files.read_bytes(path, PART_LIMIT, BundleError)
     try:
-        model = onnx.load(str(path))
+        model = onnx.load_model_from_string(data)
     except Exception as e:
-        raise BundleError(f"{path}: not a readable ONNX model ({e})") from None
+        raise BundleError(f"{path}: not a readable ONNX model ({one_line(e, 300)})") from None
+    for t in model.graph.initializer:
+        if t.data_location == onnx.TensorProto.EXTERNAL or t.external_data:
+            raise BundleError(f"{path}: tensor {describe(t.name)} is stored in an external file; a part must be self-contained")
 
     def specs(values: Any, kind: str) -> list[TensorSpec]:
         out = []
@@ -237,10 +253,21 @@ def write_bundle(agent: Agent, out: Path, provenance: dict[str, Any], pre: Prepr
     (which is replaced only when the new one is complete); anything else is
     refused, so a mistyped path never deletes a user's folder.
     """
+    pre = pre or Preprocessing()
+    try:
+        agent.cfg.check_runtime()
+    except ConfigError as e:
+        raise BundleError(f"{out}: {e}") from None
+    out = Path(out)
+    try:
+        return _write_bundle(agent, out, provenance, pre)
+    except OSError as e:
+        raise BundleError(f"{out}: cannot write the bundle ({one_line(e)})") from None
+
+
+def _write_bundle(agent: Agent, out: Path, provenance: dict[str, Any], pre: Preprocessing) -> dict[str, Any]:
     from .model import count_parameters
 
-    pre = pre or Preprocessing()
-    out = Path(out)
     if out.exists():
         if not out.is_dir():
             raise BundleError(f"{out}: exists and is not a folder")
@@ -253,7 +280,7 @@ def write_bundle(agent: Agent, out: Path, provenance: dict[str, Any], pre: Prepr
     tmp.mkdir()
     agent = agent.eval()
     try:
-        files: dict[str, dict[str, Any]] = {}
+        entries: dict[str, dict[str, Any]] = {}
         for rel, role, command in parts(agent.cfg):
             path = tmp / rel
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -263,7 +290,7 @@ def write_bundle(agent: Agent, out: Path, provenance: dict[str, Any], pre: Prepr
             got_in, got_out = onnx_io(path)
             if (got_in, got_out) != (want_in, want_out):
                 raise BundleError(f"{rel}: exported I/O {got_in} -> {got_out} differs from the contract")
-            files[rel] = {
+            entries[rel] = {
                 "role": role,
                 "command": command,
                 "sha256": sha256_file(path),
@@ -272,7 +299,7 @@ def write_bundle(agent: Agent, out: Path, provenance: dict[str, Any], pre: Prepr
                 "inputs": [s.to_dict() for s in want_in],
                 "outputs": [s.to_dict() for s in want_out],
             }
-        manifest = build_manifest(agent, files, provenance, pre)
+        manifest = build_manifest(agent, entries, provenance, pre)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
         _swap_into_place(tmp, out)
     except BaseException:
@@ -299,14 +326,82 @@ def _swap_into_place(tmp: Path, out: Path) -> None:
 
 # Reading -------------------------------------------------------------------------
 
+_U64 = 2**64 - 1
+_I64 = (-(2**63), 2**63 - 1)
 
-def _require(d: Any, key: str, kind: type | tuple[type, ...], where: str) -> Any:
-    if not isinstance(d, dict) or key not in d:
-        raise BundleError(f"{where}: missing field {key!r}")
-    v = d[key]
-    if not isinstance(v, kind) or isinstance(v, bool) and kind is not bool:
-        raise BundleError(f"{where}: field {key!r} has the wrong type ({type(v).__name__})")
-    return v
+
+def _quote(key: str) -> str:
+    """A file name of the manifest as the runtime prints it (``files["left/stage1.onnx"]``)."""
+    return json.dumps(key) if len(key) <= 100 else describe(key)
+
+
+class _Reader:
+    """Typed reads from the parsed manifest: each failure a `BundleError`
+    naming the manifest and the field's path (``commands[1].code``), as the
+    runtime's ``Manifest::parse`` names it."""
+
+    def __init__(self, where: str) -> None:
+        self.where = where
+
+    def fail(self, path: str, problem: str) -> BundleError:
+        return BundleError(f"{self.where}: {path}: {problem}")
+
+    def get(self, obj: Any, key: str, path: str) -> Any:
+        full = f"{path}.{key}" if path else key
+        if not isinstance(obj, dict):
+            raise self.fail(path or "the top level", f"{describe(obj)}, expected an object")
+        if key not in obj:
+            raise self.fail(full, "missing")
+        return obj[key]
+
+    def object(self, obj: Any, key: str, path: str = "") -> dict[str, Any]:
+        v = self.get(obj, key, path)
+        if not isinstance(v, dict):
+            raise self.fail(f"{path}.{key}" if path else key, f"{describe(v)}, expected an object")
+        return v
+
+    def string(self, obj: Any, key: str, path: str = "") -> str:
+        v = self.get(obj, key, path)
+        if not isinstance(v, str):
+            raise self.fail(f"{path}.{key}" if path else key, f"{describe(v)}, expected a string")
+        return v
+
+    def integer(self, obj: Any, key: str, path: str = "", lo: int = 0, hi: int = _U64) -> int:
+        v = self.get(obj, key, path)
+        if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+            raise self.fail(f"{path}.{key}" if path else key, f"{describe(v)}, expected an integer in {lo}..{hi}")
+        return v
+
+    def strings(self, obj: Any, key: str, path: str = "") -> list[str]:
+        v = self.get(obj, key, path)
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise self.fail(f"{path}.{key}" if path else key, f"{describe(v)}, expected a list of strings")
+        return v
+
+    def order(self, obj: Any, key: str, want: tuple[str, ...], path: str = "") -> None:
+        got = self.strings(obj, key, path)
+        if got != list(want):
+            raise self.fail(f"{path}.{key}" if path else key, f"{describe(got)}, expected {list(want)}")
+
+    def list_of(self, obj: Any, key: str, path: str = "") -> list[Any]:
+        v = self.get(obj, key, path)
+        if not isinstance(v, list):
+            raise self.fail(f"{path}.{key}" if path else key, f"{describe(v)}, expected a list")
+        return v
+
+
+def _decl_is(got: Any, want: TensorSpec) -> bool:
+    """A manifest tensor declaration is exactly ``want`` (integers as integers, not 88.0 or true)."""
+    if not isinstance(got, dict) or set(got) != {"name", "shape", "dtype"}:
+        return False
+    shape = got["shape"]
+    return (
+        got["name"] == want.name
+        and got["dtype"] == "float32"
+        and isinstance(shape, list)
+        and all(type(x) is int for x in shape)
+        and shape == list(want.shape)
+    )
 
 
 @dataclass
@@ -325,78 +420,143 @@ class Bundle:
         for c in self.manifest["commands"]:
             if c["name"] == name:
                 return int(c["code"])
-        raise BundleError(f"unknown command {name!r}; this bundle has {[c['name'] for c in self.manifest['commands']]}")
+        raise BundleError(f"unknown command {describe(name)}; this bundle has {[c['name'] for c in self.manifest['commands']]}")
 
 
 def load_manifest(root: Path) -> Bundle:
-    """Parse and validate ``manifest.json`` (structure and versions, not the files)."""
+    """Parse and validate ``manifest.json`` (structure and versions, not the files).
+
+    Refuses everything the runtime's ``Manifest::parse`` refuses
+    (``runtime/src/model/manifest.rs``) and, where this package's layout is
+    fixed (``backbone.onnx``, ``<command>/stage1.onnx``, ...), anything else.
+    """
     root = Path(root)
     mpath = root / MANIFEST
     where = str(mpath)
-    if not mpath.is_file():
+    if not mpath.exists():
         raise BundleError(f"{where}: missing (is {root} a bundle?)")
-    try:
-        m = json.loads(mpath.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise BundleError(f"{where}: not valid JSON ({e})") from None
+    m = files.read_json(mpath, MANIFEST_LIMIT, BundleError)
+    r = _Reader(where)
     if not isinstance(m, dict):
         raise BundleError(f"{where}: the top level is not an object")
-    if _require(m, "format", str, where) != FORMAT:
-        raise BundleError(f"{where}: field 'format' is {m['format']!r}, expected {FORMAT!r}")
-    version = _require(m, "format_version", int, where)
-    if version != FORMAT_VERSION:
-        raise BundleError(f"{where}: field 'format_version' is {version}; this exporter reads {FORMAT_VERSION}")
+    fmt = r.get(m, "format", "")
+    if fmt != FORMAT:
+        raise BundleError(f"{where}: field 'format' is {describe(fmt)}, expected {FORMAT!r}")
+    version = r.get(m, "format_version", "")
+    if type(version) is not int or version != FORMAT_VERSION:
+        raise BundleError(f"{where}: field 'format_version' is {describe(version)}; this exporter reads {FORMAT_VERSION}")
+    r.integer(m, "opset", "", *_I64)
+
+    # The model: the sizes the runtime reads must be there, as integers.
+    model = r.object(m, "model")
+    for key in _RUNTIME_MODEL_FIELDS:
+        r.integer(model, key, "model")
+    r.strings(model, "commands", "model")
     try:
-        cfg = ModelConfig.from_dict(_require(m, "model", dict, where))
-    except (ValueError, TypeError) as e:
+        cfg = ModelConfig.from_dict(model)
+        cfg.check_runtime()
+    except ConfigError as e:
         raise BundleError(f"{where}: field 'model': {e}") from None
+    fmap = r.get(m, "feature_map", "")
+    if not isinstance(fmap, list) or not all(type(x) is int for x in fmap) or fmap != [cfg.feature_height, cfg.feature_width]:
+        raise r.fail("feature_map", f"{describe(fmap)}, expected [{cfg.feature_height}, {cfg.feature_width}]")
+
     try:
-        pre = Preprocessing.from_dict(_require(m, "preprocessing", dict, where))
-    except ValueError as e:
-        raise BundleError(f"{where}: field 'preprocessing': {e}") from None
-    files = _require(m, "files", dict, where)
-    expected = {rel: (role, cmd) for rel, role, cmd in parts(cfg)}
-    missing = sorted(set(expected) - set(files))
-    extra = sorted(set(files) - set(expected))
-    if missing or extra:
-        raise BundleError(f"{where}: field 'files' lists {extra or 'nothing'} extra and lacks {missing or 'nothing'}")
-    for rel, (role, _cmd) in expected.items():
-        entry = files[rel]
-        fw = f"{where}: files[{rel!r}]"
-        sha = _require(entry, "sha256", str, fw)
-        if len(sha) != 64 or any(ch not in "0123456789abcdef" for ch in sha):
-            raise BundleError(f"{fw}: field 'sha256' is not 64 lowercase hex digits")
-        want_in, want_out = part_io(cfg, role)
-        for key, want in (("inputs", want_in), ("outputs", want_out)):
-            got = _require(entry, key, list, fw)
-            if got != [s.to_dict() for s in want]:
-                raise BundleError(f"{fw}: field {key!r} is {got}, the contract says {[s.to_dict() for s in want]}")
-    commands = _require(m, "commands", list, where)
-    names = [c.get("name") if isinstance(c, dict) else None for c in commands]
+        pre = Preprocessing.from_dict(r.object(m, "preprocessing"))
+    except PreprocessError as e:
+        raise BundleError(f"{where}: {e}") from None
+    if (pre.out_width, pre.out_height) != (cfg.image_width, cfg.image_height):
+        raise r.fail("preprocessing.resize", f"{pre.out_width}x{pre.out_height}, the model takes {cfg.image_width}x{cfg.image_height}")
+
+    r.order(r.object(m, "state"), "order", STATE_ORDER, "state")
+    units = r.strings(m["state"], "units", "state")
+    if units[:1] != ["m/s"]:
+        raise r.fail("state.units", "speed must be in m/s")
+    ccm = r.object(m, "ccm")
+    r.order(ccm, "input_order", CCM_INPUT_ORDER, "ccm")
+    r.order(m, "stop_order", STOP_ORDER)
+    r.order(m, "control_order", CONTROL_ORDER)
+    for path, got, want in (("backbone", r.string(m, "backbone"), "backbone.onnx"), ("ccm.file", r.string(ccm, "file", "ccm"), "ccm.onnx")):
+        if got != want:
+            raise r.fail(path, f"{describe(got)}, expected {want!r}")
+
+    commands = r.list_of(m, "commands")
+    if not commands:
+        raise r.fail("commands", "no branch")
+    names = []
+    for i, c in enumerate(commands):
+        at = f"commands[{i}]"
+        name = r.string(c, "name", at)
+        if name not in COMMAND_CODES:
+            raise r.fail(f"{at}.name", f"unknown command {describe(name)}")
+        code = r.integer(c, "code", at, 0, 255)
+        if code != COMMAND_CODES[name]:
+            raise BundleError(f"{where}: command {name!r} has code {code}, expected {COMMAND_CODES[name]}")
+        if name in names:
+            raise r.fail(f"{at}.name", f"{name} listed twice")
+        for stage in ("stage1", "stage2"):
+            got = r.string(c, stage, at)
+            if got != f"{name}/{stage}.onnx":
+                raise r.fail(f"{at}.{stage}", f"{describe(got)}, expected {name + '/' + stage + '.onnx'!r}")
+        names.append(name)
     if names != list(cfg.commands):
         raise BundleError(f"{where}: field 'commands' names {names}, the model config has {list(cfg.commands)}")
-    for c in commands:
-        if c.get("code") != COMMAND_CODES[c["name"]]:
-            raise BundleError(f"{where}: command {c['name']!r} has code {c.get('code')}, expected {COMMAND_CODES[c['name']]}")
-    if _require(m, "state", dict, where).get("order") != list(STATE_ORDER):
-        raise BundleError(f"{where}: field 'state.order' must be {list(STATE_ORDER)}")
-    _require(m, "provenance", dict, where)
-    _require(m, "opset", int, where)
+
+    entries = r.object(m, "files")
+    expected = {rel: (role, cmd) for rel, role, cmd in parts(cfg)}
+    missing = sorted(set(expected) - set(entries))
+    extra = sorted(set(entries) - set(expected))
+    if missing or extra:
+        shown = [_quote(x) for x in extra[:5]] + (["..."] if len(extra) > 5 else [])
+        raise BundleError(f"{where}: field 'files' lists {', '.join(shown) or 'nothing'} extra and lacks {missing or 'nothing'}")
+    for rel, (role, cmd) in expected.items():
+        entry = entries[rel]
+        at = f"files[{_quote(rel)}]"
+        got_role = r.string(entry, "role", at)
+        if got_role != role:
+            raise r.fail(f"{at}.role", f"{describe(got_role)}, expected {role!r}")
+        got_cmd = entry.get("command")
+        if got_cmd != cmd:
+            raise r.fail(f"{at}.command", f"{describe(got_cmd)}, expected {describe(cmd)}")
+        sha = r.string(entry, "sha256", at)
+        if len(sha) != 64 or any(ch not in "0123456789abcdef" for ch in sha):
+            raise r.fail(f"{at}.sha256", "not 64 lowercase hex digits")
+        r.integer(entry, "bytes", at)
+        r.integer(entry, "parameters", at)
+        want_in, want_out = part_io(cfg, role)
+        for key, want in (("inputs", want_in), ("outputs", want_out)):
+            got = r.list_of(entry, key, at)
+            if len(got) != len(want) or not all(_decl_is(g, w) for g, w in zip(got, want)):
+                shown = got if len(json.dumps(got)) <= 300 else describe(got)
+                raise r.fail(f"{at}.{key}", f"{shown}, the contract says {[s.to_dict() for s in want]}")
+    r.object(m, "provenance")
     return Bundle(root=root, manifest=m, config=cfg, preprocessing=pre)
 
 
+#: The fields of ``model`` the runtime reads (``ModelInfo``): required, unsigned integers.
+_RUNTIME_MODEL_FIELDS = ("image_width", "image_height", "dim", "depth", "heads", "dim_head", "mlp_dim")
+
+
 def check_files(bundle: Bundle) -> None:
-    """Every listed file exists, has its hash and declares the contract's I/O."""
+    """Every listed file is a regular file inside the bundle, of the listed
+    size (at most `PART_LIMIT`), with its hash, and declares the contract's I/O."""
+    inside = bundle.root.resolve()
     for rel, entry in bundle.manifest["files"].items():
         path = bundle.path(rel)
-        if not path.is_file():
+        if not path.exists():
             raise BundleError(f"{path}: missing (listed in {MANIFEST})")
-        digest = sha256_file(path)
+        target = path.resolve()
+        if not target.is_relative_to(inside):
+            raise BundleError(f"{path}: resolves to {target}, outside the bundle")
+        data = files.read_bytes(path, PART_LIMIT, BundleError)
+        if len(data) != entry["bytes"]:
+            raise BundleError(f"{path}: {len(data)} bytes, the manifest's field 'bytes' says {entry['bytes']}")
+        digest = hashlib.sha256(data).hexdigest()
         if digest != entry["sha256"]:
             raise BundleError(f"{path}: sha256 {digest} does not match the manifest's {entry['sha256']}")
         want_in = [TensorSpec(s["name"], tuple(s["shape"])) for s in entry["inputs"]]
         want_out = [TensorSpec(s["name"], tuple(s["shape"])) for s in entry["outputs"]]
-        got_in, got_out = onnx_io(path)
+        got_in, got_out = onnx_io(path, data)
         if got_in != want_in:
             raise BundleError(f"{path}: graph inputs {got_in} differ from the manifest's {want_in}")
         if got_out != want_out:

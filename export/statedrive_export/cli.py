@@ -1,9 +1,15 @@
 """``statedrive-export``: make, check and query model bundles; generate drives.
 
 Owns argument parsing and error reporting only; the work is in the modules.
-Every failure is one ``error: ...`` line on stderr naming the file and field,
-and exit status 1 (2 for a malformed command line).
+Every failure is one ``error: ...`` line on stderr naming the file, field or
+flag, and exit status 1 (2 for a malformed command line); ``--debug`` shows
+the traceback instead. Numbers are range-checked where they are parsed, the
+range in the error: seeds 0..2**32-1, ``synth --frames`` 1..100000, ``bench
+--frames`` 1..1000000 and ``--warmup`` 0..100000, the state within the ranges
+``statedrive infer`` takes (`config.STATE_RANGES`). Every output is strict
+JSON: a model output that is not finite is an error naming it.
 
+    statedrive-export [--debug] COMMAND ...
     statedrive-export init --seed N --out DIR [--save-checkpoint PATH]
     statedrive-export export --checkpoint PATH --out DIR
     statedrive-export verify DIR
@@ -18,25 +24,79 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
-from .errors import CommandError, ExportError
+from . import files
+from .config import MAX_SEED, STATE_ORDER, STATE_RANGES
+from .errors import CommandError, ExportError, describe, one_line
+
+BENCH_FRAMES = (1, 1_000_000)
+WARMUP = (0, 100_000)
+#: The largest ``--requests`` file read, and the longest line in it.
+REQUESTS_LIMIT = 64 * files.MIB
+REQUEST_LINE_LIMIT = 64 * files.KIB
+_REQUEST_FIELDS = ("image", "command", "state")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one ``error: ...`` line (exit status 2), like every other failure."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {one_line(message)} (see {self.prog} --help)\n")
+
+
+def _int_in(lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse type: a whole number in ``lo..hi``, the range named in the error."""
+
+    def whole_number(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{describe(text)} is not a whole number in {lo}..{hi}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{describe(v)} is outside {lo}..{hi}")
+        return v
+
+    return whole_number
+
+
+def state_problem(values: Any) -> str | None:
+    """What is wrong with a state [speed, steer, throttle, brake], or None."""
+    if not isinstance(values, list) or len(values) != len(STATE_ORDER):
+        return f"{describe(values)}, expected 4 numbers (speed, steer, throttle, brake)"
+    for name, v, (lo, hi) in zip(STATE_ORDER, values, STATE_RANGES):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return f"{name} is {describe(v)}, not a number"
+        if not lo <= v <= hi:
+            return f"{name} {describe(v)} is outside [{lo:g}, {hi:g}]"
+    return None
 
 
 def _state(text: str) -> list[float]:
     parts = text.split(",")
     if len(parts) != 4:
-        raise argparse.ArgumentTypeError(f"--state needs 4 comma-separated numbers (speed,steer,throttle,brake), got {text!r}")
+        raise argparse.ArgumentTypeError(f"needs 4 comma-separated numbers (speed,steer,throttle,brake), got {describe(text)}")
     try:
         values = [float(p) for p in parts]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--state: {text!r} holds a value that is not a number") from None
-    if not all(math.isfinite(v) for v in values):
-        raise argparse.ArgumentTypeError(f"--state: {text!r} holds a non-finite value")
+        raise argparse.ArgumentTypeError(f"{describe(text)} holds a value that is not a number") from None
+    problem = state_problem(values)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
     return values
+
+
+def _check_out(path: Path, flag: str) -> None:
+    """Refuse an output path below something that is not a folder, before any work is done."""
+    for parent in Path(path).absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ExportError(f"{flag} {path}: {parent} is not a folder")
+            return
 
 
 def _provenance_init(seed: int) -> dict[str, Any]:
@@ -51,6 +111,11 @@ def cmd_init(args: argparse.Namespace) -> int:
     from .config import ModelConfig
     from .model import build
 
+    _check_out(args.out, "--out")
+    if args.save_checkpoint:
+        _check_out(args.save_checkpoint, "--save-checkpoint")
+        if args.save_checkpoint.is_dir():
+            raise ExportError(f"--save-checkpoint {args.save_checkpoint}: is a folder")
     agent = build(ModelConfig(), args.seed)
     manifest = write_bundle(agent, args.out, _provenance_init(args.seed))
     if args.save_checkpoint:
@@ -61,13 +126,15 @@ def cmd_init(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from . import checkpoint
-    from .bundle import sha256_file, versions, write_bundle
+    from .bundle import versions, write_bundle
+    from .errors import CheckpointError
 
+    _check_out(args.out, "--out")
     agent = checkpoint.load(args.checkpoint)
     prov = {
         "source": "checkpoint",
         "checkpoint": str(Path(args.checkpoint).resolve()),
-        "checkpoint_sha256": sha256_file(Path(args.checkpoint)),
+        "checkpoint_sha256": files.sha256(Path(args.checkpoint), checkpoint.LIMIT, CheckpointError),
         "versions": versions(),
     }
     manifest = write_bundle(agent, args.out, prov)
@@ -80,7 +147,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
     report = verify(args.bundle)
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps(report, indent=2, allow_nan=False))
         return 0
     print(f"bundle {report['bundle']}: format {report['format_version']}, {report['files']} files, hashes ok")
     for rel, outputs in report["outputs"].items():
@@ -91,17 +158,66 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reference_one(bundle: Any, oracle: Any, image_path: Path, command: str, state: list[float], with_input: bool) -> dict[str, Any]:
-    from .episode import load_rgb
+def _finite(v: Any) -> bool:
+    if isinstance(v, float):
+        return math.isfinite(v)
+    if isinstance(v, list):
+        return all(_finite(x) for x in v)
+    return True
 
+
+def _model_input(bundle: Any, image_path: Path) -> Any:
+    """The preprocessed model input of a PNG, or an error naming the file."""
+    from .episode import load_rgb
+    from .preprocess import PreprocessError
+
+    rgb = load_rgb(image_path)
+    try:
+        return bundle.preprocessing.apply(rgb)
+    except PreprocessError as e:
+        raise ExportError(f"{image_path}: {e}") from None
+
+
+def _reference_one(bundle: Any, oracle: Any, image_path: Path, command: str, state: list[float], with_input: bool) -> dict[str, Any]:
     names = [c["name"] for c in bundle.manifest["commands"]]
     if command not in names:
-        raise CommandError(f"--command: unknown command {command!r}; this bundle has {names}")
-    image = bundle.preprocessing.apply(load_rgb(image_path))
+        raise CommandError(f"--command: unknown command {describe(command)}; this bundle has {names}")
+    image = _model_input(bundle, image_path)
     out = oracle.run(image, state, command)
+    for key, value in out.items():
+        if not _finite(value):
+            raise ExportError(f"{image_path}: output {key!r} of the {command} branch is not finite (NaN or infinity)")
     out["image"] = str(image_path)
     if with_input:
         out["input"] = [float(v) for v in image.reshape(-1)]
+    return out
+
+
+def _read_requests(path: Path) -> list[tuple[str, Path, str, list[float]]]:
+    """(where, image, command, state) of every non-blank line of a requests file."""
+    out = []
+    for n, line in files.read_lines(path, REQUESTS_LIMIT, REQUEST_LINE_LIMIT, ExportError):
+        if not line.strip():
+            continue
+        where = f"{path}:{n}"
+        r = files.loads(line, where, ExportError)
+        if not isinstance(r, dict):
+            raise ExportError(f"{where}: {describe(r)} is not a request {{image, command, state}}")
+        missing = [k for k in _REQUEST_FIELDS if k not in r]
+        unknown = [describe(k) for k in r if k not in _REQUEST_FIELDS]
+        if missing or unknown:
+            raise ExportError(
+                f"{where}: not a request {{image, command, state}} (missing {missing}, unknown {', '.join(unknown) or 'none'})"
+            )
+        image, command, state = r["image"], r["command"], r["state"]
+        if not isinstance(image, str) or not image:
+            raise ExportError(f"{where}: field 'image' is {describe(image)}, expected the path of a PNG")
+        if not isinstance(command, str):
+            raise ExportError(f"{where}: field 'command' is {describe(command)}, expected a command name")
+        problem = state_problem(state)
+        if problem:
+            raise ExportError(f"{where}: field 'state': {problem}")
+        out.append((where, Path(image), command, [float(v) for v in state]))
     return out
 
 
@@ -109,30 +225,24 @@ def cmd_reference(args: argparse.Namespace) -> int:
     from .bundle import check_files, load_manifest
     from .oracle import Oracle
 
+    single = (args.image, args.command, args.state)
+    if args.requests is None:
+        if any(v is None for v in single):
+            raise ExportError("reference: give --image, --command and --state, or --requests FILE")
+        requests = [("", args.image, args.command, args.state)]
+    else:
+        if any(v is not None for v in single):
+            raise ExportError("reference: --requests FILE takes no --image, --command or --state")
+        requests = _read_requests(args.requests)
     bundle = load_manifest(args.bundle)
     check_files(bundle)
     oracle = Oracle(bundle)
-    if args.requests is None:
-        if args.image is None or args.command is None or args.state is None:
-            raise ExportError("reference: give --image, --command and --state, or --requests FILE")
-        requests = [(args.image, args.command, args.state)]
-    else:
-        requests = []
+    for where, image, command, state in requests:
         try:
-            lines = Path(args.requests).read_text().splitlines()
-        except OSError as e:
-            raise ExportError(f"{args.requests}: cannot read ({e})") from None
-        for n, line in enumerate(lines, 1):
-            if not line.strip():
-                continue
-            try:
-                r = json.loads(line)
-                requests.append((Path(r["image"]), str(r["command"]), _state(",".join(str(v) for v in r["state"]))))
-            except (json.JSONDecodeError, KeyError, TypeError, argparse.ArgumentTypeError) as e:
-                raise ExportError(f"{args.requests}:{n}: not a request {{image, command, state}} ({e})") from None
-    for image, command, state in requests:
-        json.dump(_reference_one(bundle, oracle, image, command, state, args.with_input), sys.stdout)
-        sys.stdout.write("\n")
+            out = _reference_one(bundle, oracle, image, command, state, args.with_input)
+        except ExportError as e:
+            raise ExportError(f"{where}: {e}" if where else str(e)) from None
+        sys.stdout.write(json.dumps(out, allow_nan=False) + "\n")
     return 0
 
 
@@ -140,79 +250,100 @@ def cmd_bench(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .bundle import check_files, load_manifest
-    from .episode import load_rgb
     from .oracle import Oracle, time_pipeline
 
     bundle = load_manifest(args.bundle)
     check_files(bundle)
-    image = bundle.preprocessing.apply(load_rgb(args.image)) if args.image else np.full((3, 88, 200), 0.5, np.float32)
+    image = _model_input(bundle, args.image) if args.image else np.full((3, 88, 200), 0.5, np.float32)
     samples = time_pipeline(Oracle(bundle), image, args.state, args.command, args.frames, args.warmup)
-    json.dump({"engine": "onnxruntime", "unit": "us", "samples": samples}, sys.stdout)
-    sys.stdout.write("\n")
+    sys.stdout.write(json.dumps({"engine": "onnxruntime", "unit": "us", "samples": samples}, allow_nan=False) + "\n")
     return 0
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from .synth import synthesize
 
+    _check_out(args.out, "--out")
     n = synthesize(args.out, args.frames, args.seed)
     print(f"episode {args.out}: {n} frames, seed {args.seed}")
     return 0
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="statedrive-export", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
+    from .synth import MAX_FRAMES
 
-    s = sub.add_parser("init", help="export a randomly initialised model (deterministic per seed)")
-    s.add_argument("--seed", type=int, required=True)
+    p = _Parser(prog="statedrive-export", description=__doc__.split("\n\n")[0])
+    p.add_argument("--debug", action="store_true", help="on failure, show the traceback instead of one error line")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    seed = _int_in(0, MAX_SEED)
+
+    def command(name: str, help: str) -> argparse.ArgumentParser:
+        s = sub.add_parser(name, help=help)
+        s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback on failure")
+        return s
+
+    s = command("init", "export a randomly initialised model (deterministic per seed)")
+    s.add_argument("--seed", type=seed, required=True, help=f"0..{MAX_SEED}")
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--save-checkpoint", type=Path, help="also save the weights as a checkpoint")
     s.set_defaults(func=cmd_init)
 
-    s = sub.add_parser("export", help="export a trained checkpoint")
+    s = command("export", "export a trained checkpoint")
     s.add_argument("--checkpoint", type=Path, required=True)
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(func=cmd_export)
 
-    s = sub.add_parser("verify", help="check hashes, names, shapes, and onnxruntime against torch")
+    s = command("verify", "check hashes, names, shapes, and onnxruntime against torch")
     s.add_argument("bundle", type=Path)
     s.add_argument("--json", action="store_true", help="print the report as JSON")
     s.set_defaults(func=cmd_verify)
 
-    s = sub.add_parser("reference", help="onnxruntime outputs of every part for one frame, as JSON")
+    s = command("reference", "onnxruntime outputs of every part for one frame, as JSON")
     s.add_argument("--bundle", type=Path, required=True)
     s.add_argument("--image", type=Path)
     s.add_argument("--command")
-    s.add_argument("--state", type=_state, help="SPEED,STEER,THROTTLE,BRAKE (m/s, then [-1,1], [0,1], [0,1])")
+    s.add_argument("--state", type=_state, help="SPEED,STEER,THROTTLE,BRAKE (m/s in [0,100], then [-1,1], [0,1], [0,1])")
     s.add_argument("--requests", type=Path, help="JSON lines of {image, command, state}: one output line each")
     s.add_argument("--with-input", action="store_true", help="include the preprocessed input tensor")
     s.set_defaults(func=cmd_reference)
 
-    s = sub.add_parser("bench", help="time backbone + stage 1 + stage 2 under onnxruntime (1 thread), JSON samples")
+    s = command("bench", "time backbone + stage 1 + stage 2 under onnxruntime (1 thread), JSON samples")
     s.add_argument("--bundle", type=Path, required=True)
     s.add_argument("--image", type=Path)
     s.add_argument("--command", default="follow_lane")
     s.add_argument("--state", type=_state, default=[5.0, 0.0, 0.3, 0.0])
-    s.add_argument("--frames", type=int, default=500)
-    s.add_argument("--warmup", type=int, default=50)
+    s.add_argument("--frames", type=_int_in(*BENCH_FRAMES), default=500, help=f"{BENCH_FRAMES[0]}..{BENCH_FRAMES[1]}")
+    s.add_argument("--warmup", type=_int_in(*WARMUP), default=50, help=f"{WARMUP[0]}..{WARMUP[1]}")
     s.set_defaults(func=cmd_bench)
 
-    s = sub.add_parser("synth", help="write a generated CARLA100-format episode")
+    s = command("synth", "write a generated CARLA100-format episode")
     s.add_argument("--out", type=Path, required=True)
-    s.add_argument("--frames", type=int, required=True)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--frames", type=_int_in(1, MAX_FRAMES), required=True, help=f"1..{MAX_FRAMES}")
+    s.add_argument("--seed", type=seed, default=0, help=f"0..{MAX_SEED}")
     s.set_defaults(func=cmd_synth)
     return p
 
 
+def _fail(message: str, status: int = 1) -> int:
+    print(f"error: {one_line(message)}", file=sys.stderr)
+    return status
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    if args.debug:
+        return int(args.func(args))
     try:
         return int(args.func(args))
     except ExportError as e:
-        print(f"error: {e}", file=sys.stderr)
+        return _fail(str(e))
+    except KeyboardInterrupt:
+        return _fail("interrupted", 130)
+    except BrokenPipeError:  # stdout closed early (`| head`): nothing more goes there
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    except Exception as e:  # the backstop: a failure no check above names
+        return _fail(f"{type(e).__name__}: {e} (unexpected: --debug shows the traceback)")
 
 
 if __name__ == "__main__":  # pragma: no cover

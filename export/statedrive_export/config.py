@@ -3,6 +3,13 @@
 Owns `ModelConfig`, the single place where the architecture's sizes live. It is
 written into the bundle's manifest (``manifest.json`` → ``model``) and into
 every checkpoint, so the runtime and a later export see the same numbers.
+A config is checked when it is made, before any model is built: every field
+has its type and a range (`INT_RANGES`, ...), the whole model at most
+`MAX_PARAMETERS`; `ModelConfig.check_runtime` adds the sizes the vehicle
+runtime is built for (`RUNTIME_SIZES`, from ``runtime/src/model/contract.rs``),
+which a bundle or a checkpoint to export must have. Also the state token's
+order, units and the ranges ``statedrive infer`` accepts (`STATE_RANGES`),
+and the seeds ``init`` and ``synth`` take (`MAX_SEED`).
 
 What the paper fixes (Sec. "Architecture and Training"): image 200×88, a
 backbone of 5 conv layers with ELU (24, 36, 48 filters 5×5 stride 2; two 64
@@ -33,6 +40,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from .errors import describe
+
 #: High-level commands, in branch order, with their CARLA `directions` codes.
 COMMANDS: tuple[tuple[str, int], ...] = (
     ("follow_lane", 2),
@@ -46,6 +55,9 @@ COMMAND_CODES: dict[str, int] = dict(COMMANDS)
 #: The state token's scalars, in input order, with their units.
 STATE_ORDER: tuple[str, ...] = ("speed", "steer", "throttle", "brake")
 STATE_UNITS: tuple[str, ...] = ("m/s", "1", "1", "1")
+#: Their ranges, inclusive: what ``statedrive infer`` accepts (check_state in
+#: runtime/src/bin/statedrive/main.rs); the reference oracle takes the same.
+STATE_RANGES: tuple[tuple[float, float], ...] = ((0.0, 100.0), (-1.0, 1.0), (0.0, 1.0), (0.0, 1.0))
 #: The CCM's inputs, in order (the paper: steer, throttle, brake, speed at t).
 CCM_INPUT_ORDER: tuple[str, ...] = ("steer", "throttle", "brake", "speed")
 #: Stage 1's outputs: stop intentions, 1 = must stop.
@@ -54,8 +66,52 @@ STOP_ORDER: tuple[str, ...] = ("traffic_light", "pedestrian", "vehicle")
 CONTROL_ORDER: tuple[str, ...] = ("steer", "throttle", "brake")
 
 
+#: The seeds ``init`` and ``synth`` take (and a manifest's ``provenance.seed``).
+MAX_SEED = 2**32 - 1
+
+#: Activation names a config may use (`model.activation` builds them).
+ACTIVATIONS: tuple[str, ...] = ("elu", "gelu", "relu", "sigmoid", "tanh", "identity")
+
+#: Inclusive bounds of every integer field, and of each entry of the conv lists
+#: (at most `MAX_CONV_LAYERS` of them): generous for training, small enough
+#: that building the model cannot exhaust memory.
+INT_RANGES: dict[str, tuple[int, int]] = {
+    "image_width": (1, 4096),
+    "image_height": (1, 4096),
+    "dim": (1, 1024),
+    "depth": (1, 32),
+    "heads": (1, 32),
+    "dim_head": (1, 512),
+    "mlp_dim": (1, 8192),
+    "state_size": (1, 16),
+    "head_hidden": (1, 1024),
+    "ccm_hidden": (1, 1024),
+    "ccm_layers": (2, 16),
+}
+CONV_RANGES: dict[str, tuple[int, int]] = {"conv_channels": (1, 1024), "conv_kernels": (1, 15), "conv_strides": (1, 8)}
+MAX_CONV_LAYERS = 16
+#: The most scalar parameters a config may describe (the paper's model has 2.3 M).
+MAX_PARAMETERS = 100_000_000
+
+#: The sizes the vehicle runtime's buffers are built for (runtime/src/model/contract.rs).
+RUNTIME_SIZES: dict[str, int] = {
+    "image_width": 200,
+    "image_height": 88,
+    "dim": 64,
+    "state_size": 4,
+    "feature_channels": 64,
+    "feature_height": 4,
+    "feature_width": 18,
+    "num_tokens": 72,
+}
+
+
 class ConfigError(ValueError):
     """A configuration that names an unknown field or an impossible value."""
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -87,21 +143,49 @@ class ModelConfig:
     commands: tuple[str, ...] = field(default=COMMAND_NAMES)
 
     def __post_init__(self) -> None:
+        # Types and ranges first: nothing below may meet a huge or odd value.
+        for name, (lo, hi) in INT_RANGES.items():
+            v = getattr(self, name)
+            if not _is_int(v) or not lo <= v <= hi:
+                raise ConfigError(f"model config: {name} is {describe(v)}, expected an integer in {lo}..{hi}")
+        for name, (lo, hi) in CONV_RANGES.items():
+            v = getattr(self, name)
+            if not isinstance(v, tuple) or not 1 <= len(v) <= MAX_CONV_LAYERS:
+                raise ConfigError(f"model config: {name} is {describe(v)}, expected a list of 1 to {MAX_CONV_LAYERS} integers")
+            for i, x in enumerate(v):
+                if not _is_int(x) or not lo <= x <= hi:
+                    raise ConfigError(f"model config: {name}[{i}] is {describe(x)}, expected an integer in {lo}..{hi}")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name.endswith("_activation") and (not isinstance(v, str) or v not in ACTIVATIONS):
+                raise ConfigError(f"model config: {f.name} is {describe(v)}; known: {list(ACTIVATIONS)}")
+        d = self.dropout
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0.0 <= d < 1.0:
+            raise ConfigError(f"model config: dropout is {describe(d)}, expected a number in [0, 1)")
+        c = self.commands
+        if not isinstance(c, tuple) or not all(isinstance(x, str) for x in c):
+            raise ConfigError(f"model config: commands is {describe(c)}, expected a list of command names")
+        unknown = [describe(x) for x in c if x not in COMMAND_CODES]
+        if unknown:
+            raise ConfigError(f"model config: unknown command(s) {', '.join(unknown[:5])}; known: {list(COMMAND_NAMES)}")
+        if not c or len(set(c)) != len(c):
+            raise ConfigError(f"model config: commands {list(c)}: each of {list(COMMAND_NAMES)} at most once, at least one")
         n = len(self.conv_channels)
         if not (len(self.conv_kernels) == n == len(self.conv_strides)):
             raise ConfigError("conv_channels, conv_kernels and conv_strides must have the same length")
         if self.dim % self.state_size != 0:
             raise ConfigError(f"dim ({self.dim}) must be divisible by state_size ({self.state_size})")
-        for name in ("dim", "depth", "heads", "dim_head", "mlp_dim", "head_hidden", "ccm_hidden"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.ccm_layers < 2:
-            raise ConfigError(f"ccm_layers must be at least 2, got {self.ccm_layers}")
-        unknown = [c for c in self.commands if c not in COMMAND_CODES]
-        if unknown:
-            raise ConfigError(f"unknown command(s) {unknown}; known: {list(COMMAND_NAMES)}")
         if self.feature_height <= 0 or self.feature_width <= 0:
             raise ConfigError("the backbone reduces the image to nothing")
+        if self.total_parameters() > MAX_PARAMETERS:
+            raise ConfigError(f"model config: {self.total_parameters()} parameters, more than the {MAX_PARAMETERS} a model may have")
+
+    def check_runtime(self) -> None:
+        """Raise `ConfigError` unless the vehicle runtime can load this model (`RUNTIME_SIZES`)."""
+        for name, want in RUNTIME_SIZES.items():
+            got = getattr(self, name)
+            if got != want:
+                raise ConfigError(f"model config: {name} is {got}; the runtime is built for {want}")
 
     # Derived sizes -----------------------------------------------------------
 
@@ -144,11 +228,20 @@ class ModelConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+    def from_dict(cls, d: Any, required: tuple[str, ...] = ()) -> ModelConfig:
+        """The config of a manifest's or checkpoint's ``model``: fields missing
+        take the defaults, except those in ``required``."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"model config: {describe(d)}, expected an object of fields")
+        if not all(isinstance(k, str) for k in d):
+            raise ConfigError("model config: a field name that is not a string")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ConfigError(f"model config: unknown field(s) {unknown}")
+            raise ConfigError(f"model config: unknown field(s) {', '.join(describe(k) for k in unknown[:5])}")
+        missing = [k for k in required if k not in d]
+        if missing:
+            raise ConfigError(f"model config: missing field(s) {missing}")
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         return cls(**kwargs)
 

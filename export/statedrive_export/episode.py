@@ -16,16 +16,28 @@ per frame, numbered from 00000 without gaps, and an optional
   outputs are intentions, so the reader gives ``stop = 1 - factor``.
 
 Anything else (hand_brake, noise fields, transforms) is kept in ``raw`` but not
-interpreted. A malformed episode (missing frame, missing field, non-numeric or
-non-finite value) raises `EpisodeError` naming the file and the field.
+interpreted. A malformed episode (missing frame, missing field, non-numeric
+value, a value out of its range: speed within ±100 m/s, ``fps`` in 0.1–1000,
+as the runtime reads it) raises `EpisodeError` naming the file and the field.
+Each JSON file is a regular file of at most 1 MiB, read as strict JSON
+(`files`: no NaN or Infinity).
+
+`load_rgb` is the one PNG reader of this package (episodes, ``reference``,
+``bench``), with the runtime's rules (``RgbImage::load``): a regular file of
+at most `PNG_LIMIT` bytes, each side at most `MAX_SIDE` pixels (read from
+the header, before decoding), 8 bits per channel (gray, gray + alpha, RGB,
+RGBA or palette, alpha dropped); a 16-bit PNG is refused rather than
+converted, since the two decoders would convert it differently.
 Images are turned into model input only through `preprocess.Preprocessing`.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import re
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,8 +46,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from . import files
 from .config import COMMAND_CODES
-from .errors import EpisodeError
+from .errors import EpisodeError, describe, one_line
 from .preprocess import Preprocessing
 
 IMAGE_PATTERN = "CentralRGB_{:05d}.png"
@@ -43,7 +56,19 @@ MEASUREMENT_PATTERN = "measurements_{:05d}.json"
 METADATA = "metadata.json"
 DEFAULT_FPS = 10.0
 _CODE_TO_COMMAND = {code: name for name, code in COMMAND_CODES.items()}
-_NUMBERED = re.compile(r"^(CentralRGB|measurements)_(\d{5})\.(png|json)$")
+_NUMBERED = re.compile(r"^(CentralRGB|measurements)_([0-9]{5})\.(png|json)$")
+#: The largest measurements or metadata file read (the runtime's limit).
+JSON_LIMIT = files.MIB
+#: Forward speeds read, m/s; frame rates read, frames per second (the runtime's ranges).
+SPEED_RANGE = (-100.0, 100.0)
+FPS_RANGE = (0.1, 1000.0)
+#: The largest PNG read, and the longest side it may have (the runtime's limits).
+PNG_LIMIT = 64 * files.MIB
+MAX_SIDE = 8192
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_COLOUR_TYPES = {0: "gray", 2: "RGB", 3: "palette", 4: "gray+alpha", 6: "RGBA"}
+#: The PIL modes of 8-bit (or fewer) PNGs; 16-bit ones open as I;16, I, or RGB(A) from 16-bit samples.
+_MODES = ("1", "L", "LA", "RGB", "RGBA", "P")
 
 
 @dataclass(frozen=True)
@@ -86,8 +111,8 @@ def _number(d: dict[str, Any], key: str, where: str, default: float | None = Non
             return default
         raise EpisodeError(f"{where}: missing field {key!r}")
     v = d[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise EpisodeError(f"{where}: field {key!r} is not a number ({v!r})")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or isinstance(v, int) and abs(v) > 2**64:
+        raise EpisodeError(f"{where}: field {key!r} is not a number ({describe(v)})")
     v = float(v)
     if not math.isfinite(v):
         raise EpisodeError(f"{where}: field {key!r} is not finite ({v})")
@@ -112,6 +137,10 @@ def parse_measurement(d: Any, where: str) -> Measurement:
     if not -1.0 <= values["steer"] <= 1.0:
         raise EpisodeError(f"{where}: field 'steer' is {values['steer']}, outside [-1, 1]")
     speed = _number(player, "forwardSpeed", f"{where}: playerMeasurements", default=0.0)
+    if not SPEED_RANGE[0] <= speed <= SPEED_RANGE[1]:
+        raise EpisodeError(
+            f"{where}: playerMeasurements: field 'forwardSpeed' is {speed}, outside [{SPEED_RANGE[0]:g}, {SPEED_RANGE[1]:g}] m/s"
+        )
     return Measurement(speed=speed, directions=int(directions), raw=d, **values, **stops)
 
 
@@ -160,24 +189,18 @@ class Episode:
                 raise EpisodeError(f"{self.root / IMAGE_PATTERN.format(i)}: missing (frame {i} of 0..{last})")
         self.metadata: dict[str, Any] = {}
         meta = self.root / METADATA
-        if meta.is_file():
-            try:
-                self.metadata = json.loads(meta.read_text())
-            except (OSError, json.JSONDecodeError) as e:
-                raise EpisodeError(f"{meta}: not valid JSON ({e})") from None
+        if meta.exists():
+            self.metadata = files.read_json(meta, JSON_LIMIT, EpisodeError)
             if not isinstance(self.metadata, dict):
                 raise EpisodeError(f"{meta}: the top level is not an object")
         self.fps = _number(self.metadata, "fps", str(meta), default=DEFAULT_FPS) if self.metadata else DEFAULT_FPS
-        if self.fps <= 0:
-            raise EpisodeError(f"{meta}: field 'fps' must be positive")
+        if not FPS_RANGE[0] <= self.fps <= FPS_RANGE[1]:
+            raise EpisodeError(f"{meta}: field 'fps' is {self.fps}, outside [{FPS_RANGE[0]:g}, {FPS_RANGE[1]:g}]")
         self.frames = [self._frame(i) for i in range(last + 1)]
 
     def _frame(self, i: int) -> Frame:
         path = self.root / MEASUREMENT_PATTERN.format(i)
-        try:
-            d = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise EpisodeError(f"{path}: not valid JSON ({e})") from None
+        d = files.read_json(path, JSON_LIMIT, EpisodeError)
         return Frame(i, self.root / IMAGE_PATTERN.format(i), parse_measurement(d, str(path)))
 
     def __len__(self) -> int:
@@ -196,12 +219,25 @@ class Episode:
 
 
 def load_rgb(path: Path) -> np.ndarray:
-    """A PNG (any mode) as uint8 [H, W, 3] RGB, or `EpisodeError` naming the file."""
+    """An 8-bit PNG as uint8 [H, W, 3] RGB (alpha dropped), or `EpisodeError` naming the file."""
+    data = files.read_bytes(path, PNG_LIMIT, EpisodeError)
+    if len(data) < 33 or data[:8] != _PNG_SIGNATURE or data[12:16] != b"IHDR":
+        raise EpisodeError(f"{path}: not a PNG file")
+    width, height, depth, colour = struct.unpack(">IIBB", data[16:26])
+    if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
+        raise EpisodeError(f"{path}: a {width}x{height} PNG; each side must be 1 to {MAX_SIDE} pixels")
     try:
-        with Image.open(path) as im:
+        with Image.open(io.BytesIO(data), formats=["PNG"]) as im:
+            if depth > 8 or im.mode not in _MODES:
+                kind = f"{depth}-bit {_COLOUR_TYPES.get(colour, 'unknown colour type')}"
+                raise EpisodeError(
+                    f"{path}: a {kind} PNG (PIL mode {im.mode}); only 8-bit gray, gray+alpha, RGB, RGBA and palette images are read"
+                )
             return np.asarray(im.convert("RGB"), dtype=np.uint8)
-    except (OSError, ValueError) as e:
-        raise EpisodeError(f"{path}: not a readable image ({e})") from None
+    except EpisodeError:
+        raise
+    except Exception as e:  # the decoder's many failure types (OSError, SyntaxError, zlib, ...)
+        raise EpisodeError(f"{path}: not a readable PNG ({type(e).__name__}: {one_line(e, 300)})") from None
 
 
 class EpisodeWriter:
@@ -213,10 +249,10 @@ class EpisodeWriter:
             raise EpisodeError(f"{self.root}: exists and is not empty; refusing to mix episodes")
         self.root.mkdir(parents=True, exist_ok=True)
         self.count = 0
-        (self.root / METADATA).write_text(json.dumps(metadata, indent=2) + "\n")
+        (self.root / METADATA).write_text(json.dumps(metadata, indent=2, allow_nan=False) + "\n")
 
     def write(self, rgb: np.ndarray, m: Measurement, extra: dict[str, Any] | None = None) -> None:
         i = self.count
         Image.fromarray(rgb, "RGB").save(self.root / IMAGE_PATTERN.format(i), compress_level=1)
-        (self.root / MEASUREMENT_PATTERN.format(i)).write_text(json.dumps(measurement_dict(m, extra)) + "\n")
+        (self.root / MEASUREMENT_PATTERN.format(i)).write_text(json.dumps(measurement_dict(m, extra), allow_nan=False) + "\n")
         self.count += 1

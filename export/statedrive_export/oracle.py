@@ -4,7 +4,8 @@ Owns the reference execution of a bundle (one thread, all graph
 optimisations), used by ``statedrive-export verify`` and ``reference`` and so
 by the Rust runtime's parity tests. It chains the parts the way the vehicle
 does: backbone → the commanded branch's stage 1 → its stage 2, and the CCM on
-the proposed controls with the current speed.
+the proposed controls with the current speed. A part onnxruntime cannot load
+or run is a `BundleError` naming the file.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 import onnxruntime as ort
 
 from .bundle import Bundle
-from .errors import CommandError
+from .errors import BundleError, CommandError, describe, one_line
 
 
 def session(path: Path) -> ort.InferenceSession:
@@ -25,7 +26,19 @@ def session(path: Path) -> ort.InferenceSession:
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    try:
+        sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime's own exception types
+        raise BundleError(f"{path}: onnxruntime cannot load it ({one_line(e, 300)})") from None
+    sess.path = path  # named in the errors of _run
+    return sess
+
+
+def _run(sess: ort.InferenceSession, names: list[str], inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
+    try:
+        return sess.run(names, inputs)
+    except Exception as e:
+        raise BundleError(f"{getattr(sess, 'path', 'a part')}: onnxruntime failed to run it ({one_line(e, 300)})") from None
 
 
 class Oracle:
@@ -50,20 +63,20 @@ class Oracle:
             name, stage = rel.split("/")
             sess = (self.stage1 if stage == "stage1.onnx" else self.stage2)[name]
         names = [o.name for o in sess.get_outputs()]
-        return dict(zip(names, sess.run(names, inputs)))
+        return dict(zip(names, _run(sess, names, inputs)))
 
     def run(self, image: np.ndarray, state: np.ndarray, command: str) -> dict[str, Any]:
         """image float32 [3, H, W] (preprocessed), state [speed, steer, throttle, brake]."""
         if command not in self.stage1:
-            raise CommandError(f"unknown command {command!r}; this bundle has {sorted(self.stage1)}")
+            raise CommandError(f"unknown command {describe(command)}; this bundle has {sorted(self.stage1)}")
         image = np.ascontiguousarray(image, dtype=np.float32)[None]
         state = np.asarray(state, dtype=np.float32).reshape(1, 4)
-        (features,) = self.backbone.run(["features"], {"image": image})
-        seq, stop, att1 = self.stage1[command].run(["seq", "stop", "attention"], {"features": features, "state": state})
-        controls, att2 = self.stage2[command].run(["controls", "attention"], {"seq": seq})
+        (features,) = _run(self.backbone, ["features"], {"image": image})
+        seq, stop, att1 = _run(self.stage1[command], ["seq", "stop", "attention"], {"features": features, "state": state})
+        controls, att2 = _run(self.stage2[command], ["controls", "attention"], {"seq": seq})
         steer, throttle, brake = (float(v) for v in controls[0])
         ccm_in = np.array([[steer, throttle, brake, state[0, 0]]], dtype=np.float32)
-        (next_speed,) = self.ccm.run(["next_speed"], {"ccm_input": ccm_in})
+        (next_speed,) = _run(self.ccm, ["next_speed"], {"ccm_input": ccm_in})
         return {
             "command": command,
             "code": self.bundle.command_code(command),
@@ -90,18 +103,18 @@ def time_pipeline(oracle: Oracle, image: np.ndarray, state: np.ndarray, command:
     import time
 
     if command not in oracle.stage1:
-        raise CommandError(f"unknown command {command!r}; this bundle has {sorted(oracle.stage1)}")
+        raise CommandError(f"unknown command {describe(command)}; this bundle has {sorted(oracle.stage1)}")
     image = np.ascontiguousarray(image, dtype=np.float32)[None]
     state = np.asarray(state, dtype=np.float32).reshape(1, 4)
     s1, s2 = oracle.stage1[command], oracle.stage2[command]
     out: dict[str, list[float]] = {"backbone": [], "stage1": [], "stage2": [], "pipeline": []}
     for i in range(warmup + frames):
         t0 = time.perf_counter_ns()
-        (features,) = oracle.backbone.run(["features"], {"image": image})
+        (features,) = _run(oracle.backbone, ["features"], {"image": image})
         t1 = time.perf_counter_ns()
-        seq, _stop, _a1 = s1.run(["seq", "stop", "attention"], {"features": features, "state": state})
+        seq, _stop, _a1 = _run(s1, ["seq", "stop", "attention"], {"features": features, "state": state})
         t2 = time.perf_counter_ns()
-        s2.run(["controls", "attention"], {"seq": seq})
+        _run(s2, ["controls", "attention"], {"seq": seq})
         t3 = time.perf_counter_ns()
         if i >= warmup:
             out["backbone"].append((t1 - t0) / 1e3)

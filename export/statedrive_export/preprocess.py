@@ -18,6 +18,12 @@ The rule, for an RGB24 frame of W × H pixels:
    one or two pixels it overlaps). Rows and columns are filtered separably,
    in float64, without intermediate rounding.
 3. Scale by 1/255 (no mean or std, as coiltraine), cast to float32, CHW.
+   1/255 is the only scale defined, on both sides (``|scale - 1/255| <= 1e-9``).
+
+`Preprocessing.from_dict` reads the manifest's ``preprocessing`` as strictly
+as the runtime does (``runtime/src/model/manifest.rs``): every field present,
+with its JSON type (integers where the runtime has integers), the crop box
+non-empty and inside the reference size, each error naming the field.
 
 Why area and not bilinear: the frame is shrunk about 4×; bilinear without
 antialiasing aliases, and PIL's antialiased filters round to uint8 between
@@ -26,13 +32,23 @@ passes, which a second implementation can match only by copying PIL.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from .errors import ExportError, describe
 
-class PreprocessError(ValueError):
+#: The one scale defined, and how far a manifest's value may be from it.
+SCALE = 1.0 / 255.0
+SCALE_TOLERANCE = 1e-9
+_U32 = 2**32 - 1
+#: The largest output side (the model takes 200 x 88).
+MAX_OUT = 4096
+
+
+class PreprocessError(ExportError, ValueError):
     """A frame or a preprocessing description that cannot be used."""
 
 
@@ -66,15 +82,19 @@ class Preprocessing:
     resize_method: str = "area"
     out_width: int = 200
     out_height: int = 88
-    scale: float = 1.0 / 255.0
+    scale: float = SCALE
 
     def __post_init__(self) -> None:
         if self.resize_method != "area":
-            raise PreprocessError(f"resize_method {self.resize_method!r} is not supported (only 'area')")
-        if not (0 <= self.crop_left < self.crop_right <= self.reference_width):
-            raise PreprocessError("crop_left/crop_right outside the reference width")
-        if not (0 <= self.crop_top < self.crop_bottom <= self.reference_height):
-            raise PreprocessError("crop_top/crop_bottom outside the reference height")
+            raise PreprocessError(f"preprocessing.resize.method: {describe(self.resize_method)}; only 'area' is defined")
+        box = [self.crop_left, self.crop_top, self.crop_right, self.crop_bottom]
+        rw, rh = self.reference_width, self.reference_height
+        if not (0 <= self.crop_left < self.crop_right <= rw and 0 <= self.crop_top < self.crop_bottom <= rh):
+            raise PreprocessError(f"preprocessing.crop_box: {box} is empty or outside the reference size {rw}x{rh}")
+        if not (0 < self.out_width <= MAX_OUT and 0 < self.out_height <= MAX_OUT):
+            raise PreprocessError(f"preprocessing.resize: {self.out_width}x{self.out_height}, each side must be 1 to {MAX_OUT}")
+        if not (math.isfinite(self.scale) and abs(self.scale - SCALE) <= SCALE_TOLERANCE):
+            raise PreprocessError(f"preprocessing.scale: {self.scale}; only 1/255 is defined")
 
     def crop_box(self, width: int, height: int) -> tuple[int, int, int, int]:
         """(left, top, right, bottom) in pixels of a width × height frame."""
@@ -119,28 +139,56 @@ class Preprocessing:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Preprocessing:
-        try:
-            rw, rh = d["reference_size"]
-            left, top, right, bottom = d["crop_box"]
-            resize = d["resize"]
-            p = cls(
-                reference_width=int(rw),
-                reference_height=int(rh),
-                crop_left=int(left),
-                crop_top=int(top),
-                crop_right=int(right),
-                crop_bottom=int(bottom),
-                resize_method=str(resize["method"]),
-                out_width=int(resize["width"]),
-                out_height=int(resize["height"]),
-                scale=float(d["scale"]),
-            )
-        except (KeyError, TypeError, ValueError) as e:
-            raise PreprocessError(f"preprocessing: malformed field ({e!r})") from None
-        if d.get("channel_order") != "RGB" or d.get("layout") != "NCHW":
-            raise PreprocessError("preprocessing: only channel_order RGB and layout NCHW are supported")
-        return p
+    def from_dict(cls, d: Any) -> Preprocessing:
+        """The manifest's ``preprocessing``, with the runtime's types and rules."""
+
+        def get(obj: Any, key: str, where: str) -> Any:
+            if not isinstance(obj, dict):
+                raise PreprocessError(f"{where}: {describe(obj)}, expected an object")
+            if key not in obj:
+                raise PreprocessError(f"{where}.{key}: missing")
+            return obj[key]
+
+        def uints(key: str, n: int) -> list[int]:
+            v = get(d, key, "preprocessing")
+            ok = isinstance(v, list) and len(v) == n and all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= _U32 for x in v)
+            if not ok:
+                raise PreprocessError(f"preprocessing.{key}: {describe(v)}, expected {n} integers in 0..{_U32}")
+            return v
+
+        def string(obj: Any, key: str, where: str, want: str) -> str:
+            v = get(obj, key, where)
+            if v != want:
+                raise PreprocessError(f"{where}.{key}: {describe(v)}, expected {want!r}")
+            return v
+
+        rw, rh = uints("reference_size", 2)
+        left, top, right, bottom = uints("crop_box", 4)
+        resize = get(d, "resize", "preprocessing")
+        method = get(resize, "method", "preprocessing.resize")
+        if not isinstance(method, str):
+            raise PreprocessError(f"preprocessing.resize.method: {describe(method)}, expected a string")
+        size = [get(resize, "width", "preprocessing.resize"), get(resize, "height", "preprocessing.resize")]
+        if not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 2**64 for x in size):
+            raise PreprocessError(f"preprocessing.resize: width and height {', '.join(describe(x) for x in size)}, expected integers")
+        scale = get(d, "scale", "preprocessing")
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or isinstance(scale, int) and abs(scale) > 2**64:
+            raise PreprocessError(f"preprocessing.scale: {describe(scale)}; only 1/255 is defined")
+        string(d, "channel_order", "preprocessing", "RGB")
+        string(d, "layout", "preprocessing", "NCHW")
+        string(d, "dtype", "preprocessing", "float32")
+        return cls(
+            reference_width=rw,
+            reference_height=rh,
+            crop_left=left,
+            crop_top=top,
+            crop_right=right,
+            crop_bottom=bottom,
+            resize_method=method,
+            out_width=size[0],
+            out_height=size[1],
+            scale=float(scale),
+        )
 
 
 DEFAULT = Preprocessing()

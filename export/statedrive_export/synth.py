@@ -4,6 +4,8 @@ Owns ``statedrive-export synth``: a deterministic (per seed) drive along a
 road with signalised intersections, rendered with PIL at 800 × 600 from a
 pinhole camera (focal 400 px, 1.6 m high, horizon at row 300), and a
 measurement trace from a simple autopilot driving a point-mass vehicle model.
+Counts and seeds are bounded: 1 to `MAX_FRAMES` frames, seeds 0 to
+`config.MAX_SEED`.
 
 - Road: one lane each way, 7 m wide, with dashed centre and solid edge lines
   that move with the distance travelled; its curvature follows the
@@ -31,8 +33,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from .config import MAX_SEED
 from .episode import EpisodeWriter, Measurement
-from .errors import EpisodeError
+from .errors import EpisodeError, one_line
 
 WIDTH, HEIGHT = 800, 600
 FOCAL = 400.0
@@ -44,6 +47,8 @@ LIGHT_SPACING = 70.0
 ROAD_HALF = 3.5
 GREEN, YELLOW, RED = 9.0, 2.0, 9.0
 CYCLE = GREEN + YELLOW + RED
+#: The longest episode generated (about 3 hours at 10 frames a second).
+MAX_FRAMES = 100_000
 
 
 @dataclass
@@ -213,11 +218,20 @@ def synthesize(out: Path, frames: int, seed: int) -> int:
     The episode is written into a temporary folder and moved into place at the
     end, so an interrupted run leaves nothing at ``out``.
     """
-    if frames <= 0:
-        raise EpisodeError(f"--frames must be positive, got {frames}")
+    if not 1 <= frames <= MAX_FRAMES:
+        raise EpisodeError(f"--frames: {frames} is outside 1..{MAX_FRAMES}")
+    if not 0 <= seed <= MAX_SEED:
+        raise EpisodeError(f"--seed: {seed} is outside 0..{MAX_SEED}")
     out = Path(out)
     if out.exists():
         raise EpisodeError(f"{out}: exists; refusing to overwrite an episode")
+    try:
+        return _synthesize(out, frames, seed)
+    except OSError as e:
+        raise EpisodeError(f"{out}: cannot write the episode ({one_line(e)})") from None
+
+
+def _synthesize(out: Path, frames: int, seed: int) -> int:
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -3,9 +3,9 @@
 Owns ``statedrive-export verify``. A bundle passes when its manifest parses,
 every file's sha256 and declared I/O match, onnxruntime runs every part on
 sample inputs with finite outputs of the declared shapes, and, where the
-weights are known (an ``init`` seed, or a checkpoint file that still has the
-recorded sha256), onnxruntime agrees with torch within ``TOLERANCE`` on every
-output of every part.
+weights are known (an ``init`` seed in 0..2**32-1, or a checkpoint file that
+still has the recorded sha256 and the manifest's model config), onnxruntime
+agrees with torch within ``TOLERANCE`` on every output of every part.
 """
 
 from __future__ import annotations
@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import checkpoint
-from .bundle import Bundle, check_files, load_manifest, part_module, parts, sample_inputs, sha256_file
-from .errors import BundleError
+from . import checkpoint, files
+from .bundle import Bundle, check_files, load_manifest, part_module, parts, sample_inputs
+from .config import MAX_SEED
+from .errors import BundleError, describe
 from .model import Agent, build
 from .oracle import Oracle
 
@@ -28,16 +29,26 @@ TOLERANCE = 1e-5
 def known_agent(bundle: Bundle) -> tuple[Agent | None, str]:
     """The torch model behind a bundle, when its provenance lets us rebuild it."""
     prov = bundle.manifest["provenance"]
+    where = bundle.path("manifest.json")
     source = prov.get("source")
-    if source == "init" and isinstance(prov.get("seed"), int):
-        return build(bundle.config, prov["seed"]), f"init seed {prov['seed']}"
+    if source == "init" and "seed" in prov:
+        seed = prov["seed"]
+        if type(seed) is not int or not 0 <= seed <= MAX_SEED:
+            raise BundleError(f"{where}: provenance.seed: {describe(seed)}, expected an integer in 0..{MAX_SEED}")
+        return build(bundle.config, seed), f"init seed {seed}"
     if source == "checkpoint":
-        path = Path(str(prov.get("checkpoint", "")))
-        if not path.is_file():
+        name = prov.get("checkpoint", "")
+        if not isinstance(name, str):
+            raise BundleError(f"{where}: provenance.checkpoint: {describe(name)}, expected a path")
+        path = Path(name)
+        if not name or not path.exists():
             return None, f"checkpoint {path} not found here: torch comparison skipped"
-        if sha256_file(path) != prov.get("checkpoint_sha256"):
+        if files.sha256(path, checkpoint.LIMIT, BundleError) != prov.get("checkpoint_sha256"):
             raise BundleError(f"{path}: sha256 differs from provenance.checkpoint_sha256 (the checkpoint changed)")
-        return checkpoint.load(path), f"checkpoint {path}"
+        agent = checkpoint.load(path)
+        if agent.cfg != bundle.config:
+            raise BundleError(f"{path}: the checkpoint's model config differs from the manifest's")
+        return agent, f"checkpoint {path}"
     return None, "weights unknown (no seed, no checkpoint): torch comparison skipped"
 
 

@@ -134,7 +134,10 @@ def test_missing_file_is_refused_naming_it(bundle_dir, tmp_path):
         (lambda m: m.update(format_version=99), "format_version"),
         (lambda m: m.pop("provenance"), "provenance"),
         (lambda m: m["model"].update(depht=4), "unknown field"),
-        (lambda m: m["files"]["backbone.onnx"]["inputs"][0].update(shape=[1, 3, 88, 201]), r"files\['backbone.onnx'\]: field 'inputs'"),
+        (
+            lambda m: m["files"]["backbone.onnx"]["inputs"][0].update(shape=[1, 3, 88, 201]),
+            r'files\["backbone.onnx"\]\.inputs: .*the contract says',
+        ),
         (lambda m: m["files"].pop("right/stage1.onnx"), "lacks"),
         (lambda m: m["files"]["ccm.onnx"].update(sha256="xyz"), "sha256"),
         (lambda m: m["commands"][1].update(code=9), "code 9"),

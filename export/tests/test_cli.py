@@ -51,7 +51,7 @@ def test_bad_input_exits_non_zero_with_a_named_error(tmp_path, bundle_dir, episo
     r = run_cli("reference", "--bundle", str(bundle_dir), "--image", image, "--command", "u_turn", "--state", "1,0,0,0")
     assert r.returncode == 1 and "unknown command 'u_turn'" in r.stderr
     r = run_cli("reference", "--bundle", str(bundle_dir), "--image", image, "--command", "left", "--state", "1,0,0")
-    assert r.returncode == 2 and "--state needs 4" in r.stderr
+    assert r.returncode == 2 and "argument --state: needs 4" in r.stderr
     r = run_cli("reference", "--bundle", str(bundle_dir), "--image", str(tmp_path / "nope.png"), "--command", "left", "--state", "1,0,0,0")
     assert r.returncode == 1 and "nope.png" in r.stderr
     (tmp_path / "junk.pt").write_bytes(b"junk")

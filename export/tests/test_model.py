@@ -93,3 +93,9 @@ def test_config_rejects_bad_values():
     with pytest.raises(ConfigError, match="unknown field"):
         ModelConfig.from_dict({"depht": 4})
     assert ModelConfig.from_dict(ModelConfig().to_dict()) == ModelConfig()
+
+
+def test_the_configs_activation_names_are_the_models():
+    from statedrive_export import config, model
+
+    assert set(config.ACTIVATIONS) == set(model._ACTIVATIONS)

@@ -195,9 +195,13 @@ impl Episode {
                 }
             }
             let d = read_json(&mpath)?;
-            let player = d.get("playerMeasurements").cloned().unwrap_or(Value::Null);
+            // Missing means standing still; present, it must be an object
+            // (`null` included in what is refused, as the exporter does).
+            let player = d
+                .get("playerMeasurements")
+                .cloned()
+                .unwrap_or_else(|| Value::Object(serde_json::Map::new()));
             let speed = match player {
-                Value::Null => 0.0,
                 ref p @ Value::Object(_) => {
                     ranged(p, "forwardSpeed", &mpath, Some(0.0), SPEED_RANGE)?
                 }

@@ -13,8 +13,8 @@ use std::collections::BTreeMap;
 use serde::Deserialize;
 
 use crate::model::contract::{
-    CCM_INPUT_ORDER, CONTROL_ORDER, Command, FORMAT, FORMAT_VERSION, IMAGE_HEIGHT, IMAGE_WIDTH,
-    Role, STATE_ORDER, STOP_ORDER, part_io,
+    CCM_INPUT_ORDER, CONTROL_ORDER, Command, DIM, FORMAT, FORMAT_VERSION, IMAGE_HEIGHT,
+    IMAGE_WIDTH, Role, STATE_ORDER, STOP_ORDER, part_io,
 };
 
 /// A manifest that cannot be used, with the field that was wrong.
@@ -134,6 +134,7 @@ pub struct CommandSpec {
 
 /// A tensor as the manifest declares it.
 #[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TensorDecl {
     /// Graph input/output name.
     pub name: String,
@@ -293,6 +294,56 @@ impl Manifest {
                 ),
             ));
         }
+        if m.dim != DIM {
+            return Err(field(
+                "model.dim",
+                format!("{}; this runtime is built for {DIM}", m.dim),
+            ));
+        }
+        // The exporter's ranges (`statedrive_export.config.INT_RANGES`): the
+        // two sides refuse the same manifests.
+        for (name, v, hi) in [
+            ("model.depth", m.depth, 32),
+            ("model.heads", m.heads, 32),
+            ("model.dim_head", m.dim_head, 512),
+            ("model.mlp_dim", m.mlp_dim, 8192),
+        ] {
+            if !(1..=hi).contains(&v) {
+                return Err(field(name, format!("{v} is outside [1, {hi}]")));
+            }
+        }
+        // Provenance is informative, but typed as the exporter's `verify`
+        // reads it.
+        let prov = &self.provenance;
+        if !prov.is_object() {
+            return Err(field("provenance", "not an object"));
+        }
+        let source = prov.get("source").and_then(|v| v.as_str());
+        if source == Some("init")
+            && let Some(seed) = prov.get("seed")
+            && seed.as_u64().is_none_or(|s| s > u64::from(u32::MAX))
+        {
+            return Err(field(
+                "provenance.seed",
+                format!("{seed}, expected an integer in 0..{}", u32::MAX),
+            ));
+        }
+        if source == Some("checkpoint") && prov.get("checkpoint").is_some_and(|c| !c.is_string()) {
+            return Err(field("provenance.checkpoint", "expected a path"));
+        }
+        // The layout is fixed: a part's path follows from its role.
+        for (name, got, want) in [
+            (
+                "backbone",
+                self.backbone.clone(),
+                "backbone.onnx".to_string(),
+            ),
+            ("ccm.file", self.ccm.file.clone(), "ccm.onnx".to_string()),
+        ] {
+            if got != want {
+                return Err(field(name, format!("{got:?}, expected {want:?}")));
+            }
+        }
         if self.feature_map != [4, 18] {
             return Err(field(
                 "feature_map",
@@ -331,6 +382,15 @@ impl Manifest {
                 ));
             }
             seen.push(command);
+            for (stage, got) in [("stage1", &c.stage1), ("stage2", &c.stage2)] {
+                let want = format!("{}/{stage}.onnx", c.name);
+                if *got != want {
+                    return Err(field(
+                        format!("commands[{i}].{stage}"),
+                        format!("{got:?}, expected {want:?}"),
+                    ));
+                }
+            }
         }
         let names: Vec<&str> = self.commands.iter().map(|c| c.name.as_str()).collect();
         if m.commands
@@ -592,6 +652,17 @@ mod tests {
                 "feature_map",
                 Box::new(|m| m["feature_map"] = json!([5, 18])),
             ),
+            ("model.dim", Box::new(|m| m["model"]["dim"] = json!(32))),
+            (
+                "model.mlp_dim",
+                Box::new(|m| m["model"]["mlp_dim"] = json!(2_000_000)),
+            ),
+            ("provenance", Box::new(|m| m["provenance"] = json!("init"))),
+            ("backbone", Box::new(|m| m["backbone"] = json!("bb.onnx"))),
+            (
+                "commands[0].stage2",
+                Box::new(|m| m["commands"][0]["stage2"] = json!("x/stage2.onnx")),
+            ),
             (
                 "preprocessing.resize.method",
                 Box::new(|m| m["preprocessing"]["resize"]["method"] = json!("bilinear")),
@@ -669,7 +740,8 @@ mod tests {
                 }),
             ),
             (
-                r#"files["../../etc/passwd"]"#,
+                // The layout is fixed: refused by its field before any path check.
+                "backbone",
                 Box::new(|m| m["backbone"] = json!("../../etc/passwd")),
             ),
         ];

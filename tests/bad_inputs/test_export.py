@@ -1,0 +1,667 @@
+"""The bad-inputs corpus of the training side: ``statedrive-export`` (and
+``python -m statedrive_export.benchtable``) against hostile or careless input.
+
+Each case asserts the exact behaviour: the exit status, and that stderr is
+exactly one ``error: ...`` line naming what was wrong (the file, field or
+flag, with the limit or range where there is one), never a traceback, never
+a hang. Cases that could block or run away before the fix run the CLI in a
+subprocess with a timeout; the others call ``cli.main`` in this process. Large
+inputs are made at test time (sparse files, FIFOs, ``/dev/zero``), never
+checked in. The runtime's cases are the ``*.rs`` files beside this one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from statedrive_export import checkpoint, cli
+from statedrive_export.bundle import write_bundle
+from statedrive_export.config import ModelConfig
+from statedrive_export.errors import EpisodeError
+from statedrive_export.model import build
+
+SEED = 0
+
+
+# Helpers ------------------------------------------------------------------------
+
+
+def run(*args: object, timeout: float = 120, module: str = "statedrive_export.cli") -> subprocess.CompletedProcess[str]:
+    """The CLI in a subprocess, as a user runs it; a hang fails the test."""
+    try:
+        return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"statedrive-export {' '.join(map(str, args))[:200]} did not finish in {timeout} s")
+
+
+def main(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str, str]:
+    """``cli.main`` in this process: (exit status, stdout, stderr)."""
+    try:
+        status = cli.main([str(a) for a in args])
+    except SystemExit as e:
+        status = e.code
+    out, err = capsys.readouterr()
+    return int(status or 0), out, err
+
+
+def one_error(status: int, err: str, *needles: str, expect: int = 1) -> str:
+    """Assert one ``error: ...`` line holding every needle, and the exit status."""
+    assert "Traceback" not in err, err[-3000:]
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err[-3000:]
+    for needle in needles:
+        assert needle in lines[0], f"{needle!r} not in {lines[0]!r}"
+    assert status == expect, f"exit status {status}, expected {expect}: {lines[0]}"
+    return lines[0]
+
+
+def proc_error(r: subprocess.CompletedProcess[str], *needles: str, expect: int = 1) -> str:
+    line = one_error(r.returncode, r.stderr, *needles, expect=expect)
+    assert r.stdout == "" or expect == 0, r.stdout[:300]
+    return line
+
+
+def png_bytes(width: int, height: int, depth: int = 8, colour: int = 2, data: bytes | None = None) -> bytes:
+    """A PNG written by hand (PIL cannot write 16-bit RGB), its IHDR as given."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}[colour]
+    if data is None:
+        row = b"\x00" + bytes(range(256)) * (width * channels * depth // 8 // 256 + 1)
+        data = b"".join(row[: 1 + width * channels * depth // 8] for _ in range(height))
+    ihdr = struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(data)) + chunk(b"IEND", b"")
+
+
+def save_png(path: Path, array: np.ndarray, mode: str | None = None) -> Path:
+    im = Image.fromarray(array) if mode is None else Image.fromarray(array).convert(mode)
+    im.save(path)
+    return path
+
+
+def edit_manifest(bundle: Path, edit) -> None:
+    path = bundle / "manifest.json"
+    m = json.loads(path.read_text())
+    edit(m)
+    path.write_text(json.dumps(m, indent=1))
+
+
+def fifo(path: Path) -> Path:
+    os.mkfifo(path)
+    return path
+
+
+# Fixtures -----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bundles") / "b"
+    write_bundle(build(ModelConfig(), SEED), out, {"source": "init", "seed": SEED})
+    return out
+
+
+@pytest.fixture
+def bundle(bundle_dir, tmp_path) -> Path:
+    """A copy of the bundle to break."""
+    dst = tmp_path / "bundle"
+    shutil.copytree(bundle_dir, dst)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def image(tmp_path_factory) -> Path:
+    rng = np.random.default_rng(1)
+    return save_png(tmp_path_factory.mktemp("images") / "frame.png", rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("checkpoints") / "w.pt"
+    checkpoint.save(build(ModelConfig(), SEED), path)
+    return path
+
+
+# 1. Every failure is one error line; --debug shows the traceback --------------------
+
+
+def test_a_manifest_nested_100000_deep_is_one_error_line(tmp_path):
+    (tmp_path / "manifest.json").write_text(
+        '{"format": "statedrive-bundle", "format_version": 1, "provenance": ' + "[" * 100000 + "]" * 100000 + "}"
+    )
+    proc_error(run("verify", tmp_path), "manifest.json: not valid JSON (nested deeper than 127")
+
+
+def test_a_request_line_nested_30000_deep_is_one_error_line(tmp_path, bundle_dir):
+    req = tmp_path / "req.jsonl"
+    req.write_text('{"image": "x.png", "command": "left", "state": ' + "[" * 30000 + "]" * 30000 + "}\n")
+    proc_error(run("reference", "--bundle", bundle_dir, "--requests", req), "req.jsonl:1: not valid JSON (nested deeper than 127")
+
+
+def test_requests_from_dev_zero_are_refused_by_kind(bundle_dir):
+    # An endless file without a newline: never read, refused by what it is.
+    proc_error(
+        run("reference", "--bundle", bundle_dir, "--requests", "/dev/zero", timeout=60),
+        "/dev/zero: not a regular file (a character device)",
+    )
+
+
+def test_a_request_line_or_file_over_its_limit_is_refused_naming_the_limit(tmp_path, bundle_dir):
+    long_line = tmp_path / "long.jsonl"
+    long_line.write_bytes(b"x" * (64 * 1024 + 1))
+    line = proc_error(run("reference", "--bundle", bundle_dir, "--requests", long_line), "long.jsonl:1: a line of 65537 bytes")
+    assert "more than the 65536 bytes a line may have" in line
+    big = tmp_path / "big.jsonl"
+    with open(big, "wb") as f:
+        f.truncate(64 * 1024 * 1024 + 1)  # sparse: nothing is written
+    proc_error(
+        run("reference", "--bundle", bundle_dir, "--requests", big), "big.jsonl: 67108865 bytes, more than the 67108864 bytes this reads"
+    )
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (("init", "--seed", "-1"), "argument --seed: -1 is outside 0..4294967295"),
+        (("init", "--seed", "4294967296"), "argument --seed: 4294967296 is outside 0..4294967295"),
+        (("init", "--seed", "1e3"), "argument --seed: '1e3' is not a whole number in 0..4294967295"),
+        (("synth", "--frames", "3", "--seed", "-1"), "argument --seed: -1 is outside 0..4294967295"),
+    ],
+)
+def test_seeds_are_range_checked(tmp_path, args, needle):
+    proc_error(run(*args, "--out", tmp_path / "out", timeout=60), needle, expect=2)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("command", ["init", "synth", "export"])
+def test_out_below_a_file_is_a_clear_error(tmp_path, ckpt, command):
+    (tmp_path / "file").write_text("not a folder")
+    out = tmp_path / "file" / "sub"
+    args = {
+        "init": ("init", "--seed", "1", "--out", out),
+        "synth": ("synth", "--frames", "2", "--out", out),
+        "export": ("export", "--checkpoint", ckpt, "--out", out),
+    }[command]
+    proc_error(run(*args), f"--out {out}: {tmp_path / 'file'} is not a folder")
+
+
+def test_save_checkpoint_onto_a_folder_is_refused_before_the_export(tmp_path):
+    (tmp_path / "dir").mkdir()
+    proc_error(
+        run("init", "--seed", "1", "--out", tmp_path / "b", "--save-checkpoint", tmp_path / "dir"), "--save-checkpoint", "is a folder"
+    )
+    assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_debug_shows_the_traceback(tmp_path, where):
+    args = ("--debug", "verify", tmp_path) if where == "before" else ("verify", tmp_path, "--debug")
+    r = run(*args)
+    assert r.returncode == 1
+    assert "Traceback" in r.stderr and "BundleError" in r.stderr and "manifest.json: missing" in r.stderr
+
+
+def test_an_unexpected_failure_is_one_error_line_too(capsys, monkeypatch, tmp_path):
+    import statedrive_export.verify
+
+    def broken(root):
+        raise RuntimeError("a failure\nover two lines")
+
+    monkeypatch.setattr(statedrive_export.verify, "verify", broken)
+    status, _out, err = main(capsys, "verify", tmp_path)
+    one_error(status, err, "error: RuntimeError: a failure over two lines", "--debug")
+
+
+# 2. Checkpoints: no exponential message, size limit, config checked before building ----
+
+
+def test_a_checkpoint_of_shared_nested_lists_does_not_hang(tmp_path):
+    shared: list = []
+    for _ in range(60):  # 2**60 leaves when printed, a few hundred bytes pickled
+        shared = [shared, shared]
+    path = tmp_path / "dag.pt"
+    torch.save({"format": shared, "version": shared, "config": {}, "state_dict": {}}, path)
+    assert path.stat().st_size < 4096
+    proc_error(
+        run("export", "--checkpoint", path, "--out", tmp_path / "b", timeout=60), "dag.pt: field 'format'/'version' is a list of 2 items"
+    )
+
+
+def test_a_checkpoint_over_the_size_limit_is_refused_before_reading(tmp_path):
+    path = tmp_path / "huge.pt"
+    with open(path, "wb") as f:
+        f.truncate(1024**3 + 1)  # sparse
+    proc_error(
+        run("export", "--checkpoint", path, "--out", tmp_path / "b"), "huge.pt: 1073741825 bytes, more than the 1073741824 bytes this reads"
+    )
+
+
+@pytest.mark.parametrize(
+    "config, needle",
+    [
+        ({"mlp_dim": 2_000_000}, "mlp_dim is 2000000, expected an integer in 1..8192"),
+        ({"depth": True}, "depth is True, expected an integer in 1..32"),
+        ({"dim": 64.0}, "dim is 64.0, expected an integer in 1..1024"),
+        ({"conv_activation": "swish"}, "conv_activation is 'swish'; known:"),
+        ({"commands": ["left", "left"]}, "commands ['left', 'left']: each of"),
+        ({"image_width": 320}, "image_width is 320; the runtime is built for 200"),
+        ({"conv_channels": [24, 36, 48, 64, 32]}, "feature_channels is 32; the runtime is built for 64"),
+        ({"bogus": 1}, "unknown field(s) 'bogus'"),
+    ],
+)
+def test_a_checkpoint_config_is_checked_before_the_model_is_built(tmp_path, config, needle):
+    path = tmp_path / "cfg.pt"
+    torch.save({"format": "statedrive-checkpoint", "version": 1, "config": config, "state_dict": {}}, path)
+    proc_error(run("export", "--checkpoint", path, "--out", tmp_path / "b", timeout=60), "cfg.pt: field 'config': model config: ", needle)
+    assert not (tmp_path / "b").exists()
+
+
+def test_a_consistent_checkpoint_of_another_size_is_refused(tmp_path):
+    # dim 32: a valid model, its tensors all match its config, but the runtime takes dim 64.
+    path = tmp_path / "small.pt"
+    checkpoint.save(build(ModelConfig(dim=32, dim_head=16, mlp_dim=64, head_hidden=32), 1), path)
+    proc_error(
+        run("export", "--checkpoint", path, "--out", tmp_path / "b"),
+        "small.pt: field 'config': model config: dim is 32; the runtime is built for 64",
+    )
+
+
+def test_checkpoint_tensors_must_be_float_with_string_names(tmp_path):
+    state = build(ModelConfig(), SEED).state_dict()
+    name = "branches.left.stage1.projection.weight"
+    payload = {"format": "statedrive-checkpoint", "version": 1, "config": {}}
+    torch.save({**payload, "state_dict": {**state, name: state[name].to(torch.int64)}}, tmp_path / "int.pt")
+    proc_error(run("export", "--checkpoint", tmp_path / "int.pt", "--out", tmp_path / "b"), f"tensor {name!r} is torch.int64")
+    torch.save({**payload, "state_dict": {**state, 7: torch.zeros(1)}}, tmp_path / "key.pt")
+    proc_error(
+        run("export", "--checkpoint", tmp_path / "key.pt", "--out", tmp_path / "b"),
+        "field 'state_dict' is not a mapping of names to tensors",
+    )
+    assert not (tmp_path / "b").exists()
+
+
+# 3. Counts are range-checked where they are parsed ---------------------------------
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (("synth", "--frames", "1000000000"), "argument --frames: 1000000000 is outside 1..100000"),
+        (("synth", "--frames", "1e9"), "argument --frames: '1e9' is not a whole number in 1..100000"),
+        (("synth", "--frames", "0"), "argument --frames: 0 is outside 1..100000"),
+        (("bench", "--frames", "1000001"), "argument --frames: 1000001 is outside 1..1000000"),
+        (("bench", "--frames", "0"), "argument --frames: 0 is outside 1..1000000"),
+        (("bench", "--warmup", "-1"), "argument --warmup: -1 is outside 0..100000"),
+        (("bench", "--warmup", "100001"), "argument --warmup: 100001 is outside 0..100000"),
+    ],
+)
+def test_counts_are_range_checked(tmp_path, bundle_dir, args, needle):
+    where = ("--out", tmp_path / "ep") if args[0] == "synth" else ("--bundle", bundle_dir)
+    proc_error(run(*args, *where, timeout=60), needle, expect=2)
+    assert not (tmp_path / "ep").exists()
+
+
+# 4. The state is range-checked; outputs are strict JSON ----------------------------
+
+
+@pytest.mark.parametrize(
+    "state, needle",
+    [
+        ("1e308,0,0,0", "speed 1e+308 is outside [0, 100]"),
+        ("-1,0,0,0", "speed -1.0 is outside [0, 100]"),
+        ("nan,0,0,0", "speed nan is outside [0, 100]"),
+        ("5,1.5,0,0", "steer 1.5 is outside [-1, 1]"),
+        ("5,0,inf,0", "throttle inf is outside [0, 1]"),
+        ("5,0,0,-0.1", "brake -0.1 is outside [0, 1]"),
+    ],
+)
+def test_a_state_out_of_range_is_refused_with_the_range(capsys, bundle_dir, image, state, needle):
+    status, out, err = main(capsys, "reference", "--bundle", bundle_dir, "--image", image, "--command", "left", f"--state={state}")
+    one_error(status, err, f"argument --state: {needle}", expect=2)
+    assert out == ""
+
+
+def test_a_request_state_out_of_range_is_refused_naming_the_line(capsys, tmp_path, bundle_dir, image):
+    req = tmp_path / "req.jsonl"
+    good = {"image": str(image), "command": "left", "state": [1.0, 0.0, 0.0, 0.0]}
+    req.write_text(json.dumps(good) + "\n" + json.dumps({**good, "state": [1e308, 0, 0, 0]}) + "\n")
+    status, out, err = main(capsys, "reference", "--bundle", bundle_dir, "--requests", req)
+    one_error(status, err, "req.jsonl:2: field 'state': speed 1e+308 is outside [0, 100]")
+    assert out == ""  # every line is checked before any is run
+
+
+def test_a_non_finite_model_output_is_an_error_naming_it(capsys, tmp_path, image):
+    agent = build(ModelConfig(), SEED)
+    with torch.no_grad():
+        agent.branches["left"].stage2.head[2].bias.fill_(float("nan"))
+    write_bundle(agent, tmp_path / "nan", {"source": "weights with a NaN"})
+    status, out, err = main(capsys, "reference", "--bundle", tmp_path / "nan", "--image", image, "--command", "left", "--state", "1,0,0,0")
+    one_error(status, err, f"{image}: output 'steer' of the left branch is not finite")
+    assert out == ""
+    # The other branches are fine, and their output is strict JSON.
+    status, out, err = main(capsys, "reference", "--bundle", tmp_path / "nan", "--image", image, "--command", "right", "--state", "1,0,0,0")
+    assert status == 0, err
+    json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in the output"))
+
+
+# 5. Manifests: strict JSON, and everything the runtime refuses --------------------
+
+
+@pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity"])
+def test_a_manifest_with_a_non_finite_constant_is_refused(capsys, bundle, literal):
+    path = bundle / "manifest.json"
+    text = path.read_text()
+    assert '"scale": 0.00392156862745098' in text
+    path.write_text(text.replace('"scale": 0.00392156862745098', f'"scale": {literal}'))
+    status, _out, err = main(capsys, "verify", bundle)
+    one_error(status, err, f"manifest.json: not valid JSON ({literal} is not a JSON number)")
+
+
+def _files(m: dict) -> dict:
+    return m["files"]
+
+
+def _only_left(m: dict, names: list[str]) -> None:
+    m["model"]["commands"] = names
+    m["commands"] = [c for c in m["commands"] if c["name"] == "left"] * len(names)
+    m["files"] = {k: v for k, v in m["files"].items() if "/" not in k or k.startswith("left/")}
+
+
+REFUSED = [
+    # preprocessing: the new scale rule, the crop box, JSON types, dtype, resize
+    (lambda m: m["preprocessing"].update(scale=0.5), "preprocessing.scale: 0.5; only 1/255 is defined"),
+    (lambda m: m["preprocessing"].update(scale=0.00392), "preprocessing.scale: 0.00392; only 1/255 is defined"),
+    (lambda m: m["preprocessing"].update(scale="1/255"), "preprocessing.scale: '1/255'; only 1/255 is defined"),
+    (
+        lambda m: m["preprocessing"].update(crop_box=[0, 500, 800, 485]),
+        "preprocessing.crop_box: [0, 500, 800, 485] is empty or outside the reference size 800x600",
+    ),
+    (lambda m: m["preprocessing"].update(crop_box=[0, 90, 801, 485]), "preprocessing.crop_box: [0, 90, 801, 485] is empty or outside"),
+    (lambda m: m["preprocessing"].update(crop_box=[0, 90, 800]), "preprocessing.crop_box: [0, 90, 800], expected 4 integers"),
+    (lambda m: m["preprocessing"].update(crop_box=["0", 90, 800, 485]), "preprocessing.crop_box: ['0', 90, 800, 485], expected 4 integers"),
+    (
+        lambda m: m["preprocessing"].update(reference_size=[800.0, 600]),
+        "preprocessing.reference_size: [800.0, 600], expected 2 integers",
+    ),
+    (lambda m: m["preprocessing"].update(dtype="float16"), "preprocessing.dtype: 'float16', expected 'float32'"),
+    (lambda m: m["preprocessing"].pop("dtype"), "preprocessing.dtype: missing"),
+    (lambda m: m["preprocessing"]["resize"].update(width=100), "preprocessing.resize: 100x88, the model takes 200x88"),
+    (lambda m: m["preprocessing"]["resize"].update(method="bilinear"), "preprocessing.resize.method: 'bilinear'; only 'area' is defined"),
+    # orders and units
+    (
+        lambda m: m.update(stop_order=["vehicle", "pedestrian", "traffic_light"]),
+        "stop_order: ['vehicle', 'pedestrian', 'traffic_light'], expected",
+    ),
+    (lambda m: m.update(control_order=["throttle", "steer", "brake"]), "control_order: "),
+    (lambda m: m["ccm"].update(input_order=["speed", "steer", "throttle", "brake"]), "ccm.input_order: "),
+    (lambda m: m["state"]["units"].__setitem__(0, "km/h"), "state.units: speed must be in m/s"),
+    (lambda m: m["state"].pop("units"), "state.units: missing"),
+    (lambda m: m.update(feature_map=[5, 18]), "feature_map: [5, 18], expected [4, 18]"),
+    (lambda m: m.update(feature_map=[4.0, 18]), "feature_map: [4.0, 18], expected [4, 18]"),
+    # part paths: the layout is fixed, nothing outside the bundle
+    (lambda m: m.update(backbone="../../etc/passwd"), "backbone: '../../etc/passwd', expected 'backbone.onnx'"),
+    (lambda m: m["ccm"].update(file="left/stage1.onnx"), "ccm.file: 'left/stage1.onnx', expected 'ccm.onnx'"),
+    (
+        lambda m: m["commands"][0].update(stage1="left/stage1.onnx"),
+        "commands[0].stage1: 'left/stage1.onnx', expected 'follow_lane/stage1.onnx'",
+    ),
+    # commands
+    (lambda m: m["commands"][1].update(code=3.0), "commands[1].code: 3.0, expected an integer in 0..255"),
+    (lambda m: m["commands"][1].update(code=True), "commands[1].code: True, expected an integer"),
+    (lambda m: _only_left(m, ["left", "left"]), "commands ['left', 'left']: each of"),
+    (lambda m: _only_left(m, []), "commands []: each of"),
+    # files: role, command, sizes, declared I/O with JSON types
+    (lambda m: _files(m)["ccm.onnx"].update(role="stage1"), "files[\"ccm.onnx\"].role: 'stage1', expected 'ccm'"),
+    (lambda m: _files(m)["right/stage1.onnx"].update(command="left"), "files[\"right/stage1.onnx\"].command: 'left', expected 'right'"),
+    (lambda m: _files(m)["ccm.onnx"].pop("bytes"), 'files["ccm.onnx"].bytes: missing'),
+    (lambda m: _files(m)["ccm.onnx"].update(bytes=-1), 'files["ccm.onnx"].bytes: -1, expected an integer'),
+    (lambda m: _files(m)["ccm.onnx"].update(parameters="5"), "files[\"ccm.onnx\"].parameters: '5', expected an integer"),
+    (lambda m: _files(m)["backbone.onnx"]["inputs"][0].update(shape=[1, 3, 88.0, 200]), 'files["backbone.onnx"].inputs: '),
+    (lambda m: _files(m)["ccm.onnx"]["outputs"][0].update(shape=[True, 1]), 'files["ccm.onnx"].outputs: '),
+    # the model's sizes: required, integers, and the runtime's
+    (lambda m: m["model"].pop("depth"), "model.depth: missing"),
+    (lambda m: m["model"].update(dim=64.0), "model.dim: 64.0, expected an integer"),
+    (lambda m: m["model"].update(image_width=320), "image_width is 320; the runtime is built for 200"),
+    (lambda m: m["model"].update(mlp_dim=2_000_000), "mlp_dim is 2000000, expected an integer in 1..8192"),
+    # the rest
+    (lambda m: m.update(opset=10**30), "opset: an integer of 100 bits, expected an integer in"),
+    (lambda m: m["provenance"].update(seed=-1), "provenance.seed: -1, expected an integer in 0..4294967295"),
+    (lambda m: m["provenance"].update(seed=2**70), "provenance.seed: an integer of 71 bits"),
+    (lambda m: m["provenance"].update(note="x" * (1 << 20)), "bytes, more than the 1048576 bytes this reads"),
+]
+
+
+@pytest.mark.parametrize("edit, needle", REFUSED, ids=[n[:40] for _, n in REFUSED])
+def test_a_manifest_the_runtime_refuses_is_refused(capsys, bundle, edit, needle):
+    edit_manifest(bundle, edit)
+    status, out, err = main(capsys, "verify", bundle)
+    one_error(status, err, f"{bundle / 'manifest.json'}: ", needle)
+    assert out == ""
+    # The two sides agree: the runtime refuses the same manifest.
+    rt = subprocess.run([statedrive_bin(), "check-bundle", str(bundle)], capture_output=True, text=True, timeout=120)
+    assert rt.returncode == 1, rt.stdout + rt.stderr
+    assert rt.stderr.startswith(f"error: {bundle / 'manifest.json'}: "), rt.stderr
+
+
+def statedrive_bin() -> str:
+    """The built runtime (`$STATEDRIVE_BIN`, which scripts/test.sh sets)."""
+    path = os.environ.get("STATEDRIVE_BIN")
+    if not path:
+        pytest.fail("STATEDRIVE_BIN is not set: run scripts/test.sh (it builds the runtime and sets it)")
+    return path
+
+
+def test_a_part_must_be_inside_the_bundle_and_of_the_listed_size(capsys, bundle, tmp_path):
+    ccm = bundle / "ccm.onnx"
+    outside = tmp_path / "outside.onnx"
+    shutil.move(ccm, outside)
+    ccm.symlink_to(outside)
+    status, _out, err = main(capsys, "verify", bundle)
+    one_error(status, err, f"{ccm}: resolves to {outside.resolve()}, outside the bundle")
+    ccm.unlink()
+    shutil.move(outside, ccm)
+    edit_manifest(bundle, lambda m: m["files"]["ccm.onnx"].update(bytes=m["files"]["ccm.onnx"]["bytes"] + 1))
+    status, _out, err = main(capsys, "verify", bundle)
+    one_error(status, err, f"{ccm}: ", "bytes, the manifest's field 'bytes' says")
+
+
+def test_a_part_with_external_data_is_refused(capsys, bundle):
+    import hashlib
+
+    import onnx
+    from onnx.external_data_helper import convert_model_to_external_data
+
+    path = bundle / "left" / "stage1.onnx"
+    model = onnx.load(str(path))
+    convert_model_to_external_data(model, all_tensors_to_one_file=True, location="weights.bin", size_threshold=0)
+    onnx.save_model(model, str(path))
+    data = path.read_bytes()
+    edit_manifest(bundle, lambda m: m["files"]["left/stage1.onnx"].update(sha256=hashlib.sha256(data).hexdigest(), bytes=len(data)))
+    status, _out, err = main(capsys, "verify", bundle)
+    one_error(status, err, f"{path}: tensor ", "is stored in an external file; a part must be self-contained")
+
+
+# 6. PNGs: 8 bits per channel, the size checked before decoding -------------------
+
+
+def _pil_16bit_gray(path: Path) -> Path:
+    Image.fromarray(np.full((60, 80), 40000, dtype=np.uint16)).save(path)
+    assert Image.open(path).mode == "I;16"
+    return path
+
+
+@pytest.mark.parametrize(
+    "make, kind",
+    [
+        (_pil_16bit_gray, "16-bit gray PNG (PIL mode I;16)"),
+        (lambda p: p.write_bytes(png_bytes(80, 60, depth=16, colour=2)), "16-bit RGB PNG (PIL mode RGB)"),
+        (lambda p: p.write_bytes(png_bytes(80, 60, depth=16, colour=6)), "16-bit RGBA PNG (PIL mode RGBA)"),
+        (lambda p: p.write_bytes(png_bytes(80, 60, depth=16, colour=4)), "16-bit gray+alpha PNG (PIL mode RGBA)"),
+    ],
+)
+def test_a_16_bit_png_is_refused(capsys, tmp_path, bundle_dir, make, kind):
+    path = tmp_path / "deep.png"
+    make(path)
+    status, out, err = main(capsys, "reference", "--bundle", bundle_dir, "--image", path, "--command", "left", "--state", "1,0,0,0")
+    one_error(status, err, f"{path}: a {kind}; only 8-bit gray, gray+alpha, RGB, RGBA and palette images are read")
+    assert out == ""
+
+
+def test_8_bit_pngs_of_every_colour_type_read_as_rgb(tmp_path):
+    from statedrive_export.episode import load_rgb
+
+    rng = np.random.default_rng(2)
+    rgb = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    want = {
+        "RGB": rgb,
+        "RGBA": rgb,  # alpha dropped
+        "L": np.repeat(np.asarray(Image.fromarray(rgb).convert("L"))[..., None], 3, axis=2),
+        "P": np.asarray(Image.fromarray(rgb).convert("P").convert("RGB")),
+        "1": np.asarray(Image.fromarray(rgb).convert("1").convert("RGB")),
+    }
+    for mode, expected in want.items():
+        path = save_png(tmp_path / f"{mode}.png", rgb, mode)
+        assert np.array_equal(load_rgb(path), expected), mode
+    la = save_png(tmp_path / "LA.png", rgb, "LA")
+    assert np.array_equal(load_rgb(la), want["L"])
+
+
+@pytest.mark.parametrize("size", [(100_000, 100_000), (8193, 1), (1, 8193)])
+def test_a_png_larger_than_8192_a_side_is_refused_before_decoding(tmp_path, bundle_dir, size):
+    path = tmp_path / "huge.png"
+    path.write_bytes(png_bytes(*size, data=b""))
+    w, h = size
+    proc_error(
+        run("reference", "--bundle", bundle_dir, "--image", path, "--command", "left", "--state", "1,0,0,0"),
+        f"{path}: a {w}x{h} PNG; each side must be 1 to 8192 pixels",
+    )
+
+
+def test_an_image_that_is_not_a_png_is_refused(capsys, tmp_path, bundle_dir):
+    path = tmp_path / "frame.jpg"
+    Image.fromarray(np.zeros((60, 80, 3), np.uint8)).save(path, "JPEG")
+    status, _out, err = main(capsys, "reference", "--bundle", bundle_dir, "--image", path, "--command", "left", "--state", "1,0,0,0")
+    one_error(status, err, f"{path}: not a PNG file")
+
+
+# 7. Other hostile inputs ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("what", ["image", "requests", "checkpoint"])
+def test_a_fifo_is_refused_instead_of_blocking(tmp_path, bundle_dir, what):
+    pipe = fifo(tmp_path / "pipe")
+    args = {
+        "image": ("reference", "--bundle", bundle_dir, "--image", pipe, "--command", "left", "--state", "1,0,0,0"),
+        "requests": ("reference", "--bundle", bundle_dir, "--requests", pipe),
+        "checkpoint": ("export", "--checkpoint", pipe, "--out", tmp_path / "b"),
+    }[what]
+    proc_error(run(*args, timeout=60), f"{pipe}: not a regular file (a FIFO)")
+
+
+def test_a_frame_too_small_for_the_crop_is_an_error_line(capsys, bundle, tmp_path):
+    edit_manifest(bundle, lambda m: m["preprocessing"].update(crop_box=[0, 0, 1, 1]))
+    path = save_png(tmp_path / "small.png", np.zeros((100, 100, 3), np.uint8))
+    status, _out, err = main(capsys, "reference", "--bundle", bundle, "--image", path, "--command", "left", "--state", "1,0,0,0")
+    one_error(status, err, f"{path}: a 100x100 frame leaves an empty crop box")
+
+
+@pytest.mark.parametrize(
+    "request_, needle",
+    [
+        ({"image": 5, "command": "left", "state": [1, 0, 0, 0]}, "field 'image' is 5, expected the path of a PNG"),
+        ({"image": "x.png", "command": ["left"], "state": [1, 0, 0, 0]}, "field 'command' is ['left'], expected a command name"),
+        ({"image": "x.png", "command": "left", "state": "1,0,0,0"}, "field 'state': '1,0,0,0', expected 4 numbers"),
+        ({"image": "x.png", "command": "left", "state": [1, 0, 0, True]}, "field 'state': brake is True, not a number"),
+        ({"image": "x.png", "command": "left"}, "missing ['state']"),
+        ({"image": "x.png", "command": "left", "state": [1, 0, 0, 0], "speed": 3}, "unknown 'speed'"),
+        ([1, 2], "[1, 2] is not a request {image, command, state}"),
+    ],
+)
+def test_request_fields_are_checked(capsys, tmp_path, bundle_dir, request_, needle):
+    req = tmp_path / "req.jsonl"
+    req.write_text(json.dumps(request_) + "\n")
+    status, _out, err = main(capsys, "reference", "--bundle", bundle_dir, "--requests", req)
+    one_error(status, err, f"{req}:1: ", needle)
+
+
+def test_requests_and_a_single_frame_are_not_mixed(capsys, tmp_path, bundle_dir, image):
+    req = tmp_path / "req.jsonl"
+    req.write_text(json.dumps({"image": str(image), "command": "left", "state": [1, 0, 0, 0]}) + "\n")
+    status, out, err = main(capsys, "reference", "--bundle", bundle_dir, "--requests", req, "--image", image)
+    one_error(status, err, "reference: --requests FILE takes no --image, --command or --state")
+    assert out == ""
+
+
+@pytest.fixture
+def episode(tmp_path) -> Path:
+    from statedrive_export.synth import synthesize
+
+    synthesize(tmp_path / "ep", 2, 0)
+    return tmp_path / "ep"
+
+
+@pytest.mark.parametrize(
+    "file, text, needle",
+    [
+        ("measurements_00001.json", '{"noise": NaN}', "measurements_00001.json: not valid JSON (NaN is not a JSON number)"),
+        ("metadata.json", '{"fps": Infinity}', "metadata.json: not valid JSON (Infinity is not a JSON number)"),
+        ("metadata.json", '{"fps": 0.01}', "metadata.json: field 'fps' is 0.01, outside [0.1, 1000]"),
+    ],
+)
+def test_episode_json_is_strict_and_range_checked(episode, file, text, needle):
+    from statedrive_export.episode import Episode
+
+    path = episode / file
+    if file.startswith("measurements"):
+        d = json.loads(path.read_text())
+        text = json.dumps(d)[:-1] + ", " + text[1:]
+    path.write_text(text)
+    with pytest.raises(EpisodeError) as e:
+        Episode(episode)
+    assert needle in str(e.value)
+
+
+def test_episode_speed_is_range_checked(episode):
+    from statedrive_export.episode import Episode
+
+    path = episode / "measurements_00001.json"
+    d = json.loads(path.read_text())
+    d["playerMeasurements"]["forwardSpeed"] = 150.0
+    path.write_text(json.dumps(d))
+    with pytest.raises(EpisodeError, match=r"field 'forwardSpeed' is 150.0, outside \[-100, 100\] m/s"):
+        Episode(episode)
+
+
+def test_benchtable_refuses_bad_rounds_and_non_finite_samples(tmp_path):
+    r = run(tmp_path, "many", module="statedrive_export.benchtable")
+    proc_error(r, "ROUNDS: 'many' is not a whole number in 1..1000", expect=2)
+    samples = {p: [1.0, 2.0] for p in ("backbone", "stage1", "stage2", "pipeline", "preprocess", "step")}
+    (tmp_path / "ort-1.json").write_text(json.dumps({"samples": samples}))
+    (tmp_path / "tract-1.json").write_text(json.dumps({"samples": samples}).replace("1.0", "NaN", 1))
+    r = run(tmp_path, "1", module="statedrive_export.benchtable")
+    proc_error(r, "tract-1.json: not a bench result", "NaN is not a JSON number")
+
+
+def test_strict_json_helpers_name_the_file(tmp_path):
+    from statedrive_export import files
+    from statedrive_export.errors import InputError
+
+    big = tmp_path / "int.json"
+    big.write_text("1" * 5000)
+    with pytest.raises(InputError, match=r"int\.json: not valid JSON \(Exceeds the limit"):
+        files.read_json(big, 1 << 20)
+    with pytest.raises(InputError, match="not a regular file \\(a directory\\)"):
+        files.read_bytes(tmp_path, 10)
