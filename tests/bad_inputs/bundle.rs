@@ -33,13 +33,16 @@ fn refused(dir: &Path, limit: Duration, wants: &[&str]) -> String {
         support::run_with_limit(support::statedrive().arg("check-bundle").arg(dir), limit);
     let status = status.unwrap_or_else(|| panic!("check-bundle still running after {limit:?}"));
     assert_eq!(status.code(), Some(1), "{err}");
-    assert_eq!(err.lines().count(), 1, "not one line: {err}");
-    assert!(err.starts_with("error: "), "{err}");
+    // One error line, the last (under qemu-user tract logs its CPU
+    // detection first).
+    let errors: Vec<&str> = err.lines().filter(|l| l.starts_with("error: ")).collect();
+    assert_eq!(errors.len(), 1, "not one error line: {err}");
+    assert_eq!(err.lines().last(), Some(errors[0]), "{err}");
     for want in wants {
-        assert!(err.contains(want), "{want:?} not in {err}");
+        assert!(errors[0].contains(want), "{want:?} not in {err}");
     }
     assert!(t0.elapsed() < limit);
-    err
+    errors[0].to_string()
 }
 
 #[test]
