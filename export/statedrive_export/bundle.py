@@ -39,6 +39,7 @@ from .config import (
     CCM_INPUT_ORDER,
     COMMAND_CODES,
     CONTROL_ORDER,
+    MAX_SEED,
     STATE_ORDER,
     STATE_UNITS,
     STOP_ORDER,
@@ -529,7 +530,14 @@ def load_manifest(root: Path) -> Bundle:
             if len(got) != len(want) or not all(_decl_is(g, w) for g, w in zip(got, want)):
                 shown = got if len(json.dumps(got)) <= 300 else describe(got)
                 raise r.fail(f"{at}.{key}", f"{shown}, the contract says {[s.to_dict() for s in want]}")
-    r.object(m, "provenance")
+    prov = r.object(m, "provenance")
+    # Typed as the runtime's check-bundle reads it (manifest.rs).
+    if prov.get("source") == "init" and "seed" in prov:
+        seed = prov["seed"]
+        if type(seed) is not int or not 0 <= seed <= MAX_SEED:
+            raise r.fail("provenance.seed", f"{describe(seed)}, expected an integer in 0..{MAX_SEED}")
+    if prov.get("source") == "checkpoint" and "checkpoint" in prov and not isinstance(prov["checkpoint"], str):
+        raise r.fail("provenance.checkpoint", f"{describe(prov['checkpoint'])}, expected a path")
     return Bundle(root=root, manifest=m, config=cfg, preprocessing=pre)
 
 

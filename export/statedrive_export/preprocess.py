@@ -93,7 +93,9 @@ class Preprocessing:
             raise PreprocessError(f"preprocessing.crop_box: {box} is empty or outside the reference size {rw}x{rh}")
         if not (0 < self.out_width <= MAX_OUT and 0 < self.out_height <= MAX_OUT):
             raise PreprocessError(f"preprocessing.resize: {self.out_width}x{self.out_height}, each side must be 1 to {MAX_OUT}")
-        if not (math.isfinite(self.scale) and abs(self.scale - SCALE) <= SCALE_TOLERANCE):
+        # Compared as the runtime reads it: rounded to float32 first.
+        as_f32 = float(np.float32(self.scale)) if math.isfinite(self.scale) else math.nan
+        if not (math.isfinite(as_f32) and abs(as_f32 - SCALE) <= SCALE_TOLERANCE):
             raise PreprocessError(f"preprocessing.scale: {self.scale}; only 1/255 is defined")
 
     def crop_box(self, width: int, height: int) -> tuple[int, int, int, int]:

@@ -39,6 +39,16 @@ pub enum FileError {
         /// What it is instead (`a FIFO`, `a directory`, ...).
         kind: &'static str,
     },
+    /// An output folder to be replaced holds a file the command did not write.
+    #[error(
+        "{path}: holds {name:?}, which this command does not write; refusing to replace the folder (choose an empty or new one)"
+    )]
+    Foreign {
+        /// The folder.
+        path: PathBuf,
+        /// The first such entry.
+        name: String,
+    },
     /// It is larger than the caller reads.
     #[error("{path}: {bytes} bytes, more than the {limit} bytes this reads")]
     TooLarge {
@@ -49,6 +59,27 @@ pub enum FileError {
         /// The limit.
         limit: u64,
     },
+}
+
+impl FileError {
+    /// The file the error is about.
+    pub fn path(&self) -> &Path {
+        match self {
+            FileError::Io { path, .. }
+            | FileError::NotRegular { path, .. }
+            | FileError::Foreign { path, .. }
+            | FileError::TooLarge { path, .. } => path,
+        }
+    }
+
+    /// What is wrong, without the path (for a caller whose own error names
+    /// the file already).
+    pub fn problem(&self) -> String {
+        let text = self.to_string();
+        let prefix = format!("{}: ", self.path().display());
+        text.strip_prefix(&prefix)
+            .map_or(text.clone(), str::to_string)
+    }
 }
 
 /// What a non-regular file is, for the error.
@@ -143,20 +174,31 @@ pub struct OutputDir {
 }
 
 impl OutputDir {
-    /// Start writing the folder `target` (its parents are made; `target`
-    /// itself, if it exists, must be a folder).
-    pub fn create(target: &Path) -> Result<OutputDir, FileError> {
+    /// Start writing the folder `target` (its parents are made). If it
+    /// exists it must be a folder holding nothing but files named in
+    /// `owned` (an earlier run's outputs): replacing it must never delete
+    /// anything else, such as the input a mistyped `--out` names.
+    pub fn create(target: &Path, owned: &[&str]) -> Result<OutputDir, FileError> {
         let io = |source| FileError::Io {
             path: target.to_path_buf(),
             source,
         };
-        if let Ok(meta) = std::fs::metadata(target)
-            && !meta.is_dir()
-        {
-            return Err(FileError::NotRegular {
-                path: target.to_path_buf(),
-                kind: "not a folder",
-            });
+        if let Ok(meta) = std::fs::metadata(target) {
+            if !meta.is_dir() {
+                return Err(FileError::NotRegular {
+                    path: target.to_path_buf(),
+                    kind: "not a folder",
+                });
+            }
+            for entry in std::fs::read_dir(target).map_err(io)? {
+                let name = entry.map_err(io)?.file_name();
+                if !owned.iter().any(|o| name == std::ffi::OsStr::new(o)) {
+                    return Err(FileError::Foreign {
+                        path: target.to_path_buf(),
+                        name: name.to_string_lossy().into_owned(),
+                    });
+                }
+            }
         }
         let name = target.file_name().ok_or_else(|| {
             io(std::io::Error::new(
@@ -275,7 +317,7 @@ mod tests {
         std::fs::write(out.join("old.txt"), "old").unwrap();
         // A failed run (dropped before commit) leaves the old folder alone.
         {
-            let o = OutputDir::create(&out).unwrap();
+            let o = OutputDir::create(&out, &["old.txt", "new.txt"]).unwrap();
             std::fs::write(o.path().join("new.txt"), "half").unwrap();
         }
         let names = |d: &Path| {
@@ -289,14 +331,20 @@ mod tests {
         assert_eq!(names(&out), ["old.txt"]);
         assert_eq!(names(dir.path()), ["out"], "no temporary folder left");
         // A finished one replaces it whole.
-        let o = OutputDir::create(&out).unwrap();
+        let o = OutputDir::create(&out, &["old.txt", "new.txt"]).unwrap();
         std::fs::write(o.path().join("new.txt"), "new").unwrap();
         o.commit().unwrap();
         assert_eq!(names(&out), ["new.txt"]);
         assert_eq!(names(dir.path()), ["out"]);
         // A file in the way is refused.
         std::fs::write(dir.path().join("file"), "").unwrap();
-        let e = OutputDir::create(&dir.path().join("file")).unwrap_err();
+        let e = OutputDir::create(&dir.path().join("file"), &[]).unwrap_err();
         assert!(e.to_string().contains("not a folder"), "{e}");
+        // A folder with anything else in it (an episode, other results) is
+        // never replaced.
+        std::fs::write(out.join("measurements_00000.json"), "{}").unwrap();
+        let e = OutputDir::create(&out, &["new.txt"]).unwrap_err();
+        assert!(e.to_string().contains("\"measurements_00000.json\""), "{e}");
+        assert!(out.join("new.txt").exists());
     }
 }

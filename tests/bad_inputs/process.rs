@@ -95,6 +95,23 @@ fn drives(log: &Path) -> Vec<Vec<f64>> {
     )
 }
 
+/// The final safe command is one frame more than the loop's own: the
+/// stop line counts the drive commands the schedule sent (`TX N drive
+/// command(s)`), and the log must hold exactly one more. (With the file
+/// backend the guard never engages, so every drive frame is zeros: the
+/// count is what tells the final one from the others.)
+fn assert_final_command(log: &Path, err: &str) {
+    let d = drives(log);
+    let sent: usize = err
+        .split("TX ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no TX count in: {err}"));
+    assert_eq!(d.len(), sent + 1, "{err}");
+    assert_eq!(*d.last().unwrap(), vec![0.0; 4], "{err}");
+}
+
 fn raw_frames(name: &str, frames: usize) -> String {
     let raw = scratch().join(name);
     std::fs::write(&raw, vec![90u8; 8 * 6 * 3 * frames]).unwrap();
@@ -113,9 +130,8 @@ fn sighup_and_sigquit_end_like_sigterm() {
         let (status, err) = run.finish(Duration::from_secs(5));
         assert!(status.success(), "SIG{sig}: {status:?} {err}");
         assert!(err.contains("shutdown signal"), "SIG{sig}: {err}");
-        let d = drives(&log);
-        assert!(d.len() > 3, "SIG{sig}: {} drive frames", d.len());
-        assert_eq!(*d.last().unwrap(), vec![0.0; 4], "SIG{sig}");
+        assert!(drives(&log).len() > 3, "SIG{sig}: {err}");
+        assert_final_command(&log, &err);
     }
 }
 
@@ -144,7 +160,8 @@ fn a_camera_fifo_without_a_writer_is_camera_stale_and_stops_on_sigterm() {
     assert!(t0.elapsed() < Duration::from_secs(1));
     assert!(status.success(), "{err}");
     // No frame ever came: nothing ticked, but the final command went out.
-    assert_eq!(*drives(&log).last().unwrap(), vec![0.0; 4], "{err}");
+    assert_eq!(drives(&log), vec![vec![0.0; 4]], "{err}");
+    assert_final_command(&log, &err);
 }
 
 #[test]
@@ -171,5 +188,5 @@ fn a_heap_too_small_for_warm_up_still_sends_the_final_command() {
         last.starts_with("error: warm-up needed more than the 1 MiB fixed heap"),
         "{err}"
     );
-    assert_eq!(*drives(&log).last().unwrap(), vec![0.0; 4], "{err}");
+    assert_final_command(&log, &err);
 }

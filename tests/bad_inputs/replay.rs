@@ -4,6 +4,7 @@
 //! an earlier run's folder as it was.
 
 use std::path::{Path, PathBuf};
+
 use std::time::Duration;
 
 use crate::support::{self, bundle, scratch};
@@ -72,6 +73,85 @@ fn values_out_of_their_range_are_refused_before_the_loop() {
         assert!(err.contains(want), "{name}: {want:?} not in {err}");
         assert!(!out.exists(), "{name}: an output folder was left");
     }
+}
+
+#[test]
+fn episodes_the_exporter_refuses_are_refused_here_too() {
+    // A metadata file that is not an object once read as fps 10.
+    let dir = episode_copy("meta-array");
+    std::fs::write(dir.join("metadata.json"), "[]").unwrap();
+    let (code, err) = replay(&dir, &scratch().join("meta-array-out"));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("metadata.json: the top level is not an object"),
+        "{err}"
+    );
+    // CARLA's speed factors are checked as the exporter checks them.
+    let dir = episode_copy("stop-7");
+    edit_measurement(&dir, 3, |v| v["stop_vehicle"] = 7.0.into());
+    let (code, err) = replay(&dir, &scratch().join("stop-7-out"));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("field 'stop_vehicle' is 7.0, outside [0, 1]"),
+        "{err}"
+    );
+    // A name with a sign is not a frame number.
+    let dir = episode_copy("signed-name");
+    std::fs::copy(
+        dir.join("CentralRGB_00000.png"),
+        dir.join("CentralRGB_+0099.png"),
+    )
+    .unwrap();
+    let out = scratch().join("signed-name-out");
+    let (code, err) = replay(&dir, &out);
+    assert_eq!(code, Some(0), "{err}");
+    let summary = std::fs::read_to_string(out.join("summary.txt")).unwrap();
+    assert!(summary.contains("(40 frames at"), "{summary}");
+}
+
+#[test]
+fn an_out_folder_holding_anything_else_is_never_replaced() {
+    // --out mistyped as the episode: refused, the episode intact.
+    let dir = episode_copy("out-is-episode");
+    let before = std::fs::read_dir(&dir).unwrap().count();
+    let (code, err) = replay(&dir, &dir);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("which this command does not write"), "{err}");
+    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), before);
+}
+
+#[test]
+fn timeouts_the_dbc_stretches_beyond_the_guards_bound_are_refused() {
+    // A 10 s speed cycle: 10 periods would leave the guard driving on a
+    // frozen speed for 100 s.
+    let dbc = scratch().join("slow-speed.dbc");
+    let text = statedrive_can::STATEDRIVE_DBC.replace(
+        "BA_ \"GenMsgCycleTime\" BO_ 416 10;",
+        "BA_ \"GenMsgCycleTime\" BO_ 416 10000;",
+    );
+    assert_ne!(text, statedrive_can::STATEDRIVE_DBC);
+    std::fs::write(&dbc, text).unwrap();
+    let mapping = scratch().join("slow-speed.toml");
+    std::fs::write(&mapping, statedrive_can::STATEDRIVE_MAPPING).unwrap();
+    let (status, _, err) = support::run_with_limit(
+        support::statedrive()
+            .args(["replay", "--bundle"])
+            .arg(bundle())
+            .arg("--episode")
+            .arg(support::episode())
+            .arg("--out")
+            .arg(scratch().join("slow-speed-out"))
+            .arg("--dbc")
+            .arg(&dbc)
+            .arg("--mapping")
+            .arg(&mapping),
+        Duration::from_secs(120),
+    );
+    assert_eq!(status.and_then(|s| s.code()), Some(1), "{err}");
+    assert!(
+        err.contains("speed: a timeout of 100000 ms (timeouts.stale_periods 10 x the 10000 ms cycle time of VEHICLE_SPEED)"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -453,7 +453,10 @@ def test_a_manifest_the_runtime_refuses_is_refused(capsys, bundle, edit, needle)
     # The two sides agree: the runtime refuses the same manifest.
     rt = subprocess.run([statedrive_bin(), "check-bundle", str(bundle)], capture_output=True, text=True, timeout=120)
     assert rt.returncode == 1, rt.stdout + rt.stderr
-    assert rt.stderr.startswith(f"error: {bundle / 'manifest.json'}: "), rt.stderr
+    # One error line, the last (under emulation tract may log lines first).
+    errors = [line for line in rt.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and rt.stderr.splitlines()[-1] == errors[0], rt.stderr
+    assert errors[0].startswith(f"error: {bundle / 'manifest.json'}: "), rt.stderr
 
 
 def statedrive_bin() -> str:

@@ -269,17 +269,29 @@ impl RawStream {
         if path == "-" {
             return RawStream::new(Box::new(std::io::stdin()), width, height, None, "stdin");
         }
-        // stat, never open, here: opening a FIFO blocks.
-        let meta = std::fs::metadata(path).map_err(|e| err(e.to_string()))?;
+        // Opened non-blocking, so a FIFO cannot block here; the type comes
+        // from the open handle (no window between a stat and the open).
+        let file = {
+            use std::os::unix::fs::OpenOptionsExt;
+            std::fs::OpenOptions::new()
+                .read(true)
+                .custom_flags(libc::O_NONBLOCK | libc::O_CLOEXEC)
+                .open(path)
+                .map_err(|e| err(e.to_string()))?
+        };
+        let meta = file.metadata().map_err(|e| err(e.to_string()))?;
         if meta.is_dir() {
             return Err(err("is a directory".into()));
         }
         if meta.is_file() {
+            // O_NONBLOCK does nothing to a regular file's reads.
             let fps = check_fps(fps).map_err(err)?;
-            let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
             let pace = Some(Duration::from_secs_f64(1.0 / fps));
             return RawStream::new(Box::new(file), width, height, pace, path);
         }
+        // A FIFO or device: the reader thread opens it again, blocking until
+        // a writer comes (a non-blocking FIFO reads end-of-file at once).
+        drop(file);
         let owned = PathBuf::from(path);
         let open: Opener = Box::new(move || {
             std::fs::File::open(&owned)
@@ -368,16 +380,7 @@ impl RgbImage {
             source_name: path.display().to_string(),
             problem,
         };
-        use crate::files::FileError;
-        let bytes = crate::files::read(path, PNG_LIMIT).map_err(|e| {
-            fail(match e {
-                FileError::Io { source, .. } => source.to_string(),
-                FileError::NotRegular { kind, .. } => format!("not a regular file ({kind})"),
-                FileError::TooLarge { bytes, limit, .. } => {
-                    format!("{bytes} bytes, more than the {limit} bytes an image may have")
-                }
-            })
-        })?;
+        let bytes = crate::files::read(path, PNG_LIMIT).map_err(|e| fail(e.problem()))?;
         let unreadable = |e: image::ImageError| fail(format!("not a readable image ({e})"));
         let mut limits = image::Limits::default();
         limits.max_image_width = Some(MAX_SIDE as u32);

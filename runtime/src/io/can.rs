@@ -82,6 +82,114 @@ fn input_timeout(db: &Database, message: usize, override_ms: u32, stale_periods:
     db.messages()[message].period_us() * u64::from(stale_periods)
 }
 
+/// The longest input timeout the guard works with, ms: beyond it a frozen
+/// input would drive on its last value for too long.
+pub const MAX_INPUT_TIMEOUT_MS: u64 = 10_000;
+
+/// The longest cycle time of a message the runtime sends, ms: the drive
+/// command's period is also the stale camera's re-tick period and the
+/// soft-disable ramp's step.
+pub const MAX_TX_PERIOD_MS: u64 = 1_000;
+
+/// A DBC, mapping and config that together give the guard unusable times.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum InterfaceError {
+    /// An input's timeout, as resolved, is too long.
+    #[error(
+        "{input}: a timeout of {ms} ms ({how}) is more than the {MAX_INPUT_TIMEOUT_MS} ms the guard allows"
+    )]
+    Timeout {
+        /// `speed`, `nav_command`, `brake_pedal`, ...
+        input: &'static str,
+        /// The resolved timeout.
+        ms: u64,
+        /// Where it comes from.
+        how: String,
+    },
+    /// A message the runtime sends cycles too slowly.
+    #[error(
+        "message {message}: a cycle time of {ms} ms is more than the {MAX_TX_PERIOD_MS} ms allowed for a message the runtime sends"
+    )]
+    TxPeriod {
+        /// The message.
+        message: String,
+        /// Its cycle time.
+        ms: u64,
+    },
+}
+
+/// Check, before the loop, that the timeouts the DBC's cycle times and the
+/// config resolve to are usable: each input's at most
+/// [`MAX_INPUT_TIMEOUT_MS`], the drive command's and the status's cycle at
+/// most [`MAX_TX_PERIOD_MS`].
+pub fn check_interface(
+    db: &Database,
+    map: &VehicleMapping,
+    cfg: &Timeouts,
+) -> Result<(), InterfaceError> {
+    for mi in [map.drive_message(), map.status_message()] {
+        let m = &db.messages()[mi];
+        let ms = m.period_us() / 1000;
+        if ms > MAX_TX_PERIOD_MS {
+            return Err(InterfaceError::TxPeriod {
+                message: m.name.clone(),
+                ms,
+            });
+        }
+    }
+    let overrides = map.overrides();
+    let inputs = [
+        (
+            "speed",
+            map.speed.message,
+            cfg.speed_ms,
+            "timeouts.speed_ms",
+        ),
+        (
+            "nav_command",
+            map.nav_command.message,
+            cfg.nav_ms,
+            "timeouts.nav_ms",
+        ),
+        (
+            "brake_pedal",
+            overrides[0].message,
+            cfg.overrides_ms,
+            "timeouts.overrides_ms",
+        ),
+        (
+            "accel_pedal",
+            overrides[1].message,
+            cfg.overrides_ms,
+            "timeouts.overrides_ms",
+        ),
+        (
+            "steer_override",
+            overrides[2].message,
+            cfg.overrides_ms,
+            "timeouts.overrides_ms",
+        ),
+    ];
+    for (input, message, override_ms, key) in inputs {
+        let ms = input_timeout(db, message, override_ms, cfg.stale_periods) / 1000;
+        if ms > MAX_INPUT_TIMEOUT_MS {
+            let m = &db.messages()[message];
+            let how = if override_ms > 0 {
+                key.to_string()
+            } else {
+                format!(
+                    "timeouts.stale_periods {} x the {} ms cycle time of {}",
+                    cfg.stale_periods,
+                    m.period_us() / 1000,
+                    m.name
+                )
+            };
+            return Err(InterfaceError::Timeout { input, ms, how });
+        }
+    }
+    Ok(())
+}
+
 fn read_bool(b: &Binding, db: &Database, data: &[u8]) -> Option<bool> {
     b.read(db, data).ok().flatten().map(|v| v >= 0.5)
 }
@@ -408,6 +516,42 @@ mod tests {
         vehicle
             .encode(rx.mapping().speed.message, &signals, counter, false)
             .unwrap()
+    }
+
+    #[test]
+    fn timeouts_from_slow_cycle_times_are_refused_before_the_loop() {
+        let db = Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
+        let map = VehicleMapping::parse(statedrive_can::STATEDRIVE_MAPPING, &db).unwrap();
+        assert_eq!(check_interface(&db, &map, &Timeouts::default()), Ok(()));
+        let slow = statedrive_can::STATEDRIVE_DBC.replace(
+            "BA_ \"GenMsgCycleTime\" BO_ 416 10;",
+            "BA_ \"GenMsgCycleTime\" BO_ 416 10000;",
+        );
+        assert_ne!(slow, statedrive_can::STATEDRIVE_DBC);
+        let db = Database::parse(&slow).unwrap();
+        let e = check_interface(&db, &map, &Timeouts::default()).unwrap_err();
+        assert!(
+            e.to_string().starts_with(
+                "speed: a timeout of 100000 ms (timeouts.stale_periods 10 x the 10000 ms cycle time of VEHICLE_SPEED)"
+            ),
+            "{e}"
+        );
+        // An explicit, shorter timeout makes it usable again.
+        let cfg = Timeouts {
+            speed_ms: 500,
+            ..Timeouts::default()
+        };
+        assert_eq!(check_interface(&db, &map, &cfg), Ok(()));
+        let slow_tx = statedrive_can::STATEDRIVE_DBC.replace(
+            "BA_ \"GenMsgCycleTime\" BO_ 512 50;",
+            "BA_ \"GenMsgCycleTime\" BO_ 512 5000;",
+        );
+        assert_ne!(slow_tx, statedrive_can::STATEDRIVE_DBC);
+        let db = Database::parse(&slow_tx).unwrap();
+        assert!(matches!(
+            check_interface(&db, &map, &Timeouts::default()),
+            Err(InterfaceError::TxPeriod { ms: 5000, .. })
+        ));
     }
 
     #[test]

@@ -7,7 +7,7 @@
 //! (`statedrive_export.episode`): `playerMeasurements.forwardSpeed` in m/s
 //! within ±100, missing means 0; `directions` an integer 2–5 (0 reads as
 //! follow lane); steer in [−1, 1], throttle and brake in [0, 1]; `stop_*`
-//! are CARLA's speed factors (1 = free). Each JSON file is a regular file of
+//! are CARLA's speed factors in [0, 1] (1 = free). Each JSON file is a regular file of
 //! at most 1 MiB ([`crate::files`]). Every error names the file and field,
 //! with the range where a number is out of it.
 //! Start-up I/O only; nothing here runs on the tick.
@@ -123,15 +123,7 @@ pub const JSON_LIMIT: u64 = crate::files::MIB;
 fn read_json(path: &Path) -> Result<Value, EpisodeError> {
     let text = crate::files::read_to_string(path, JSON_LIMIT).map_err(|e| EpisodeError::Field {
         path: path.to_path_buf(),
-        problem: match e {
-            crate::files::FileError::Io { source, .. } => format!("cannot read: {source}"),
-            crate::files::FileError::NotRegular { kind, .. } => {
-                format!("not a regular file ({kind})")
-            }
-            crate::files::FileError::TooLarge { bytes, limit, .. } => {
-                format!("{bytes} bytes, more than the {limit} bytes read")
-            }
-        },
+        problem: e.problem(),
     })?;
     serde_json::from_str(&text).map_err(|e| EpisodeError::Field {
         path: path.to_path_buf(),
@@ -159,7 +151,7 @@ impl Episode {
                         .and_then(|s| s.strip_suffix(".png"))
                 });
             if let Some(n) = num
-                .filter(|n| n.len() == 5)
+                .filter(|n| n.len() == 5 && n.bytes().all(|b| b.is_ascii_digit()))
                 .and_then(|n| n.parse::<usize>().ok())
             {
                 last = Some(last.map_or(n, |l: usize| l.max(n)));
@@ -174,6 +166,12 @@ impl Episode {
         let meta = root.join("metadata.json");
         let fps = if meta.exists() {
             let v = read_json(&meta)?;
+            if !v.is_object() {
+                return Err(EpisodeError::Field {
+                    path: meta,
+                    problem: "the top level is not an object".into(),
+                });
+            }
             let (lo, hi) = (
                 *crate::io::camera::FPS_RANGE.start(),
                 *crate::io::camera::FPS_RANGE.end(),
@@ -195,6 +193,17 @@ impl Episode {
                 }
             }
             let d = read_json(&mpath)?;
+            if !d.is_object() {
+                return Err(EpisodeError::Field {
+                    path: mpath,
+                    problem: "the top level is not an object".into(),
+                });
+            }
+            // CARLA's speed factors: read by the exporter (training), checked
+            // here the same way so both sides take the same episodes.
+            for key in ["stop_pedestrian", "stop_vehicle", "stop_traffic_lights"] {
+                ranged(&d, key, &mpath, None, (0.0, 1.0))?;
+            }
             // Missing means standing still; present, it must be an object
             // (`null` included in what is refused, as the exporter does).
             let player = d

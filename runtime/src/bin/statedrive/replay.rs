@@ -56,6 +56,10 @@ pub struct ReplayArgs {
     pub vehicle: VehicleArgs,
 }
 
+/// The files replay writes into `--out`: the only ones an earlier `--out`
+/// may hold for replay to replace it.
+const OUTPUTS: [&str; 3] = ["can.log", "telemetry.jsonl", "summary.txt"];
+
 /// µs added to the episode's clock in the CAN log (a fixed epoch, so the log
 /// is reproducible).
 const LOG_EPOCH_US: u64 = 1_700_000_000_000_000;
@@ -80,7 +84,7 @@ pub fn run(a: ReplayArgs) -> Result<()> {
     let (w, h) = (first.width, first.height);
     let (_bundle, policy) = TractPolicy::load(&a.bundle, w, h)?;
     // All or nothing: written in a temporary sibling, put in place at the end.
-    let out = OutputDir::create(&a.out)?;
+    let out = OutputDir::create(&a.out, &OUTPUTS)?;
     let dir = out.path().to_path_buf();
 
     let mut rt = Runtime::new(policy, cfg, db.clone(), map.clone(), (w, h));

@@ -30,6 +30,8 @@ impl VehicleArgs {
     pub fn load(&self) -> Result<(VehicleConfig, Database, VehicleMapping)> {
         let cfg = load_config(self.config.as_deref())?;
         let (db, map) = load_interface(self.dbc.as_deref(), self.mapping.as_deref())?;
+        // The DBC's cycle times and the config together give the timeouts.
+        statedrive::io::can::check_interface(&db, &map, &cfg.timeouts)?;
         Ok((cfg, db, map))
     }
 }
