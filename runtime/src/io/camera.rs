@@ -17,8 +17,8 @@
 //! The source string (`--camera`, [`CameraSpec::parse`]): `raw:PATH:WxH@FPS`
 //! (PATH `-` is stdin), `png:DIR@FPS`, `episode:DIR` (the episode's own
 //! rate); rates lie in [`FPS_RANGE`], sides in 1..=[`MAX_SIDE`]. A FIFO is
-//! opened by the reader thread, never by the loop: one without a writer
-//! cannot block start-up or shutdown.
+//! opened non-blocking and waited on by the reader thread, never by the
+//! loop: one without a writer cannot block start-up or shutdown.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -92,8 +92,8 @@ pub struct RawStream {
     name: String,
 }
 
-/// Opens the stream in the reader thread: a FIFO's `open()` blocks until a
-/// writer comes, and must never block the loop (or its signal handling).
+/// Makes the stream ready in the reader thread: a FIFO waits there for its
+/// writer, never in the loop (or its signal handling).
 type Opener = Box<dyn FnOnce() -> Result<Box<dyn Read + Send>, String> + Send>;
 
 fn reader_loop(
@@ -251,11 +251,12 @@ impl RawStream {
         })
     }
 
-    /// Open a raw stream at `path` (`-` for stdin). A regular file is
-    /// opened here and paced at `fps`; anything else (a FIFO, a device) is
-    /// opened by the reader thread, so a FIFO that has no writer yet leaves
-    /// the loop running (the guard sees no frame: `camera_stale`) and
-    /// answering signals.
+    /// Open a raw stream at `path` (`-` for stdin), non-blocking, and take
+    /// its type from the open handle. A regular file is paced at `fps`;
+    /// anything else (a FIFO, a device) is waited on by the reader thread
+    /// until a writer sends, so a FIFO that has no writer yet leaves the
+    /// loop running (the guard sees no frame: `camera_stale`) and answering
+    /// signals.
     pub fn open(
         path: &str,
         width: usize,
@@ -289,14 +290,13 @@ impl RawStream {
             let pace = Some(Duration::from_secs_f64(1.0 / fps));
             return RawStream::new(Box::new(file), width, height, pace, path);
         }
-        // A FIFO or device: the reader thread opens it again, blocking until
-        // a writer comes (a non-blocking FIFO reads end-of-file at once).
-        drop(file);
-        let owned = PathBuf::from(path);
+        // A FIFO or device: this handle is the reader from now on (a writer's
+        // open succeeds at once). Until a writer comes it would read
+        // end-of-file, so the reader thread first waits for data, then
+        // reads blocking; the loop never waits on it.
         let open: Opener = Box::new(move || {
-            std::fs::File::open(&owned)
-                .map(|f| Box::new(f) as Box<dyn Read + Send>)
-                .map_err(|e| e.to_string())
+            crate::io::rt::wait_then_block(&file).map_err(|e| e.to_string())?;
+            Ok(Box::new(file) as Box<dyn Read + Send>)
         });
         RawStream::spawn(open, width, height, None, path)
     }
@@ -673,6 +673,33 @@ mod tests {
             }
         }
         assert_eq!(seen, vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn a_fifo_writer_that_comes_right_after_the_open_delivers_every_frame() {
+        use std::io::Write;
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("cam");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        assert!(made.unwrap().success());
+        let mut s = RawStream::open(fifo.to_str().unwrap(), 4, 3, 10.0).unwrap();
+        // The writer opens at once (the simulator in HIL does): it must find
+        // a reader and its frames must arrive, however the reader thread's
+        // own open interleaves with it.
+        let mut w = std::fs::OpenOptions::new().write(true).open(&fifo).unwrap();
+        w.write_all(&frames(4, 3, 3)).unwrap();
+        drop(w);
+        let mut seen = Vec::new();
+        loop {
+            match s.next_frame(Duration::from_millis(500)) {
+                Ok(Some(f)) => seen.push(f.seq),
+                Ok(None) => continue,
+                Err(CameraError::Closed(_)) => break,
+                Err(e) => panic!("{e}"),
+            }
+        }
+        assert_eq!(seen.len(), 3 - s.dropped() as usize);
+        assert_eq!(seen.last(), Some(&2));
     }
 
     #[test]

@@ -5,7 +5,8 @@
 //! each reported as a [`Step`] (done, or the OS's reason it was not), and
 //! the shutdown flag the loop polls (SIGINT, SIGTERM, SIGHUP, SIGQUIT). This is the one module with
 //! `unsafe`: libc calls with checked return values, and the FPU control
-//! register. Called at start only; nothing here runs on the tick except
+//! register (and the camera reader thread's wait on a FIFO,
+//! [`wait_then_block`]). Called at start only; nothing here runs on the tick except
 //! [`shutdown_requested`] (an atomic load) and [`minor_page_faults`].
 
 #![allow(unsafe_code)]
@@ -172,6 +173,42 @@ pub fn install_shutdown_signals() -> Step {
 /// Whether one of the [`SHUTDOWN_SIGNALS`] arrived.
 pub fn shutdown_requested() -> bool {
     SHUTDOWN.load(Ordering::Relaxed)
+}
+
+/// Wait until `file` (a FIFO or device opened non-blocking) has data or its
+/// writer has come and gone (`poll`, retried on EINTR), then make its reads
+/// blocking. For the camera's reader thread: a FIFO opened non-blocking has
+/// a reader at once (a writer's open succeeds), and reads end-of-file until
+/// a writer comes, so the thread waits here instead, then reads blocking.
+pub fn wait_then_block(file: &std::fs::File) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    let fd = file.as_raw_fd();
+    let mut p = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    loop {
+        // SAFETY: one valid pollfd we own, for the length given.
+        let rc = unsafe { libc::poll(&mut p, 1, -1) };
+        if rc >= 0 {
+            break;
+        }
+        let e = std::io::Error::last_os_error();
+        if e.kind() != std::io::ErrorKind::Interrupted {
+            return Err(e);
+        }
+    }
+    // SAFETY: fcntl on a descriptor `file` keeps open; flags read, then written.
+    let ok = unsafe {
+        let flags = libc::fcntl(fd, libc::F_GETFL);
+        flags >= 0 && libc::fcntl(fd, libc::F_SETFL, flags & !libc::O_NONBLOCK) == 0
+    };
+    if ok {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
 }
 
 /// Minor page faults of the process so far (`getrusage`), 0 if unavailable.
