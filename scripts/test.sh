@@ -29,8 +29,8 @@ export STATEDRIVE_BIN=$CARGO_TARGET_DIR/release/statedrive
 echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 "$venv/bin/python" -m pytest -q export/tests tests
 
-echo "== vehicle side: cargo test (workspace, release, with the exporter tests and the simulator)"
-cargo test --release --workspace --features statedrive/exporter-tests,statedrive/sim
+echo "== vehicle side: cargo test (workspace, release, with the exporter tests, the simulator and the world)"
+cargo test --release --workspace --features statedrive/exporter-tests,statedrive/sim,statedrive/world
 
 echo "== latency benchmark, tiny (scripts/bench.sh with 5 frames, 1 round, no criterion: the full one is a command, not a CI step)"
 FRAMES=5 ROUNDS=1 NO_CRITERION=1 scripts/bench.sh

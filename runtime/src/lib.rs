@@ -19,6 +19,8 @@
 //!   (`poll(clock)` / `poll_at()`), which every binary and test drives;
 //! - [`files`]: the one way a command reads a file it was given (regular
 //!   files only, the size checked first, never blocking on a FIFO);
+//! - [`world`] (feature `world`, not in the vehicle binary): the driving
+//!   world's geometry (cameras on the car; towns and agents to come);
 //! - [`sim`] (feature `sim`, not in the vehicle binary): the vehicle
 //!   simulator of the HIL tests and the test doubles.
 //!
@@ -38,5 +40,7 @@ pub mod model;
 pub mod runtime;
 #[cfg(feature = "sim")]
 pub mod sim;
+#[cfg(feature = "world")]
+pub mod world;
 
 pub use runtime::Runtime;
