@@ -4,7 +4,8 @@
 //!
 //! Built so far: [`camera`], the camera rig of CARLA100's data collector
 //! (mount, field of view, projection and its inverse) on nalgebra's
-//! isometries. Towns, agents, the expert and the renderer build on it.
+//! isometries, and [`classes`], CARLA 0.8's segmentation tags. Towns,
+//! agents, the expert and the renderer build on them.
 //!
 //! Frames, everywhere in this module (all right-handed, metres, radians):
 //! - **world**: `x`, `y` on the ground, `z` up;
@@ -20,3 +21,4 @@
 //! no allocation, never panics.
 
 pub mod camera;
+pub mod classes;
