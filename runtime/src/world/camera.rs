@@ -5,7 +5,9 @@
 //! size and field of view: the intrinsics) and [`Pose`] (a car on the
 //! ground), and the two maps a renderer and its tests need: a world point to
 //! its pixel ([`Camera::project`]) and a pixel to its ray, or to the ground
-//! point it sees ([`Camera::ray`], [`Camera::ground`]).
+//! point it sees ([`Camera::ray`], [`Camera::ground`]); and
+//! [`GroundTable`], each pixel's ground point in the car frame, computed
+//! once, which is what makes rendering the ground cheap per tick.
 //!
 //! CARLA100's central camera (carla-simulator/data-collector,
 //! `dataset_configurations/coil_training_dataset.py`): 800 × 600, a
@@ -15,7 +17,8 @@
 //! ideal pinholes with square pixels: focal length `f = (W / 2) / tan(fov /
 //! 2)` (335.64 px here), principal point at the image centre `(W / 2, H /
 //! 2)`. Pixel `(i, j)` covers `[i, i + 1) × [j, j + 1)`, so its centre is
-//! `(i + 0.5, j + 0.5)`. Pure computation: no allocation, never panics.
+//! `(i + 0.5, j + 0.5)`. Pure computation; only [`GroundTable::new`]
+//! allocates (at start); never panics.
 
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
@@ -177,6 +180,60 @@ impl Camera {
     }
 }
 
+/// Each pixel's ground point in the car frame, computed once per camera.
+///
+/// A camera is fixed on the car, so the ground point a pixel sees, in car
+/// coordinates, never changes; per tick a renderer only moves it by the
+/// car's pose (one 2D rigid transform per pixel) and looks the result up in
+/// the town's top-down map. Pixels at or above the horizon hold `None`.
+/// Built at start (it allocates `width × height` entries); reading it does
+/// not allocate.
+#[derive(Debug, Clone)]
+pub struct GroundTable {
+    width: u32,
+    points: Vec<Option<[f32; 2]>>,
+}
+
+impl GroundTable {
+    /// The table of `camera`, for pixel centres (`i + 0.5`, `j + 0.5`).
+    pub fn new(camera: &Camera) -> GroundTable {
+        let origin = Pose {
+            x: 0.0,
+            y: 0.0,
+            yaw: 0.0,
+        };
+        let mut points = Vec::with_capacity(camera.width as usize * camera.height as usize);
+        for j in 0..camera.height {
+            for i in 0..camera.width {
+                let g = camera.ground(&origin, f64::from(i) + 0.5, f64::from(j) + 0.5);
+                points.push(g.map(|p| [p.x as f32, p.y as f32]));
+            }
+        }
+        GroundTable {
+            width: camera.width,
+            points,
+        }
+    }
+
+    /// The ground point pixel `(i, j)` sees, in car coordinates (m), or
+    /// `None` above the horizon or outside the image.
+    pub fn car(&self, i: u32, j: u32) -> Option<[f32; 2]> {
+        if i >= self.width {
+            return None;
+        }
+        let k = j as usize * self.width as usize + i as usize;
+        self.points.get(k).copied().flatten()
+    }
+
+    /// The same point in world coordinates for a car at `pose`.
+    pub fn world(&self, pose: &Pose, i: u32, j: u32) -> Option<[f64; 2]> {
+        let [x, y] = self.car(i, j)?;
+        let (s, c) = pose.yaw.sin_cos();
+        let (x, y) = (f64::from(x), f64::from(y));
+        Some([pose.x + c * x - s * y, pose.y + s * x + c * y])
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -273,6 +330,33 @@ mod tests {
                 "{u},{v} -> {u2},{v2}"
             );
         }
+    }
+
+    #[test]
+    fn the_ground_table_is_the_rays_ground_point_moved_by_the_pose() {
+        let c = Camera::carla100_central();
+        let table = GroundTable::new(&c);
+        let pose = Pose {
+            x: 120.0,
+            y: -40.0,
+            yaw: 2.5,
+        };
+        let horizon = c.horizon_row();
+        for (i, j) in [(0, 599), (399, 300), (400, 211), (799, 450), (123, 555)] {
+            let (u, v) = (f64::from(i) + 0.5, f64::from(j) + 0.5);
+            let want = c.ground(&pose, u, v).unwrap();
+            let got = table.world(&pose, i, j).unwrap();
+            // f32 car coordinates: within a millimetre up to ~150 m away.
+            let err = ((got[0] - want.x).powi(2) + (got[1] - want.y).powi(2)).sqrt();
+            assert!(
+                err < 1e-3 * (1.0 + want.coords.xy().norm() / 100.0),
+                "({i},{j}): {err}"
+            );
+        }
+        // At and above the horizon there is no ground; outside, no pixel.
+        assert!(table.car(400, horizon.floor() as u32 - 1).is_none());
+        assert!(table.car(0, 0).is_none());
+        assert!(table.car(800, 599).is_none() && table.car(0, 600).is_none());
     }
 
     #[test]
