@@ -215,6 +215,14 @@ impl GroundTable {
         }
     }
 
+    /// The image size, pixels.
+    pub fn size(&self) -> (u32, u32) {
+        (
+            self.width,
+            (self.points.len() / self.width.max(1) as usize) as u32,
+        )
+    }
+
     /// The ground point pixel `(i, j)` sees, in car coordinates (m), or
     /// `None` above the horizon or outside the image.
     pub fn car(&self, i: u32, j: u32) -> Option<[f32; 2]> {

@@ -4,8 +4,9 @@
 //!
 //! Built so far: [`camera`], the camera rig of CARLA100's data collector
 //! (mount, field of view, projection and its inverse) on nalgebra's
-//! isometries, and [`classes`], CARLA 0.8's segmentation tags. Towns,
-//! agents, the expert and the renderer build on them.
+//! isometries; [`classes`], CARLA 0.8's segmentation tags; and [`map`], a
+//! town's ground as a top-down raster with the renderer's ground pass.
+//! Towns, agents, the expert and the rest of the renderer build on them.
 //!
 //! Frames, everywhere in this module (all right-handed, metres, radians):
 //! - **world**: `x`, `y` on the ground, `z` up;
@@ -22,3 +23,4 @@
 
 pub mod camera;
 pub mod classes;
+pub mod map;
