@@ -4,7 +4,7 @@
 //! error line itself (printed once, naming the field).
 
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crate::support::{self, check_bundle, copy_bundle, edit_manifest, rehash};
 
@@ -28,21 +28,11 @@ fn python(script: &str, args: &[&Path]) {
 /// Check the bundle, which must be refused within `limit`, with one error
 /// line containing every `wants`.
 fn refused(dir: &Path, limit: Duration, wants: &[&str]) -> String {
-    let t0 = Instant::now();
-    let (status, _, err) =
-        support::run_with_limit(support::statedrive().arg("check-bundle").arg(dir), limit);
-    let status = status.unwrap_or_else(|| panic!("check-bundle still running after {limit:?}"));
-    assert_eq!(status.code(), Some(1), "{err}");
-    // One error line, the last (under qemu-user tract logs its CPU
-    // detection first).
-    let errors: Vec<&str> = err.lines().filter(|l| l.starts_with("error: ")).collect();
-    assert_eq!(errors.len(), 1, "not one error line: {err}");
-    assert_eq!(err.lines().last(), Some(errors[0]), "{err}");
-    for want in wants {
-        assert!(errors[0].contains(want), "{want:?} not in {err}");
-    }
-    assert!(t0.elapsed() < limit);
-    errors[0].to_string()
+    crate::refused_within(
+        support::statedrive().arg("check-bundle").arg(dir),
+        limit,
+        wants,
+    )
 }
 
 #[test]

@@ -19,13 +19,11 @@ fn run(args: &[&str]) -> (Option<i32>, String) {
 
 /// Refused with exit 1 and one `error:` line holding every `wants`.
 fn refused(args: &[&str], wants: &[&str]) {
-    let (code, err) = run(args);
-    assert_eq!(code, Some(1), "{args:?}: {err}");
-    let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
-    assert_eq!(lines.len(), 1, "{args:?}: {err}");
-    for want in wants {
-        assert!(lines[0].contains(want), "{want:?} not in {err}");
-    }
+    crate::refused_within(
+        support::statedrive().args(args),
+        Duration::from_secs(60),
+        wants,
+    );
 }
 
 #[test]

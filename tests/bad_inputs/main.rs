@@ -16,3 +16,22 @@ mod can;
 mod config;
 mod process;
 mod replay;
+
+use std::process::Command;
+use std::time::Duration;
+
+/// Run `cmd` (at most `limit`): it must be refused with exit 1 and exactly
+/// one `error: ` line, the last (under qemu-user tract may log its CPU
+/// detection first), holding every `wants`. The error line.
+fn refused_within(cmd: &mut Command, limit: Duration, wants: &[&str]) -> String {
+    let (status, _, err) = support::run_with_limit(cmd, limit);
+    let status = status.unwrap_or_else(|| panic!("still running after {limit:?}: {err}"));
+    assert_eq!(status.code(), Some(1), "{err}");
+    let errors: Vec<&str> = err.lines().filter(|l| l.starts_with("error: ")).collect();
+    assert_eq!(errors.len(), 1, "not one error line: {err}");
+    assert_eq!(err.lines().last(), Some(errors[0]), "{err}");
+    for want in wants {
+        assert!(errors[0].contains(want), "{want:?} not in {err}");
+    }
+    errors[0].to_string()
+}
