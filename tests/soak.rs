@@ -3,6 +3,13 @@
 //! policy, guard, TX schedule and encoding, and candump formatting of every
 //! frame) allocate nothing in our code after warm-up, the heap does not
 //! grow, and the process takes no new page faults (getrusage).
+//!
+//! The warm-up is one whole cycle of the script (a driver override and the
+//! re-engagement after it), so every path of the loop has run once before
+//! counting starts. Under qemu-user (the aarch64 run) the first run of a
+//! path translates it into the emulator's code buffer, a page fault the
+//! native process never takes; a warm-up that skipped the override path
+//! counted that one translation as the tick's.
 // Test code: a failed unwrap is a failed test (the library denies them).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -31,9 +38,9 @@ fn script(input: &PolicyInput<'_>) -> PolicyOutput {
 
 #[test]
 fn a_hundred_thousand_ticks_allocate_nothing() {
-    const TICKS: u64 = 100_000;
+    const WARMUP: u64 = 10_000;
+    const TICKS: u64 = WARMUP + 100_000;
     const TICK_US: u64 = 50_000;
-    const WARMUP: u64 = 1_000;
     assert_installed();
     let policy = ScriptedPolicy::new(script as fn(&PolicyInput<'_>) -> PolicyOutput);
     let mut r = Lockstep::new(policy, TICK_US);
