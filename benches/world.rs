@@ -1,7 +1,9 @@
-//! Criterion bench of the world's ground pass: the segmentation of an
-//! 800 × 600 CARLA100 central camera over a straight road, per tick (one
-//! rigid transform and one map lookup per pixel). The frame budget is
-//! 10 ms (≥ 100 ticks/s on one core, for stepping and the whole render).
+//! Criterion benches of the world's renderer, per tick, for CARLA100's
+//! 800 × 600 central camera: the ground pass alone over a straight road
+//! (one rigid transform and one map lookup per pixel), and a whole frame
+//! (ground, sky, buildings, rain) driving along Town01's bottom road in a
+//! clear and a rainy weather. The frame budget is 10 ms (≥ 100 ticks/s on
+//! one core, for stepping and the whole render).
 // Test code: a failed unwrap is a failed test (the library denies them).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -9,17 +11,19 @@ use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use statedrive::world::camera::{Camera, GroundTable, Pose};
-use statedrive::world::classes::Class;
-use statedrive::world::map::{GroundMap, render_ground};
+use statedrive::world::map::{GroundMap, Surface, render_ground};
+use statedrive::world::render::{Frame, Renderer, buildings};
+use statedrive::world::town::{Town, TownId};
+use statedrive::world::weather::Weather;
 
 fn ground(c: &mut Criterion) {
     let cam = Camera::carla100_central();
     let table = GroundTable::new(&cam);
-    let mut map = GroundMap::new([-50.0, -30.0], 0.05, 4000, 1200, Class::None).unwrap();
-    map.fill_rect([-50.0, -6.5], [150.0, 6.5], Class::Sidewalk);
-    map.fill_rect([-50.0, -3.5], [150.0, 3.5], Class::Road);
-    map.fill_rect([-50.0, -0.075], [150.0, 0.075], Class::RoadLine);
-    let mut out = vec![Class::None; 800 * 600];
+    let mut map = GroundMap::new([-50.0, -30.0], 0.05, 4000, 1200, Surface::Grass).unwrap();
+    map.fill_rect([-50.0, -6.5], [150.0, 6.5], Surface::Pavement);
+    map.fill_rect([-50.0, -3.5], [150.0, 3.5], Surface::Asphalt);
+    map.fill_rect([-50.0, -0.075], [150.0, 0.075], Surface::LaneLine);
+    let mut out = vec![Surface::Void; 800 * 600];
     let mut x = 0.0;
     c.bench_function("world/ground_800x600", |b| {
         b.iter(|| {
@@ -36,5 +40,40 @@ fn ground(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, ground);
+fn frame(c: &mut Criterion) {
+    let town = Town::build(TownId::Town01, 1).unwrap();
+    let statics = buildings(&town);
+    let cam = Camera::carla100_central();
+    let empty: Vec<statedrive::world::render::Solid> = Vec::new();
+    for (weather, solids) in [
+        (Weather::ALL[0], &empty),
+        (Weather::ALL[0], &statics),
+        (Weather::ALL[2], &statics),
+    ] {
+        let r = Renderer::new(cam, TownId::Town01, &weather);
+        let mut f = Frame::new(&cam);
+        let mut x = 20.0;
+        let mut tick = 0u64;
+        let what = if solids.is_empty() {
+            "ground_sky"
+        } else {
+            "frame"
+        };
+        c.bench_function(&format!("world/{what}_800x600_{}", weather.name), |b| {
+            b.iter(|| {
+                x = if x > 170.0 { 20.0 } else { x + 0.5 };
+                tick += 1;
+                let pose = Pose {
+                    x,
+                    y: -2.0,
+                    yaw: 0.01,
+                };
+                r.render(&town, black_box(&pose), &[solids], tick, &mut f);
+                black_box(&f);
+            })
+        });
+    }
+}
+
+criterion_group!(benches, ground, frame);
 criterion_main!(benches);

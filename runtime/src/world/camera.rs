@@ -233,6 +233,11 @@ impl GroundTable {
         self.points.get(k).copied().flatten()
     }
 
+    /// Every pixel's entry, row by row.
+    pub fn points(&self) -> &[Option<[f32; 2]>] {
+        &self.points
+    }
+
     /// The same point in world coordinates for a car at `pose`.
     pub fn world(&self, pose: &Pose, i: u32, j: u32) -> Option<[f64; 2]> {
         let [x, y] = self.car(i, j)?;

@@ -2,11 +2,15 @@
 //! pose, for data collection, the closed-loop benchmark and the HIL
 //! simulator's camera, one implementation for all three.
 //!
-//! Built so far: [`camera`], the camera rig of CARLA100's data collector
-//! (mount, field of view, projection and its inverse) on nalgebra's
-//! isometries; [`classes`], CARLA 0.8's segmentation tags; and [`map`], a
-//! town's ground as a top-down raster with the renderer's ground pass.
-//! Towns, agents, the expert and the rest of the renderer build on them.
+//! The layers, in order: [`camera`] (CARLA100's camera rig on nalgebra's
+//! isometries: mount, field of view, projection and its inverse);
+//! [`classes`] (CARLA 0.8's segmentation tags); [`draw`] (seeded random
+//! streams); [`map`] (a town's ground as a top-down raster of surfaces);
+//! [`town`] (the road graph, lanes, junction connectors and buildings of
+//! the two towns, painted into a map); [`weather`] (CARLA's presets);
+//! [`render`] (RGB, segmentation and light state of a camera's view);
+//! [`vehicle`] (the ego car's kinematic bicycle model). Agents, the expert
+//! and the episode loop build on them.
 //!
 //! Frames, everywhere in this module (all right-handed, metres, radians):
 //! - **world**: `x`, `y` on the ground, `z` up;
@@ -23,4 +27,9 @@
 
 pub mod camera;
 pub mod classes;
+pub mod draw;
 pub mod map;
+pub mod render;
+pub mod town;
+pub mod vehicle;
+pub mod weather;
