@@ -2,8 +2,9 @@
 //! 800 × 600 central camera: the ground pass alone over a straight road
 //! (one rigid transform and one map lookup per pixel), and a whole frame
 //! (ground, sky, buildings, rain) driving along Town01's bottom road in a
-//! clear and a rainy weather. The frame budget is 10 ms (≥ 100 ticks/s on
-//! one core, for stepping and the whole render).
+//! clear and a rainy weather; and a whole tick of data collection in
+//! dense traffic. The tick budget is 10 ms (≥ 100 ticks/s on one core, for
+//! stepping and the whole render).
 // Test code: a failed unwrap is a failed test (the library denies them).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -75,5 +76,37 @@ fn frame(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, ground, frame);
+/// A whole tick of data collection, as `world collect` runs it: the
+/// expert decides, the ego car and the dense traffic step, and the central
+/// camera renders everything (buildings, lights, vehicles, pedestrians).
+fn tick(c: &mut Criterion) {
+    use statedrive::world::episode::{Episode, plan};
+    use statedrive::world::expert::Expert;
+    use statedrive::world::traffic::Density;
+    let town = Town::build(TownId::Town01, 1).unwrap();
+    let statics = buildings(&town);
+    let cam = Camera::carla100_central();
+    let r = Renderer::new(cam, TownId::Town01, &Weather::ALL[0]);
+    let mut f = Frame::new(&cam);
+    let (vehicles, pedestrians) = Density::Dense.counts(TownId::Town01);
+    let route = plan(&town, 0, 5.0, 30, 20.0).unwrap();
+    let mut ep = Episode::new(&town, route, vehicles, pedestrians, 1, &statics);
+    c.bench_function("world/tick_dense_800x600", |b| {
+        b.iter(|| {
+            let d = Expert.decide(&ep);
+            ep.step(&d.control, 0.1);
+            let pose = ep.ego.pose;
+            r.render(
+                &town,
+                &pose,
+                &[&statics, ep.traffic.lights.solids(), ep.traffic.solids()],
+                ep.tick,
+                &mut f,
+            );
+            black_box(&f);
+        })
+    });
+}
+
+criterion_group!(benches, ground, frame, tick);
 criterion_main!(benches);

@@ -28,8 +28,11 @@
 pub mod camera;
 pub mod classes;
 pub mod draw;
+pub mod episode;
+pub mod expert;
 pub mod map;
 pub mod render;
 pub mod town;
+pub mod traffic;
 pub mod vehicle;
 pub mod weather;

@@ -141,8 +141,8 @@ pub fn buildings(town: &Town) -> Vec<Solid> {
         .collect()
 }
 
-/// How many solids one frame draws at most (the rest, the farthest, are
-/// left out rather than allocate on the tick).
+/// How many solids one frame draws at most (those past it, in the order
+/// the lists give them, are left out rather than allocate on the tick).
 pub const SOLIDS_PER_FRAME: usize = 8192;
 /// The sky panorama's columns over a full turn (a power of two).
 const AZ_BINS: usize = 4096;
@@ -468,10 +468,10 @@ impl Renderer {
         order.clear();
         for (l, list) in solids.iter().enumerate() {
             for (k, s) in list.iter().enumerate() {
-                if let Some(d) = self.in_view(s, &to_cam) {
-                    if order.len() < order.capacity() {
-                        order.push((d, l as u32, k as u32));
-                    }
+                if let Some(d) = self.in_view(s, &to_cam)
+                    && order.len() < order.capacity()
+                {
+                    order.push((d, l as u32, k as u32));
                 }
             }
         }

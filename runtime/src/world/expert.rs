@@ -1,0 +1,506 @@
+//! The expert driver: privileged (it knows the route, the light states and
+//! every agent), and labelled as CARLA100's data collector labels.
+//!
+//! Owns [`Expert`] (one decision per tick: the controls and CARLA100's
+//! three speed factors) and [`Noiser`] (the data collector's noise).
+//!
+//! **Labels** are CARLA100's (carla-simulator/data-collector,
+//! `carla/agent/modules/obstacle_avoidance.py`): speed factors in [0, 1],
+//! 1 free and 0 must stop, the expert's target speed scaled by the least:
+//! - `stop_traffic_lights`: a light not green at the end of the lane, the
+//!   distance `d` from the car's front to its stop line: `d / 40` within
+//!   40 m, 0 within 10 m. (The collector ignores a light closer than 6 m,
+//!   being past it; ours ignores a yellow the car can no longer stop for at
+//!   4 m/s², so that it never stops over the line or crosses on red.)
+//! - `stop_pedestrian`: a pedestrian on the road in the route's lane ahead
+//!   (within 2.5 m of its centre line): `d / 70` within 35 m, 0 within 12 m.
+//! - `stop_vehicle`: a vehicle in the route's lane ahead: `d / 30` within
+//!   15 m, 0 within 7.5 m.
+//!
+//! **Control**: steering by pure pursuit of a point on the route `4 + 0.3
+//! v` m ahead (ours: the collector steers by the angle to a waypoint with a
+//! gain of 0.7); speed by the collector's law, in km/h: a target of 36
+//! km/h, 20 in curves and 15 in turns at junctions, times the speed factor;
+//! `throttle = clamp(1.3 · K · (target − v), 0, 0.75)`, `brake = 0.35 · K ·
+//! (v − target)` when that exceeds 0.5 · 0.35, with `K = 0.25 + 0.2 · 0.1`
+//! (its PID, which keeps no integral, at 10 Hz).
+//!
+//! **Noise** ([`Noiser`]) is the collector's: on a share of episodes (20 %
+//! lateral, 20 % longitudinal, drawn apart), once per second of simulation
+//! time a noise event starts with probability `frequency / 61` (25 lateral,
+//! 15 longitudinal), ramps at `0.03 · intensity` per second to at most
+//! 0.55 for `min_time + U(0.5, 2.0)` s and back down (from `0.02 ·
+//! intensity · time`, as the collector's code has it) to zero; the
+//! lateral noise is scaled by `25 / (2.3 · km/h + 5)` and added to the
+//! steer, the longitudinal one added to the throttle (positive) or the
+//! brake (negative). The collector timed it on the wall clock; ours is on
+//! the simulation clock, so it is the same at any speed of simulation.
+//! Pure computation; never allocates; never panics.
+
+use crate::world::classes::LightState;
+use crate::world::draw::{Draw, stream};
+use crate::world::episode::Episode;
+use crate::world::town::Turn;
+use crate::world::traffic::{On, piece};
+use crate::world::vehicle::{Car, Control};
+
+/// One tick's decision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// The expert's controls (the labels).
+    pub control: Control,
+    /// CARLA100's speed factor for traffic lights (1 free, 0 stop).
+    pub stop_traffic_lights: f64,
+    /// For pedestrians.
+    pub stop_pedestrian: f64,
+    /// For vehicles.
+    pub stop_vehicle: f64,
+}
+
+/// The expert.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Expert;
+
+/// Target speeds, km/h: straight, in a curve, in a junction's turn.
+const TARGET: (f64, f64, f64) = (36.0, 20.0, 15.0);
+/// The speed law's gain per km/h.
+const GAIN: f64 = 0.25 + 0.2 * 0.1;
+
+impl Expert {
+    /// What to do now in `ep`.
+    pub fn decide(&self, ep: &Episode<'_>) -> Decision {
+        let town = ep.town;
+        let pose = ep.ego.pose;
+        let v = ep.ego.speed;
+        // The route ahead as (piece, distance from the car to its start).
+        let (k, s_here) = ep.place();
+        let pieces = &ep.route.pieces;
+        let mut ahead = [(pieces[k], -s_here); 4];
+        let mut n = 1;
+        let mut start = piece(town, pieces[k]).length() - s_here;
+        for &p in pieces.iter().skip(k + 1).take(3) {
+            ahead[n] = (p, start);
+            start += piece(town, p).length();
+            n += 1;
+        }
+        let point_at = |d: f64| -> ([f64; 2], f64) {
+            let mut last = ahead[0];
+            for &(p, off) in &ahead[..n] {
+                if off <= d {
+                    last = (p, off);
+                }
+            }
+            piece(town, last.0).at(d - last.1)
+        };
+        // Where a point lies along the route ahead: distance and offset.
+        let along = |q: [f64; 2]| -> Option<(f64, f64)> {
+            let mut best: Option<(f64, f64)> = None;
+            for &(p, off) in &ahead[..n] {
+                let pc = piece(town, p);
+                let (s, lat) = pc.project(q);
+                if s > 0.0 && s < pc.length() && best.is_none_or(|(_, l)| lat.abs() < l.abs()) {
+                    best = Some((off + s, lat));
+                }
+            }
+            best
+        };
+        // Steering: pure pursuit.
+        let look = 4.0 + 0.3 * v;
+        let (target, _) = point_at(look);
+        let alpha = angle((target[1] - pose.y).atan2(target[0] - pose.x) - pose.yaw);
+        let delta = (2.0 * Car::WHEELBASE * alpha.sin() / look).atan();
+        // CARLA's positive steer turns right: the wheels' angle at full
+        // left lock is the scale.
+        let full = ep.dynamics.wheel_angle(-1.0, v);
+        let steer = (-delta / full).clamp(-1.0, 1.0);
+        // Speed factors.
+        let front = Car::LENGTH / 2.0;
+        let stop_traffic_lights = match ep.light_ahead() {
+            Some((state, d)) if state != LightState::Green && d > -front => {
+                let cannot_stop = state == LightState::Yellow && d < v * v / (2.0 * 4.0) + 0.5;
+                if cannot_stop {
+                    1.0
+                } else {
+                    ramp(d, 10.0, 40.0, 40.0)
+                }
+            }
+            _ => 1.0,
+        };
+        let mut stop_pedestrian: f64 = 1.0;
+        for p in &ep.traffic.pedestrians {
+            let on_road = matches!(
+                town.map.at(p.at[0], p.at[1]).class(),
+                crate::world::classes::Class::Road | crate::world::classes::Class::RoadLine
+            );
+            if let (true, Some((d, lat))) = (on_road, along(p.at))
+                && lat.abs() < 2.5
+            {
+                stop_pedestrian = stop_pedestrian.min(ramp(d, 12.0, 35.0, 70.0));
+            }
+        }
+        let mut stop_vehicle: f64 = 1.0;
+        for o in &ep.traffic.vehicles {
+            let (c, _) = piece(town, o.place.on).at(o.place.s);
+            if let Some((d, lat)) = along(c)
+                && lat.abs() < 2.0
+            {
+                stop_vehicle = stop_vehicle.min(ramp(d, 7.5, 15.0, 30.0));
+            }
+        }
+        let factor = stop_traffic_lights.min(stop_pedestrian).min(stop_vehicle);
+        // Target speed by what the route does near here.
+        let mut target_kmh = TARGET.0;
+        for &(p, off) in &ahead[..n] {
+            if let On::Connector(c) = p
+                && off < 15.0
+                && off + piece(town, p).length() > 0.0
+            {
+                target_kmh = target_kmh.min(match town.connectors[c].turn {
+                    Turn::Straight => TARGET.0,
+                    Turn::Follow => TARGET.1,
+                    Turn::Left | Turn::Right => TARGET.2,
+                });
+            }
+        }
+        let target_kmh = target_kmh * factor;
+        let err = target_kmh - v * 3.6;
+        let throttle = (1.3 * GAIN * err).clamp(0.0, 0.75);
+        let pid = -GAIN * err;
+        let brake = if pid > 0.5 {
+            (0.35 * pid).min(1.0)
+        } else {
+            0.0
+        };
+        // Hold the car once stopped for a reason.
+        let brake = if factor < 0.05 && v < 0.5 { 1.0 } else { brake };
+        Decision {
+            control: Control {
+                steer,
+                throttle: if brake > 0.0 { 0.0 } else { throttle },
+                brake,
+            },
+            stop_traffic_lights,
+            stop_pedestrian,
+            stop_vehicle,
+        }
+    }
+}
+
+/// 0 within `stop`, `d / scale` within `slow`, 1 beyond.
+fn ramp(d: f64, stop: f64, slow: f64, scale: f64) -> f64 {
+    if d < stop {
+        0.0
+    } else if d < slow {
+        (d / scale).min(1.0)
+    } else {
+        1.0
+    }
+}
+
+fn angle(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    let r = a.rem_euclid(t);
+    if r > std::f64::consts::PI { r - t } else { r }
+}
+
+/// Where the collector's ramp down starts: 0.02·I·T (not the peak), from
+/// which it falls at 0.03·I per second; ours ends at zero where the
+/// collector's runs on past it.
+fn from_peak(rise: f64, intensity: f64, sign: f64) -> f64 {
+    (rise * 0.02 * intensity + sign.abs()).min(0.55)
+}
+
+/// Which control a noiser perturbs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseKind {
+    /// The steer ("Spike").
+    Lateral,
+    /// Throttle and brake ("Throttle").
+    Longitudinal,
+}
+
+/// The data collector's noise generator, on the simulation clock.
+#[derive(Debug, Clone)]
+pub struct Noiser {
+    kind: NoiseKind,
+    frequency: f64,
+    intensity: f64,
+    min_time: f64,
+    /// The current event: its sign, start, length and when it turned back.
+    event: Option<(f64, f64, f64, Option<f64>)>,
+    next_draw: f64,
+    draw: Draw,
+}
+
+impl Noiser {
+    /// A noiser of `kind` as the collector makes it (lateral: frequency 25,
+    /// intensity 4 ± 2, at least 0.5 s; longitudinal: 15, 10 ± 2, 2.0 s).
+    pub fn new(kind: NoiseKind, seed: u64) -> Noiser {
+        let mut draw = Draw::new(seed ^ kind as u64, stream::NOISE);
+        let (frequency, intensity, min_time) = match kind {
+            NoiseKind::Lateral => (25.0, 4.0, 0.5),
+            NoiseKind::Longitudinal => (15.0, 10.0, 2.0),
+        };
+        let intensity = intensity + (draw.below(5) as f64 - 2.0);
+        Noiser {
+            kind,
+            frequency,
+            intensity,
+            min_time,
+            event: None,
+            next_draw: 1.0,
+            draw,
+        }
+    }
+
+    /// The noise at time `t` (s, non-decreasing between calls).
+    pub fn noise(&mut self, t: f64) -> f64 {
+        if self.event.is_none() && t >= self.next_draw {
+            self.next_draw = t + 1.0;
+            if (self.draw.below(61) as f64) < self.frequency {
+                let sign = if self.draw.chance(0.5) { 0.001 } else { -0.001 };
+                let length = self.min_time + self.draw.below(151) as f64 / 100.0 + 0.5;
+                self.event = Some((sign, t, length, None));
+            }
+        }
+        let Some((sign, start, length, back)) = self.event else {
+            return 0.0;
+        };
+        let rate = 0.03 * self.intensity;
+        match back {
+            None if t - start < length => {
+                (sign + sign.signum() * (t - start) * rate).clamp(-0.55, 0.55)
+            }
+            None => {
+                self.event = Some((sign, start, length, Some(t)));
+                (sign + sign.signum() * length * rate).clamp(-0.55, 0.55)
+            }
+            Some(end)
+                if t - end <= length
+                    && from_peak(end - start, self.intensity, sign) > (t - end) * rate =>
+            {
+                sign.signum() * (from_peak(end - start, self.intensity, sign) - (t - end) * rate)
+            }
+            Some(_) => {
+                self.event = None;
+                self.next_draw = t + 1.0;
+                0.0
+            }
+        }
+    }
+
+    /// Apply the noise at `t` to the expert's control (speed in m/s).
+    pub fn apply(&mut self, t: f64, control: &Control, speed: f64) -> Control {
+        let n = self.noise(t);
+        let mut c = *control;
+        match self.kind {
+            NoiseKind::Lateral => {
+                c.steer = (c.steer + n * (25.0 / (2.3 * speed * 3.6 + 5.0))).clamp(-1.0, 1.0);
+            }
+            NoiseKind::Longitudinal => {
+                if n > 0.0 {
+                    c.throttle = (c.throttle + n).clamp(0.0, 1.0);
+                } else {
+                    c.brake = (c.brake - n).clamp(0.0, 1.0);
+                }
+            }
+        }
+        c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::episode::{Episode, plan};
+    use crate::world::render::buildings;
+    use crate::world::town::{NodeKind, Town, TownId};
+    use crate::world::traffic::{Pedestrian, Place, Vehicle};
+
+    const DT: f64 = 0.1;
+
+    fn drive(ep: &mut Episode<'_>, seconds: f64) -> Vec<(f64, Decision)> {
+        let mut log = Vec::new();
+        for _ in 0..(seconds / DT) as usize {
+            let d = Expert.decide(ep);
+            ep.step(&d.control, DT);
+            log.push((ep.ego.speed, d));
+            if ep.at_goal() {
+                break;
+            }
+        }
+        log
+    }
+
+    /// A lane that runs into a junction, long enough to reach speed.
+    fn lane_into_junction(town: &Town) -> usize {
+        (0..town.lanes.len())
+            .find(|&i| {
+                town.nodes[town.lanes[i].to].kind == NodeKind::Junction
+                    && town.lanes[i].piece.length() > 80.0
+            })
+            .unwrap()
+    }
+
+    #[test]
+    fn the_expert_drives_a_route_to_its_goal_in_its_lane() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let statics = buildings(&town);
+        let route = plan(&town, 0, 5.0, 30, 20.0).unwrap();
+        let length = route.length(&town);
+        let mut ep = Episode::new(&town, route, 0, 0, 1, &statics);
+        let log = drive(&mut ep, length / 3.0 + 120.0);
+        assert!(ep.at_goal(), "reached the goal: {} m left", ep.remaining());
+        assert!(!ep.measurements.collided());
+        let fastest = log.iter().map(|l| l.0).fold(0.0, f64::max) * 3.6;
+        assert!(
+            (30.0..40.0).contains(&fastest),
+            "cruises near 36 km/h: {fastest}"
+        );
+        assert_eq!(ep.command(), 0, "REACH_GOAL at the goal");
+    }
+
+    #[test]
+    fn the_expert_stops_before_the_line_on_red_and_goes_on_green() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let statics = buildings(&town);
+        let lane = lane_into_junction(&town);
+        let c = town.lanes[lane].next[0];
+        let to = town.connectors[c].to;
+        let route = plan(&town, lane, 10.0, to, 30.0).unwrap();
+        let mut ep = Episode::new(&town, route, 0, 0, 2, &statics);
+        // Wait for a red that starts when the car is ~40 m from the line.
+        let mut stopped_on_red = false;
+        let mut crossed = false;
+        for _ in 0..1200 {
+            let d = Expert.decide(&ep);
+            ep.step(&d.control, DT);
+            if let Some((LightState::Red, dist)) = ep.light_ahead()
+                && ep.ego.speed < 0.05
+                && dist > 0.0
+            {
+                stopped_on_red = true;
+                assert_eq!(d.stop_traffic_lights, 0.0);
+            }
+            if ep.progress > 0 {
+                crossed = true;
+                break;
+            }
+        }
+        assert!(crossed, "it went on at green");
+        assert_eq!(ep.measurements.red_lights, 0);
+        // Over many phases (starts spread over the cycle) it never crosses
+        // on red and stops at least once.
+        let mut stops = u32::from(stopped_on_red);
+        for seed in 0..8 {
+            let route = plan(&town, lane, 10.0, to, 30.0).unwrap();
+            let mut ep = Episode::new(&town, route, 0, 0, seed, &statics);
+            let log = drive(&mut ep, 90.0);
+            assert_eq!(ep.measurements.red_lights, 0, "seed {seed}");
+            stops += u32::from(
+                log.iter()
+                    .any(|(v, d)| *v < 0.05 && d.stop_traffic_lights == 0.0),
+            );
+        }
+        assert!(stops >= 2, "it met red lights: {stops}");
+    }
+
+    #[test]
+    fn the_expert_stops_for_a_crossing_pedestrian_and_behind_a_stopped_car() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let statics = buildings(&town);
+        // The bottom road's eastbound lane, a long straight.
+        let lane = (0..town.lanes.len())
+            .max_by(|&a, &b| {
+                town.lanes[a]
+                    .piece
+                    .length()
+                    .total_cmp(&town.lanes[b].piece.length())
+            })
+            .unwrap();
+        let l = town.lanes[lane].piece.length();
+        let route = plan(&town, lane, 5.0, lane, l - 5.0).unwrap();
+        let mut ep = Episode::new(&town, route.clone(), 0, 0, 3, &statics);
+        // A pedestrian standing in our lane 60 m on.
+        let (p, h) = town.lanes[lane].piece.at(65.0);
+        ep.traffic.pedestrians.push(Pedestrian {
+            at: p,
+            heading: h + std::f64::consts::FRAC_PI_2,
+            speed: 0.0,
+            road: town.lanes[lane].road,
+            side: 1.0,
+            dir: 1.0,
+            crossing_to: Some(100.0),
+            colour: [0, 0, 0],
+        });
+        let log = drive(&mut ep, 40.0);
+        assert!(!ep.measurements.collided());
+        assert!(
+            log.iter()
+                .any(|(v, d)| *v < 0.05 && d.stop_pedestrian == 0.0),
+            "stopped for the pedestrian"
+        );
+        let (s, _) = town.lanes[lane]
+            .piece
+            .project([ep.ego.pose.x, ep.ego.pose.y]);
+        assert!(
+            (50.0..60.0).contains(&s),
+            "stopped 12 m short of it: at {s}"
+        );
+        // The pedestrian leaves: the car drives on.
+        ep.traffic.pedestrians.clear();
+        drive(&mut ep, 10.0);
+        assert!(ep.ego.speed > 5.0);
+        // A stopped car ahead.
+        let mut ep = Episode::new(&town, route, 0, 0, 3, &statics);
+        ep.traffic.vehicles.push(Vehicle {
+            place: Place {
+                on: On::Lane(lane),
+                s: 70.0,
+            },
+            next: town.lanes[lane].next[0],
+            speed: 0.0,
+            desired: 0.0,
+            colour: [0, 0, 0],
+        });
+        let log = drive(&mut ep, 40.0);
+        assert!(!ep.measurements.collided());
+        assert!(log.iter().any(|(v, d)| *v < 0.05 && d.stop_vehicle == 0.0));
+    }
+
+    #[test]
+    fn noise_comes_in_triangles_within_the_collectors_bounds() {
+        let mut n = Noiser::new(NoiseKind::Longitudinal, 3);
+        let mut peak: f64 = 0.0;
+        let mut events = 0;
+        let mut was = 0.0;
+        for k in 0..6000 {
+            let v = n.noise(k as f64 * 0.1);
+            assert!(v.abs() <= 0.55 + 1e-12);
+            peak = peak.max(v.abs());
+            if was == 0.0 && v != 0.0 {
+                events += 1;
+            }
+            was = v;
+        }
+        assert!(
+            peak > 0.2 && events > 10,
+            "peak {peak}, {events} events in 10 min"
+        );
+        let c = Control {
+            steer: 0.0,
+            throttle: 0.5,
+            brake: 0.0,
+        };
+        let mut lat = Noiser::new(NoiseKind::Lateral, 1);
+        let noisy: Vec<Control> = (0..600)
+            .map(|k| lat.apply(k as f64 * 0.1, &c, 8.0))
+            .collect();
+        assert!(noisy.iter().any(|x| x.steer != 0.0));
+        assert!(
+            noisy
+                .iter()
+                .all(|x| x.throttle == 0.5 && x.steer.abs() <= 1.0)
+        );
+    }
+}
