@@ -40,7 +40,7 @@
 use crate::world::classes::LightState;
 use crate::world::draw::{Draw, stream};
 use crate::world::episode::Episode;
-use crate::world::town::Turn;
+use crate::world::town::{Turn, wrap};
 use crate::world::traffic::{On, piece};
 use crate::world::vehicle::{Car, Control};
 
@@ -107,7 +107,7 @@ impl Expert {
         // Steering: pure pursuit.
         let look = 4.0 + 0.3 * v;
         let (target, _) = point_at(look);
-        let alpha = angle((target[1] - pose.y).atan2(target[0] - pose.x) - pose.yaw);
+        let alpha = wrap((target[1] - pose.y).atan2(target[0] - pose.x) - pose.yaw);
         let delta = (2.0 * Car::WHEELBASE * alpha.sin() / look).atan();
         // CARLA's positive steer turns right: the wheels' angle at full
         // left lock is the scale.
@@ -195,12 +195,6 @@ fn ramp(d: f64, stop: f64, slow: f64, scale: f64) -> f64 {
     } else {
         1.0
     }
-}
-
-fn angle(a: f64) -> f64 {
-    let t = std::f64::consts::TAU;
-    let r = a.rem_euclid(t);
-    if r > std::f64::consts::PI { r - t } else { r }
 }
 
 /// Where the collector's ramp down starts: 0.02·I·T (not the peak), from

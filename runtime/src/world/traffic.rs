@@ -31,7 +31,7 @@ use crate::world::classes::{Class, LightState};
 use crate::world::draw::{Draw, stream};
 use crate::world::render::Solid;
 use crate::world::town::{
-    CROSSING, NodeKind, Piece, ROAD_HALF, SIDEWALK_WIDTH, Town, TownId, VERGE,
+    CROSSING, NodeKind, Piece, ROAD_HALF, SIDEWALK_WIDTH, Town, TownId, VERGE, wrap,
 };
 
 /// Green, yellow and all-red times of a light's cycle, s.
@@ -269,7 +269,7 @@ pub fn locate(town: &Town, p: [f64; 2], heading: f64) -> Option<(Place, f64)> {
         }
         let (q, h) = pc.at(s);
         let off = (q[0] - p[0]).hypot(q[1] - p[1]);
-        if off > lat.abs() + 0.5 || angle(h - heading).abs() > 60f64.to_radians() {
+        if off > lat.abs() + 0.5 || wrap(h - heading).abs() > 60f64.to_radians() {
             continue;
         }
         if best.is_none_or(|(_, b)| lat.abs() < b.abs()) {
@@ -277,12 +277,6 @@ pub fn locate(town: &Town, p: [f64; 2], heading: f64) -> Option<(Place, f64)> {
         }
     }
     best
-}
-
-fn angle(a: f64) -> f64 {
-    let t = std::f64::consts::TAU;
-    let r = a.rem_euclid(t);
-    if r > std::f64::consts::PI { r - t } else { r }
 }
 
 /// Another vehicle.
