@@ -1,8 +1,7 @@
-//! Criterion benches of the world's renderer, per tick, for CARLA100's
-//! 800 × 600 central camera: the ground pass alone over a straight road
-//! (one rigid transform and one map lookup per pixel), and a whole frame
-//! (ground, sky, buildings, rain) driving along Town01's bottom road in a
-//! clear and a rainy weather; and a whole tick of data collection in
+//! Criterion benches of the world, per tick, for CARLA100's 800 × 600
+//! central camera: the ground and sky alone, and a whole frame (ground,
+//! sky, buildings, rain) driving along Town01's bottom road in a clear and
+//! a rainy weather; and a whole tick of data collection in
 //! dense traffic. The tick budget is 10 ms (≥ 100 ticks/s on one core, for
 //! stepping and the whole render).
 // Test code: a failed unwrap is a failed test (the library denies them).
@@ -11,35 +10,10 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use statedrive::world::camera::{Camera, GroundTable, Pose};
-use statedrive::world::map::{GroundMap, Surface, render_ground};
+use statedrive::world::camera::{Camera, Pose};
 use statedrive::world::render::{Frame, Renderer, buildings};
 use statedrive::world::town::{Town, TownId};
 use statedrive::world::weather::Weather;
-
-fn ground(c: &mut Criterion) {
-    let cam = Camera::carla100_central();
-    let table = GroundTable::new(&cam);
-    let mut map = GroundMap::new([-50.0, -30.0], 0.05, 4000, 1200, Surface::Grass).unwrap();
-    map.fill_rect([-50.0, -6.5], [150.0, 6.5], Surface::Pavement);
-    map.fill_rect([-50.0, -3.5], [150.0, 3.5], Surface::Asphalt);
-    map.fill_rect([-50.0, -0.075], [150.0, 0.075], Surface::LaneLine);
-    let mut out = vec![Surface::Void; 800 * 600];
-    let mut x = 0.0;
-    c.bench_function("world/ground_800x600", |b| {
-        b.iter(|| {
-            // The car moves a little each tick, so nothing is cached.
-            x = (x + 0.5) % 50.0;
-            let pose = Pose {
-                x,
-                y: -1.75,
-                yaw: 0.01,
-            };
-            render_ground(&table, &map, black_box(&pose), &mut out);
-            black_box(&out);
-        })
-    });
-}
 
 fn frame(c: &mut Criterion) {
     let town = Town::build(TownId::Town01, 1).unwrap();
@@ -108,5 +82,5 @@ fn tick(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, ground, frame, tick);
+criterion_group!(benches, frame, tick);
 criterion_main!(benches);

@@ -64,7 +64,21 @@ pub struct GroundMap {
     cell: f64,
     cols: usize,
     rows: usize,
+    /// Tiles across.
+    tiles_x: usize,
+    /// The cells in [`TILE`] × [`TILE`] tiles, tile by tile, each row by
+    /// row ([`tiled`]): the cells a camera row samples lie near each other
+    /// on the ground, so they share cache lines and pages.
     cells: Vec<Surface>,
+}
+
+/// The side of a tile of cells (a power of two).
+pub const TILE: usize = 32;
+
+/// Where cell `(c, r)` of a map `tiles_x` tiles across is stored.
+#[inline]
+pub fn tiled(tiles_x: usize, c: usize, r: usize) -> usize {
+    (((r / TILE) * tiles_x + c / TILE) * TILE + r % TILE) * TILE + c % TILE
 }
 
 impl GroundMap {
@@ -78,15 +92,20 @@ impl GroundMap {
         rows: usize,
         fill: Surface,
     ) -> Option<GroundMap> {
-        let n = cols.checked_mul(rows).filter(|&n| n > 0)?;
+        cols.checked_mul(rows).filter(|&n| n > 0)?;
         if !(cell.is_finite() && cell > 0.0) {
             return None;
         }
+        let tiles_x = cols.div_ceil(TILE);
+        let n = tiles_x
+            .checked_mul(rows.div_ceil(TILE))?
+            .checked_mul(TILE * TILE)?;
         Some(GroundMap {
             origin,
             cell,
             cols,
             rows,
+            tiles_x,
             cells: vec![fill; n],
         })
     }
@@ -98,17 +117,19 @@ impl GroundMap {
         if c < 0.0 || r < 0.0 || c >= self.cols as f64 || r >= self.rows as f64 {
             return Surface::Void;
         }
-        self.cells[r as usize * self.cols + c as usize]
+        self.cells[tiled(self.tiles_x, c as usize, r as usize)]
     }
 
     /// The raw grid, for a renderer's inner loop: cell `(c, r)` is
-    /// `cells[r * cols + c]` and covers `origin + cell · [c, c + 1) × [r, r + 1)`.
+    /// `cells[tiled(tiles_x, c, r)]` and covers `origin + cell · [c, c + 1)
+    /// × [r, r + 1)`.
     pub fn grid(&self) -> Grid<'_> {
         Grid {
             origin: self.origin,
             cell: self.cell,
             cols: self.cols,
             rows: self.rows,
+            tiles_x: self.tiles_x,
             cells: &self.cells,
         }
     }
@@ -152,11 +173,10 @@ impl GroundMap {
         let (r0, r1) = (row(y0) as usize, (row(y1) as usize).min(self.rows));
         for r in r0..r1 {
             let y = self.origin[1] + (r as f64 + 0.5) * self.cell;
-            let line = &mut self.cells[r * self.cols..(r + 1) * self.cols];
-            for (c, cell) in line.iter_mut().enumerate().take(c1).skip(c0) {
+            for c in c0..c1 {
                 let x = self.origin[0] + (c as f64 + 0.5) * self.cell;
                 if let Some(s) = f(x, y) {
-                    *cell = s;
+                    self.cells[tiled(self.tiles_x, c, r)] = s;
                 }
             }
         }
@@ -174,7 +194,9 @@ pub struct Grid<'a> {
     pub cols: usize,
     /// Rows.
     pub rows: usize,
-    /// The cells, row by row.
+    /// Tiles across.
+    pub tiles_x: usize,
+    /// The cells, tiled ([`tiled`]).
     pub cells: &'a [Surface],
 }
 

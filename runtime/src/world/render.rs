@@ -30,7 +30,7 @@
 use crate::world::camera::{Camera, Pose};
 use crate::world::classes::{Class, LightState};
 use crate::world::draw::Draw;
-use crate::world::map::Surface;
+use crate::world::map::{Surface, tiled};
 use crate::world::town::{Town, TownId};
 use crate::world::weather::Weather;
 
@@ -148,6 +148,10 @@ pub const SOLIDS_PER_FRAME: usize = 8192;
 const AZ_BINS: usize = 4096;
 /// The ground's grain: levels of brightness a cell's hash picks from.
 const GRAIN_LEVELS: usize = 16;
+/// Levels of haze a solid's face is shaded at.
+const HAZE_LEVELS: usize = 32;
+/// Colours per ground row: every surface at every grain level.
+const ROW_TABLE: usize = SURFACES.len() * GRAIN_LEVELS;
 /// Every surface, in id order.
 const SURFACES: [Surface; 9] = [
     Surface::Void,
@@ -229,17 +233,10 @@ struct Row {
 /// The per-weather tables.
 #[derive(Debug, Clone)]
 struct Lighting {
-    /// Each ground surface's lit colour.
-    surfaces: [[f32; 3]; 9],
-    /// The ground's grain levels (a cell's hash picks one).
-    grain: [f32; GRAIN_LEVELS],
-    /// Per ground row: the share of the surface's colour kept and the
-    /// colour added (haze), for dry surfaces and for wet road (which
-    /// mirrors the sky).
-    keep: Vec<f32>,
-    add: Vec<[f32; 3]>,
-    keep_wet: Vec<f32>,
-    add_wet: Vec<[f32; 3]>,
+    /// Per ground row, [`ROW_TABLE`] colours: each surface at each grain
+    /// level, lit, hazed by the row's depth, and on wet road mixed with the
+    /// sky it mirrors.
+    rows: Vec<[u8; 3]>,
     /// The sky above the horizon: rows × [`AZ_BINS`] azimuths.
     sky: Vec<[u8; 3]>,
     /// The colour haze tends to, and its share by depth.
@@ -314,12 +311,7 @@ impl Renderer {
             row_el,
             palette: Palette::of(town),
             lighting: Lighting {
-                surfaces: [[0.0; 3]; 9],
-                grain: [1.0; GRAIN_LEVELS],
-                keep: Vec::new(),
-                add: Vec::new(),
-                keep_wet: Vec::new(),
-                add_wet: Vec::new(),
+                rows: Vec::new(),
                 sky: Vec::new(),
                 haze: [0.0; 3],
                 fog: Vec::new(),
@@ -382,7 +374,11 @@ impl Renderer {
         let sky_at = |el: f32| mix(horizon, zenith, (el / 1.2).clamp(0.0, 1.0).sqrt());
         let horizon_row = self.camera.horizon_row();
         let h = f64::from(self.camera.height);
-        let (mut keep, mut add, mut keep_wet, mut add_wet) = (vec![], vec![], vec![], vec![]);
+        let mut grain = [0.0; GRAIN_LEVELS];
+        for (k, g) in grain.iter_mut().enumerate() {
+            *g = 0.97 + 0.06 * (k as f32 / (GRAIN_LEVELS - 1) as f32);
+        }
+        let mut row_tables = Vec::with_capacity(self.rows.len() * ROW_TABLE);
         for (r, row) in self.rows.iter().enumerate() {
             let j = self.first_ground_row + r;
             let haze_share = fog_of(&fog, 1.0 / row.inv_z);
@@ -391,12 +387,24 @@ impl Renderer {
             let t = ((j as f64 + 0.5 - horizon_row) / (h - horizon_row)).clamp(0.0, 1.0);
             let wet = (w.wetness * 0.65 * (1.0 - t).powi(3)) as f32;
             let mirror = sky_at(-self.row_el[j]);
-            keep.push(1.0 - haze_share);
-            add.push(haze.map(|v| v * haze_share));
-            keep_wet.push((1.0 - haze_share) * (1.0 - wet));
-            add_wet.push(
+            let dry = (1.0 - haze_share, haze.map(|v| v * haze_share));
+            let wet = (
+                (1.0 - haze_share) * (1.0 - wet),
                 [0, 1, 2].map(|i| haze[i] * haze_share + mirror[i] * wet * (1.0 - haze_share)),
             );
+            for (k, surface) in SURFACES.iter().enumerate() {
+                let (kp, ad) = if matches!(surface, Surface::Asphalt | Surface::LaneLine) {
+                    wet
+                } else {
+                    dry
+                };
+                for g in grain {
+                    row_tables.push(
+                        [0, 1, 2]
+                            .map(|ch| (surfaces[k][ch] * g * kp + ad[ch]).clamp(0.0, 255.0) as u8),
+                    );
+                }
+            }
         }
         // The sky: gradient by elevation, clouds as value noise over
         // azimuth and elevation, so they turn with the car.
@@ -421,17 +429,8 @@ impl Renderer {
                 sky.push(c.map(|v| v.clamp(0.0, 255.0) as u8));
             }
         }
-        let mut grain = [0.0; GRAIN_LEVELS];
-        for (k, g) in grain.iter_mut().enumerate() {
-            *g = 0.97 + 0.06 * (k as f32 / (GRAIN_LEVELS - 1) as f32);
-        }
         self.lighting = Lighting {
-            surfaces,
-            grain,
-            keep,
-            add,
-            keep_wet,
-            add_wet,
+            rows: row_tables,
             sky,
             haze,
             fog,
@@ -515,21 +514,7 @@ impl Renderer {
         let (cols, rows) = (grid.cols as f64, grid.rows as f64);
         for (r, row) in self.rows.iter().enumerate() {
             let j = self.first_ground_row + r;
-            // This row's colour of each surface at each grain level: the
-            // lit colour, hazed, and on wet road mixed with the sky.
-            let mut table = [[0u8; 3]; SURFACES.len() * GRAIN_LEVELS];
-            for (k, surface) in SURFACES.iter().enumerate() {
-                let (kp, ad) = if matches!(surface, Surface::Asphalt | Surface::LaneLine) {
-                    (l.keep_wet[r], l.add_wet[r])
-                } else {
-                    (l.keep[r], l.add[r])
-                };
-                let lit = l.surfaces[k];
-                for (g, grain) in l.grain.iter().enumerate() {
-                    table[k * GRAIN_LEVELS + g] =
-                        [0, 1, 2].map(|ch| (lit[ch] * grain * kp + ad[ch]).clamp(0.0, 255.0) as u8);
-                }
-            }
+            let table = &l.rows[r * ROW_TABLE..(r + 1) * ROW_TABLE];
             // The row's first ground point and step, in map cells.
             let x0 = (pose.x + c * row.car0[0] - s * row.car0[1] - grid.origin[0]) * inv;
             let y0 = (pose.y + s * row.car0[0] + c * row.car0[1] - grid.origin[1]) * inv;
@@ -543,7 +528,7 @@ impl Renderer {
                     let (ci, ri) = (fx as usize, fy as usize);
                     let cell = grid
                         .cells
-                        .get(ri * grid.cols + ci)
+                        .get(tiled(grid.tiles_x, ci, ri))
                         .copied()
                         .unwrap_or(Surface::Void);
                     (cell, cell_hash(ci, ri))
@@ -705,6 +690,21 @@ impl Renderer {
         let l = &self.lighting;
         let (class, light) = (s.class.id(), s.light as u8);
         let glow = if s.glow { 0.5 } else { 1.0 };
+        // The face's colour at each level of haze: per pixel, a lookup.
+        let mut hazed = [[0u8; 3]; HAZE_LEVELS];
+        for (k, px) in hazed.iter_mut().enumerate() {
+            let h = k as f32 / (HAZE_LEVELS - 1) as f32;
+            *px = [0, 1, 2]
+                .map(|ch| (colour[ch] * (1.0 - h) + l.haze[ch] * h).clamp(0.0, 255.0) as u8);
+        }
+        let level = |inv: f64| -> f32 {
+            let z = if inv > 0.0 {
+                (1.0 / inv) as f32
+            } else {
+                f32::INFINITY
+            };
+            fog_of(&l.fog, z) * glow * (HAZE_LEVELS - 1) as f32
+        };
         for j in j0..=j1 {
             let v = j as f64 + 0.5;
             let (mut umin, mut umax) = (f64::MAX, f64::MIN);
@@ -725,6 +725,14 @@ impl Renderer {
                 continue;
             }
             let inv0 = a * (i0 as f64 + 0.5) + b * v + c;
+            let inv1 = inv0 + a * (i1 - i0) as f64;
+            // Haze changes slowly along a span: linear between its ends.
+            let (h0, h1) = (level(inv0), level(inv1));
+            let dh = if i1 > i0 {
+                (h1 - h0) / (i1 - i0) as f32
+            } else {
+                0.0
+            };
             let row = (j * w) as usize;
             for i in i0..=i1 {
                 let inv = (inv0 + a * (i - i0) as f64) as f32;
@@ -735,12 +743,8 @@ impl Renderer {
                 frame.inv_depth[k] = inv;
                 frame.class[k] = class;
                 frame.light[k] = light;
-                let haze = fog_of(&l.fog, 1.0 / inv) * glow;
-                let px = &mut frame.rgb[3 * k..3 * k + 3];
-                for ch in 0..3 {
-                    px[ch] =
-                        (colour[ch] * (1.0 - haze) + l.haze[ch] * haze).clamp(0.0, 255.0) as u8;
-                }
+                let h = (h0 + dh * (i - i0) as f32 + 0.5) as usize;
+                frame.rgb[3 * k..3 * k + 3].copy_from_slice(&hazed[h.min(HAZE_LEVELS - 1)]);
             }
         }
     }
