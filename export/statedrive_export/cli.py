@@ -17,6 +17,13 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export reference --bundle DIR --requests FILE.jsonl
     statedrive-export bench --bundle DIR [--image PNG] [--frames N]
     statedrive-export synth --out DIR --frames N --seed S
+    statedrive-export world collect --town T --weather W --density D --episodes N --seed S
+        --format carla100|corl2017 --out DIR [--frames N] [--compact] [--noise] [--lateral] [--jobs N] [--shard I/N]
+    statedrive-export world show --town T --weather W --density D --seed S --seconds T --out PNG
+
+``world`` runs the ``statedrive`` binary built with its ``world`` feature
+(``$STATEDRIVE_BIN`` or ``PATH``) and, for ``--format corl2017``, packs its
+compact episodes into HDF5 with h5py (`world`).
 """
 
 from __future__ import annotations
@@ -269,6 +276,55 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shard(text: str) -> tuple[int, int]:
+    """An argparse type: ``I/N`` with ``0 <= I < N``."""
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{describe(text)} is not I/N") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"shard {i}/{n}: want 0 <= I < N")
+    return i, n
+
+
+def _world_scene(args: argparse.Namespace) -> list[str]:
+    return ["--town", args.town, "--weather", args.weather, "--density", args.density, "--seed", str(args.seed)]
+
+
+def cmd_world_collect(args: argparse.Namespace) -> int:
+    import shutil
+
+    from .world import pack_corl2017, run_world
+
+    forward = [*_world_scene(args), "--episodes", str(args.episodes), "--frames", str(args.frames), "--jobs", str(args.jobs)]
+    forward += ["--noise"] * args.noise + ["--lateral"] * args.lateral
+    if args.shard:
+        forward += ["--shard", f"{args.shard[0]}/{args.shard[1]}"]
+    if args.format == "carla100":
+        return run_world(["collect", *forward, *(["--compact"] * args.compact), "--out", str(args.out)])
+    if args.lateral:
+        raise CommandError("--lateral: CoRL2017 files hold the central camera only")
+    existing = sorted(args.out.glob("data_*.h5")) if args.out.is_dir() else []
+    if existing:
+        raise CommandError(f"--out {args.out}: already holds {existing[0].name}; CoRL2017 files are never overwritten")
+    tmp = args.out / f".compact-{os.getpid()}"
+    try:
+        status = run_world(["collect", *forward, "--compact", "--out", str(tmp)])
+        if status != 0:
+            return status
+        summary = pack_corl2017(sorted(tmp.glob("episode_*")), args.out, args.shard or (0, 1))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(json.dumps({"format": "corl2017", "out": str(args.out), **summary}))
+    return 0
+
+
+def cmd_world_show(args: argparse.Namespace) -> int:
+    from .world import run_world
+
+    return run_world(["show", *_world_scene(args), "--seconds", str(args.seconds), "--out", str(args.out)])
+
+
 def parser() -> argparse.ArgumentParser:
     from .synth import MAX_FRAMES
 
@@ -321,6 +377,34 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=_int_in(1, MAX_FRAMES), required=True, help=f"1..{MAX_FRAMES}")
     s.add_argument("--seed", type=seed, default=0, help=f"0..{MAX_SEED}")
     s.set_defaults(func=cmd_synth)
+
+    world = command("world", "the driving world (the statedrive binary's world feature): collect datasets, show frames")
+    wsub = world.add_subparsers(dest="world_cmd", required=True)
+
+    def scene(w: argparse.ArgumentParser) -> None:
+        w.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback on failure")
+        w.add_argument("--town", default="Town01", help="Town01 (training) or Town02 (new)")
+        w.add_argument("--weather", default="ClearNoon", help="a CARLA weather id or name (1, 3, 6, 8 training; 10, 14 new)")
+        w.add_argument("--density", default="regular", help="empty, regular or dense (NoCrash's counts)")
+        w.add_argument("--seed", type=seed, default=1, help=f"0..{MAX_SEED}")
+        w.add_argument("--out", type=Path, required=True)
+
+    w = wsub.add_parser("collect", help="drive the expert through episodes and write a dataset")
+    scene(w)
+    w.add_argument("--episodes", type=_int_in(1, 100_000), default=1, help="1..100000")
+    w.add_argument("--frames", type=_int_in(1, 100_000), default=3000, help="the most frames per episode, at 10 Hz")
+    w.add_argument("--format", choices=("carla100", "corl2017"), default="carla100")
+    w.add_argument("--compact", action="store_true", help="carla100: frames preprocessed to 200 x 88")
+    w.add_argument("--noise", action="store_true", help="the data collector's noise on its share of episodes")
+    w.add_argument("--lateral", action="store_true", help="carla100: also the +-30 degree cameras")
+    w.add_argument("--jobs", type=_int_in(1, 256), default=1, help="threads on this machine")
+    w.add_argument("--shard", type=_shard, help="I/N: only the episodes numbered I modulo N")
+    w.set_defaults(func=cmd_world_collect)
+
+    w = wsub.add_parser("show", help="write a PNG: a camera frame, its segmentation and the town's map")
+    scene(w)
+    w.add_argument("--seconds", type=float, default=20.0, help="seconds the expert drives first (0..600)")
+    w.set_defaults(func=cmd_world_show)
     return p
 
 

@@ -27,6 +27,7 @@
 
 pub mod camera;
 pub mod classes;
+pub mod collect;
 pub mod draw;
 pub mod episode;
 pub mod expert;

@@ -14,6 +14,8 @@
 //! statedrive run --bundle DIR --camera SOURCE [--can IFACE] [--config FILE] [--engage] [--mlock] [--fifo P] [--cpu N] [--flush-denormals]
 //! statedrive sim --can IFACE (feature `sim`) [--speed V] [--duration S] [--nav T:CODE] [--drop|--corrupt|--freeze MSG:FROM-TO] [--silence|--override FROM-TO] [--flood N:FROM-TO] [--camera-out FIFO]
 //! statedrive replay --bundle DIR --episode DIR --out DIR [--config FILE] [--dbc FILE --mapping FILE]
+//! statedrive world collect (feature `world`) --town T --weather W --density D --episodes N --seed S --out DIR [--frames N] [--compact] [--noise] [--lateral] [--jobs N] [--shard I/N]
+//! statedrive world show (feature `world`) --town T --weather W --density D --seed S --seconds T --out PNG
 //! ```
 
 /// The process's allocator: the system's until `statedrive run` reserves
@@ -28,6 +30,8 @@ mod run;
 #[cfg(feature = "sim")]
 mod sim;
 mod vehicle;
+#[cfg(feature = "world")]
+mod world;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -117,6 +121,11 @@ enum Cmd {
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
     Can(can::CanCmd),
+    /// The driving world: collect datasets, show frames and maps (built
+    /// with the `world` feature).
+    #[cfg(feature = "world")]
+    #[command(subcommand)]
+    World(world::WorldCmd),
 }
 
 fn main() -> ExitCode {
@@ -187,6 +196,8 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Run(args) => run::run(args),
         #[cfg(feature = "sim")]
         Cmd::Sim(args) => sim::run(args),
+        #[cfg(feature = "world")]
+        Cmd::World(cmd) => world::run(cmd),
     }
 }
 

@@ -1,0 +1,454 @@
+//! `statedrive world`: the driving world's tools (feature `world`; not in
+//! the vehicle binary).
+//!
+//! `world collect` drives the expert through episodes and writes them in
+//! CARLA100's layout (`statedrive::world::collect`), spread over `--jobs`
+//! threads on this machine and, with `--shard I/N`, over machines (shard I
+//! writes the episodes whose number is I modulo N, so N shards write the
+//! same set one process would); a collision drops the episode and the
+//! next attempt is drawn, as CARLA's data collector does. Progress goes to
+//! stderr, one line per episode; the summary is one JSON object on stdout.
+//! `world show` writes one PNG a person looks at: the central camera and
+//! its segmentation after the expert has driven `--seconds` of a route,
+//! above a top-down map of the town with the route, the agents and the
+//! car's path.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::{Context, Result, bail};
+use serde_json::json;
+
+use statedrive::world::classes::Class;
+use statedrive::world::collect::{CollectError, Collector, Options, Outcome};
+use statedrive::world::episode::{Episode, plan};
+use statedrive::world::expert::Expert;
+use statedrive::world::map::Surface;
+use statedrive::world::render::{Frame, Renderer, buildings};
+use statedrive::world::town::{Town, TownId};
+use statedrive::world::traffic::{Density, piece};
+use statedrive::world::weather::Weather;
+
+/// The most attempts at one episode before collection stops.
+const ATTEMPTS: u32 = 5;
+
+/// `statedrive world` subcommands.
+#[derive(clap::Subcommand)]
+pub enum WorldCmd {
+    /// Drive the expert through episodes and write them (CARLA100's layout).
+    Collect(CollectArgs),
+    /// Write one PNG: a camera frame, its segmentation, and the town's map.
+    Show(ShowArgs),
+}
+
+/// What every world command takes.
+#[derive(clap::Args)]
+pub struct Scene {
+    /// Town01 (training) or Town02 (new).
+    #[arg(long, default_value = "Town01", value_parser = town)]
+    pub town: TownId,
+    /// A weather by CARLA id or name: 1 ClearNoon, 3 WetNoon, 6 HardRainNoon,
+    /// 8 ClearSunset (training), 10 WetSunset, 14 SoftRainSunset (new).
+    #[arg(long, default_value = "ClearNoon", value_parser = weather)]
+    pub weather: Weather,
+    /// empty, regular or dense (NoCrash's counts).
+    #[arg(long, default_value = "regular", value_parser = density)]
+    pub density: Density,
+    /// The seed every draw comes from.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// `statedrive world collect` arguments.
+#[derive(clap::Args)]
+pub struct CollectArgs {
+    #[command(flatten)]
+    pub scene: Scene,
+    /// Episodes (1 to 100000).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    pub episodes: u64,
+    /// The most frames per episode, at 10 Hz (1 to 100000).
+    #[arg(long, default_value_t = 3000, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    pub frames: u64,
+    /// The dataset format (CoRL2017's HDF5 is written by `statedrive-export`).
+    #[arg(long, default_value = "carla100", value_parser = ["carla100"])]
+    pub format: String,
+    /// Write the compact form: frames preprocessed to 200 × 88.
+    #[arg(long)]
+    pub compact: bool,
+    /// Inject the data collector's noise on its share of episodes.
+    #[arg(long)]
+    pub noise: bool,
+    /// Also the ±30° lateral cameras.
+    #[arg(long)]
+    pub lateral: bool,
+    /// Threads on this machine (1 to 256).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=256))]
+    pub jobs: u64,
+    /// Write only the episodes of shard I of N: I/N.
+    #[arg(long, value_name = "I/N", value_parser = shard)]
+    pub shard: Option<(u64, u64)>,
+    /// The dataset folder (episode_NNNNN/ are written in it).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `statedrive world show` arguments.
+#[derive(clap::Args)]
+pub struct ShowArgs {
+    #[command(flatten)]
+    pub scene: Scene,
+    /// Seconds the expert drives before the frame is taken (0 to 600).
+    #[arg(long, default_value_t = 20.0, value_parser = within(0.0, 600.0))]
+    pub seconds: f64,
+    /// The PNG to write.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn town(s: &str) -> Result<TownId, String> {
+    TownId::parse(s).ok_or_else(|| format!("{s:?} is not a town (Town01, Town02)"))
+}
+
+fn weather(s: &str) -> Result<Weather, String> {
+    Weather::parse(s).ok_or_else(|| {
+        let known: Vec<String> = Weather::ALL
+            .iter()
+            .map(|w| format!("{} {}", w.id, w.name))
+            .collect();
+        format!("{s:?} is not a weather ({})", known.join(", "))
+    })
+}
+
+fn density(s: &str) -> Result<Density, String> {
+    Density::parse(s).ok_or_else(|| format!("{s:?} is not a density (empty, regular, dense)"))
+}
+
+fn shard(s: &str) -> Result<(u64, u64), String> {
+    let (i, n) = s
+        .split_once('/')
+        .ok_or_else(|| format!("{s:?} is not I/N"))?;
+    let (i, n): (u64, u64) = (
+        i.parse().map_err(|_| format!("{i:?} is not a number"))?,
+        n.parse().map_err(|_| format!("{n:?} is not a number"))?,
+    );
+    if n == 0 || i >= n {
+        return Err(format!("shard {i}/{n}: want 0 <= I < N"));
+    }
+    Ok((i, n))
+}
+
+fn within(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone {
+    move |text| {
+        let v: f64 = text
+            .parse()
+            .map_err(|_| format!("{text:?} is not a number"))?;
+        if (lo..=hi).contains(&v) {
+            Ok(v)
+        } else {
+            Err(format!("{v:?} is outside [{lo}, {hi}]"))
+        }
+    }
+}
+
+/// Run a `statedrive world` command.
+pub fn run(cmd: WorldCmd) -> Result<()> {
+    match cmd {
+        WorldCmd::Collect(args) => collect(args),
+        WorldCmd::Show(args) => show(args),
+    }
+}
+
+fn collect(args: CollectArgs) -> Result<()> {
+    let (shard_i, shard_n) = args.shard.unwrap_or((0, 1));
+    let mine: Vec<usize> = (0..args.episodes)
+        .filter(|k| k % shard_n == shard_i)
+        .map(|k| k as usize)
+        .collect();
+    let options = Options {
+        town: args.scene.town,
+        weather: args.scene.weather,
+        density: args.scene.density,
+        seed: args.scene.seed,
+        frames: args.frames as usize,
+        noise: args.noise,
+        lateral: args.lateral,
+        compact: args.compact,
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("{}: cannot create", args.out.display()))?;
+    let next = AtomicUsize::new(0);
+    let frames = AtomicUsize::new(0);
+    let finished = AtomicUsize::new(0);
+    let bar = Bar::new();
+    let done = Mutex::new(Vec::new());
+    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    let total = mine.len();
+    std::thread::scope(|scope| {
+        for _ in 0..args.jobs.min(total as u64).max(1) {
+            scope.spawn(|| {
+                let work = || -> Result<()> {
+                    let mut c = Collector::new(options).map_err(anyhow::Error::from)?;
+                    loop {
+                        if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
+                            return Ok(());
+                        }
+                        let k = next.fetch_add(1, Ordering::SeqCst);
+                        let Some(&index) = mine.get(k) else { return Ok(()) };
+                        let mut attempt = 0;
+                        let summary = loop {
+                            let mut tick = |_| {
+                                let n = frames.fetch_add(1, Ordering::Relaxed) + 1;
+                                bar.show(finished.load(Ordering::Relaxed), total, n);
+                            };
+                            match c.episode(&args.out, index, attempt, &mut tick) {
+                                Ok(s) => break s,
+                                Err(CollectError::Collision { .. }) if attempt + 1 < ATTEMPTS => {
+                                    attempt += 1;
+                                }
+                                Err(e) => return Err(e.into()),
+                            }
+                        };
+                        bar.clear();
+                        eprintln!(
+                            "world collect: episode {index:05} ({}/{total}): {} frames, {}, {:.0} m{}",
+                            k + 1,
+                            summary.frames,
+                            summary.outcome.name(),
+                            summary.route,
+                            if attempt > 0 { format!(", attempt {attempt}") } else { String::new() }
+                        );
+                        finished.fetch_add(1, Ordering::Relaxed);
+                        if let Ok(mut d) = done.lock() {
+                            d.push((index, summary, attempt));
+                        }
+                    }
+                };
+                if let Err(e) = work()
+                    && let Ok(mut f) = failure.lock()
+                {
+                    f.get_or_insert(e);
+                }
+            });
+        }
+    });
+    bar.clear();
+    if let Some(e) = failure.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let mut done = done
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a collection thread panicked"))?;
+    done.sort_by_key(|d| d.0);
+    let count = |o: Outcome| done.iter().filter(|d| d.1.outcome == o).count();
+    println!(
+        "{}",
+        json!({
+            "episodes": done.len(),
+            "frames": done.iter().map(|d| d.1.frames).sum::<usize>(),
+            "goal": count(Outcome::Goal),
+            "timeout": count(Outcome::Timeout),
+            "frames_limit": count(Outcome::Frames),
+            "red_lights": done.iter().map(|d| d.1.red_lights).sum::<u32>(),
+            "redrawn_after_collision": done.iter().map(|d| d.2).sum::<u32>(),
+            "lateral_noise": done.iter().filter(|d| d.1.noise.0).count(),
+            "longitudinal_noise": done.iter().filter(|d| d.1.noise.1).count(),
+            "out": args.out.display().to_string(),
+        })
+    );
+    Ok(())
+}
+
+/// A progress bar on stderr when it is a terminal (redrawn at most every
+/// 200 ms); nothing otherwise, where the per-episode lines are the record.
+struct Bar {
+    on: bool,
+    start: std::time::Instant,
+    last: Mutex<f64>,
+}
+
+impl Bar {
+    fn new() -> Bar {
+        use std::io::IsTerminal;
+        Bar {
+            on: std::io::stderr().is_terminal(),
+            start: std::time::Instant::now(),
+            last: Mutex::new(-1.0),
+        }
+    }
+
+    fn show(&self, done: usize, total: usize, frames: usize) {
+        if !self.on {
+            return;
+        }
+        let t = self.start.elapsed().as_secs_f64();
+        let Ok(mut last) = self.last.lock() else {
+            return;
+        };
+        if t - *last < 0.2 {
+            return;
+        }
+        *last = t;
+        let filled = (30 * done).checked_div(total).unwrap_or(0);
+        eprint!(
+            "\r[{}{}] {done}/{total} episodes, {frames} frames, {:.0} frames/s   ",
+            "#".repeat(filled),
+            ".".repeat(30 - filled),
+            frames as f64 / t.max(1e-3)
+        );
+    }
+
+    fn clear(&self) {
+        if self.on {
+            eprint!("\r{}\r", " ".repeat(80));
+        }
+    }
+}
+
+fn show(args: ShowArgs) -> Result<()> {
+    let s = &args.scene;
+    let town = Town::build(s.town, s.seed)?;
+    let statics = buildings(&town);
+    let route = (0..town.lanes.len())
+        .flat_map(|a| (0..town.lanes.len()).map(move |b| (a, b)))
+        .skip((s.seed as usize * 7919) % (town.lanes.len() * town.lanes.len()))
+        .find_map(|(a, b)| plan(&town, a, 5.0, b, 20.0).filter(|r| r.length(&town) > 300.0))
+        .context("no route of 300 m in the town")?;
+    let (vehicles, pedestrians) = s.density.counts(s.town);
+    let mut ep = Episode::new(
+        &town,
+        route.clone(),
+        vehicles,
+        pedestrians,
+        s.seed,
+        &statics,
+    );
+    let mut path = vec![[ep.ego.pose.x, ep.ego.pose.y]];
+    for _ in 0..(args.seconds * 10.0) as usize {
+        let d = Expert.decide(&ep);
+        ep.step(&d.control, 0.1);
+        path.push([ep.ego.pose.x, ep.ego.pose.y]);
+    }
+    let cam = statedrive::world::camera::Camera::carla100_central();
+    let r = Renderer::new(cam, s.town, &s.weather);
+    let mut f = Frame::new(&cam);
+    r.render(
+        &town,
+        &ep.ego.pose,
+        &[&statics, ep.traffic.lights.solids(), ep.traffic.solids()],
+        ep.tick,
+        &mut f,
+    );
+    // The top-down map, 0.5 m a pixel, y up.
+    let (lo, hi) = town.map.extent();
+    let scale = 2.0;
+    let (mw, mh) = (
+        ((hi[0] - lo[0]) * scale) as u32,
+        ((hi[1] - lo[1]) * scale) as u32,
+    );
+    let width = (2 * cam.width).max(mw);
+    let mut sheet = image::RgbImage::new(width, cam.height + mh);
+    for j in 0..cam.height {
+        for i in 0..cam.width {
+            let k = (j * cam.width + i) as usize;
+            let px = [f.rgb[3 * k], f.rgb[3 * k + 1], f.rgb[3 * k + 2]];
+            sheet.put_pixel(i, j, image::Rgb(px));
+            let c = Class::from_id(f.class[k]).unwrap_or(Class::None);
+            sheet.put_pixel(cam.width + i, j, image::Rgb(c.colour()));
+        }
+    }
+    let to_px = |p: [f64; 2]| -> Option<(u32, u32)> {
+        let x = (p[0] - lo[0]) * scale;
+        let y = (hi[1] - p[1]) * scale;
+        (x >= 0.0 && y >= 0.0 && x < f64::from(mw) && y < f64::from(mh))
+            .then(|| (x as u32, cam.height + y as u32))
+    };
+    for y in 0..mh {
+        for x in 0..mw {
+            let wx = lo[0] + (f64::from(x) + 0.5) / scale;
+            let wy = hi[1] - (f64::from(y) + 0.5) / scale;
+            let c = match town.map.at(wx, wy) {
+                Surface::Asphalt => [70, 70, 74],
+                Surface::LaneLine | Surface::StopLine | Surface::Crossing => [230, 230, 230],
+                Surface::Kerb | Surface::Pavement => [170, 165, 155],
+                Surface::Footprint => [120, 90, 80],
+                Surface::Grass => [90, 125, 60],
+                Surface::Void => [0, 0, 0],
+            };
+            sheet.put_pixel(x, cam.height + y, image::Rgb(c));
+        }
+    }
+    let dot = |p: [f64; 2], r: i64, c: [u8; 3], sheet: &mut image::RgbImage| {
+        if let Some((x, y)) = to_px(p) {
+            for dy in -r..=r {
+                for dx in -r..=r {
+                    let (px, py) = (i64::from(x) + dx, i64::from(y) + dy);
+                    if px >= 0
+                        && py >= i64::from(cam.height)
+                        && px < i64::from(mw)
+                        && py < i64::from(cam.height + mh)
+                    {
+                        sheet.put_pixel(px as u32, py as u32, image::Rgb(c));
+                    }
+                }
+            }
+        }
+    };
+    for &on in &route.pieces {
+        let pc = piece(&town, on);
+        let n = (pc.length() * scale) as usize + 1;
+        for k in 0..=n {
+            dot(
+                pc.at(pc.length() * k as f64 / n as f64).0,
+                0,
+                [60, 140, 255],
+                &mut sheet,
+            );
+        }
+    }
+    for p in &path {
+        dot(*p, 1, [255, 200, 0], &mut sheet);
+    }
+    for v in &ep.traffic.vehicles {
+        dot(
+            piece(&town, v.place.on).at(v.place.s).0,
+            3,
+            [0, 0, 255],
+            &mut sheet,
+        );
+    }
+    for p in &ep.traffic.pedestrians {
+        dot(p.at, 1, [220, 20, 60], &mut sheet);
+    }
+    dot([ep.ego.pose.x, ep.ego.pose.y], 4, [255, 255, 0], &mut sheet);
+    write_sheet(&args.out, &sheet)?;
+    eprintln!(
+        "world show: {} ({} x {}): {} in {}, {} after {} s, {}",
+        args.out.display(),
+        sheet.width(),
+        sheet.height(),
+        s.town.name(),
+        s.weather.name,
+        s.density.name(),
+        args.seconds,
+        if ep.measurements.collided() {
+            "collided"
+        } else {
+            "no collision"
+        }
+    );
+    Ok(())
+}
+
+fn write_sheet(out: &Path, sheet: &image::RgbImage) -> Result<()> {
+    if out.extension().and_then(|e| e.to_str()) != Some("png") {
+        bail!(
+            "--out {}: the sheet is a PNG: name it NAME.png",
+            out.display()
+        );
+    }
+    sheet
+        .save(out)
+        .with_context(|| format!("{}: cannot write", out.display()))
+}

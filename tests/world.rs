@@ -1,0 +1,213 @@
+//! `statedrive world` end to end: `collect` writes CARLA100 episodes that
+//! the runtime's reader takes, the same episodes whether written by one
+//! thread, by several, or by shards in separate processes (byte for byte),
+//! and refuses bad flags with one error line; `show` writes its sheet.
+// Test code: a failed unwrap is a failed test (the library denies them).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+mod support;
+
+use std::path::Path;
+
+use support::statedrive;
+
+fn collect(out: &Path, extra: &[&str]) -> serde_json::Value {
+    let o = statedrive()
+        .args([
+            "world",
+            "collect",
+            "--town",
+            "Town02",
+            "--density",
+            "regular",
+            "--seed",
+            "5",
+        ])
+        .args(["--episodes", "3", "--frames", "6", "--out"])
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+/// Every file under `dir`, by relative path, with its bytes.
+fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let e = e.unwrap();
+        let name = e.file_name().to_string_lossy().into_owned();
+        if e.file_type().unwrap().is_dir() {
+            for (n, b) in tree(&e.path()) {
+                out.push((format!("{name}/{n}"), b));
+            }
+        } else {
+            out.push((name, std::fs::read(e.path()).unwrap()));
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn collect_writes_the_same_episodes_on_one_thread_on_several_and_in_shards() {
+    let tmp = tempfile::tempdir().unwrap();
+    let one = tmp.path().join("one");
+    let summary = collect(&one, &["--noise"]);
+    assert_eq!(summary["episodes"], 3);
+    assert_eq!(summary["frames"], 18);
+    let jobs = tmp.path().join("jobs");
+    collect(&jobs, &["--noise", "--jobs", "2"]);
+    assert_eq!(tree(&one), tree(&jobs));
+    let sharded = tmp.path().join("sharded");
+    for s in ["0/2", "1/2"] {
+        collect(&sharded, &["--noise", "--shard", s]);
+    }
+    assert_eq!(tree(&one), tree(&sharded));
+    for k in 0..3 {
+        let ep =
+            statedrive::io::episode::Episode::open(one.join(format!("episode_{k:05}"))).unwrap();
+        assert_eq!(ep.frames.len(), 6);
+    }
+    // An episode already there is never overwritten.
+    let o = statedrive()
+        .args([
+            "world",
+            "collect",
+            "--town",
+            "Town02",
+            "--episodes",
+            "1",
+            "--frames",
+            "2",
+            "--out",
+        ])
+        .arg(&one)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+}
+
+#[test]
+fn bad_flags_are_refused_with_one_line_naming_them() {
+    for (args, want) in [
+        (&["--town", "Town03"][..], "not a town"),
+        (&["--weather", "2"][..], "not a weather"),
+        (&["--density", "busy"][..], "not a density"),
+        (&["--shard", "2/2"][..], "want 0 <= I < N"),
+        (&["--format", "corl2017"][..], "corl2017"),
+        (&["--episodes", "0"][..], "episodes"),
+    ] {
+        let o = statedrive()
+            .args(["world", "collect", "--out", "/nonexistent/never"])
+            .args(args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?}");
+        assert!(err.contains(want), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn show_writes_a_sheet_of_the_camera_its_segmentation_and_the_map() {
+    let tmp = tempfile::tempdir().unwrap();
+    let png = tmp.path().join("sheet.png");
+    let o = statedrive()
+        .args([
+            "world",
+            "show",
+            "--town",
+            "Town02",
+            "--weather",
+            "SoftRainSunset",
+            "--seconds",
+            "3",
+            "--out",
+        ])
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let img = image::open(&png).unwrap().to_rgb8();
+    // Two 800 × 600 views side by side above a 0.5 m/pixel map of the
+    // town and 40 m of grass around it (270 × 280 m).
+    assert_eq!(img.dimensions(), (1600, 600 + 560));
+    let o = statedrive()
+        .args(["world", "show", "--out"])
+        .arg(tmp.path().join("sheet.jpg"))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("PNG"));
+}
+
+#[test]
+fn corl2017_is_written_through_the_exporter_with_h5py_and_reads_back() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("h5");
+    let o = std::process::Command::new(support::exporter())
+        .env("STATEDRIVE_BIN", env!("CARGO_BIN_EXE_statedrive"))
+        .args([
+            "world",
+            "collect",
+            "--town",
+            "Town01",
+            "--density",
+            "empty",
+            "--seed",
+            "3",
+        ])
+        .args([
+            "--episodes",
+            "2",
+            "--frames",
+            "120",
+            "--format",
+            "corl2017",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["files"], 1);
+    assert_eq!(summary["samples"], 200);
+    assert_eq!(summary["left_over"], 40);
+    // The training side's reader: shapes, types, and the expert's speed in
+    // km/h in column 10.
+    let python =
+        std::env::var("STATEDRIVE_PYTHON").expect("STATEDRIVE_PYTHON: run scripts/test.sh");
+    let check = std::process::Command::new(python)
+        .args([
+            "-c",
+            "import sys; from statedrive_export.world import read_corl2017; \
+             r, t = read_corl2017(sys.argv[1]); print(r.shape, r.dtype, t.shape, t.dtype, float(t[:, 10].max()))",
+        ])
+        .arg(out.join("data_00000.h5"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&check.stdout);
+    assert!(
+        check.status.success(),
+        "{}",
+        String::from_utf8_lossy(&check.stderr)
+    );
+    assert!(
+        text.starts_with("(200, 88, 200, 3) uint8 (200, 28) float32"),
+        "{text}"
+    );
+    let top: f64 = text.split_whitespace().last().unwrap().parse().unwrap();
+    assert!(
+        (20.0..40.0).contains(&top),
+        "the expert's top speed, km/h: {top}"
+    );
+    assert!(!out.read_dir().unwrap().any(|e| {
+        e.unwrap()
+            .file_name()
+            .to_string_lossy()
+            .starts_with(".compact")
+    }));
+}
