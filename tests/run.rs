@@ -81,7 +81,15 @@ fn sigterm_stops_cleanly_with_a_final_safe_command() {
     loop_started
         .recv_timeout(Duration::from_secs(300))
         .expect("the loop never started");
-    std::thread::sleep(Duration::from_millis(support::iterations(1000, 8000) as u64));
+    // Let it drive until it has sent a few commands (waiting on progress,
+    // not on a clock: under emulation on a loaded machine a second may hold
+    // a single frame), then stop it.
+    let deadline = std::time::Instant::now() + Duration::from_secs(300);
+    while std::time::Instant::now() < deadline
+        && drive_frames(&std::fs::read_to_string(&log).unwrap_or_default()).len() <= 5
+    {
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let ok = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status()

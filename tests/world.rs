@@ -50,6 +50,20 @@ fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
     out
 }
 
+/// Run a Python snippet in the training side's environment with `arg` as
+/// `sys.argv[1]`; its stdout.
+fn python(code: &str, arg: &Path) -> String {
+    let python =
+        std::env::var("STATEDRIVE_PYTHON").expect("STATEDRIVE_PYTHON: run scripts/test.sh");
+    let o = std::process::Command::new(python)
+        .args(["-c", code])
+        .arg(arg)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
 #[test]
 fn collect_writes_the_same_episodes_on_one_thread_on_several_and_in_shards() {
     let tmp = tempfile::tempdir().unwrap();
@@ -178,22 +192,10 @@ fn corl2017_is_written_through_the_exporter_with_h5py_and_reads_back() {
     assert_eq!(summary["left_over"], 40);
     // The training side's reader: shapes, types, and the expert's speed in
     // km/h in column 10.
-    let python =
-        std::env::var("STATEDRIVE_PYTHON").expect("STATEDRIVE_PYTHON: run scripts/test.sh");
-    let check = std::process::Command::new(python)
-        .args([
-            "-c",
-            "import sys; from statedrive_export.world import read_corl2017; \
+    let text = python(
+        "import sys; from statedrive_export.world import read_corl2017; \
              r, t = read_corl2017(sys.argv[1]); print(r.shape, r.dtype, t.shape, t.dtype, float(t[:, 10].max()))",
-        ])
-        .arg(out.join("data_00000.h5"))
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&check.stdout);
-    assert!(
-        check.status.success(),
-        "{}",
-        String::from_utf8_lossy(&check.stderr)
+        &out.join("data_00000.h5"),
     );
     assert!(
         text.starts_with("(200, 88, 200, 3) uint8 (200, 28) float32"),
@@ -210,4 +212,56 @@ fn corl2017_is_written_through_the_exporter_with_h5py_and_reads_back() {
             .to_string_lossy()
             .starts_with(".compact")
     }));
+}
+
+#[test]
+fn a_world_episode_replays_through_the_runtime_and_reads_on_the_training_side() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    collect(&data, &["--lateral"]);
+    let ep = data.join("episode_00001");
+    let out = tmp.path().join("replay");
+    let o = statedrive()
+        .args(["replay", "--bundle"])
+        .arg(support::bundle())
+        .arg("--episode")
+        .arg(&ep)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.join("can.log").is_file());
+    let text = python(
+        "import sys; from statedrive_export.episode import Episode; \
+             e = Episode(sys.argv[1]); m = e.frames[-1].measurement; \
+             print(len(e), e.fps, e.image(0).shape, m.command, m.stop)",
+        &ep,
+    );
+    assert!(text.starts_with("6 10.0 (600, 800, 3) "), "{text}");
+}
+
+#[test]
+fn survey_prints_one_line_per_town_and_density_and_the_expert_neither_collides_nor_runs_reds() {
+    let o = statedrive()
+        .args(["world", "survey", "--routes", "1", "--seed", "4", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 6);
+    for l in &lines {
+        assert_eq!(l["routes"], 1, "{l}");
+        for key in [
+            "vehicle_collisions",
+            "pedestrian_collisions",
+            "other_collisions",
+            "red_lights",
+        ] {
+            assert_eq!(l[key], 0, "{l}");
+        }
+    }
 }

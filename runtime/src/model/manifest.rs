@@ -101,6 +101,27 @@ pub struct PreprocessingSpec {
     pub dtype: String,
 }
 
+impl PreprocessingSpec {
+    /// The paper's and COIL's preprocessing of CARLA100's 800 × 600 frames:
+    /// crop `[0, 90, 800, 485]`, area resize to 200 × 88, scale 1/255, RGB,
+    /// NCHW, float32.
+    pub fn carla100() -> PreprocessingSpec {
+        PreprocessingSpec {
+            reference_size: [800, 600],
+            crop_box: [0, 90, 800, 485],
+            resize: ResizeSpec {
+                method: "area".into(),
+                width: crate::model::contract::IMAGE_WIDTH,
+                height: crate::model::contract::IMAGE_HEIGHT,
+            },
+            scale: 1.0 / 255.0,
+            channel_order: "RGB".into(),
+            layout: "NCHW".into(),
+            dtype: "float32".into(),
+        }
+    }
+}
+
 /// The state token's description.
 #[derive(Debug, Clone, Deserialize)]
 pub struct StateSpec {

@@ -248,21 +248,11 @@ impl Preprocessor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::manifest::ResizeSpec;
 
     fn spec(crop_box: [u32; 4]) -> PreprocessingSpec {
         PreprocessingSpec {
-            reference_size: [800, 600],
             crop_box,
-            resize: ResizeSpec {
-                method: "area".into(),
-                width: IMAGE_WIDTH,
-                height: IMAGE_HEIGHT,
-            },
-            scale: 1.0 / 255.0,
-            channel_order: "RGB".into(),
-            layout: "NCHW".into(),
-            dtype: "float32".into(),
+            ..PreprocessingSpec::carla100()
         }
     }
 

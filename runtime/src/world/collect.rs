@@ -48,12 +48,12 @@ use serde_json::{Value, json};
 
 use crate::files::{FileError, OutputDir};
 use crate::model::contract::{IMAGE_HEIGHT, IMAGE_WIDTH};
-use crate::model::manifest::{PreprocessingSpec, ResizeSpec};
+use crate::model::manifest::PreprocessingSpec;
 use crate::model::preprocess::{Frame as InputFrame, Preprocessor};
 use crate::world::camera::{Camera, Mount};
 use crate::world::classes::LightState;
 use crate::world::draw::{Draw, stream};
-use crate::world::episode::{Episode, plan};
+use crate::world::episode::{Episode, draw_route};
 use crate::world::expert::{Decision, Expert, NoiseKind, Noiser};
 use crate::world::render::{Frame, Renderer, Solid, buildings};
 use crate::world::town::{Town, TownId};
@@ -181,24 +181,6 @@ pub struct Collector {
     input: Vec<f32>,
 }
 
-/// The runtime's preprocessing of CARLA100 frames: crop `[0, 90, 800, 485]`
-/// of 800 × 600 (COIL's and the paper's), area resize to 200 × 88, 1/255.
-pub fn standard_preprocessing() -> PreprocessingSpec {
-    PreprocessingSpec {
-        reference_size: [800, 600],
-        crop_box: [0, 90, 800, 485],
-        resize: ResizeSpec {
-            method: "area".into(),
-            width: IMAGE_WIDTH,
-            height: IMAGE_HEIGHT,
-        },
-        scale: 1.0 / 255.0,
-        channel_order: "RGB".into(),
-        layout: "NCHW".into(),
-        dtype: "float32".into(),
-    }
-}
-
 impl Collector {
     /// A collector for `options` (builds the town: allocates, at start).
     pub fn new(options: Options) -> Result<Collector, crate::world::town::TownError> {
@@ -228,7 +210,7 @@ impl Collector {
                 });
             }
         }
-        let pre = Preprocessor::new(&standard_preprocessing(), 800, 600).map_err(|e| {
+        let pre = Preprocessor::new(&PreprocessingSpec::carla100(), 800, 600).map_err(|e| {
             crate::world::town::TownError {
                 town: options.town.name(),
                 what: format!("preprocessing: {e}"),
@@ -270,17 +252,7 @@ impl Collector {
         let seed = self.episode_seed(index, attempt);
         let mut draw = Draw::new(seed, stream::ROUTES);
         let town = &self.town;
-        // A route of at least MIN_ROUTE between two lanes.
-        let mut route = None;
-        for _ in 0..200 {
-            let (a, b) = (draw.below(town.lanes.len()), draw.below(town.lanes.len()));
-            let (la, lb) = (town.lanes[a].piece.length(), town.lanes[b].piece.length());
-            let (sa, sb) = (draw.uniform(0.2, 0.5) * la, draw.uniform(0.3, 0.9) * lb);
-            if let Some(r) = plan(town, a, sa, b, sb).filter(|r| r.length(town) >= MIN_ROUTE) {
-                route = Some(r);
-                break;
-            }
-        }
+        let route = draw_route(town, &mut draw, MIN_ROUTE);
         let route = route.ok_or(CollectError::NoRoute {
             index,
             town: town.id.name(),
@@ -688,7 +660,7 @@ mod tests {
         let big = image::open(tmp.path().join("full/episode_00000/CentralRGB_00000.png"))
             .unwrap()
             .to_rgb8();
-        let mut pre = Preprocessor::new(&standard_preprocessing(), 800, 600).unwrap();
+        let mut pre = Preprocessor::new(&PreprocessingSpec::carla100(), 800, 600).unwrap();
         let mut input = vec![0.0; 3 * 200 * 88];
         pre.run(
             InputFrame {

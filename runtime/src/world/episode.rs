@@ -27,7 +27,7 @@ use crate::world::classes::LightState;
 use crate::world::map::Surface;
 use crate::world::render::Solid;
 use crate::world::town::{Town, Turn};
-use crate::world::traffic::{On, PEDESTRIAN_SIZE, Traffic, VEHICLE_SIZE, locate, piece};
+use crate::world::traffic::{Ego, On, PEDESTRIAN_SIZE, Traffic, VEHICLE_SIZE, locate, piece};
 use crate::world::vehicle::{Car, CarState, Control, Dynamics};
 
 /// The ego car's mass, kg (CARLA's default vehicle's).
@@ -141,6 +141,25 @@ pub fn plan(town: &Town, from: usize, s_from: f64, to: usize, s_to: f64) -> Opti
                 start_s: s_from,
                 goal_s: s_to,
             });
+        }
+    }
+    None
+}
+
+/// A route of at least `min_length` metres between two lanes drawn from
+/// `draw` (starting 20–50 % along its first lane, ending 30–90 % along its
+/// last); `None` when 200 draws find none.
+pub fn draw_route(
+    town: &Town,
+    draw: &mut crate::world::draw::Draw,
+    min_length: f64,
+) -> Option<Route> {
+    for _ in 0..200 {
+        let (a, b) = (draw.below(town.lanes.len()), draw.below(town.lanes.len()));
+        let (la, lb) = (town.lanes[a].piece.length(), town.lanes[b].piece.length());
+        let (sa, sb) = (draw.uniform(0.2, 0.5) * la, draw.uniform(0.3, 0.9) * lb);
+        if let Some(r) = plan(town, a, sa, b, sb).filter(|r| r.length(town) >= min_length) {
+            return Some(r);
         }
     }
     None
@@ -312,17 +331,27 @@ impl<'t> Episode<'t> {
         {
             self.measurements.red_lights += 1;
         }
-        let pose = self.ego.pose;
-        let ego_place = locate(self.town, [pose.x, pose.y], pose.yaw).map(|(p, _)| p);
-        self.traffic.step(
-            self.town,
-            self.time,
-            dt,
-            ego_place,
-            [pose.x, pose.y],
-            self.ego.speed,
-        );
+        let ego = self.ego_view();
+        self.traffic.step(self.town, self.time, dt, &ego);
         self.measure();
+    }
+
+    /// The ego car as the traffic sees it.
+    pub fn ego_view(&self) -> Ego {
+        let pose = self.ego.pose;
+        let next = match (
+            self.route.pieces[self.progress],
+            self.route.pieces.get(self.progress + 1),
+        ) {
+            (On::Lane(_), Some(&On::Connector(c))) => Some(c),
+            _ => None,
+        };
+        Ego {
+            place: locate(self.town, [pose.x, pose.y], pose.yaw).map(|(p, _)| p),
+            next,
+            at: [pose.x, pose.y],
+            speed: self.ego.speed,
+        }
     }
 
     /// Move along the route when the car has passed the end of its piece.

@@ -12,10 +12,15 @@
 //!   40 m, 0 within 10 m. (The collector ignores a light closer than 6 m,
 //!   being past it; ours ignores a yellow the car can no longer stop for at
 //!   4 m/s², so that it never stops over the line or crosses on red.)
-//! - `stop_pedestrian`: a pedestrian on the road in the route's lane ahead
-//!   (within 2.5 m of its centre line): `d / 70` within 35 m, 0 within 12 m.
+//! - `stop_pedestrian`: a pedestrian on the road ahead, within 6 m of the
+//!   route's centre line (the collector's angle thresholds, 0.15 rad at 35
+//!   m and 0.5 rad at 12 m, cover about as much): `d / 70` within 35 m, 0
+//!   within 12 m.
 //! - `stop_vehicle`: a vehicle in the route's lane ahead: `d / 30` within
-//!   15 m, 0 within 7.5 m.
+//!   15 m, 0 within 7.5 m; and, approaching a junction, a vehicle on or
+//!   committed to a path that crosses the route's there, with the light's
+//!   ramp to the stop line (ours: the collector's expert relied on CARLA's
+//!   own traffic to yield).
 //!
 //! **Control**: steering by pure pursuit of a point on the route `4 + 0.3
 //! v` m ahead (ours: the collector steers by the angle to a waypoint with a
@@ -63,6 +68,10 @@ pub struct Expert;
 
 /// Target speeds, km/h: straight, in a curve, in a junction's turn.
 const TARGET: (f64, f64, f64) = (36.0, 20.0, 15.0);
+/// How far to either side of the route a pedestrian on the road counts,
+/// m: the whole road (both lanes and a metre), about what the collector's
+/// angle thresholds cover (0.15 rad at 35 m, 0.5 rad at 12 m).
+const PEDESTRIAN_REACH: f64 = crate::world::town::ROAD_HALF + 2.0;
 /// The speed law's gain per km/h.
 const GAIN: f64 = 0.25 + 0.2 * 0.1;
 
@@ -98,7 +107,12 @@ impl Expert {
             for &(p, off) in &ahead[..n] {
                 let pc = piece(town, p);
                 let (s, lat) = pc.project(q);
-                if s > 0.0 && s < pc.length() && best.is_none_or(|(_, l)| lat.abs() < l.abs()) {
+                // Ahead of the car only: what is behind it is not in its way.
+                if s > 0.0
+                    && s < pc.length()
+                    && off + s > 0.0
+                    && best.is_none_or(|(_, l)| lat.abs() < l.abs())
+                {
                     best = Some((off + s, lat));
                 }
             }
@@ -133,7 +147,7 @@ impl Expert {
                 crate::world::classes::Class::Road | crate::world::classes::Class::RoadLine
             );
             if let (true, Some((d, lat))) = (on_road, along(p.at))
-                && lat.abs() < 2.5
+                && lat.abs() < PEDESTRIAN_REACH
             {
                 stop_pedestrian = stop_pedestrian.min(ramp(d, 12.0, 35.0, 70.0));
             }
@@ -145,6 +159,15 @@ impl Expert {
                 && lat.abs() < 2.0
             {
                 stop_vehicle = stop_vehicle.min(ramp(d, 7.5, 15.0, 30.0));
+            }
+        }
+        // At a junction, yield to a vehicle on, or committed to, a path
+        // that crosses the route's (the traffic's own rule, which it keeps
+        // for the ego car too: the one nearer its line goes first).
+        if let (On::Lane(l), Some(&On::Connector(c))) = (pieces[k], pieces.get(k + 1)) {
+            let left = town.lanes[l].piece.length() - s_here;
+            if left < 40.0 && ep.traffic.junction_taken(town, c, left, None, None) {
+                stop_vehicle = stop_vehicle.min(ramp(left - front, 10.0, 40.0, 40.0));
             }
         }
         let factor = stop_traffic_lights.min(stop_pedestrian).min(stop_vehicle);

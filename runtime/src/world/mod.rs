@@ -33,6 +33,7 @@ pub mod episode;
 pub mod expert;
 pub mod map;
 pub mod render;
+pub mod survey;
 pub mod town;
 pub mod traffic;
 pub mod vehicle;

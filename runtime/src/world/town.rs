@@ -16,7 +16,8 @@
 //! 4 m in Town01 and Town02), 3 m sidewalks with a 0.3 m kerb. A node where two roads meet at a right angle is a
 //! **curve** (a quarter circle of 14 m radius on the centre line); a node of
 //! three or four roads is a **T** or **4-way junction**: a square of road
-//! with a zebra crossing on each arm (4.5 to 6.5 m from the centre), a stop
+//! with kerb corners rounded to 3 m, a zebra crossing on each arm (4.5 to
+//! 6.5 m from the centre), a stop
 //! line across the incoming lane, where the lane ends (7.5 m from the
 //! centre), and connectors through it: straight lines, right turns of
 //! radius 5.5 m and left turns of 9.5 m. The centre line is dashed (3 m of paint, 3 m of
@@ -45,6 +46,8 @@ pub const SIDEWALK_WIDTH: f64 = 3.0;
 pub const VERGE: f64 = ROAD_HALF + SIDEWALK_WIDTH;
 /// Where lanes end at a junction (the stop line), from its centre, m.
 pub const JUNCTION_TRIM: f64 = 7.5;
+/// The radius of a junction's kerb corners, m.
+pub const CORNER_KERB: f64 = VERGE - ROAD_HALF;
 /// A curve's centre-line radius, m.
 pub const CURVE_RADIUS: f64 = 14.0;
 /// Half the width of painted lines, m.
@@ -690,7 +693,15 @@ fn local(nodes: &[Node], roads: &[Road], f: Feature, p: [f64; 2]) -> Option<(f64
         }
         Feature::Junction(n) => {
             let c = nodes[n].at;
-            Some((0.0, (p[0] - c[0]).abs().max((p[1] - c[1]).abs())))
+            let (dx, dy) = ((p[0] - c[0]).abs(), (p[1] - c[1]).abs());
+            // The kerb's corners are rounded (radius CORNER_KERB about the
+            // corner of the junction's square), so that the inner side of a
+            // car on a right turn stays on the road.
+            if dx > ROAD_HALF && dy > ROAD_HALF {
+                let r = (VERGE - dx).hypot(VERGE - dy);
+                return Some((0.0, ROAD_HALF + (CORNER_KERB - r)));
+            }
+            Some((0.0, dx.max(dy)))
         }
         Feature::Curve(n) => {
             let node = &nodes[n];

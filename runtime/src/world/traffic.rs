@@ -17,7 +17,8 @@
 //! - **pedestrians** walk a road's sidewalk and turn back at a curve; at a
 //!   junction they cross the arm on its zebra crossing and walk back on the
 //!   other side, and now and then they cross mid-block; before stepping
-//!   onto the road they wait while a vehicle would reach them within 3 s.
+//!   onto the road they wait while a vehicle is within 8 m or would reach
+//!   them within 3 s.
 //!   (CARLA's walkers cross without looking; ours look only that far, so
 //!   that the ego car still meets pedestrians on the road.)
 //!
@@ -279,6 +280,29 @@ pub fn locate(town: &Town, p: [f64; 2], heading: f64) -> Option<(Place, f64)> {
     best
 }
 
+/// The ego car as the traffic sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ego {
+    /// Its place on the lane graph, if it is on it.
+    pub place: Option<Place>,
+    /// The connector its route takes at the end of its lane.
+    pub next: Option<usize>,
+    /// Its position, m.
+    pub at: [f64; 2],
+    /// Its speed, m/s.
+    pub speed: f64,
+}
+
+impl Ego {
+    /// No ego car (far away, still).
+    pub const NONE: Ego = Ego {
+        place: None,
+        next: None,
+        at: [-1.0e6, -1.0e6],
+        speed: 0.0,
+    };
+}
+
 /// Another vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Vehicle {
@@ -341,9 +365,15 @@ pub struct Traffic {
 /// The intelligent driver model's constants: comfortable acceleration and
 /// braking (m/s²), standstill gap (m), time headway (s).
 const IDM: (f64, f64, f64, f64) = (2.0, 3.0, 2.5, 1.2);
+/// How far to either side of a vehicle's path another vehicle's centre
+/// blocks it, m.
+const VEHICLE_REACH: f64 = 1.6;
 /// A vehicle this near its stop line, and not stopping, has the
 /// connector after it: others whose paths cross wait, m.
 const COMMITTED: f64 = 8.0;
+/// A lane whose first this many metres hold a stopped vehicle is queued
+/// back to its junction, m.
+const QUEUE_CLEAR: f64 = VEHICLE_SIZE[0] + 3.0;
 /// How far ahead vehicles look, m.
 const LOOKAHEAD: f64 = 60.0;
 
@@ -426,25 +456,17 @@ impl Traffic {
         t
     }
 
-    /// Advance every agent by `dt` to time `t` (s), with the ego car at
-    /// `ego` (its place on the lane graph, if it is on one, and its world
-    /// position and speed) as an obstacle for all.
-    pub fn step(
-        &mut self,
-        town: &Town,
-        t: f64,
-        dt: f64,
-        ego: Option<Place>,
-        ego_at: [f64; 2],
-        ego_speed: f64,
-    ) {
+    /// Advance every agent by `dt` to time `t` (s), with the ego car as an
+    /// obstacle for all.
+    pub fn step(&mut self, town: &Town, t: f64, dt: f64, ego: &Ego) {
+        let (ego_at, ego_speed) = (ego.at, ego.speed);
         self.lights.update(t);
         // Vehicles, one after another in index order: each sees those
         // before it where they have just moved to, which settles who goes
         // first at a junction.
         for k in 0..self.vehicles.len() {
             let v = self.vehicles[k];
-            let gap = self.gap_ahead(town, k, t, ego, ego_speed);
+            let gap = self.gap_ahead(town, k, t, ego);
             let (a_max, b, s0, headway) = IDM;
             let mut acc = a_max * (1.0 - (v.speed / v.desired).powi(4));
             if let Some((gap, lead_speed)) = gap {
@@ -508,9 +530,9 @@ impl Traffic {
                     let at = ped.at;
                     let busy = self.vehicles.iter().any(|v| {
                         let (q, _) = piece(town, v.place.on).at(v.place.s);
-                        (q[0] - at[0]).hypot(q[1] - at[1]) < 4.0 + 3.0 * v.speed
+                        (q[0] - at[0]).hypot(q[1] - at[1]) < 8.0 + 3.0 * v.speed
                     }) || (ego_at[0] - at[0]).hypot(ego_at[1] - at[1])
-                        < 4.0 + 3.0 * ego_speed;
+                        < 8.0 + 3.0 * ego_speed;
                     if !busy {
                         ped.crossing_to = Some(-ped.side * WALK_OFFSET);
                     }
@@ -529,14 +551,7 @@ impl Traffic {
 
     /// The gap to what is nearest ahead of vehicle `k` on its path, and
     /// that thing's speed.
-    fn gap_ahead(
-        &self,
-        town: &Town,
-        k: usize,
-        t: f64,
-        ego: Option<Place>,
-        ego_speed: f64,
-    ) -> Option<(f64, f64)> {
+    fn gap_ahead(&self, town: &Town, k: usize, t: f64, ego: &Ego) -> Option<(f64, f64)> {
         let me = &self.vehicles[k];
         // The path ahead: the rest of this piece, then (from a lane) the
         // chosen connector and the lane after it, or (from a connector)
@@ -555,18 +570,27 @@ impl Traffic {
                 2
             }
         };
-        let ahead = |on: On, s: f64| -> Option<f64> {
+        // Where a point lies on the path ahead (distance from this vehicle,
+        // offset from the path), if it lies on it at all: by geometry, so
+        // that a vehicle on another connector out of the same lane (they
+        // overlap where they start), or the ego car wherever it is, counts.
+        let on_path = |q: [f64; 2], reach: f64| -> Option<f64> {
+            let mut best: Option<f64> = None;
             for &(p, offset) in &path[..n] {
-                if p == on {
+                let pc = piece(town, p);
+                let (s, lat) = pc.project(q);
+                if lat.abs() < reach && s > 0.0 && s < pc.length() {
                     let d = if p == me.place.on {
                         s - me.place.s
                     } else {
                         offset + s
                     };
-                    return (d > 0.0).then_some(d);
+                    if d > 0.0 && best.is_none_or(|b| d < b) {
+                        best = Some(d);
+                    }
                 }
             }
-            None
+            best
         };
         let mut best: Option<(f64, f64)> = None;
         let mut consider = |gap: f64, speed: f64| {
@@ -574,17 +598,26 @@ impl Traffic {
                 best = Some((gap, speed));
             }
         };
+        let (me_at, _) = piece(town, me.place.on).at(me.place.s);
         for (j, other) in self.vehicles.iter().enumerate() {
-            if j != k
-                && let Some(d) = ahead(other.place.on, other.place.s)
+            if j == k {
+                continue;
+            }
+            let (q, _) = piece(town, other.place.on).at(other.place.s);
+            if (q[0] - me_at[0]).abs() > LOOKAHEAD + 10.0
+                || (q[1] - me_at[1]).abs() > LOOKAHEAD + 10.0
             {
+                continue;
+            }
+            if let Some(d) = on_path(q, VEHICLE_REACH) {
                 consider(d - VEHICLE_SIZE[0], other.speed);
             }
         }
-        if let Some(e) = ego
-            && let Some(d) = ahead(e.on, e.s)
-        {
-            consider(d - VEHICLE_SIZE[0], ego_speed);
+        if let Some(d) = on_path(ego.at, VEHICLE_REACH) {
+            consider(
+                d - (VEHICLE_SIZE[0] + crate::world::vehicle::Car::LENGTH) / 2.0,
+                ego.speed,
+            );
         }
         if let On::Lane(lane) = me.place.on {
             // The stop line: red, or yellow while it can still stop.
@@ -594,48 +627,63 @@ impl Traffic {
                 Some(LightState::Yellow) => stop_gap > me.speed * me.speed / (2.0 * IDM.1),
                 _ => false,
             };
-            // A crossing path taken, or about to be (a vehicle on a lane
-            // into it, near the line and not stopping): wait at the line.
-            let crossing = &self.conflicts[me.next];
-            let committed = |on: On, s: f64, next: usize, speed: f64| match on {
-                On::Connector(c) => crossing.contains(&c),
-                On::Lane(l) => {
-                    crossing.contains(&next)
-                        && speed > 2.0
-                        && town.lanes[l].piece.length() - s < COMMITTED
-                }
-            };
-            let taken = self
-                .vehicles
-                .iter()
-                .enumerate()
-                .any(|(j, v)| j != k && committed(v.place.on, v.place.s, v.next, v.speed))
-                || ego.is_some_and(|e| matches!(e.on, On::Connector(c) if crossing.contains(&c)));
+            let taken = self.junction_taken(town, me.next, here, Some(k), Some(ego));
             if (must_stop || taken) && stop_gap > -1.0 {
                 consider(stop_gap.max(0.0), 0.0);
             }
         }
         // Pedestrians on the road in its lane ahead.
         for p in &self.pedestrians {
-            if p.crossing_to.is_none() {
-                continue;
-            }
-            for &(on, offset) in &path[..n] {
-                let pc = piece(town, on);
-                let (s, lat) = pc.project(p.at);
-                if lat.abs() < LANE_HALF + 0.8 && s > 0.0 && s < pc.length() {
-                    let d = if on == me.place.on {
-                        s - me.place.s
-                    } else {
-                        offset + s
-                    };
-                    if d > 0.0 {
-                        consider(d - VEHICLE_SIZE[0] / 2.0 - 1.0, 0.0);
-                    }
-                }
+            if p.crossing_to.is_some()
+                && let Some(d) = on_path(p.at, LANE_HALF + 0.8)
+            {
+                consider(d - VEHICLE_SIZE[0] / 2.0 - 1.0, 0.0);
             }
         }
         best
+    }
+
+    /// Whether a vehicle `distance` metres from the end of its lane must
+    /// wait at its line before taking `connector`: another vehicle (or the
+    /// ego car, when `ego` is given) is on a connector whose path crosses
+    /// it, or is committed to one: on a lane into it, moving faster than 2
+    /// m/s, within [`COMMITTED`] of its line and nearer its line than the
+    /// asker is to its own (the nearer goes first). `skip` is the asker's
+    /// own index among the vehicles.
+    pub fn junction_taken(
+        &self,
+        town: &Town,
+        connector: usize,
+        distance: f64,
+        skip: Option<usize>,
+        ego: Option<&Ego>,
+    ) -> bool {
+        let Some(crossing) = self.conflicts.get(connector) else {
+            return false;
+        };
+        let holds = |on: On, s: f64, next: Option<usize>, speed: f64| match on {
+            On::Connector(c) => crossing.contains(&c),
+            On::Lane(l) => {
+                let left = town.lanes[l].piece.length() - s;
+                next.is_some_and(|n| crossing.contains(&n))
+                    && speed > 2.0
+                    && left < COMMITTED
+                    && left < distance
+            }
+        };
+        // The box is kept clear: no one enters while the lane it leads to
+        // is queued back to its start.
+        let out = town.connectors[connector].to;
+        let queued =
+            |on: On, s: f64, speed: f64| on == On::Lane(out) && s < QUEUE_CLEAR && speed < 1.0;
+        self.vehicles.iter().enumerate().any(|(j, v)| {
+            Some(j) != skip
+                && (holds(v.place.on, v.place.s, Some(v.next), v.speed)
+                    || queued(v.place.on, v.place.s, v.speed))
+        }) || ego.is_some_and(|e| {
+            e.place
+                .is_some_and(|p| holds(p.on, p.s, e.next, e.speed) || queued(p.on, p.s, e.speed))
+        })
     }
 
     fn refresh_solids(&mut self, town: &Town) {
@@ -846,7 +894,7 @@ mod tests {
         for k in 0..(seconds / dt) as usize {
             let time = k as f64 * dt;
             let before: Vec<Place> = tr.vehicles.iter().map(|v| v.place).collect();
-            tr.step(town, time + dt, dt, None, [-1000.0, -1000.0], 0.0);
+            tr.step(town, time + dt, dt, &Ego::NONE);
             for (v, b) in tr.vehicles.iter().zip(&before) {
                 // Left a lane onto a connector: the light was not red.
                 if let (On::Lane(l), On::Connector(_)) = (b.on, v.place.on)
@@ -902,7 +950,7 @@ mod tests {
                 .iter()
                 .map(|p| p.crossing_to.is_some())
                 .collect();
-            tr.step(&t, k as f64 * 0.1, 0.1, None, [-1000.0, -1000.0], 0.0);
+            tr.step(&t, k as f64 * 0.1, 0.1, &Ego::NONE);
             for (p, w) in tr.pedestrians.iter().zip(&was) {
                 let on = t.map.at(p.at[0], p.at[1]);
                 if p.crossing_to.is_none() && !w {

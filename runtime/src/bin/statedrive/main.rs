@@ -201,6 +201,21 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// A clap parser for a number in `[lo, hi]` (the range is in the error).
+#[cfg(any(feature = "sim", feature = "world"))]
+pub(crate) fn within(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone {
+    move |text| {
+        let v: f64 = text
+            .parse()
+            .map_err(|_| format!("{text:?} is not a number"))?;
+        if (lo..=hi).contains(&v) {
+            Ok(v)
+        } else {
+            Err(format!("{v:?} is outside [{lo}, {hi}]"))
+        }
+    }
+}
+
 fn parse_command(name: &str) -> Result<Command> {
     Command::from_name(name).with_context(|| {
         let known: Vec<&str> = Command::ALL.iter().map(|c| c.name()).collect();

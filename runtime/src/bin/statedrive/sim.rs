@@ -21,6 +21,7 @@ use statedrive::io::bus::{BusEvent, RawBus, SocketCanBus};
 use statedrive::sim::{Fault, FaultKind, Message, VehicleSim};
 
 use crate::vehicle::VehicleArgs;
+use crate::within;
 
 /// `statedrive sim` arguments.
 #[derive(clap::Args)]
@@ -76,20 +77,6 @@ pub struct SimArgs {
     /// Write the report here too.
     #[arg(long)]
     pub report: Option<PathBuf>,
-}
-
-/// A clap parser for a number in `[lo, hi]` (the range is in the error).
-fn within(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone {
-    move |text| {
-        let v: f64 = text
-            .parse()
-            .map_err(|_| format!("{text:?} is not a number"))?;
-        if (lo..=hi).contains(&v) {
-            Ok(v)
-        } else {
-            Err(format!("{v:?} is outside [{lo}, {hi}]"))
-        }
-    }
 }
 
 /// A time in seconds on the command line: 0 to a day.

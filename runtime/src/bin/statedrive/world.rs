@@ -30,6 +30,8 @@ use statedrive::world::town::{Town, TownId};
 use statedrive::world::traffic::{Density, piece};
 use statedrive::world::weather::Weather;
 
+use crate::within;
+
 /// The most attempts at one episode before collection stops.
 const ATTEMPTS: u32 = 5;
 
@@ -40,6 +42,40 @@ pub enum WorldCmd {
     Collect(CollectArgs),
     /// Write one PNG: a camera frame, its segmentation, and the town's map.
     Show(ShowArgs),
+    /// Drive the expert on many routes in every town and density and
+    /// count what happened (collisions, red lights, goals): a table.
+    Survey(SurveyArgs),
+    /// Write one PNG of every weather in both towns: the central camera
+    /// and its segmentation, 320 × 240 each, a row per weather.
+    Gallery(GalleryArgs),
+}
+
+/// `statedrive world gallery` arguments.
+#[derive(clap::Args)]
+pub struct GalleryArgs {
+    /// Seconds the expert drives (in regular traffic) before the frames are taken (0 to 600).
+    #[arg(long, default_value_t = 15.0, value_parser = within(0.0, 600.0))]
+    pub seconds: f64,
+    /// The seed every draw comes from.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The PNG to write.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `statedrive world survey` arguments.
+#[derive(clap::Args)]
+pub struct SurveyArgs {
+    /// Routes per town and density (1 to 10000).
+    #[arg(long, default_value_t = 25, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    pub routes: u64,
+    /// The seed every draw comes from.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Print JSON lines instead of the table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// What every world command takes.
@@ -139,24 +175,13 @@ fn shard(s: &str) -> Result<(u64, u64), String> {
     Ok((i, n))
 }
 
-fn within(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone {
-    move |text| {
-        let v: f64 = text
-            .parse()
-            .map_err(|_| format!("{text:?} is not a number"))?;
-        if (lo..=hi).contains(&v) {
-            Ok(v)
-        } else {
-            Err(format!("{v:?} is outside [{lo}, {hi}]"))
-        }
-    }
-}
-
 /// Run a `statedrive world` command.
 pub fn run(cmd: WorldCmd) -> Result<()> {
     match cmd {
         WorldCmd::Collect(args) => collect(args),
         WorldCmd::Show(args) => show(args),
+        WorldCmd::Survey(args) => survey(args),
+        WorldCmd::Gallery(args) => gallery(args),
     }
 }
 
@@ -304,6 +329,116 @@ impl Bar {
             eprint!("\r{}\r", " ".repeat(80));
         }
     }
+}
+
+fn survey(args: SurveyArgs) -> Result<()> {
+    use statedrive::world::survey::survey;
+    if !args.json {
+        println!(
+            "| town | density | routes | goals | timeouts | collisions (vehicle / pedestrian / other) | red lights | km | hours |"
+        );
+        println!("|---|---|---|---|---|---|---|---|---|");
+    }
+    for town in TownId::ALL {
+        for density in Density::ALL {
+            let s = survey(town, density, args.routes as usize, args.seed)?;
+            if args.json {
+                println!(
+                    "{}",
+                    json!({
+                        "town": town.name(), "density": density.name(), "routes": s.routes, "goals": s.goals,
+                        "timeouts": s.timeouts, "vehicle_collisions": s.vehicle_collisions,
+                        "pedestrian_collisions": s.pedestrian_collisions, "other_collisions": s.other_collisions,
+                        "red_lights": s.red_lights, "km": s.km, "hours": s.hours,
+                    })
+                );
+            } else {
+                println!(
+                    "| {} | {} | {} | {} | {} | {} / {} / {} | {} | {:.1} | {:.2} |",
+                    town.name(),
+                    density.name(),
+                    s.routes,
+                    s.goals,
+                    s.timeouts,
+                    s.vehicle_collisions,
+                    s.pedestrian_collisions,
+                    s.other_collisions,
+                    s.red_lights,
+                    s.km,
+                    s.hours
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+fn gallery(args: GalleryArgs) -> Result<()> {
+    use image::imageops::{FilterType, resize};
+    let (tw, th) = (320u32, 240u32);
+    let mut sheet = image::RgbImage::new(4 * tw, Weather::ALL.len() as u32 * th);
+    for (t, town_id) in TownId::ALL.into_iter().enumerate() {
+        let town = Town::build(town_id, args.seed)?;
+        let statics = buildings(&town);
+        let route = (0..town.lanes.len())
+            .find_map(|a| {
+                plan(&town, a, 5.0, (a + 7) % town.lanes.len(), 20.0)
+                    .filter(|r| r.length(&town) > 300.0)
+            })
+            .context("no route of 300 m in the town")?;
+        let (vehicles, pedestrians) = Density::Regular.counts(town_id);
+        let mut ep = Episode::new(&town, route, vehicles, pedestrians, args.seed, &statics);
+        for _ in 0..(args.seconds * 10.0) as usize {
+            let d = Expert.decide(&ep);
+            ep.step(&d.control, 0.1);
+        }
+        let cam = statedrive::world::camera::Camera::carla100_central();
+        for (w, weather) in Weather::ALL.iter().enumerate() {
+            let r = Renderer::new(cam, town_id, weather);
+            let mut f = Frame::new(&cam);
+            let solids = [
+                &statics[..],
+                ep.traffic.lights.solids(),
+                ep.traffic.solids(),
+            ];
+            r.render(&town, &ep.ego.pose, &solids, ep.tick, &mut f);
+            let rgb = image::RgbImage::from_raw(cam.width, cam.height, f.rgb.clone())
+                .context("frame size")?;
+            let seg: Vec<u8> = f
+                .class
+                .iter()
+                .flat_map(|&c| Class::from_id(c).unwrap_or(Class::None).colour())
+                .collect();
+            let seg =
+                image::RgbImage::from_raw(cam.width, cam.height, seg).context("frame size")?;
+            let (x, y) = (2 * t as u32 * tw, w as u32 * th);
+            image::imageops::replace(
+                &mut sheet,
+                &resize(&rgb, tw, th, FilterType::Triangle),
+                i64::from(x),
+                i64::from(y),
+            );
+            image::imageops::replace(
+                &mut sheet,
+                &resize(&seg, tw, th, FilterType::Nearest),
+                i64::from(x + tw),
+                i64::from(y),
+            );
+        }
+    }
+    write_sheet(&args.out, &sheet)?;
+    eprintln!(
+        "world gallery: {} ({} x {}): rows {}, columns Town01 RGB, segmentation, Town02 RGB, segmentation",
+        args.out.display(),
+        sheet.width(),
+        sheet.height(),
+        Weather::ALL
+            .iter()
+            .map(|w| w.name)
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
 }
 
 fn show(args: ShowArgs) -> Result<()> {
