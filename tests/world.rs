@@ -100,7 +100,13 @@ fn collect_writes_the_same_episodes_on_one_thread_on_several_and_in_shards() {
         .arg(&one)
         .output()
         .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
+    assert!(
+        err.contains("episode_00000"),
+        "the error names the episode: {err}"
+    );
+    assert_eq!(tree(&one), tree(&jobs), "and the episode is as it was");
 }
 
 #[test]
