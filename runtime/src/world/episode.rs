@@ -18,8 +18,9 @@
 //! of contact adds the car's mass (1000 kg, CARLA's default vehicle mass)
 //! times the speed at which they meet, as CARLA accumulates impulses, and
 //! contacts below 1 km/h count nothing ("collisions are not annotated if
-//! the vehicle is not moving"). A red light is crossed when the car leaves
-//! a lane onto the junction's connector while that lane's light is red.
+//! the vehicle is not moving"). A red light is crossed when the car's
+//! front crosses its lane's stop line, toward the route's connector, while
+//! that lane's light is red.
 //! [`Episode::new`] allocates; [`Episode::step`] allocates nothing.
 
 use crate::world::camera::Pose;
@@ -317,19 +318,28 @@ impl<'t> Episode<'t> {
 
     /// Advance by `dt` seconds with the car under `control`.
     pub fn step(&mut self, control: &Control, dt: f64) {
-        let before = self.route.pieces[self.progress];
-        let light = match before {
-            On::Lane(l) => self.traffic.lights.state(l, self.time),
+        // The light the car drives toward, and where its front is.
+        let lane = match self.route.pieces[self.progress] {
+            On::Lane(l) => Some(l),
             On::Connector(_) => None,
         };
+        let before = self.light_ahead();
         self.dynamics.step(&mut self.ego, control, dt);
         self.time += dt;
         self.tick += 1;
         self.advance_progress();
-        if let (On::Lane(_), On::Connector(_), Some(LightState::Red)) =
-            (before, self.route.pieces[self.progress], light)
+        // A red light is run when the car's front crosses the stop line
+        // while it is red (a car that entered on green and stopped over
+        // the line, yielding, has not run the red that follows).
+        if let (Some(l), Some((LightState::Red, d))) = (lane, before)
+            && d > 0.0
         {
-            self.measurements.red_lights += 1;
+            let (s, _) = self.town.lanes[l]
+                .piece
+                .project([self.ego.pose.x, self.ego.pose.y]);
+            if self.town.lanes[l].piece.length() - s - Car::LENGTH / 2.0 <= 0.0 {
+                self.measurements.red_lights += 1;
+            }
         }
         let ego = self.ego_view();
         self.traffic.step(self.town, self.time, dt, &ego);
@@ -522,6 +532,57 @@ mod tests {
             std::f64::consts::FRAC_PI_4,
             [1.0, 1.0]
         ));
+    }
+
+    #[test]
+    fn a_red_light_is_run_when_the_front_crosses_the_line_on_red_not_after() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let statics = buildings(&town);
+        let lane = (0..town.lanes.len())
+            .find(|&i| {
+                town.nodes[town.lanes[i].to].kind == crate::world::town::NodeKind::Junction
+                    && town.lanes[i].piece.length() > 40.0
+            })
+            .unwrap();
+        let c = town.lanes[lane].next[0];
+        let to = town.connectors[c].to;
+        let len = town.lanes[lane].piece.length();
+        let front = Car::LENGTH / 2.0;
+        // A time when the lane's light is red for the next 2 s (the
+        // lights' phases come from the episode's seed, 1 here).
+        let lights = Episode::new(
+            &town,
+            plan(&town, lane, 1.0, lane, 2.0).unwrap(),
+            0,
+            0,
+            1,
+            &statics,
+        )
+        .traffic
+        .lights;
+        let red = (0..600)
+            .map(|k| f64::from(k) * 0.1)
+            .find(|&t| {
+                (0..20).all(|j| lights.state(lane, t + f64::from(j) * 0.1) == Some(LightState::Red))
+            })
+            .unwrap();
+        let go = Control {
+            steer: 0.0,
+            throttle: 0.5,
+            brake: 0.0,
+        };
+        // (where the front starts from the line, m; red lights counted)
+        for (front_to_line, runs) in [(1.0, 1), (-0.8, 0)] {
+            let route = plan(&town, lane, len - front - front_to_line, to, 20.0).unwrap();
+            let mut ep = Episode::new(&town, route, 0, 0, 1, &statics);
+            ep.time = red;
+            ep.ego.speed = 3.0;
+            for _ in 0..15 {
+                ep.step(&go, 0.1);
+            }
+            assert!(ep.progress > 0, "it drove into the junction");
+            assert_eq!(ep.measurements.red_lights, runs, "from {front_to_line} m");
+        }
     }
 
     #[test]

@@ -10,21 +10,29 @@
 //! - `stop_traffic_lights`: a light not green at the end of the lane, the
 //!   distance `d` from the car's front to its stop line: `d / 40` within
 //!   40 m, 0 within 10 m. (The collector ignores a light closer than 6 m,
-//!   being past it; ours ignores a yellow the car can no longer stop for at
-//!   4 m/s², so that it never stops over the line or crosses on red.)
+//!   being past it; ours ignores, while the car moves, a yellow it can no
+//!   longer stop for at 4 m/s² and any light once its front is over the
+//!   line, so that it never stops over the line or crosses on red; a car
+//!   standing over the line, having yielded there, waits for green.)
 //! - `stop_pedestrian`: a pedestrian on the road ahead, within 6 m of the
 //!   route's centre line (the collector's angle thresholds, 0.15 rad at 35
 //!   m and 0.5 rad at 12 m, cover about as much): `d / 70` within 35 m, 0
 //!   within 12 m.
-//! - `stop_vehicle`: a vehicle in the route's lane ahead: `d / 30` within
+//! - `stop_vehicle`: a vehicle in the route's lane ahead (its centre
+//!   within 2 m of the route's line, or any corner within the car's half
+//!   width and 0.5 m of it: a leader turning off is in the way until its
+//!   tail has cleared the route), `d` to its centre: `d / 30` within
 //!   15 m, 0 within 7.5 m; and, approaching a junction, a vehicle on or
 //!   committed to a path that crosses the route's there, with the light's
 //!   ramp to the stop line (ours: the collector's expert relied on CARLA's
 //!   own traffic to yield).
 //!
 //! **Control**: steering by pure pursuit of a point on the route `4 + 0.3
-//! v` m ahead (ours: the collector steers by the angle to a waypoint with a
-//! gain of 0.7); speed by the collector's law, in km/h: a target of 36
+//! v` m ahead of the rear axle, the point of a bicycle that moves along its
+//! heading, so that the law is exact for the model the car follows (ours:
+//! the collector steers by the angle to a waypoint with a gain of 0.7; the
+//! same pursuit from the car's centre cut the junctions' right turns onto
+//! the pavement); speed by the collector's law, in km/h: a target of 36
 //! km/h, 20 in curves and 15 in turns at junctions, times the speed factor;
 //! `throttle = clamp(1.3 · K · (target − v), 0, 0.75)`, `brake = 0.35 · K ·
 //! (v − target)` when that exceeds 0.5 · 0.35, with `K = 0.25 + 0.2 · 0.1`
@@ -46,7 +54,7 @@ use crate::world::classes::LightState;
 use crate::world::draw::{Draw, stream};
 use crate::world::episode::Episode;
 use crate::world::town::{Turn, wrap};
-use crate::world::traffic::{On, piece};
+use crate::world::traffic::{On, VEHICLE_SIZE, piece};
 use crate::world::vehicle::{Car, Control};
 
 /// One tick's decision.
@@ -72,6 +80,11 @@ const TARGET: (f64, f64, f64) = (36.0, 20.0, 15.0);
 /// m: the whole road (both lanes and a metre), about what the collector's
 /// angle thresholds cover (0.15 rad at 35 m, 0.5 rad at 12 m).
 const PEDESTRIAN_REACH: f64 = crate::world::town::ROAD_HALF + 2.0;
+/// Pure pursuit's look-ahead from the rear axle, m: `LOOK.0 + LOOK.1 · v`.
+const LOOK: (f64, f64) = (4.0, 0.3);
+/// The margin beside the car within which another vehicle's corner is in
+/// its way, m.
+const CLEARANCE: f64 = 0.5;
 /// The speed law's gain per km/h.
 const GAIN: f64 = 0.25 + 0.2 * 0.1;
 
@@ -119,10 +132,16 @@ impl Expert {
             best
         };
         // Steering: pure pursuit.
-        let look = 4.0 + 0.3 * v;
-        let (target, _) = point_at(look);
-        let alpha = wrap((target[1] - pose.y).atan2(target[0] - pose.x) - pose.yaw);
-        let delta = (2.0 * Car::WHEELBASE * alpha.sin() / look).atan();
+        let half = Car::WHEELBASE / 2.0;
+        let rear = [
+            pose.x - half * pose.yaw.cos(),
+            pose.y - half * pose.yaw.sin(),
+        ];
+        let look = LOOK.0 + LOOK.1 * v;
+        let (target, _) = point_at(look - half);
+        let (dx, dy) = (target[0] - rear[0], target[1] - rear[1]);
+        let alpha = wrap(dy.atan2(dx) - pose.yaw);
+        let delta = (2.0 * Car::WHEELBASE * alpha.sin() / dx.hypot(dy).max(0.5)).atan();
         // CARLA's positive steer turns right: the wheels' angle at full
         // left lock is the scale.
         let full = ep.dynamics.wheel_angle(-1.0, v);
@@ -131,8 +150,13 @@ impl Expert {
         let front = Car::LENGTH / 2.0;
         let stop_traffic_lights = match ep.light_ahead() {
             Some((state, d)) if state != LightState::Green && d > -front => {
-                let cannot_stop = state == LightState::Yellow && d < v * v / (2.0 * 4.0) + 0.5;
-                if cannot_stop {
+                // Moving, and too near to stop at 4 m/s² on yellow, or
+                // already over the line: go on. A car standing (it yielded
+                // over the line, say) waits for the next green.
+                let committed = v > 0.5
+                    && d < v * v / (2.0 * 4.0) + 0.5
+                    && (state == LightState::Yellow || d <= 0.0);
+                if committed {
                     1.0
                 } else {
                     ramp(d, 10.0, 40.0, 40.0)
@@ -154,10 +178,20 @@ impl Expert {
         }
         let mut stop_vehicle: f64 = 1.0;
         for o in &ep.traffic.vehicles {
-            let (c, _) = piece(town, o.place.on).at(o.place.s);
-            if let Some((d, lat)) = along(c)
-                && lat.abs() < 2.0
-            {
+            let (c, h) = piece(town, o.place.on).at(o.place.s);
+            let Some((d, lat)) = along(c) else {
+                continue;
+            };
+            // In the way when its centre is in the route's lane, or, near,
+            // any corner of it is within the car's width of the route's
+            // line (a leader turning off across the route is still in the
+            // way until its tail has cleared it).
+            let in_way = lat.abs() < 2.0
+                || (d < 20.0
+                    && corners(c, h).iter().any(|&q| {
+                        along(q).is_some_and(|(_, l)| l.abs() < Car::WIDTH / 2.0 + CLEARANCE)
+                    }));
+            if in_way {
                 stop_vehicle = stop_vehicle.min(ramp(d, 7.5, 15.0, 30.0));
             }
         }
@@ -207,6 +241,14 @@ impl Expert {
             stop_vehicle,
         }
     }
+}
+
+/// The corners of a vehicle at `c` heading `h`.
+fn corners(c: [f64; 2], h: f64) -> [[f64; 2]; 4] {
+    let (s, co) = h.sin_cos();
+    let (a, b) = (VEHICLE_SIZE[0] / 2.0, VEHICLE_SIZE[1] / 2.0);
+    [(a, b), (a, -b), (-a, b), (-a, -b)]
+        .map(|(x, y)| [c[0] + co * x - s * y, c[1] + s * x + co * y])
 }
 
 /// 0 within `stop`, `d / scale` within `slow`, 1 beyond.
@@ -483,6 +525,49 @@ mod tests {
         let log = drive(&mut ep, 40.0);
         assert!(!ep.measurements.collided());
         assert!(log.iter().any(|(v, d)| *v < 0.05 && d.stop_vehicle == 0.0));
+    }
+
+    #[test]
+    fn the_expert_waits_behind_a_leader_stopped_while_turning_off_across_its_route() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let statics = buildings(&town);
+        // A lane into a 4-way junction: one connector left, one straight.
+        let (lane, left, straight) = (0..town.lanes.len())
+            .find_map(|l| {
+                let next = &town.lanes[l].next;
+                let of = |t: Turn| next.iter().copied().find(|&c| town.connectors[c].turn == t);
+                (town.lanes[l].piece.length() > 60.0)
+                    .then_some(())
+                    .and(of(Turn::Left).zip(of(Turn::Straight)))
+                    .map(|(a, b)| (l, a, b))
+            })
+            .unwrap();
+        let to = town.connectors[straight].to;
+        let len = town.lanes[lane].piece.length();
+        let route = plan(&town, lane, len - 40.0, to, 30.0).unwrap();
+        let mut ep = Episode::new(&town, route, 0, 0, 4, &statics);
+        // Stopped 7.5 m into its left turn: its centre is off our line by
+        // more than the lane's half, its tail still across it.
+        let (c, _) = town.connectors[left].piece.at(7.5);
+        let (s, lat) = town.connectors[straight].piece.project(c);
+        assert!(lat.abs() > 2.0 && s > 0.0, "off our line: {lat}");
+        ep.traffic.vehicles.push(Vehicle {
+            place: Place {
+                on: On::Connector(left),
+                s: 7.5,
+            },
+            next: left,
+            speed: 0.0,
+            desired: 0.0,
+            colour: [0, 0, 0],
+        });
+        // Whatever the light says, the car never reaches it.
+        let log = drive(&mut ep, 60.0);
+        assert!(!ep.measurements.collided(), "{:?}", ep.measurements);
+        assert!(
+            log.iter().any(|(v, d)| *v < 0.05 && d.stop_vehicle == 0.0),
+            "it stopped for the leader"
+        );
     }
 
     #[test]

@@ -2,8 +2,9 @@
 //! expert without noise, and what happened on them.
 //!
 //! Owns [`Survey`] (the counts: routes, goals reached, timeouts, routes
-//! with a collision by kind, red lights crossed, distance and time driven)
-//! and [`survey`], which drives them. Routes are drawn as data collection
+//! with a collision by kind, red lights crossed, distance and time driven,
+//! and each route that failed, by what and where: [`Failure`]) and
+//! [`survey`], which drives them. Routes are drawn as data collection
 //! draws them (at least 150 m), each with NoCrash's timeout (the route at
 //! 5 km/h plus 20 s) and its own traffic, all from the seed; the ego car
 //! steps at 10 Hz and nothing is rendered. The verdict the issue asks for
@@ -17,8 +18,22 @@ use crate::world::render::buildings;
 use crate::world::town::{Town, TownError, TownId};
 use crate::world::traffic::Density;
 
+/// A route that did not reach its goal cleanly.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Failure {
+    /// The route's number in the survey (0-based).
+    pub route: usize,
+    /// `timeout`, `vehicle`, `pedestrian`, `other` (a collision's kind) or
+    /// `red light`: the first that happened.
+    pub what: &'static str,
+    /// Where the car was then, m.
+    pub at: [f64; 2],
+    /// When, s.
+    pub time: f64,
+}
+
 /// What happened on a survey's routes.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Survey {
     /// Routes driven.
     pub routes: usize,
@@ -38,6 +53,13 @@ pub struct Survey {
     pub km: f64,
     /// Simulated time, h.
     pub hours: f64,
+    /// Routes on which the car put a wheel off the road (onto a
+    /// sidewalk or verge).
+    pub offroad_routes: usize,
+    /// Its greatest share off the road, 0–1, any route.
+    pub offroad_max: f64,
+    /// The routes that failed, in order.
+    pub failures: Vec<Failure>,
 }
 
 /// The shortest route surveyed, m.
@@ -70,13 +92,43 @@ pub fn survey(
             &statics,
         );
         let mut driven = 0.0;
+        let mut failure = None;
+        let mut offroad: f64 = 0.0;
         while !ep.at_goal() && ep.time < timeout && !ep.measurements.collided() {
             let d = Expert.decide(&ep);
             let before = [ep.ego.pose.x, ep.ego.pose.y];
+            let red = ep.measurements.red_lights;
             ep.step(&d.control, 0.1);
             driven += (ep.ego.pose.x - before[0]).hypot(ep.ego.pose.y - before[1]);
+            offroad = offroad.max(ep.measurements.intersection_offroad);
+            if ep.measurements.red_lights > red && failure.is_none() {
+                failure = Some(Failure {
+                    route: k,
+                    what: "red light",
+                    at: [ep.ego.pose.x, ep.ego.pose.y],
+                    time: ep.time,
+                });
+            }
         }
         let m = ep.measurements;
+        let what = if m.collision_vehicles > 0.0 {
+            Some("vehicle")
+        } else if m.collision_pedestrians > 0.0 {
+            Some("pedestrian")
+        } else if m.collision_other > 0.0 {
+            Some("other")
+        } else {
+            None
+        };
+        let end = what
+            .or((!ep.at_goal()).then_some("timeout"))
+            .map(|what| Failure {
+                route: k,
+                what,
+                at: [ep.ego.pose.x, ep.ego.pose.y],
+                time: ep.time,
+            });
+        s.failures.extend(failure.or(end));
         s.routes += 1;
         s.goals += usize::from(ep.at_goal());
         s.timeouts += usize::from(!ep.at_goal() && !m.collided());
@@ -84,6 +136,8 @@ pub fn survey(
         s.pedestrian_collisions += usize::from(m.collision_pedestrians > 0.0);
         s.other_collisions += usize::from(m.collision_other > 0.0);
         s.red_lights += m.red_lights;
+        s.offroad_routes += usize::from(offroad > 0.0);
+        s.offroad_max = s.offroad_max.max(offroad);
         s.km += driven / 1000.0;
         s.hours += ep.time / 3600.0;
     }
@@ -113,6 +167,8 @@ mod tests {
                 "{town:?} {density:?}: {s:?}"
             );
             assert_eq!(s.goals, 3, "{town:?} {density:?}: {s:?}");
+            assert_eq!(s.offroad_routes, 0, "kept to the road: {s:?}");
+            assert!(s.failures.is_empty(), "{s:?}");
             assert!(s.km > 0.4);
         }
     }

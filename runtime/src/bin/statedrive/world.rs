@@ -335,26 +335,33 @@ fn survey(args: SurveyArgs) -> Result<()> {
     use statedrive::world::survey::survey;
     if !args.json {
         println!(
-            "| town | density | routes | goals | timeouts | collisions (vehicle / pedestrian / other) | red lights | km | hours |"
+            "| town | density | routes | goals | timeouts | collisions (vehicle / pedestrian / other) | red lights | routes off the road | km | hours |"
         );
-        println!("|---|---|---|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|---|---|---|");
     }
+    let mut failed = Vec::new();
     for town in TownId::ALL {
         for density in Density::ALL {
             let s = survey(town, density, args.routes as usize, args.seed)?;
             if args.json {
+                let failures: Vec<_> = s
+                    .failures
+                    .iter()
+                    .map(|f| json!({"route": f.route, "what": f.what, "x": f.at[0], "y": f.at[1], "time": f.time}))
+                    .collect();
                 println!(
                     "{}",
                     json!({
                         "town": town.name(), "density": density.name(), "routes": s.routes, "goals": s.goals,
                         "timeouts": s.timeouts, "vehicle_collisions": s.vehicle_collisions,
                         "pedestrian_collisions": s.pedestrian_collisions, "other_collisions": s.other_collisions,
-                        "red_lights": s.red_lights, "km": s.km, "hours": s.hours,
+                        "red_lights": s.red_lights, "offroad_routes": s.offroad_routes,
+                        "offroad_max": s.offroad_max, "km": s.km, "hours": s.hours, "failures": failures,
                     })
                 );
             } else {
                 println!(
-                    "| {} | {} | {} | {} | {} | {} / {} / {} | {} | {:.1} | {:.2} |",
+                    "| {} | {} | {} | {} | {} | {} / {} / {} | {} | {} | {:.1} | {:.2} |",
                     town.name(),
                     density.name(),
                     s.routes,
@@ -364,10 +371,27 @@ fn survey(args: SurveyArgs) -> Result<()> {
                     s.pedestrian_collisions,
                     s.other_collisions,
                     s.red_lights,
+                    s.offroad_routes,
                     s.km,
                     s.hours
                 );
+                failed.extend(s.failures.iter().map(|f| (town, density, *f)));
             }
+        }
+    }
+    if !failed.is_empty() {
+        println!("\nRoutes that did not reach their goal cleanly:");
+        for (town, density, f) in failed {
+            println!(
+                "- {} {} route {}: {} at ({:.1}, {:.1}) m, {:.1} s",
+                town.name(),
+                density.name(),
+                f.route,
+                f.what,
+                f.at[0],
+                f.at[1],
+                f.time
+            );
         }
     }
     Ok(())
