@@ -271,3 +271,65 @@ fn survey_prints_one_line_per_town_and_density_and_the_expert_neither_collides_n
         }
     }
 }
+
+fn replay(episode: &Path, out: &Path) -> std::process::Output {
+    statedrive()
+        .args(["replay", "--bundle"])
+        .arg(support::bundle())
+        .arg("--episode")
+        .arg(episode)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
+/// The policy's raw steer per frame of a replay.
+fn raw_steer(out: &Path) -> Vec<f64> {
+    std::fs::read_to_string(out.join("telemetry.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v["raw"]["steer"].as_f64()
+        })
+        .collect()
+}
+
+#[test]
+fn a_compact_episode_replays_as_its_full_frames_do_without_a_second_crop() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (full, compact) = (tmp.path().join("full"), tmp.path().join("compact"));
+    collect(&full, &[]);
+    collect(&compact, &["--compact"]);
+    let (a, b) = (
+        tmp.path().join("replay-full"),
+        tmp.path().join("replay-compact"),
+    );
+    for (ep, out) in [(&full, &a), (&compact, &b)] {
+        let o = replay(&ep.join("episode_00000"), out);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    // The compact frames are the full ones through the same preprocessing,
+    // rounded to bytes: the policy sees the same picture (a second crop
+    // would show it a strip of the road's middle, and steer otherwise).
+    let (sa, sb) = (raw_steer(&a), raw_steer(&b));
+    assert!(!sa.is_empty() && sa.len() == sb.len(), "{sa:?} {sb:?}");
+    for (x, y) in sa.iter().zip(&sb) {
+        assert!((x - y).abs() < 2e-3, "full {x} vs compact {y}");
+    }
+    // Frames that are not the model's size in a compact episode are refused.
+    let ep = compact.join("episode_00001");
+    std::fs::copy(
+        full.join("episode_00001/CentralRGB_00000.png"),
+        ep.join("CentralRGB_00000.png"),
+    )
+    .unwrap();
+    let o = replay(&ep, &tmp.path().join("replay-bad"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("CentralRGB_00000.png: 800x600, but metadata.json says compact"),
+        "{err}"
+    );
+}

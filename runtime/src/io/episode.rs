@@ -3,7 +3,8 @@
 //!
 //! Owns reading an episode folder (`CentralRGB_XXXXX.png`,
 //! `measurements_XXXXX.json` numbered from 00000 without gaps, optional
-//! `metadata.json` with `fps` in 0.1–1000), with the exporter's rules
+//! `metadata.json` with `fps` in 0.1–1000 and `compact`, true for frames
+//! already preprocessed to 200 × 88), with the exporter's rules
 //! (`statedrive_export.episode`): `playerMeasurements.forwardSpeed` in m/s
 //! within ±100, missing means 0; `directions` an integer 2–5 (0 reads as
 //! follow lane); steer in [−1, 1], throttle and brake in [0, 1]; `stop_*`
@@ -63,6 +64,10 @@ pub struct Episode {
     pub root: PathBuf,
     /// Frames per second (metadata `fps`, default 10).
     pub fps: f64,
+    /// Whether the frames are the compact form (metadata `compact`, default
+    /// false): already cropped and resized to the model's 200 × 88 by the
+    /// bundle's preprocessing, so that only the scale is left to apply.
+    pub compact: bool,
     /// Every frame, in order.
     pub frames: Vec<EpisodeFrame>,
 }
@@ -164,7 +169,7 @@ impl Episode {
             });
         };
         let meta = root.join("metadata.json");
-        let fps = if meta.exists() {
+        let (fps, compact) = if meta.exists() {
             let v = read_json(&meta)?;
             if !v.is_object() {
                 return Err(EpisodeError::Field {
@@ -176,9 +181,19 @@ impl Episode {
                 *crate::io::camera::FPS_RANGE.start(),
                 *crate::io::camera::FPS_RANGE.end(),
             );
-            ranged(&v, "fps", &meta, Some(10.0), (lo, hi))?
+            let compact = match v.get("compact") {
+                None => false,
+                Some(Value::Bool(b)) => *b,
+                Some(other) => {
+                    return Err(EpisodeError::Field {
+                        path: meta,
+                        problem: format!("field 'compact' is {other}, not true or false"),
+                    });
+                }
+            };
+            (ranged(&v, "fps", &meta, Some(10.0), (lo, hi))?, compact)
         } else {
-            10.0
+            (10.0, false)
         };
         let mut frames = Vec::with_capacity(last + 1);
         for i in 0..=last {
@@ -243,6 +258,11 @@ impl Episode {
                 directions: code,
             });
         }
-        Ok(Episode { root, fps, frames })
+        Ok(Episode {
+            root,
+            fps,
+            compact,
+            frames,
+        })
     }
 }

@@ -120,6 +120,19 @@ impl PreprocessingSpec {
             dtype: "float32".into(),
         }
     }
+
+    /// The same preprocessing for frames it has already been applied to
+    /// (the compact form: cropped and resized to the model's size): the
+    /// whole frame, an identity resize, and only the scale left to apply.
+    pub fn applied(&self) -> PreprocessingSpec {
+        let side = |v: usize| u32::try_from(v).unwrap_or(0);
+        let (w, h) = (side(self.resize.width), side(self.resize.height));
+        PreprocessingSpec {
+            reference_size: [w, h],
+            crop_box: [0, 0, w, h],
+            ..self.clone()
+        }
+    }
 }
 
 /// The state token's description.

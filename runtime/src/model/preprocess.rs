@@ -322,6 +322,30 @@ mod tests {
     }
 
     #[test]
+    fn an_applied_spec_only_scales_a_compact_frame() {
+        let spec = PreprocessingSpec::carla100().applied();
+        let mut p = Preprocessor::new(&spec, IMAGE_WIDTH, IMAGE_HEIGHT).unwrap();
+        assert_eq!(p.crop_box(), [0, 0, IMAGE_WIDTH, IMAGE_HEIGHT]);
+        let rgb: Vec<u8> = (0..IMAGE_LEN).map(|i| (i * 7 % 251) as u8).collect();
+        let mut out = vec![0.0; IMAGE_LEN];
+        p.run(
+            Frame {
+                width: IMAGE_WIDTH,
+                height: IMAGE_HEIGHT,
+                rgb: &rgb,
+            },
+            &mut out,
+        )
+        .unwrap();
+        for c in 0..3 {
+            for i in 0..IMAGE_HEIGHT * IMAGE_WIDTH {
+                let want = f32::from(rgb[i * 3 + c]) * spec.scale;
+                assert_eq!(out[c * IMAGE_HEIGHT * IMAGE_WIDTH + i], want, "({c},{i})");
+            }
+        }
+    }
+
+    #[test]
     fn wrong_frames_are_errors_not_panics() {
         let mut p = Preprocessor::new(&spec([0, 90, 800, 485]), 800, 600).unwrap();
         let mut out = vec![0.0; IMAGE_LEN];

@@ -194,6 +194,21 @@ impl TractPolicy {
         Ok((bundle, policy))
     }
 
+    /// [`TractPolicy::load`] for frames the bundle's preprocessing has
+    /// already been applied to (the compact form of an episode: the
+    /// model's 200 × 88, only the scale left to apply).
+    pub fn load_applied(dir: impl AsRef<Path>) -> Result<(Bundle, TractPolicy), LoadError> {
+        let bundle = Bundle::open(dir)?;
+        let plans = bundle.plan()?;
+        let policy = TractPolicy::new(
+            &plans,
+            &bundle.manifest().preprocessing.applied(),
+            IMAGE_WIDTH,
+            IMAGE_HEIGHT,
+        )?;
+        Ok((bundle, policy))
+    }
+
     /// Spawn every part's state and allocate every buffer, for frames of
     /// `camera_width × camera_height`.
     pub fn new(

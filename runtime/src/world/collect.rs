@@ -13,7 +13,9 @@
 //!   `SegRight_`; in the **compact** form the RGB frames are instead
 //!   already cropped and resized to 200 × 88 by the runtime's own
 //!   preprocessing (`model::preprocess`, crop `[0, 90, 800, 485]` of 800 ×
-//!   600, area resize), rounded to 8 bits, and no segmentation is written;
+//!   600, area resize), rounded to 8 bits, and the segmentation is 200 ×
+//!   88 too, each pixel the tag at the centre of the crop's area it
+//!   covers (tags cannot be averaged);
 //! - `measurements_XXXXX.json`: CARLA 0.8's measurements as the collector
 //!   writes them (`MessageToDict`'s camelCase for the protobuf part,
 //!   `frameNumber`, `gameTimestamp` in ms, `playerMeasurements` with its
@@ -141,7 +143,7 @@ impl Outcome {
         match self {
             Outcome::Goal => "goal",
             Outcome::Timeout => "timeout",
-            Outcome::Frames => "frames",
+            Outcome::Frames => "frame_limit",
         }
     }
 }
@@ -414,6 +416,27 @@ fn write_frame(
                 }
             }
             write_png(&rgb_path, IMAGE_WIDTH as u32, IMAGE_HEIGHT as u32, &small)?;
+            // Tags cannot be averaged: each output pixel takes the tag at
+            // the centre of the crop's area it covers.
+            let [left, top, right, bottom] = pre.crop_box();
+            let (cw, ch) = (right - left, bottom - top);
+            let mut seg = vec![0u8; 3 * plane];
+            for i in 0..IMAGE_HEIGHT {
+                let y = top + (2 * i + 1) * ch / (2 * IMAGE_HEIGHT);
+                for j in 0..IMAGE_WIDTH {
+                    let x = left + (2 * j + 1) * cw / (2 * IMAGE_WIDTH);
+                    let src = y * f.width as usize + x;
+                    let k = 3 * (i * IMAGE_WIDTH + j);
+                    seg[k] = f.class[src];
+                    seg[k + 1] = f.light[src];
+                }
+            }
+            write_png(
+                &dir.join(format!("{}_{frame:05}.png", cam.seg)),
+                IMAGE_WIDTH as u32,
+                IMAGE_HEIGHT as u32,
+                &seg,
+            )?;
             continue;
         }
         write_png(&rgb_path, f.width, f.height, &f.rgb)?;
@@ -647,7 +670,6 @@ mod tests {
             .unwrap()
             .to_rgb8();
         assert_eq!(small.dimensions(), (200, 88));
-        assert!(!dir.join("SegCentral_00000.png").exists());
         // Rendered again at full size and preprocessed, the same to within
         // rounding.
         let mut full = Collector::new(Options {
@@ -680,5 +702,20 @@ mod tests {
                 );
             }
         }
+        // The segmentation: the full one's tag and light at the centre of
+        // each output pixel's area of the crop [0, 90, 800, 485].
+        let seg = image::open(dir.join("SegCentral_00000.png"))
+            .unwrap()
+            .to_rgb8();
+        let big_seg = image::open(tmp.path().join("full/episode_00000/SegCentral_00000.png"))
+            .unwrap()
+            .to_rgb8();
+        assert_eq!(seg.dimensions(), (200, 88));
+        for (i, j) in [(0, 0), (43, 100), (87, 199), (60, 13)] {
+            let (x, y) = ((2 * j + 1) * 800 / 400, 90 + (2 * i + 1) * 395 / 176);
+            assert_eq!(seg.get_pixel(j, i), big_seg.get_pixel(x, y), "({i}, {j})");
+        }
+        let tags: std::collections::BTreeSet<u8> = seg.pixels().map(|p| p[0]).collect();
+        assert!(tags.len() >= 4, "road, lines, sidewalk, sky...: {tags:?}");
     }
 }

@@ -82,7 +82,26 @@ pub fn run(a: ReplayArgs) -> Result<()> {
     let episode = Episode::open(&a.episode)?;
     let first = RgbImage::load(&episode.frames[0].image)?;
     let (w, h) = (first.width, first.height);
-    let (_bundle, policy) = TractPolicy::load(&a.bundle, w, h)?;
+    let (_bundle, policy) = if episode.compact {
+        // The compact form: frames already cropped and resized by the
+        // bundle's preprocessing; cropping them again would feed the model
+        // a strip of a strip.
+        let model = (
+            statedrive::model::contract::IMAGE_WIDTH,
+            statedrive::model::contract::IMAGE_HEIGHT,
+        );
+        if (w, h) != model {
+            anyhow::bail!(
+                "{}: {w}x{h}, but metadata.json says compact (frames of {}x{})",
+                episode.frames[0].image.display(),
+                model.0,
+                model.1
+            );
+        }
+        TractPolicy::load_applied(&a.bundle)?
+    } else {
+        TractPolicy::load(&a.bundle, w, h)?
+    };
     // All or nothing: written in a temporary sibling, put in place at the end.
     let out = OutputDir::create(&a.out, &OUTPUTS)?;
     let dir = out.path().to_path_buf();
