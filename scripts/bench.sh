@@ -17,8 +17,11 @@ rounds=${ROUNDS:-3}
 
 venv=$(scripts/setup-python.sh)
 export STATEDRIVE_EXPORT=$venv/bin/statedrive-export
-cargo build --release --quiet -p statedrive
+# With the world, which renders the input frame (statedrive-export synth);
+# the policy's path is the vehicle binary's.
+cargo build --release --quiet -p statedrive --features world
 statedrive=$CARGO_TARGET_DIR/release/statedrive
+export STATEDRIVE_BIN=$statedrive
 
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT

@@ -3,9 +3,10 @@
 # replay it through the vehicle runtime (CAN RX path, control core, guard,
 # CAN TX path into a candump log: the file backend), show the summary.
 #
-# Outputs go to $OUT (default ./out): bundle/ (seed 0), episode/ (a
-# generated 800x600 CARLA100-format drive of $FRAMES frames, default 200),
-# replay/ (can.log, telemetry.jsonl, summary.txt).
+# Outputs go to $OUT (default ./out): bundle/ (seed 0), episode/ (a drive
+# of $FRAMES frames, default 200, in the driving world: Town01, ClearNoon,
+# regular traffic, the expert at the wheel, written as a CARLA100 episode
+# at 800x600), replay/ (can.log, telemetry.jsonl, summary.txt).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -16,12 +17,13 @@ frames=${FRAMES:-200}
 
 venv=$(scripts/setup-python.sh)
 export PATH=$venv/bin:$PATH
-echo "== building the runtime (cargo build --release)"
-cargo build --release --quiet -p statedrive
+echo "== building the runtime (cargo build --release, with the driving world)"
+cargo build --release --quiet -p statedrive --features world
 statedrive=$CARGO_TARGET_DIR/release/statedrive
+export STATEDRIVE_BIN=$statedrive
 
 mkdir -p "$out"
-echo "== making a bundle and a drive"
+echo "== making a bundle, and a drive in the world (statedrive-export synth)"
 statedrive-export init --seed 0 --out "$out/bundle"
 rm -rf "$out/episode" "$out/replay"
 statedrive-export synth --out "$out/episode" --frames "$frames" --seed 0

@@ -22,15 +22,22 @@ venv=$(scripts/setup-python.sh)
 export STATEDRIVE_EXPORT=$venv/bin/statedrive-export
 export STATEDRIVE_PYTHON=$venv/bin/python
 
-echo "== building the runtime (cargo build --release: the vehicle binary, default features)"
-cargo build --release -p statedrive
-export STATEDRIVE_BIN=$CARGO_TARGET_DIR/release/statedrive
+# The features every suite below uses, so that cargo test reuses this build;
+# the training side's tests drive the world through this binary (synth).
+features=statedrive/exporter-tests,statedrive/sim,statedrive/world
+echo "== building the runtime (cargo build --release, with the simulator and the world: the training side's tests use it)"
+cargo build --release --workspace --features "$features"
+# A copy, so that the later builds with other features (the bench's, the
+# HIL's) do not replace the binary the exporter's synth calls.
+mkdir -p "$cache/bin"
+cp "$CARGO_TARGET_DIR/release/statedrive" "$cache/bin/statedrive"
+export STATEDRIVE_BIN=$cache/bin/statedrive
 
 echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 "$venv/bin/python" -m pytest -q export/tests tests
 
 echo "== vehicle side: cargo test (workspace, release, with the exporter tests, the simulator and the world)"
-cargo test --release --workspace --features statedrive/exporter-tests,statedrive/sim,statedrive/world
+cargo test --release --workspace --features "$features"
 
 echo "== latency benchmark, tiny (scripts/bench.sh with 5 frames, 1 round, no criterion: the full one is a command, not a CI step)"
 FRAMES=5 ROUNDS=1 NO_CRITERION=1 scripts/bench.sh

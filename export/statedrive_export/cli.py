@@ -272,7 +272,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     _check_out(args.out, "--out")
     n = synthesize(args.out, args.frames, args.seed)
-    print(f"episode {args.out}: {n} frames, seed {args.seed}")
+    print(f"episode {args.out}: {n} frames, seed {args.seed} (Town01, ClearNoon, regular traffic)")
     return 0
 
 
@@ -372,7 +372,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--warmup", type=_int_in(*WARMUP), default=50, help=f"{WARMUP[0]}..{WARMUP[1]}")
     s.set_defaults(func=cmd_bench)
 
-    s = command("synth", "write a generated CARLA100-format episode")
+    s = command("synth", "write one generated CARLA100 episode: the world's Town01, ClearNoon, regular traffic, the expert")
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--frames", type=_int_in(1, MAX_FRAMES), required=True, help=f"1..{MAX_FRAMES}")
     s.add_argument("--seed", type=seed, default=0, help=f"0..{MAX_SEED}")
