@@ -1,9 +1,10 @@
 //! Criterion benches of the world, per tick, for CARLA100's 800 × 600
 //! central camera: the ground and sky alone, and a whole frame (ground,
 //! sky, buildings, rain) driving along Town01's bottom road in a clear and
-//! a rainy weather; and a whole tick of data collection in
-//! dense traffic. The tick budget is 10 ms (≥ 100 ticks/s on one core, for
-//! stepping and the whole render).
+//! a rainy weather; and 100 ticks of data collection in dense traffic,
+//! with the render and without it (what the agents cost). The tick budget
+//! is 10 ms (≥ 100 ticks/s on one core, for stepping and the whole
+//! render); criterion prints the ticks' rate.
 // Test code: a failed unwrap is a failed test (the library denies them).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -53,10 +54,16 @@ fn frame(c: &mut Criterion) {
 /// A whole tick of data collection, as `world collect` runs it: the
 /// expert decides, the ego car and the dense traffic step, and the central
 /// camera renders everything (buildings, lights, vehicles, pedestrians).
+/// Each iteration drives the same 100 ticks (10 s) from one state, 20 s
+/// into a route, so that every sample is the same work (stepping one
+/// episode on across samples measured wherever the car happened to be);
+/// criterion reports the rate in ticks per second.
 fn tick(c: &mut Criterion) {
+    use criterion::{BatchSize, Throughput};
     use statedrive::world::episode::{Episode, plan};
     use statedrive::world::expert::Expert;
     use statedrive::world::traffic::Density;
+    const TICKS: u64 = 100;
     let town = Town::build(TownId::Town01, 1).unwrap();
     let statics = buildings(&town);
     let cam = Camera::carla100_central();
@@ -64,22 +71,49 @@ fn tick(c: &mut Criterion) {
     let mut f = Frame::new(&cam);
     let (vehicles, pedestrians) = Density::Dense.counts(TownId::Town01);
     let route = plan(&town, 0, 5.0, 30, 20.0).unwrap();
-    let mut ep = Episode::new(&town, route, vehicles, pedestrians, 1, &statics);
-    c.bench_function("world/tick_dense_800x600", |b| {
-        b.iter(|| {
-            let d = Expert.decide(&ep);
-            ep.step(&d.control, 0.1);
-            let pose = ep.ego.pose;
-            r.render(
-                &town,
-                &pose,
-                &[&statics, ep.traffic.lights.solids(), ep.traffic.solids()],
-                ep.tick,
-                &mut f,
-            );
-            black_box(&f);
-        })
+    let mut start = Episode::new(&town, route, vehicles, pedestrians, 1, &statics);
+    for _ in 0..200 {
+        let d = Expert.decide(&start);
+        start.step(&d.control, 0.1);
+    }
+    let mut g = c.benchmark_group("world");
+    g.sample_size(10).throughput(Throughput::Elements(TICKS));
+    g.bench_function("ticks_dense_800x600", |b| {
+        b.iter_batched(
+            || start.clone(),
+            |mut ep| {
+                for _ in 0..TICKS {
+                    let d = Expert.decide(&ep);
+                    ep.step(&d.control, 0.1);
+                    r.render(
+                        &town,
+                        &ep.ego.pose,
+                        &[&statics, ep.traffic.lights.solids(), ep.traffic.solids()],
+                        ep.tick,
+                        &mut f,
+                    );
+                    black_box(&f);
+                }
+                ep
+            },
+            BatchSize::LargeInput,
+        )
     });
+    // The same ticks without the camera: what the world's agents cost.
+    g.bench_function("ticks_dense_no_render", |b| {
+        b.iter_batched(
+            || start.clone(),
+            |mut ep| {
+                for _ in 0..TICKS {
+                    let d = Expert.decide(&ep);
+                    ep.step(&d.control, 0.1);
+                }
+                ep
+            },
+            BatchSize::LargeInput,
+        )
+    });
+    g.finish();
 }
 
 criterion_group!(benches, frame, tick);

@@ -8,16 +8,19 @@
 //! pedestrian, a pole, a light's head or lamp) and [`Palette`] (each town's
 //! colours). A frame is drawn in three passes:
 //!
-//! 1. **ground and sky**: every pixel below the horizon looks up the
-//!    surface its ground point lies on (one transform, one lookup), lit by
-//!    the weather's sun and sky, textured by a hash of its map cell, hazed
-//!    by distance, and on wet roads mixed with the mirrored sky; pixels
-//!    above it get the sky's gradient and clouds;
-//! 2. **solids**: each box near enough and in view has its faces toward the
-//!    camera clipped to the near plane, projected, and filled span by span
-//!    with a depth test (the depth of a planar face is exact at every
-//!    pixel centre: `1 / z` is affine in the image); faces are lit by the
-//!    sun by their normal, lamps glow;
+//! 1. **solids**, nearest first, on an empty depth buffer: each box near
+//!    enough and in view has its faces toward the camera clipped to the
+//!    near plane, projected, and filled span by span with a depth test (the
+//!    depth of a planar face is exact at every pixel centre: `1 / z` is
+//!    affine in the image); faces are lit by the sun by their normal, lamps
+//!    glow;
+//! 2. **sky and ground**, where no solid was drawn (every solid stands on
+//!    the ground, so a solid on a ray is always nearer than the ground the
+//!    ray meets): every pixel below the horizon looks up the surface its
+//!    ground point lies on (one transform, one lookup), lit by the
+//!    weather's sun and sky, textured by a hash of its map cell, hazed by
+//!    distance, and on wet roads mixed with the mirrored sky; pixels above
+//!    it get the sky's gradient and clouds;
 //! 3. **rain**: streaks drawn on the colour image only, as CARLA's
 //!    segmentation has no rain.
 //!
@@ -182,6 +185,9 @@ pub struct Frame {
     inv_depth: Vec<f32>,
     /// Scratch: the solids in view, nearest first.
     order: Vec<(f32, u32, u32)>,
+    /// Per row, the columns `[first, last]` solids were drawn in
+    /// (`first > last`: none); outside them sky and ground skip the test.
+    covered: Vec<(u32, u32)>,
 }
 
 impl PartialEq for Frame {
@@ -207,6 +213,7 @@ impl Frame {
             light: vec![0; n],
             inv_depth: vec![0.0; n],
             order: Vec::with_capacity(SOLIDS_PER_FRAME),
+            covered: vec![(u32::MAX, 0); camera.height as usize],
         }
     }
 
@@ -456,8 +463,13 @@ impl Renderer {
         if frame.width != self.camera.width || frame.height != self.camera.height {
             return;
         }
-        self.sky(pose, frame);
-        self.ground(town, pose, frame);
+        // Solids first, on an empty depth buffer: every solid stands on
+        // the ground (its boxes start at z >= 0), so along a ray that
+        // meets the ground any solid it meets is nearer. Sky and ground
+        // then fill only the pixels no solid covered, and pay no map
+        // lookup under a building.
+        frame.inv_depth.fill(0.0);
+        frame.covered.fill((u32::MAX, 0));
         let to_world = self.camera.to_world(pose);
         let to_cam = to_world.inverse();
         let eye = to_world * nalgebra::Point3::origin();
@@ -481,6 +493,8 @@ impl Renderer {
             }
         }
         frame.order = order;
+        self.sky(pose, frame);
+        self.ground(town, pose, frame);
         self.rain(tick, frame);
     }
 
@@ -491,17 +505,37 @@ impl Renderer {
         // take the azimuth round the turn, negative offsets included.
         let yaw_bin = (pose.yaw / std::f64::consts::TAU * AZ_BINS as f64).round() as i64 as u32;
         let mask = AZ_BINS as u32 - 1;
-        let rows = frame.rgb[..3 * w * self.first_ground_row].chunks_exact_mut(3 * w);
-        for (j, line) in rows.enumerate() {
+        for j in 0..self.first_ground_row {
             let pano = &l.sky[j * AZ_BINS..(j + 1) * AZ_BINS];
-            for (px, &cb) in line.chunks_exact_mut(3).zip(&self.col_bins) {
-                px.copy_from_slice(&pano[(yaw_bin.wrapping_add(cb as u32) & mask) as usize]);
+            let line = j * w..(j + 1) * w;
+            let rgb = &mut frame.rgb[3 * line.start..3 * line.end];
+            let (first, last) = frame.covered[j];
+            let (a, b) = if first <= last {
+                (first as usize, last as usize + 1)
+            } else {
+                (w, w)
+            };
+            // Outside the covered columns no test; inside, only where no
+            // solid was drawn.
+            for i in (0..a).chain(b..w) {
+                let cb = self.col_bins[i];
+                rgb[3 * i..3 * i + 3]
+                    .copy_from_slice(&pano[(yaw_bin.wrapping_add(cb as u32) & mask) as usize]);
             }
+            for i in a..b {
+                if frame.inv_depth[line.start + i] == 0.0 {
+                    let cb = self.col_bins[i];
+                    rgb[3 * i..3 * i + 3]
+                        .copy_from_slice(&pano[(yaw_bin.wrapping_add(cb as u32) & mask) as usize]);
+                    frame.class[line.start + i] = Class::None.id();
+                    frame.light[line.start + i] = LightState::NotALight as u8;
+                }
+            }
+            frame.class[line.start..line.start + a].fill(Class::None.id());
+            frame.class[line.start + b..line.end].fill(Class::None.id());
+            frame.light[line.start..line.start + a].fill(LightState::NotALight as u8);
+            frame.light[line.start + b..line.end].fill(LightState::NotALight as u8);
         }
-        let sky = 0..self.first_ground_row * w;
-        frame.class[sky.clone()].fill(Class::None.id());
-        frame.light[sky.clone()].fill(LightState::NotALight as u8);
-        frame.inv_depth[sky].fill(0.0);
     }
 
     fn ground(&self, town: &Town, pose: &Pose, frame: &mut Frame) {
@@ -521,8 +555,8 @@ impl Renderer {
             let dx = (c * row.step[0] - s * row.step[1]) * inv;
             let dy = (s * row.step[0] + c * row.step[1]) * inv;
             let line = j * w..(j + 1) * w;
-            let rgb = frame.rgb[3 * line.start..3 * line.end].chunks_exact_mut(3);
-            for (i, (px, class)) in rgb.zip(&mut frame.class[line.clone()]).enumerate() {
+            // The surface's colour and class at pixel i of the row.
+            let look = |i: usize| -> (&[u8; 3], u8) {
                 let (fx, fy) = (x0 + dx * i as f64, y0 + dy * i as f64);
                 let (surface, hash) = if fx >= 0.0 && fy >= 0.0 && fx < cols && fy < rows {
                     let (ci, ri) = (fx as usize, fy as usize);
@@ -536,11 +570,36 @@ impl Renderer {
                     (Surface::Void, 0)
                 };
                 let k = surface as usize;
-                px.copy_from_slice(&table[k * GRAIN_LEVELS + (hash as usize >> 4)]);
-                *class = classes[k];
+                (&table[k * GRAIN_LEVELS + (hash as usize >> 4)], classes[k])
+            };
+            let (first, last) = frame.covered[j];
+            let (a, b) = if first <= last {
+                (first as usize, (last as usize + 1).min(w))
+            } else {
+                (w, w)
+            };
+            let rgb = &mut frame.rgb[3 * line.start..3 * line.end];
+            let class = &mut frame.class[line.clone()];
+            // Outside the columns solids were drawn in: no test.
+            for i in (0..a).chain(b..w) {
+                let (px, c) = look(i);
+                rgb[3 * i..3 * i + 3].copy_from_slice(px);
+                class[i] = c;
             }
-            frame.light[line.clone()].fill(LightState::NotALight as u8);
-            frame.inv_depth[line].fill(row.inv_z);
+            let (light, depth) = (&mut frame.light[line.clone()], &mut frame.inv_depth[line]);
+            for i in a..b {
+                if depth[i] == 0.0 {
+                    let (px, c) = look(i);
+                    rgb[3 * i..3 * i + 3].copy_from_slice(px);
+                    class[i] = c;
+                    light[i] = LightState::NotALight as u8;
+                    depth[i] = row.inv_z;
+                }
+            }
+            for range in [0..a, b..w] {
+                light[range.clone()].fill(LightState::NotALight as u8);
+                depth[range].fill(row.inv_z);
+            }
         }
     }
 
@@ -734,6 +793,9 @@ impl Renderer {
                 0.0
             };
             let row = (j * w) as usize;
+            if let Some(c) = frame.covered.get_mut(j as usize) {
+                *c = (c.0.min(i0 as u32), c.1.max(i1 as u32));
+            }
             for i in i0..=i1 {
                 let inv = (inv0 + a * (i - i0) as f64) as f32;
                 let k = row + i as usize;
