@@ -78,41 +78,34 @@ fn tick(c: &mut Criterion) {
     }
     let mut g = c.benchmark_group("world");
     g.sample_size(10).throughput(Throughput::Elements(TICKS));
-    g.bench_function("ticks_dense_800x600", |b| {
-        b.iter_batched(
-            || start.clone(),
-            |mut ep| {
-                for _ in 0..TICKS {
-                    let d = Expert.decide(&ep);
-                    ep.step(&d.control, 0.1);
-                    r.render(
-                        &town,
-                        &ep.ego.pose,
-                        &[&statics, ep.traffic.lights.solids(), ep.traffic.solids()],
-                        ep.tick,
-                        &mut f,
-                    );
-                    black_box(&f);
-                }
-                ep
-            },
-            BatchSize::LargeInput,
-        )
-    });
-    // The same ticks without the camera: what the world's agents cost.
-    g.bench_function("ticks_dense_no_render", |b| {
-        b.iter_batched(
-            || start.clone(),
-            |mut ep| {
-                for _ in 0..TICKS {
-                    let d = Expert.decide(&ep);
-                    ep.step(&d.control, 0.1);
-                }
-                ep
-            },
-            BatchSize::LargeInput,
-        )
-    });
+    // With the camera, and without it (what the world's agents cost).
+    for (name, render) in [
+        ("ticks_dense_800x600", true),
+        ("ticks_dense_no_render", false),
+    ] {
+        g.bench_function(name, |b| {
+            b.iter_batched(
+                || start.clone(),
+                |mut ep| {
+                    for _ in 0..TICKS {
+                        let d = Expert.decide(&ep);
+                        ep.step(&d.control, 0.1);
+                        if render {
+                            let solids = [
+                                &statics[..],
+                                ep.traffic.lights.solids(),
+                                ep.traffic.solids(),
+                            ];
+                            r.render(&town, &ep.ego.pose, &solids, ep.tick, &mut f);
+                            black_box(&f);
+                        }
+                    }
+                    ep
+                },
+                BatchSize::LargeInput,
+            )
+        });
+    }
     g.finish();
 }
 
