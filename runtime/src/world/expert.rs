@@ -525,6 +525,10 @@ mod tests {
         let log = drive(&mut ep, 40.0);
         assert!(!ep.measurements.collided());
         assert!(log.iter().any(|(v, d)| *v < 0.05 && d.stop_vehicle == 0.0));
+        // The car ahead leaves: the car drives on.
+        ep.traffic.vehicles.clear();
+        drive(&mut ep, 10.0);
+        assert!(ep.ego.speed > 5.0, "drives on: {} m/s", ep.ego.speed);
     }
 
     #[test]
