@@ -307,13 +307,18 @@ impl<'t> Episode<'t> {
     /// the route takes a connector there, and the distance from the car's
     /// front to the stop line, m.
     pub fn light_ahead(&self) -> Option<(LightState, f64)> {
-        let (k, s) = self.place();
-        let On::Lane(l) = self.route.pieces[k] else {
+        let On::Lane(l) = self.route.pieces[self.progress] else {
             return None;
         };
         let state = self.traffic.lights.state(l, self.time)?;
-        let d = self.town.lanes[l].piece.length() - s - Car::LENGTH / 2.0;
-        Some((state, d))
+        Some((state, self.front_to_line(l)))
+    }
+
+    /// From the car's front to the end (the stop line) of lane `l`, m.
+    fn front_to_line(&self, l: usize) -> f64 {
+        let piece = &self.town.lanes[l].piece;
+        let (s, _) = piece.project([self.ego.pose.x, self.ego.pose.y]);
+        piece.length() - s - Car::LENGTH / 2.0
     }
 
     /// Advance by `dt` seconds with the car under `control`.
@@ -333,13 +338,9 @@ impl<'t> Episode<'t> {
         // the line, yielding, has not run the red that follows).
         if let (Some(l), Some((LightState::Red, d))) = (lane, before)
             && d > 0.0
+            && self.front_to_line(l) <= 0.0
         {
-            let (s, _) = self.town.lanes[l]
-                .piece
-                .project([self.ego.pose.x, self.ego.pose.y]);
-            if self.town.lanes[l].piece.length() - s - Car::LENGTH / 2.0 <= 0.0 {
-                self.measurements.red_lights += 1;
-            }
+            self.measurements.red_lights += 1;
         }
         let ego = self.ego_view();
         self.traffic.step(self.town, self.time, dt, &ego);
