@@ -2,7 +2,8 @@
 # Every test of statedrive, on a fresh machine or a warm one: the README's test command.
 #
 # Installs what the tests need (the Python environment, see setup-python.sh),
-# builds the runtime, then runs the training side's pytest suite, the
+# builds the runtime, then runs the training side's pytest suite and a tiny
+# training run end to end (scripts/train-tiny.sh), the
 # cross-checks of the CAN codec against cantools (tests/test_cantools.py),
 # the Rust workspace's tests, including those that call the exporter, and
 # the hardware-in-the-loop scenarios on vcan in a qemu guest (tests/hil/,
@@ -35,6 +36,9 @@ export STATEDRIVE_BIN=$cache/bin/statedrive
 
 echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 "$venv/bin/python" -m pytest -q export/tests tests
+
+echo "== training end to end, tiny (scripts/train-tiny.sh: world data, two epochs on 1 and 2 processes, export, check-bundle, replay)"
+OUT=$root/out/train-tiny scripts/train-tiny.sh
 
 echo "== vehicle side: cargo test (workspace, release, with the exporter tests, the simulator and the world)"
 cargo test --release --workspace --features "$features"

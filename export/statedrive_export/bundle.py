@@ -17,6 +17,14 @@ Layout::
     ccm.onnx                 ccm_input [1,4] (steer, throttle, brake, speed) -> next_speed [1,1]
     <command>/stage1.onnx    features [1,72,64], state [1,4] -> seq [1,73,64], stop [1,3], attention [1,72]
     <command>/stage2.onnx    seq [1,73,64] -> controls [1,3], attention [1,72]
+
+A single-stage model (``model.stages`` 1, the paper's ablation) keeps this
+layout and these I/O, so every runtime that loads a bundle runs it: its
+``stage1.onnx`` is the command stage's token embedding only (state token,
+projection, positional embedding), with a stop output that is zero (no stop
+intention: the model has none, and the guard's stop rule never fires on it)
+and a uniform attention; its ``stage2.onnx`` is the command stage's encoder
+and control head, whose attention is the model's one map.
 """
 
 from __future__ import annotations
@@ -104,13 +112,18 @@ def parts(cfg: ModelConfig) -> list[tuple[str, str, str | None]]:
 
 
 def part_module(agent: Agent, role: str, command: str | None) -> nn.Module:
-    """The torch module behind one part."""
+    """The torch module behind one part (single-stage models: see `model.SingleStage`)."""
     if role == "backbone":
         return agent.backbone
     if role == "ccm":
         return agent.ccm
     assert command is not None
-    return getattr(agent.branches[command], role)
+    branch = agent.branches[command]
+    if agent.cfg.stages == 1:
+        from .model import SingleStageCommand, SingleStageEmbedding
+
+        return (SingleStageEmbedding if role == "stage1" else SingleStageCommand)(branch.stage)
+    return getattr(branch, role)
 
 
 def sha256_file(path: Path) -> str:

@@ -12,6 +12,8 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export [--debug] COMMAND ...
     statedrive-export init --seed N --out DIR [--save-checkpoint PATH]
     statedrive-export export --checkpoint PATH --out DIR
+    statedrive-export train-ccm [--config FILE] --data PATH... --out FILE.pt
+    statedrive-export train [--config FILE] --data PATH... --out RUN [--resume] [--ccm FILE.pt] [--device auto|cpu|cuda]
     statedrive-export verify DIR
     statedrive-export reference --bundle DIR --image PNG --command NAME --state SPEED,STEER,THROTTLE,BRAKE
     statedrive-export reference --bundle DIR --requests FILE.jsonl
@@ -137,6 +139,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     from .errors import CheckpointError
 
     _check_out(args.out, "--out")
+    from .train import run_provenance
+
     agent = checkpoint.load(args.checkpoint)
     prov = {
         "source": "checkpoint",
@@ -144,8 +148,31 @@ def cmd_export(args: argparse.Namespace) -> int:
         "checkpoint_sha256": files.sha256(Path(args.checkpoint), checkpoint.LIMIT, CheckpointError),
         "versions": versions(),
     }
+    trained = run_provenance(Path(args.checkpoint))
+    if trained is not None:
+        prov["training"] = trained
     manifest = write_bundle(agent, args.out, prov)
     print(f"bundle {args.out}: {len(manifest['files'])} parts from {args.checkpoint}")
+    return 0
+
+
+def cmd_train_ccm(args: argparse.Namespace) -> int:
+    from .train import load_config, load_data, train_ccm
+
+    cfg = load_config(args.config)
+    _check_out(args.out, "--out")
+    _, report = train_ccm(cfg, load_data(cfg, args.data), args.out, log=lambda m: print(m, file=sys.stderr))
+    print(json.dumps(report, allow_nan=False))
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .train import load_config, train
+
+    cfg = load_config(args.config)
+    metrics = train(cfg, args.data, args.out, resume=args.resume, ccm_path=args.ccm, device=args.device)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(metrics, allow_nan=False))
     return 0
 
 
@@ -348,6 +375,23 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint", type=Path, required=True)
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(func=cmd_export)
+
+    def data_args(s: argparse.ArgumentParser) -> None:
+        s.add_argument("--config", type=Path, help="a TOML training config (default: the paper's recipe)")
+        s.add_argument("--data", type=Path, nargs="+", required=True, help="CARLA100 episode folders or HDF5 files, or folders of them")
+
+    s = command("train-ccm", "pretrain the command coherency module on measurements alone")
+    data_args(s)
+    s.add_argument("--out", type=Path, required=True, help="the CCM file to write")
+    s.set_defaults(func=cmd_train_ccm)
+
+    s = command("train", "train the agent (the paper's recipe or an ablation); torchrun runs it on many processes")
+    data_args(s)
+    s.add_argument("--out", type=Path, required=True, help="the run folder: checkpoints, metrics, plot, TensorBoard")
+    s.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    s.add_argument("--ccm", type=Path, help="a CCM from train-ccm (default: fit one first, into RUN/ccm.pt)")
+    s.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    s.set_defaults(func=cmd_train)
 
     s = command("verify", "check hashes, names, shapes, and onnxruntime against torch")
     s.add_argument("bundle", type=Path)

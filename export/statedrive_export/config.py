@@ -87,6 +87,7 @@ INT_RANGES: dict[str, tuple[int, int]] = {
     "head_hidden": (1, 1024),
     "ccm_hidden": (1, 1024),
     "ccm_layers": (2, 16),
+    "stages": (1, 2),
 }
 CONV_RANGES: dict[str, tuple[int, int]] = {"conv_channels": (1, 1024), "conv_kernels": (1, 15), "conv_strides": (1, 8)}
 MAX_CONV_LAYERS = 16
@@ -140,6 +141,9 @@ class ModelConfig:
     ccm_hidden: int = 64
     ccm_layers: int = 3
     ccm_activation: str = "elu"
+    #: 2: the paper's stop/go stage then command stage; 1: the single-stage
+    #: ablation (the command stage alone, on the backbone tokens).
+    stages: int = 2
     commands: tuple[str, ...] = field(default=COMMAND_NAMES)
 
     def __post_init__(self) -> None:
@@ -283,11 +287,16 @@ class ModelConfig:
     def stage2_parameters(self) -> int:
         return self.encoder_parameters() + self.head_parameters(len(CONTROL_ORDER))
 
+    def branch_parameters(self) -> int:
+        """One command's stages; the single stage is stage 1 with the control head."""
+        if self.stages == 1:
+            return self.stage1_parameters() - self.head_parameters(len(STOP_ORDER)) + self.head_parameters(len(CONTROL_ORDER))
+        return self.stage1_parameters() + self.stage2_parameters()
+
     def ccm_parameters(self) -> int:
         h = self.ccm_hidden
         sizes = [len(CCM_INPUT_ORDER)] + [h] * (self.ccm_layers - 1) + [1]
         return sum(a * b + b for a, b in zip(sizes, sizes[1:]))
 
     def total_parameters(self) -> int:
-        per_branch = self.stage1_parameters() + self.stage2_parameters()
-        return self.backbone_parameters() + len(self.commands) * per_branch + self.ccm_parameters()
+        return self.backbone_parameters() + len(self.commands) * self.branch_parameters() + self.ccm_parameters()

@@ -22,6 +22,8 @@ so that epochs never decode a PNG.
   controls the car received (CARLA100's ``*_noise``, CoRL2017's columns
   5–7), which is what the vehicle's state token holds at run time (the
   runtime's own previous command); ``expert`` takes the expert's labels;
+- ``applied``: the controls the car received at t (CARLA100's ``*_noise``,
+  CoRL2017's columns 5–7): the CCM's input;
 - ``controls``: the expert's (steer, throttle, brake), the labels;
 - ``stop``: the stop targets ``1 − stop_*`` in the model's order (traffic
   light, pedestrian, vehicle); CARLA100's ``stop_*`` are speed factors, 1
@@ -70,12 +72,15 @@ class Samples:
     images: np.ndarray
     speed: np.ndarray
     previous: np.ndarray
+    applied: np.ndarray
     controls: np.ndarray
     stop: np.ndarray | None
     next_speed: np.ndarray
     has_next: np.ndarray
     command: np.ndarray
     episode: np.ndarray
+    #: What ``skip_bad`` left out: one ``"FILE: reason"`` line per file.
+    skipped: tuple[str, ...] = ()
 
     def __len__(self) -> int:
         return len(self.speed)
@@ -91,12 +96,14 @@ class Samples:
             images=self.images[index],
             speed=self.speed[index],
             previous=self.previous[index],
+            applied=self.applied[index],
             controls=self.controls[index],
             stop=None if self.stop is None else self.stop[index],
             next_speed=self.next_speed[index],
             has_next=self.has_next[index],
             command=self.command[index],
             episode=self.episode[index],
+            skipped=self.skipped,
         )
 
 
@@ -115,36 +122,48 @@ def _key(paths: Sequence[Path], pre: Preprocessing) -> str:
     return h.hexdigest()[:24]
 
 
-def _images(paths: list[Path], cache: Path | None, decode) -> np.ndarray:
+def _decode_all(out: np.ndarray, n: int, decode, skip_bad: bool) -> list[list]:
+    bad: list[list] = []
+    for i in range(n):
+        try:
+            out[i] = decode(i)
+        except EpisodeError as e:
+            if not skip_bad:
+                raise
+            out[i] = 0
+            bad.append([i, str(e)])
+    return bad
+
+
+def _images(paths: list[Path], cache: Path | None, decode, skip_bad: bool = False) -> tuple[np.ndarray, list[list]]:
     """The images of ``paths`` (one per sample) through the cache: decoded
-    by ``decode(i)`` into ``images.npy`` once, memory-mapped after."""
+    by ``decode(i)`` into ``images.npy`` once, memory-mapped after. With
+    ``skip_bad``, a frame that does not decode is left black and returned
+    as ``[row, reason]`` (kept in ``cache.json``)."""
     if cache is None:
         out = np.empty((len(paths), *IMAGE_SHAPE), np.uint8)
-        for i in range(len(paths)):
-            out[i] = decode(i)
-        return out
+        return out, _decode_all(out, len(paths), decode, skip_bad)
     done = cache / "images.npy"
     if done.is_file():
         images = np.load(done, mmap_mode="r")
         meta = json.loads((cache / "cache.json").read_text())
         if images.shape == (len(paths), *IMAGE_SHAPE) and meta.get("colour_order") == COLOUR_ORDER:
-            return images
+            return images, meta.get("bad", [])
     cache.mkdir(parents=True, exist_ok=True)
     tmp = cache / f".images.npy.tmp-{os.getpid()}"
     try:
         out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(paths), *IMAGE_SHAPE))
-        for i in range(len(paths)):
-            out[i] = decode(i)
+        bad = _decode_all(out, len(paths), decode, skip_bad)
         out.flush()
         del out
         (cache / "cache.json").write_text(
-            json.dumps({"colour_order": COLOUR_ORDER, "samples": len(paths), "version": CACHE_VERSION}) + "\n"
+            json.dumps({"colour_order": COLOUR_ORDER, "samples": len(paths), "version": CACHE_VERSION, "bad": bad}) + "\n"
         )
         tmp.replace(done)
     finally:
         if tmp.exists():
             tmp.unlink()
-    return np.load(done, mmap_mode="r")
+    return np.load(done, mmap_mode="r"), bad
 
 
 def _model_image(path: Path, compact: bool, pre: Preprocessing) -> np.ndarray:
@@ -172,8 +191,15 @@ def load_carla100(
     previous: Previous = "applied",
     pre: Preprocessing | None = None,
     cache: bool = True,
+    skip_bad: bool = False,
 ) -> Samples:
-    """The frames of CARLA100 ``episodes`` (folders), in order."""
+    """The frames of CARLA100 ``episodes`` (folders), in order.
+
+    With ``skip_bad``, an episode with a missing or corrupt measurement or
+    metadata file is left out, and one with a frame that does not decode
+    keeps its rows with command 0 and no next frame (so nothing trains on
+    it); each is listed in ``Samples.skipped``. Episode ids stay the
+    index into ``episodes``."""
     if previous not in ("applied", "expert"):
         raise ValueError(f"previous: {previous!r}; expected 'applied' or 'expert'")
     pre = pre or Preprocessing()
@@ -182,21 +208,20 @@ def load_carla100(
     rows: list[tuple[float, ...]] = []
     images: list[tuple[Path, bool]] = []
     files: list[Path] = []
+    skipped: list[str] = []
     for e, root in enumerate(episodes):
-        ep = Episode(Path(root))
-        compact = ep.metadata.get("compact") is True
-        for frame in ep:
-            m = frame.measurement
-            where = str(frame.image_path.parent / f"measurements_{frame.index:05d}.json")
-            applied = []
-            for key, label in (("steer_noise", m.steer), ("throttle_noise", m.throttle), ("brake_noise", m.brake)):
-                v = m.raw.get(key, label)
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-                    raise EpisodeError(f"{where}: field {key!r} is not a finite number")
-                applied.append(float(v))
-            rows.append((m.speed, *applied, m.steer, m.throttle, m.brake, *m.stop, m.directions, e))
-            images.append((frame.image_path, compact))
-            files += [frame.image_path, Path(where)]
+        try:
+            got_rows, got_images, got_files = _episode_rows(Path(root), e)
+        except EpisodeError as err:
+            if not skip_bad:
+                raise
+            skipped.append(str(err))
+            continue
+        rows += got_rows
+        images += got_images
+        files += got_files
+    if not rows:
+        raise EpisodeError(f"no frames: every one of the {len(episodes)} episodes was skipped")
     table = np.asarray([r[:10] for r in rows], np.float64)
     command = np.asarray([r[10] for r in rows], np.int8)
     episode = np.asarray([r[11] for r in rows], np.int32)
@@ -207,32 +232,61 @@ def load_carla100(
     controls = table[:, 4:7].astype(np.float32)
     source = applied if previous == "applied" else controls
     key = _key(files, pre) if cache else None
-    imgs = _images(
+    imgs, bad = _images(
         [p for p, _ in images],
         cache_root() / key if key else None,
         lambda i: _model_image(images[i][0], images[i][1], pre),
+        skip_bad,
     )
     next_speed = np.r_[speed[1:], np.float32(0.0)]
     next_speed[last] = 0.0
+    has_next = ~last
+    for row, reason in bad:
+        dead = episode == episode[row]
+        command[dead] = 0
+        has_next[dead] = False
+        skipped.append(reason)
     return Samples(
         images=imgs,
         speed=speed,
         previous=_previous(source, first),
+        applied=applied,
         controls=controls,
         stop=table[:, 7:10].astype(np.float32),
         next_speed=next_speed.astype(np.float32),
-        has_next=~last,
+        has_next=has_next,
         command=command,
         episode=episode,
+        skipped=tuple(skipped),
     )
 
 
-def load_corl2017(paths: Sequence[Path], previous: Previous = "applied", colour_order: str = "RGB") -> Samples:
+def _episode_rows(root: Path, e: int) -> tuple[list[tuple[float, ...]], list[tuple[Path, bool]], list[Path]]:
+    rows: list[tuple[float, ...]] = []
+    images: list[tuple[Path, bool]] = []
+    files: list[Path] = []
+    ep = Episode(root)
+    compact = ep.metadata.get("compact") is True
+    for frame in ep:
+        m = frame.measurement
+        where = str(frame.image_path.parent / f"measurements_{frame.index:05d}.json")
+        applied = []
+        for key, label in (("steer_noise", m.steer), ("throttle_noise", m.throttle), ("brake_noise", m.brake)):
+            v = m.raw.get(key, label)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise EpisodeError(f"{where}: field {key!r} is not a finite number")
+            applied.append(float(v))
+        rows.append((m.speed, *applied, m.steer, m.throttle, m.brake, *m.stop, m.directions, e))
+        images.append((frame.image_path, compact))
+        files += [frame.image_path, Path(where)]
+    return rows, images, files
+
+
+def load_corl2017(paths: Sequence[Path], previous: Previous = "applied", colour_order: str = "RGB", skip_bad: bool = False) -> Samples:
     """The samples of CoRL2017 ``data_NNNNN.h5`` files, in order: no stop
     labels. ``colour_order`` says how the files store their pixels (ours
-    write RGB); ``BGR`` files are turned to RGB."""
-    from .world import read_corl2017
-
+    write RGB); ``BGR`` files are turned to RGB. With ``skip_bad`` a file
+    that cannot be read or checked is left out and listed in ``skipped``."""
     if previous not in ("applied", "expert"):
         raise ValueError(f"previous: {previous!r}; expected 'applied' or 'expert'")
     if colour_order not in ("RGB", "BGR"):
@@ -240,19 +294,20 @@ def load_corl2017(paths: Sequence[Path], previous: Previous = "applied", colour_
     if not paths:
         raise EpisodeError("no HDF5 files given")
     rgbs, targets, episode = [], [], []
+    skipped: list[str] = []
     for k, path in enumerate(paths):
-        rgb, t = read_corl2017(Path(path))
-        bad = ~np.isfinite(t[:, [0, 1, 2, 5, 6, 7, 10, 24]]).all(axis=1)
-        if bad.any():
-            raise EpisodeError(f"{path}: sample {int(np.argmax(bad))} has a target that is not finite")
-        codes = t[:, 24]
-        wrong = ~np.isin(codes, (0.0, 2.0, 3.0, 4.0, 5.0))
-        if wrong.any():
-            i = int(np.argmax(wrong))
-            raise EpisodeError(f"{path}: sample {i}: high-level command {codes[i]}, expected 2-5 (or 0)")
+        try:
+            rgb, t = _corl2017_file(Path(path))
+        except EpisodeError as err:
+            if not skip_bad:
+                raise
+            skipped.append(str(err))
+            continue
         rgbs.append(rgb if colour_order == "RGB" else rgb[..., ::-1])
         targets.append(t)
         episode.append(np.full(len(t), k, np.int32))
+    if not targets:
+        raise EpisodeError(f"no samples: every one of the {len(paths)} HDF5 files was skipped")
     t = np.concatenate(targets)
     ep = np.concatenate(episode)
     first = np.r_[True, ep[1:] != ep[:-1]]
@@ -266,13 +321,30 @@ def load_corl2017(paths: Sequence[Path], previous: Previous = "applied", colour_
         images=np.concatenate(rgbs),
         speed=speed,
         previous=_previous(applied if previous == "applied" else controls, first),
+        applied=applied,
         controls=controls,
         stop=None,
         next_speed=next_speed.astype(np.float32),
         has_next=~last,
         command=t[:, 24].astype(np.int8),
         episode=ep,
+        skipped=tuple(skipped),
     )
+
+
+def _corl2017_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    from .world import read_corl2017
+
+    rgb, t = read_corl2017(path)
+    bad = ~np.isfinite(t[:, [0, 1, 2, 5, 6, 7, 10, 24]]).all(axis=1)
+    if bad.any():
+        raise EpisodeError(f"{path}: sample {int(np.argmax(bad))} has a target that is not finite")
+    codes = t[:, 24]
+    wrong = ~np.isin(codes, (0.0, 2.0, 3.0, 4.0, 5.0))
+    if wrong.any():
+        i = int(np.argmax(wrong))
+        raise EpisodeError(f"{path}: sample {i}: high-level command {codes[i]}, expected 2-5 (or 0)")
+    return rgb, t
 
 
 def split_by_episode(samples: Samples, validation: float, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -30,6 +30,10 @@ class EpisodeError(ExportError):
     """A malformed CARLA100 episode or PNG: a missing frame, field or non-numeric value."""
 
 
+class TrainError(ExportError):
+    """Training cannot go on: a bad config, dataset or a loss that is not finite."""
+
+
 class CommandError(ExportError):
     """An unknown high-level command name."""
 

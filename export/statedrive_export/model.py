@@ -131,26 +131,90 @@ def _head(cfg: ModelConfig, outputs: int) -> nn.Sequential:
     )
 
 
+def _embed(stage: nn.Module, features: Tensor, state: Tensor) -> Tensor:
+    """The state token (each scalar lifted to D / 4) before the projected
+    visual tokens, plus the positional embedding: [B, N + 1, D]."""
+    tokens = stage.projection(features)
+    x_state = torch.cat([lift(state[:, i : i + 1]) for i, lift in enumerate(stage.state_lift)], dim=-1)
+    return torch.cat([x_state.unsqueeze(1), tokens], dim=1) + stage.pos_embedding
+
+
+def _embedding(stage: nn.Module, cfg: ModelConfig) -> None:
+    stage.projection = nn.Linear(cfg.feature_channels, cfg.dim)
+    lift = cfg.dim // cfg.state_size
+    stage.state_lift = nn.ModuleList(nn.Linear(1, lift) for _ in range(cfg.state_size))
+    stage.pos_embedding = nn.Parameter(torch.randn(1, cfg.num_tokens + 1, cfg.dim) * 0.02)
+
+
+def _controls(stage: nn.Module, token: Tensor) -> Tensor:
+    raw = stage.head(token)
+    return torch.cat([stage.steer_act(raw[:, :1]), stage.pedal_act(raw[:, 1:])], dim=-1)
+
+
 class Stage1(nn.Module):
     """Tokens + state token → encoder → stop intentions from token 0."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        self.projection = nn.Linear(cfg.feature_channels, cfg.dim)
-        lift = cfg.dim // cfg.state_size
-        self.state_lift = nn.ModuleList(nn.Linear(1, lift) for _ in range(cfg.state_size))
-        self.pos_embedding = nn.Parameter(torch.randn(1, cfg.num_tokens + 1, cfg.dim) * 0.02)
+        _embedding(self, cfg)
         self.encoder = Encoder(cfg)
         self.head = _head(cfg, len(STOP_ORDER))
         self.out_act = activation(cfg.stop_activation)
 
     def forward(self, features: Tensor, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        tokens = self.projection(features)
-        x_state = torch.cat([lift(state[:, i : i + 1]) for i, lift in enumerate(self.state_lift)], dim=-1)
-        z = torch.cat([x_state.unsqueeze(1), tokens], dim=1) + self.pos_embedding
-        seq, attention = self.encoder(z)
+        seq, attention = self.encoder(_embed(self, features, state))
         stop = self.out_act(self.head(seq[:, 0]))
         return seq, stop, attention
+
+
+class SingleStage(nn.Module):
+    """The single-stage ablation: the command stage on the backbone tokens
+    (state token, projection and positional embedding as stage 1 has them),
+    steer, throttle and brake from token 0; no stop intentions."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        _embedding(self, cfg)
+        self.encoder = Encoder(cfg)
+        self.head = _head(cfg, len(CONTROL_ORDER))
+        self.steer_act = activation(cfg.steer_activation)
+        self.pedal_act = activation(cfg.pedal_activation)
+
+    def forward(self, features: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
+        out, attention = self.encoder(_embed(self, features, state))
+        return _controls(self, out[:, 0]), attention
+
+
+class SingleStageEmbedding(nn.Module):
+    """A single stage's first bundle part: (features, state) → (seq, stop, attention),
+    with stop zero (the model has no stop intentions) and attention uniform."""
+
+    def __init__(self, stage: SingleStage) -> None:
+        super().__init__()
+        self.projection = stage.projection
+        self.state_lift = stage.state_lift
+        self.pos_embedding = stage.pos_embedding
+
+    def forward(self, features: Tensor, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        seq = _embed(self, features, state)
+        stop = features[:, 0, : len(STOP_ORDER)] * 0.0
+        attention = features[:, :, 0] * 0.0 + 1.0 / features.shape[1]
+        return seq, stop, attention
+
+
+class SingleStageCommand(nn.Module):
+    """A single stage's second bundle part: seq → (controls, attention)."""
+
+    def __init__(self, stage: SingleStage) -> None:
+        super().__init__()
+        self.encoder = stage.encoder
+        self.head = stage.head
+        self.steer_act = stage.steer_act
+        self.pedal_act = stage.pedal_act
+
+    def forward(self, seq: Tensor) -> tuple[Tensor, Tensor]:
+        out, attention = self.encoder(seq)
+        return _controls(self, out[:, 0]), attention
 
 
 class Stage2(nn.Module):
@@ -165,18 +229,32 @@ class Stage2(nn.Module):
 
     def forward(self, seq: Tensor) -> tuple[Tensor, Tensor]:
         out, attention = self.encoder(seq)
-        raw = self.head(out[:, 0])
-        controls = torch.cat([self.steer_act(raw[:, :1]), self.pedal_act(raw[:, 1:])], dim=-1)
-        return controls, attention
+        return _controls(self, out[:, 0]), attention
 
 
 class Branch(nn.Module):
-    """One high-level command's two stages."""
+    """One high-level command's two stages (``stage1``, ``stage2``), or its
+    one stage (``stage``) in the single-stage ablation (``cfg.stages == 1``)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        self.stage1 = Stage1(cfg)
-        self.stage2 = Stage2(cfg)
+        if cfg.stages == 1:
+            self.stage = SingleStage(cfg)
+        else:
+            self.stage1 = Stage1(cfg)
+            self.stage2 = Stage2(cfg)
+
+    def forward(self, features: Tensor, state: Tensor) -> dict[str, Tensor]:
+        """stop (zeros in the single-stage model, which has none), controls,
+        attention1 (the first stage's map; the single stage's own) and
+        attention2 (the command stage's map), and seq (two stages only)."""
+        if hasattr(self, "stage"):
+            controls, attention = self.stage(features, state)
+            stop = controls.new_zeros(controls.shape[0], len(STOP_ORDER))
+            return {"stop": stop, "controls": controls, "attention1": attention, "attention2": attention}
+        seq, stop, attention1 = self.stage1(features, state)
+        controls, attention2 = self.stage2(seq)
+        return {"seq": seq, "stop": stop, "controls": controls, "attention1": attention1, "attention2": attention2}
 
 
 class CCM(nn.Module):
@@ -209,17 +287,7 @@ class Agent(nn.Module):
     def forward_command(self, image: Tensor, state: Tensor, command: str) -> dict[str, Tensor]:
         """Every output of one branch, as the bundle's parts chain them."""
         features = self.backbone(image)
-        branch = self.branches[command]
-        seq, stop, attention1 = branch.stage1(features, state)
-        controls, attention2 = branch.stage2(seq)
-        return {
-            "features": features,
-            "seq": seq,
-            "stop": stop,
-            "controls": controls,
-            "attention1": attention1,
-            "attention2": attention2,
-        }
+        return {"features": features, **self.branches[command](features, state)}
 
     def forward(self, image: Tensor, state: Tensor, command_index: Tensor) -> dict[str, Tensor]:
         """Training forward: each sample goes through the branch of its command.
@@ -239,13 +307,9 @@ class Agent(nn.Module):
             mask = command_index == i
             if not bool(mask.any()):
                 continue
-            branch = self.branches[name]
-            seq, stop, a1 = branch.stage1(features[mask], state[mask])
-            controls, a2 = branch.stage2(seq)
-            out["stop"] = out["stop"].index_put((mask,), stop)
-            out["controls"] = out["controls"].index_put((mask,), controls)
-            out["attention1"] = out["attention1"].index_put((mask,), a1)
-            out["attention2"] = out["attention2"].index_put((mask,), a2)
+            got = self.branches[name](features[mask], state[mask])
+            for key in out:
+                out[key] = out[key].index_put((mask,), got[key])
         return out
 
 

@@ -1,0 +1,746 @@
+"""Training: the CCM's pretraining and the agent's, the paper's recipe and its ablations.
+
+Owns `train_ccm` (``statedrive-export train-ccm``) and `train`
+(``statedrive-export train``): the data of a run (`RunData`: the samples, the
+split by episode, the rows each set trains on), the loss, the epoch loop on
+one process or under ``torchrun`` (DDP, gloo on CPU, NCCL on GPU), the
+metrics, the plot and the checkpoints. Rank 0 alone writes files.
+
+**The loss** (the paper's "Architecture and Training"):
+``L = λ L_c + κ L_CCM + τ L_SG``, with
+``L_c = α|s − s̄| + β|t − t̄| + γ|b − b̄|`` on the branch of the sample's
+command, ``L_SG`` the mean L1 error of the three stop intentions against
+``1 − stop_*``, and ``L_CCM`` — which the paper names but does not write
+out — the L1 error between the frozen CCM's next speed for the *predicted*
+controls (with the recorded speed at t) and the recorded speed at t + 1,
+over the samples that have a next frame. Each term is a mean over the
+samples it covers in the *global* batch: the counts are summed over the
+processes before the division, so N processes of 64 / N compute the very
+gradient one process of 64 does.
+
+**Noise injection** is on the state token only: zero-mean Gaussian, σ 0.1 on
+the three previous controls and σ 1 m/s on the speed, drawn per sample (a
+table per epoch from the seed and the epoch, indexed by the sample's row,
+so that it does not depend on the number of processes or on a resume),
+then clipped to the state's ranges (`config.STATE_RANGES`) unless
+``noise.clip`` is false. Not applied in validation.
+
+**Branches.** Frames with command 0 train no branch and are left out. Each
+sample goes through its command's branch only; a branch that a batch lacks
+gets a zero gradient (a ``0 · Σ p`` term), so that DDP never meets an unused
+parameter and one process and N agree exactly — the same zero gradient
+coiltraine's "run every branch, mask the loss" gives, at a quarter of the cost.
+
+**Ablations** (the paper's table): ``single_stage`` (the command stage on the
+backbone tokens, no stop/go stage, no L_SG), ``no_noise``, ``no_state_token``
+(the state token is a standard-normal vector, drawn per sample like the
+noise, in training and validation), ``no_stop_loss`` (τ = 0), ``no_ccm``
+(κ = 0, no CCM loaded). Data without stop labels (CoRL2017) turn L_SG off
+with a warning.
+
+**Determinism.** For a seed on one process a run is reproducible, and a run
+killed and resumed (``--resume``) reaches the weights of one that was not:
+every random draw comes from (seed, epoch), and the checkpoint written after
+each epoch holds the model, optimizer, scheduler, epoch and RNG states.
+Checkpoints are written to a temporary file and renamed.
+
+A loss that is not finite stops the run with a `TrainError` naming the step,
+the epoch and the batch's rows; the last checkpoint stays as it was.
+
+Never here: reading PNGs (the data layer's cache does that once), writing
+from a rank other than 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from . import checkpoint, data, train_config
+from .config import COMMANDS, CONTROL_ORDER, STATE_RANGES, STOP_ORDER
+from .errors import TrainError, describe
+from .model import CCM, build
+from .train_config import TrainConfig
+
+CCM_FORMAT = "statedrive-ccm"
+CCM_VERSION = 1
+#: Files of a run folder.
+LAST, BEST, CCM_FILE, METRICS, PLOT, SPLIT, CONFIG = (
+    "last.pt",
+    "best.pt",
+    "ccm.pt",
+    "metrics.jsonl",
+    "curves.png",
+    "split.json",
+    "config.json",
+)
+
+
+# --- processes ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class World:
+    """This process's place among the training processes."""
+
+    rank: int = 0
+    size: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def sum(self, values: Sequence[float] | Tensor) -> Tensor:
+        """``values`` summed over the processes (float64)."""
+        t = torch.as_tensor(values, dtype=torch.float64)
+        if self.size > 1:
+            t = t.to(self.device)
+            torch.distributed.all_reduce(t)
+        return t.cpu()
+
+
+def world(device: str = "auto") -> World:
+    """Join the process group when run under ``torchrun`` (``WORLD_SIZE`` > 1)."""
+    size = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
+    if cuda and not torch.cuda.is_available():
+        raise TrainError("--device cuda: no CUDA device is available")
+    dev = torch.device(f"cuda:{local}" if cuda else "cpu")
+    if cuda:
+        torch.cuda.set_device(dev)
+    else:
+        local_size = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_size))
+    if size > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend="nccl" if cuda else "gloo")
+    return World(rank=rank, size=size, device=dev)
+
+
+# --- data -------------------------------------------------------------------------
+
+
+def _episode_dirs(path: Path) -> list[Path]:
+    if (path / "measurements_00000.json").is_file() or (path / "metadata.json").is_file():
+        return [path]
+    found = sorted(
+        p for p in path.iterdir() if p.is_dir() and ((p / "measurements_00000.json").is_file() or (p / "metadata.json").is_file())
+    )
+    if not found:
+        raise TrainError(f"{path}: no CARLA100 episode in it (a folder with metadata.json or measurements_00000.json)")
+    return found
+
+
+def _h5_files(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    found = sorted(path.glob("*.h5"))
+    if not found:
+        raise TrainError(f"{path}: no .h5 file in it")
+    return found
+
+
+@dataclass
+class RunData:
+    """A run's samples and which rows train and validate."""
+
+    samples: data.Samples
+    #: Rows (into ``samples``) of the training and validation sets: command 2-5 only.
+    train: np.ndarray
+    val: np.ndarray
+    #: Branch index (into the model's commands) of every row; -1 for none.
+    branch: np.ndarray
+    provenance: dict[str, Any]
+    split: dict[str, Any]
+
+
+def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
+    """The samples of ``paths`` (episode folders, folders of episodes, HDF5
+    files or folders of them), split by episode, subsampled as configured."""
+    if not paths:
+        raise TrainError("no --data given")
+    for p in paths:
+        if not Path(p).exists():
+            raise TrainError(f"{p}: no such file or folder")
+    if cfg.data.format == "carla100":
+        sources = [d for p in paths for d in _episode_dirs(Path(p))]
+        samples = data.load_carla100(sources, previous=cfg.data.previous, skip_bad=cfg.data.skip_bad)
+    else:
+        sources = [f for p in paths for f in _h5_files(Path(p))]
+        samples = data.load_corl2017(sources, previous=cfg.data.previous, colour_order=cfg.data.colour_order, skip_bad=cfg.data.skip_bad)
+    code_to_branch = {code: cfg.model.commands.index(name) for name, code in COMMANDS if name in cfg.model.commands}
+    branch = np.full(len(samples), -1, np.int64)
+    for code, b in code_to_branch.items():
+        branch[samples.command == code] = b
+    train_eps, val_eps = data.split_by_episode(samples, cfg.data.validation, cfg.seed)
+    rows = np.flatnonzero(branch >= 0)
+    train = rows[np.isin(samples.episode[rows], train_eps)]
+    val = rows[np.isin(samples.episode[rows], val_eps)]
+    if cfg.data.subsample < 1.0 and len(train):
+        k = max(1, int(round(cfg.data.subsample * len(train))))
+        train = np.sort(np.random.default_rng(cfg.seed).choice(train, size=k, replace=False))
+    if len(train) == 0:
+        raise TrainError(f"no training samples: {len(samples)} frames, {len(rows)} with a command the model has")
+    names = [str(s) for s in sources]
+    h = hashlib.sha256()
+    for a in (samples.speed, samples.previous, samples.applied, samples.controls, samples.next_speed, samples.command, samples.episode):
+        h.update(np.ascontiguousarray(a).tobytes())
+    if samples.stop is not None:
+        h.update(np.ascontiguousarray(samples.stop).tobytes())
+    skipped = list(getattr(samples, "skipped", []))
+    provenance = {
+        "format": cfg.data.format,
+        "paths": [str(Path(p).resolve()) for p in paths],
+        "sources": len(names),
+        "frames": len(samples),
+        "train_samples": len(train),
+        "val_samples": len(val),
+        "stop_labels": samples.stop is not None,
+        "labels_sha256": h.hexdigest(),
+        "skipped": skipped,
+    }
+    split = {
+        "train": [names[i] for i in train_eps],
+        "validation": [names[i] for i in val_eps],
+    }
+    return RunData(samples=samples, train=train, val=val, branch=branch, provenance=provenance, split=split)
+
+
+def _images(samples: data.Samples, rows: np.ndarray, device: torch.device) -> Tensor:
+    x = torch.from_numpy(np.ascontiguousarray(samples.images[rows]))
+    return x.to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def _f(a: np.ndarray, device: torch.device) -> Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)
+
+
+def _table(seed: int, epoch: int, salt: int, n: int) -> Tensor:
+    """A standard-normal [n, 4] table for (seed, epoch, salt): one row per sample."""
+    g = torch.Generator().manual_seed((seed * 1_000_003 + epoch * 7919 + salt) % (2**63))
+    return torch.randn(n, 4, generator=g)
+
+
+_LO = torch.tensor([lo for lo, _ in STATE_RANGES])
+_HI = torch.tensor([hi for _, hi in STATE_RANGES])
+
+
+def state_token(cfg: TrainConfig, d: RunData, rows: np.ndarray, epoch: int, training: bool, device: torch.device) -> Tensor:
+    """The state token inputs (speed, previous steer, throttle, brake) of ``rows``."""
+    n = len(d.samples)
+    if cfg.ablation.no_state_token:
+        table = _table(cfg.seed, epoch if training else -1, 2, n)
+        return table[rows].to(device)
+    s = d.samples
+    state = torch.from_numpy(np.concatenate([s.speed[rows, None], s.previous[rows]], axis=1).astype(np.float32))
+    if training and not cfg.ablation.no_noise:
+        sigma = torch.tensor([cfg.noise.sigma_speed, *[cfg.noise.sigma_controls] * 3])
+        state = state + _table(cfg.seed, epoch, 1, n)[rows] * sigma
+        if cfg.noise.clip:
+            state = torch.maximum(torch.minimum(state, _HI), _LO)
+    return state.to(device)
+
+
+# --- the CCM ----------------------------------------------------------------------
+
+
+def _ccm_rows(d: RunData, episodes: np.ndarray) -> np.ndarray:
+    s = d.samples
+    return np.flatnonzero(s.has_next & np.isin(s.episode, episodes))
+
+
+def _ccm_xy(s: data.Samples, rows: np.ndarray) -> tuple[Tensor, Tensor]:
+    x = np.concatenate([s.applied[rows], s.speed[rows, None]], axis=1)
+    return torch.from_numpy(x.astype(np.float32)), torch.from_numpy(s.next_speed[rows, None].astype(np.float32))
+
+
+def train_ccm(cfg: TrainConfig, d: RunData, out: Path | None, log: Callable[[str], None] = print) -> tuple[CCM, dict[str, Any]]:
+    """Fit the CCM to (applied steer, throttle, brake, speed at t) → speed at
+    t + 1 on the training episodes, L1; report the validation MAE (m/s)
+    against the constant-speed baseline; save it to ``out`` if given."""
+    s = d.samples
+    ids = np.unique(s.episode[d.train])
+    val_ids = np.unique(s.episode[d.val]) if len(d.val) else np.array([], np.int64)
+    xt, yt = _ccm_xy(s, _ccm_rows(d, ids))
+    xv, yv = _ccm_xy(s, _ccm_rows(d, val_ids))
+    if len(xt) == 0:
+        raise TrainError("CCM: no training frame has a next frame")
+    gen_state = torch.random.get_rng_state()
+    torch.manual_seed(cfg.seed)
+    ccm = CCM(cfg.model)
+    torch.random.set_rng_state(gen_state)
+    opt = torch.optim.Adam(ccm.parameters(), lr=cfg.ccm.lr)
+    g = torch.Generator().manual_seed(cfg.seed)
+    bs = cfg.ccm.batch_size
+    for epoch in range(cfg.ccm.epochs):
+        order = torch.randperm(len(xt), generator=g)
+        total = 0.0
+        for i in range(0, len(xt), bs):
+            k = order[i : i + bs]
+            loss = (ccm(xt[k]) - yt[k]).abs().mean()
+            if not torch.isfinite(loss):
+                raise TrainError(f"CCM: epoch {epoch + 1}, batch {i // bs}: loss is not finite")
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(k)
+        log(f"ccm epoch {epoch + 1}/{cfg.ccm.epochs}: train L1 {total / len(xt):.4f} m/s")
+    ccm.eval()
+    for p in ccm.parameters():
+        p.requires_grad_(False)
+    x_eval, y_eval, which = (xv, yv, "validation") if len(xv) else (xt, yt, "training (no validation episodes)")
+    with torch.no_grad():
+        mae = float((ccm(x_eval) - y_eval).abs().mean())
+    baseline = float((x_eval[:, 3:4] - y_eval).abs().mean())
+    report = {
+        "set": which,
+        "samples": len(x_eval),
+        "train_samples": len(xt),
+        "mae_mps": mae,
+        "constant_speed_mae_mps": baseline,
+        "epochs": cfg.ccm.epochs,
+    }
+    log(f"ccm: {which} MAE {mae:.4f} m/s, constant-speed baseline {baseline:.4f} m/s ({len(x_eval)} frames)")
+    if out is not None:
+        _atomic_save(
+            {"format": CCM_FORMAT, "version": CCM_VERSION, "model": cfg.model.to_dict(), "state_dict": ccm.state_dict(), "report": report},
+            out,
+        )
+    return ccm, report
+
+
+def load_ccm(path: Path, cfg: TrainConfig) -> tuple[dict[str, Tensor], dict[str, Any]]:
+    """A CCM saved by `train_ccm`: its weights (checked against the config) and report."""
+    f, _ = checkpoint.files.open_regular(Path(path), checkpoint.LIMIT, TrainError)
+    with f:
+        try:
+            payload = torch.load(f, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise TrainError(f"{path}: not a readable torch file ({type(e).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CCM_FORMAT or payload.get("version") != CCM_VERSION:
+        raise TrainError(
+            f"{path}: not a CCM written by train-ccm (format {describe(payload.get('format') if isinstance(payload, dict) else payload)})"
+        )
+    want = CCM(cfg.model).state_dict()
+    state = payload.get("state_dict")
+    if not isinstance(state, dict) or set(state) != set(want) or any(tuple(state[k].shape) != tuple(v.shape) for k, v in want.items()):
+        raise TrainError(
+            f"{path}: its tensors do not match the config's CCM (ccm_hidden {cfg.model.ccm_hidden}, ccm_layers {cfg.model.ccm_layers})"
+        )
+    if not all(torch.isfinite(v).all() for v in state.values()):
+        raise TrainError(f"{path}: holds non-finite weights")
+    return state, payload.get("report", {})
+
+
+# --- the agent ---------------------------------------------------------------------
+
+
+def _atomic_save(payload: dict[str, Any], path: Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+@dataclass
+class Terms:
+    """Per-batch sums of the loss terms and the counts they are means over."""
+
+    controls: Tensor
+    ccm: Tensor
+    stop: Tensor
+    n: float
+    n_ccm: float
+    n_stop: float
+
+
+def _weights(cfg: TrainConfig) -> Tensor:
+    return torch.tensor([cfg.loss.alpha_steer, cfg.loss.beta_throttle, cfg.loss.gamma_brake])
+
+
+def losses(
+    cfg: TrainConfig, agent: nn.Module, ccm: CCM | None, d: RunData, rows: np.ndarray, epoch: int, training: bool, device: torch.device
+) -> tuple[Terms, dict[str, Tensor]]:
+    """The loss terms' sums over ``rows`` and the model's outputs."""
+    s = d.samples
+    image = _images(s, rows, device)
+    state = state_token(cfg, d, rows, epoch, training, device)
+    out = agent(image, state, torch.from_numpy(d.branch[rows]).to(device))
+    labels = _f(s.controls[rows], device)
+    err = (out["controls"] - labels).abs()
+    controls = (err * _weights(cfg).to(device)).sum()
+    zero = out["controls"].new_zeros(())
+    n_stop = 0.0
+    stop = zero
+    if cfg.stop_loss and s.stop is not None:
+        target = 1.0 - _f(s.stop[rows], device)
+        stop = (out["stop"] - target).abs().mean(dim=1).sum()
+        n_stop = float(len(rows))
+    ccm_sum, n_ccm = zero, 0.0
+    if ccm is not None:
+        has = torch.from_numpy(s.has_next[rows]).to(device)
+        if bool(has.any()):
+            speed = _f(s.speed[rows, None], device)
+            pred = ccm(torch.cat([out["controls"], speed], dim=1))
+            ccm_sum = ((pred - _f(s.next_speed[rows, None], device)).abs().squeeze(1) * has).sum()
+            n_ccm = float(has.sum())
+    return Terms(controls, ccm_sum, stop, float(len(rows)), n_ccm, n_stop), out
+
+
+def _total(cfg: TrainConfig, t: Terms, counts: Tensor, size: int) -> Tensor:
+    """The loss whose gradient, averaged over ``size`` processes, is the global batch's."""
+    n, n_ccm, n_stop = (max(float(c), 1.0) for c in counts[:3])
+    return size * (
+        cfg.loss.lambda_controls * t.controls / n
+        + (cfg.loss.kappa_ccm * t.ccm / n_ccm if not cfg.ablation.no_ccm else 0.0)
+        + (cfg.loss.tau_stop * t.stop / n_stop if cfg.stop_loss else 0.0)
+    )
+
+
+def _shard_rows(rows: np.ndarray, w: World) -> np.ndarray:
+    return rows[w.rank :: w.size]
+
+
+def validate(cfg: TrainConfig, agent: nn.Module, ccm: CCM | None, d: RunData, w: World, batch: int) -> dict[str, float]:
+    """coiltraine's offline metric, exact across processes: the unweighted MAE
+    of each control on the selected branch, stop accuracy per cause (the
+    intention thresholded at 0.5 against the target), and the loss terms."""
+    rows = _shard_rows(d.val, w)
+    sums = torch.zeros(3 + 3 + 6, dtype=torch.float64)  # mae×3, stop correct×3, loss sums×3, counts×3
+    agent.eval()
+    with torch.no_grad():
+        for i in range(0, len(rows), batch):
+            r = rows[i : i + batch]
+            t, out = losses(cfg, agent, ccm, d, r, 0, False, w.device)
+            err = (out["controls"] - _f(d.samples.controls[r], w.device)).abs().sum(dim=0)
+            sums[0:3] += err.double().cpu()
+            if d.samples.stop is not None and cfg.model.stages == 2:
+                want = (1.0 - _f(d.samples.stop[r], w.device)) > 0.5
+                sums[3:6] += ((out["stop"] > 0.5) == want).sum(dim=0).double().cpu()
+            sums[6:9] += torch.tensor([float(t.controls), float(t.ccm), float(t.stop)], dtype=torch.float64)
+            sums[9:12] += torch.tensor([t.n, t.n_ccm, t.n_stop], dtype=torch.float64)
+    agent.train()
+    sums = w.sum(sums)
+    n = float(sums[9])
+    out: dict[str, float] = {"val_samples": n}
+    if n == 0:
+        return out
+    for i, name in enumerate(CONTROL_ORDER):
+        out[f"val_mae_{name}"] = float(sums[i]) / n
+    out["val_mae"] = float(sums[0:3].sum()) / (3 * n)
+    if d.samples.stop is not None and cfg.model.stages == 2:
+        for i, name in enumerate(STOP_ORDER):
+            out[f"val_stop_acc_{name}"] = float(sums[3 + i]) / n
+    out["val_loss_controls"] = float(sums[6]) / n
+    if sums[10] > 0:
+        out["val_loss_ccm"] = float(sums[7]) / float(sums[10])
+    if sums[11] > 0:
+        out["val_loss_stop"] = float(sums[8]) / float(sums[11])
+    return out
+
+
+def mean_baseline(d: RunData) -> dict[str, float]:
+    """The validation MAE per control of predicting the training labels' mean."""
+    if len(d.val) == 0:
+        return {}
+    mean = d.samples.controls[d.train].mean(axis=0)
+    mae = np.abs(d.samples.controls[d.val] - mean).mean(axis=0)
+    return {f"baseline_mae_{name}": float(v) for name, v in zip(CONTROL_ORDER, mae)}
+
+
+def _config_diff(a: dict[str, Any], b: dict[str, Any], at: str = "") -> str | None:
+    for k in sorted(set(a) | set(b)):
+        key = f"{at}{k}"
+        if k not in a or k not in b:
+            return key
+        if isinstance(a[k], dict) and isinstance(b[k], dict):
+            sub = _config_diff(a[k], b[k], f"{key}.")
+            if sub:
+                return sub
+        elif a[k] != b[k]:
+            return key
+    return None
+
+
+def _plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["epoch"] for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for key in ("loss", "loss_controls", "loss_ccm", "loss_stop"):
+        if any(key in r for r in rows):
+            a.plot(ep, [r.get(key, math.nan) for r in rows], label=f"train {key}")
+    for key in ("val_loss_controls",):
+        if any(key in r for r in rows):
+            a.plot(ep, [r.get(key, math.nan) for r in rows], "--", label=key)
+    a.set_xlabel("epoch")
+    a.set_title("loss")
+    a.legend(fontsize=7)
+    for name in CONTROL_ORDER:
+        key = f"val_mae_{name}"
+        if any(key in r for r in rows):
+            b.plot(ep, [r.get(key, math.nan) for r in rows], label=name)
+    b.set_xlabel("epoch")
+    b.set_title("validation MAE (selected branch)")
+    b.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _progress(enabled: bool, total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, mininterval=1.0, file=sys.stderr, dynamic_ncols=True, leave=False)
+
+
+def train(
+    cfg: TrainConfig,
+    paths: Sequence[Path],
+    out: Path,
+    resume: bool = False,
+    ccm_path: Path | None = None,
+    device: str = "auto",
+    on_step: Callable[[int], None] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Train the agent into the run folder ``out``; return the last epoch's metrics.
+
+    ``on_step(step)`` is called after each optimizer step (the global step
+    count, from 1), on every process."""
+    w = world(device)
+    say = log or (lambda m: print(m, file=sys.stderr, flush=True))
+
+    def info(m: str) -> None:
+        if w.main:
+            say(m)
+
+    out = Path(out)
+    last = out / LAST
+    if w.size > 1 and cfg.optim.batch_size % w.size:
+        raise TrainError(f"optim.batch_size {cfg.optim.batch_size} is not divisible by the {w.size} processes")
+    if not resume and last.exists():
+        raise TrainError(f"{out}: already holds a run ({LAST}); pass --resume to continue it or choose another --out")
+    if resume and not last.exists():
+        raise TrainError(f"--resume: {last} does not exist")
+    d = load_data(cfg, paths)
+    stop_labels = d.samples.stop is not None
+    if cfg.stop_loss and not stop_labels:
+        warnings.warn(f"the {cfg.data.format} data carry no stop labels: the stop/go loss is off (τ L_SG = 0)", stacklevel=2)
+        info(f"warning: the {cfg.data.format} data carry no stop labels: the stop/go loss is off")
+        cfg = dataclasses.replace(cfg, ablation=dataclasses.replace(cfg.ablation, no_stop_loss=True))
+    model_cfg = dataclasses.replace(cfg.model, stages=1) if cfg.ablation.single_stage else cfg.model
+    cfg = dataclasses.replace(cfg, model=model_cfg)
+    info(f"data: {len(d.samples)} frames, {len(d.train)} training and {len(d.val)} validation samples")
+
+    agent = build(cfg.model, cfg.seed).to(w.device).train()
+    for p in agent.ccm.parameters():
+        p.requires_grad_(False)
+    ccm_report: dict[str, Any] = {}
+    if not cfg.ablation.no_ccm:
+        if ccm_path is not None:
+            state, ccm_report = load_ccm(ccm_path, cfg)
+        elif resume and (out / CCM_FILE).exists():
+            state, ccm_report = load_ccm(out / CCM_FILE, cfg)
+        else:
+            fitted, ccm_report = train_ccm(cfg, d, out / CCM_FILE if w.main else None, log=info)
+            state = fitted.state_dict()
+        agent.ccm.load_state_dict(state)
+    ccm = None if cfg.ablation.no_ccm else agent.ccm.eval()
+    params = [p for p in agent.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.optim.lr)
+    gamma = cfg.optim.step_gamma if cfg.optim.scheduler == "step" else 1.0
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.optim.step_epochs, gamma=gamma)
+    start, step, best = 0, 0, math.inf
+    history: list[dict[str, Any]] = []
+    if resume:
+        payload = _load_run(last)
+        tr = payload["train"]
+        diff = _config_diff(tr["config"], cfg.to_dict())
+        if diff:
+            raise TrainError(f"--resume: {last} was trained with another config (key {diff} differs)")
+        if tr["data"]["labels_sha256"] != d.provenance["labels_sha256"]:
+            raise TrainError(f"--resume: {last} was trained on other data (labels differ; it had {tr['data']['paths']})")
+        agent.load_state_dict(payload["state_dict"])
+        opt.load_state_dict(tr["optimizer"])
+        sched.load_state_dict(tr["scheduler"])
+        torch.random.set_rng_state(tr["rng"])
+        start, step, best = int(tr["epoch"]), int(tr["step"]), float(tr["best"])
+        if (out / METRICS).exists():
+            history = [json.loads(line) for line in (out / METRICS).read_text().splitlines() if line.strip()][:start]
+        info(f"resumed {last} after epoch {start} (step {step})")
+    ddp = agent
+    if w.size > 1:
+        ddp = nn.parallel.DistributedDataParallel(agent, device_ids=[w.device.index] if w.device.type == "cuda" else None)
+    if w.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / CONFIG).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        (out / SPLIT).write_text(json.dumps(d.split, indent=2) + "\n")
+    writer = None
+    if w.main:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tensorboard"), purge_step=start + 1 if resume else None)
+    baseline = mean_baseline(d)
+    sampler = torch.utils.data.DistributedSampler(d.train, num_replicas=w.size, rank=w.rank, shuffle=True, seed=cfg.seed, drop_last=False)
+    local = cfg.optim.batch_size // w.size
+    metrics: dict[str, Any] = {}
+    for epoch in range(start, cfg.optim.epochs):
+        sampler.set_epoch(epoch)
+        positions = np.fromiter(iter(sampler), np.int64)
+        batches = [d.train[positions[i : i + local]] for i in range(0, len(positions), local)]
+        sums = torch.zeros(6, dtype=torch.float64)
+        t0 = time.perf_counter()
+        bar = _progress(w.main, len(batches), f"epoch {epoch + 1}/{cfg.optim.epochs}")
+        for k, rows in enumerate(batches):
+            terms, _ = losses(cfg, ddp, ccm, d, rows, epoch, True, w.device)
+            part = torch.stack([terms.controls.detach(), terms.ccm.detach(), terms.stop.detach()]).double().cpu()
+            finite = float(torch.isfinite(part).all())
+            got = w.sum([terms.n, terms.n_ccm, terms.n_stop, 1.0 - finite])
+            if got[3] > 0:
+                shown = ", ".join(str(int(r)) for r in rows[:8])
+                raise TrainError(
+                    f"step {step + 1} (epoch {epoch + 1}, batch {k} of rows {shown}{', ...' if len(rows) > 8 else ''}): "
+                    f"the loss is not finite (controls {float(part[0])}, ccm {float(part[1])}, stop {float(part[2])}); "
+                    f"the last checkpoint {last} is left as it was"
+                )
+            loss = _total(cfg, terms, got, w.size) + 0.0 * sum(p.sum() for p in params)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            sums += torch.cat([part, got[:3]])
+            if on_step is not None:
+                on_step(step)
+            if w.main:
+                done = (k + 1) * cfg.optim.batch_size
+                bar.set_postfix_str(
+                    f"step {step} {done / max(time.perf_counter() - t0, 1e-9):.0f} samples/s "
+                    f"L_c {float(sums[0]) / max(float(sums[3]), 1):.3f}"
+                )
+                bar.update(1)
+        bar.close()
+        sched.step()
+        sums = w.sum(sums)
+        seconds = time.perf_counter() - t0
+        n, n_ccm, n_stop = (max(float(c), 1.0) for c in sums[3:6])
+        metrics = {
+            "epoch": epoch + 1,
+            "step": step,
+            "lr": opt.param_groups[0]["lr"],
+            "seconds": seconds,
+            "samples_per_s": float(sums[3]) / seconds,
+            "loss_controls": float(sums[0]) / n,
+        }
+        if ccm is not None:
+            metrics["loss_ccm"] = float(sums[1]) / n_ccm
+        if cfg.stop_loss:
+            metrics["loss_stop"] = float(sums[2]) / n_stop
+        metrics["loss"] = (
+            cfg.loss.lambda_controls * metrics["loss_controls"]
+            + (cfg.loss.kappa_ccm * metrics.get("loss_ccm", 0.0))
+            + (cfg.loss.tau_stop * metrics.get("loss_stop", 0.0))
+        )
+        metrics.update(validate(cfg, agent, ccm, d, w, max(local, 64)))
+        metrics.update(baseline)
+        history.append(metrics)
+        if w.main:
+            score = metrics.get("val_mae", metrics["loss_controls"])
+            is_best = score < best
+            best = min(best, score)
+            payload = {
+                "format": checkpoint.FORMAT,
+                "version": checkpoint.VERSION,
+                "config": cfg.model.to_dict(),
+                "state_dict": agent.state_dict(),
+                "extra": {"seed": cfg.seed},
+                "train": {
+                    "config": cfg.to_dict(),
+                    "data": d.provenance,
+                    "ccm": ccm_report,
+                    "epoch": epoch + 1,
+                    "step": step,
+                    "best": best,
+                    "metrics": metrics,
+                    "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(),
+                    "sampler": {"seed": cfg.seed, "epoch": epoch + 1},
+                    "rng": torch.random.get_rng_state(),
+                },
+            }
+            with open(out / METRICS, "w") as f:
+                for row in history:
+                    f.write(json.dumps(row, allow_nan=False) + "\n")
+            for key, v in metrics.items():
+                if key not in ("epoch", "step"):
+                    writer.add_scalar(key, v, epoch + 1)
+            writer.flush()
+            _plot(history, out / PLOT)
+            _atomic_save(payload, last)
+            if is_best:
+                _atomic_save(payload, out / BEST)
+            shown = " ".join(f"{k} {v:.4f}" for k, v in metrics.items() if k.startswith(("loss", "val_mae")))
+            info(f"epoch {epoch + 1}/{cfg.optim.epochs}: {metrics['samples_per_s']:.1f} samples/s, {shown}")
+        if w.size > 1:
+            torch.distributed.barrier()
+    if writer is not None:
+        writer.close()
+    return metrics
+
+
+def _load_run(path: Path) -> dict[str, Any]:
+    f, _ = checkpoint.files.open_regular(path, checkpoint.LIMIT, TrainError)
+    with f:
+        try:
+            payload = torch.load(f, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise TrainError(f"{path}: not a readable torch checkpoint ({type(e).__name__})") from None
+    if not isinstance(payload, dict) or not isinstance(payload.get("train"), dict):
+        raise TrainError(f"{path}: not a training checkpoint (no 'train' state)")
+    return payload
+
+
+def run_provenance(path: Path) -> dict[str, Any] | None:
+    """What an exported bundle records of the training checkpoint ``path``:
+    the config, the data, the epoch and its metrics; None for a checkpoint
+    that training did not write."""
+    try:
+        payload = _load_run(path)
+    except TrainError:
+        return None
+    tr = payload["train"]
+    return {k: tr.get(k) for k in ("config", "data", "ccm", "epoch", "step", "metrics")}
+
+
+def load_config(path: Path | None) -> TrainConfig:
+    """The config file, or the paper's defaults."""
+    return train_config.load(path) if path is not None else train_config.TrainConfig()

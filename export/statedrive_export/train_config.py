@@ -1,0 +1,205 @@
+"""The training run's settings: one TOML file, validated, the paper's recipe as defaults.
+
+Owns `TrainConfig` and its sections, `load` (a TOML file into a checked
+config) and `to_dict` (the form written into every checkpoint and into the
+exported bundle's provenance). A config is checked whole before anything
+runs: an unknown section or key, a value of the wrong type or outside its
+range is a `TrainConfigError` naming the key (``loss.alpha_steer``). Reading
+the file is the only I/O; nothing here touches data or models.
+
+The file's sections and their defaults (the paper's "Architecture and
+Training" section, or our stated choice):
+
+    seed = 0
+    [model]     ModelConfig's fields (config.py): the paper's architecture
+    [data]      format "carla100" | "corl2017"; previous "applied" | "expert";
+                colour_order "RGB" | "BGR" (CoRL2017 files); subsample 1.0
+                (the paper trains on 0.1); validation 0.1 (share of
+                episodes); skip_bad false
+    [loss]      lambda_controls 0.8, kappa_ccm 0.1, tau_stop 0.1;
+                alpha_steer 0.5, beta_throttle 0.45, gamma_brake 0.05
+    [noise]     sigma_controls 0.1, sigma_speed 1.0 (m/s), clip true
+    [optim]     lr 1e-4, batch_size 64 (the global batch), epochs 100,
+                scheduler "none" | "step", step_epochs 10, step_gamma 0.5
+    [ablation]  single_stage, no_noise, no_state_token, no_stop_loss,
+                no_ccm: all false (the paper's table, one switch each)
+    [ccm]       epochs 20, lr 1e-3, batch_size 256: the CCM's pretraining
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from . import files
+from .config import MAX_SEED, ConfigError, ModelConfig
+from .errors import TrainError, describe, one_line
+
+#: The largest config file read.
+LIMIT = files.MIB
+
+
+class TrainConfigError(TrainError):
+    """A training config that cannot run: the message names the key."""
+
+
+def _range(lo: float, hi: float, *, lo_open: bool = False) -> dict[str, Any]:
+    return {"range": (lo, hi, lo_open)}
+
+
+def _choice(*values: str) -> dict[str, Any]:
+    return {"choices": values}
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    format: str = field(default="carla100", metadata=_choice("carla100", "corl2017"))
+    previous: str = field(default="applied", metadata=_choice("applied", "expert"))
+    colour_order: str = field(default="RGB", metadata=_choice("RGB", "BGR"))
+    subsample: float = field(default=1.0, metadata=_range(0.0, 1.0, lo_open=True))
+    validation: float = field(default=0.1, metadata=_range(0.0, 0.9))
+    skip_bad: bool = False
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    lambda_controls: float = field(default=0.8, metadata=_range(0.0, 100.0))
+    kappa_ccm: float = field(default=0.1, metadata=_range(0.0, 100.0))
+    tau_stop: float = field(default=0.1, metadata=_range(0.0, 100.0))
+    alpha_steer: float = field(default=0.5, metadata=_range(0.0, 100.0))
+    beta_throttle: float = field(default=0.45, metadata=_range(0.0, 100.0))
+    gamma_brake: float = field(default=0.05, metadata=_range(0.0, 100.0))
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    sigma_controls: float = field(default=0.1, metadata=_range(0.0, 10.0))
+    sigma_speed: float = field(default=1.0, metadata=_range(0.0, 100.0))
+    clip: bool = True
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    lr: float = field(default=1e-4, metadata=_range(0.0, 1.0, lo_open=True))
+    batch_size: int = field(default=64, metadata=_range(1, 65536))
+    epochs: int = field(default=100, metadata=_range(1, 100000))
+    scheduler: str = field(default="none", metadata=_choice("none", "step"))
+    step_epochs: int = field(default=10, metadata=_range(1, 100000))
+    step_gamma: float = field(default=0.5, metadata=_range(0.0, 1.0, lo_open=True))
+
+
+@dataclass(frozen=True)
+class AblationConfig:
+    single_stage: bool = False
+    no_noise: bool = False
+    no_state_token: bool = False
+    no_stop_loss: bool = False
+    no_ccm: bool = False
+
+
+@dataclass(frozen=True)
+class CcmConfig:
+    epochs: int = field(default=20, metadata=_range(1, 100000))
+    lr: float = field(default=1e-3, metadata=_range(0.0, 1.0, lo_open=True))
+    batch_size: int = field(default=256, metadata=_range(1, 1 << 20))
+
+
+_SECTIONS: dict[str, type] = {
+    "data": DataConfig,
+    "loss": LossConfig,
+    "noise": NoiseConfig,
+    "optim": OptimConfig,
+    "ablation": AblationConfig,
+    "ccm": CcmConfig,
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    seed: int = 0
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    ablation: AblationConfig = field(default_factory=AblationConfig)
+    ccm: CcmConfig = field(default_factory=CcmConfig)
+
+    @property
+    def stop_loss(self) -> bool:
+        """Whether the stop/go loss trains (not in the single-stage or w/o S/G ablations)."""
+        return not (self.ablation.single_stage or self.ablation.no_stop_loss)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"seed": self.seed, "model": self.model.to_dict()}
+        for name in _SECTIONS:
+            out[name] = dataclasses.asdict(getattr(self, name))
+        return out
+
+
+def _value(section: str, f: dataclasses.Field, v: Any) -> Any:
+    key = f"{section}.{f.name}"
+    want = f.type if isinstance(f.type, type) else {"int": int, "float": float, "bool": bool, "str": str}[f.type]
+    if want is bool:
+        if not isinstance(v, bool):
+            raise TrainConfigError(f"{key} is {describe(v)}, expected true or false")
+        return v
+    if want is str:
+        choices = f.metadata.get("choices", ())
+        if not isinstance(v, str) or v not in choices:
+            raise TrainConfigError(f"{key} is {describe(v)}, expected one of {list(choices)}")
+        return v
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (want is int and not isinstance(v, int)):
+        raise TrainConfigError(f"{key} is {describe(v)}, expected {'an integer' if want is int else 'a number'}")
+    lo, hi, lo_open = f.metadata["range"]
+    if not math.isfinite(v) or not (lo < v if lo_open else lo <= v) or not v <= hi:
+        raise TrainConfigError(f"{key} is {describe(v)}, expected {'(' if lo_open else '['}{lo}, {hi}]")
+    return float(v) if want is float else v
+
+
+def _section(name: str, cls: type, d: Any) -> Any:
+    if not isinstance(d, dict):
+        raise TrainConfigError(f"[{name}] is {describe(d)}, expected a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise TrainConfigError(f"unknown key {name}.{unknown[0]}; [{name}] takes {sorted(fields)}")
+    return cls(**{k: _value(name, fields[k], v) for k, v in d.items()})
+
+
+def from_dict(d: Any) -> TrainConfig:
+    """A checked `TrainConfig` from the parsed TOML (or a checkpoint's copy)."""
+    if not isinstance(d, dict):
+        raise TrainConfigError(f"the config is {describe(d)}, expected a table")
+    known = {"seed", "model", *_SECTIONS}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise TrainConfigError(f"unknown key {unknown[0]}; a training config takes {sorted(known)}")
+    seed = d.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise TrainConfigError(f"seed is {describe(seed)}, expected an integer in 0..{MAX_SEED}")
+    try:
+        model = ModelConfig.from_dict(d.get("model", {}))
+        model.check_runtime()
+    except ConfigError as e:
+        raise TrainConfigError(f"[model]: {e}") from None
+    sections = {name: _section(name, cls, d.get(name, {})) for name, cls in _SECTIONS.items()}
+    return TrainConfig(seed=seed, model=model, **sections)
+
+
+def load(path: Path) -> TrainConfig:
+    """Read and check a TOML training config."""
+    path = Path(path)
+    data = files.read_bytes(path, LIMIT, TrainConfigError)
+    try:
+        parsed = tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise TrainConfigError(f"{path}: not a TOML file ({one_line(e)})") from None
+    try:
+        return from_dict(parsed)
+    except TrainConfigError as e:
+        raise TrainConfigError(f"{path}: {e}") from None

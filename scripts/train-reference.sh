@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The reference model: the world's training data, the paper's recipe on this
+# machine's CPU, exported to a bundle. The README's "Training" figures come
+# from this script.
+#
+# Data: Town01 (the training town), the four training weathers (1, 3, 6, 8),
+# the three NoCrash densities, the data collector's noise injection on;
+# $EPISODES episodes (default 2) of at most $FRAMES frames (default 800) per
+# weather and density, compact (200 x 88). Then `statedrive-export train`
+# with export/configs/reference.toml ($PROCS processes, default 1) and
+# `export` of the best checkpoint. Outputs under $OUT (default
+# ./out/reference): data/, run/, bundle/.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$root"
+cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
+export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
+out=${OUT:-$root/out/reference}
+episodes=${EPISODES:-2}
+frames=${FRAMES:-800}
+procs=${PROCS:-1}
+config=${CONFIG:-export/configs/reference.toml}
+venv=$(scripts/setup-python.sh)
+export PATH=$venv/bin:$PATH
+if [ -z "${STATEDRIVE_BIN:-}" ]; then
+  cargo build --release --quiet -p statedrive --features world
+  export STATEDRIVE_BIN=$CARGO_TARGET_DIR/release/statedrive
+fi
+
+seed=100
+for weather in 1 3 6 8; do
+  for density in empty regular dense; do
+    dir=$out/data/w$weather-$density
+    seed=$((seed + 1))
+    if [ ! -f "$dir/.complete" ]; then
+      rm -rf "$dir"
+      statedrive-export world collect --town Town01 --weather "$weather" --density "$density" \
+        --episodes "$episodes" --frames "$frames" --seed "$seed" --format carla100 --compact --noise \
+        --jobs "$(nproc)" --out "$dir"
+      touch "$dir/.complete"
+    fi
+  done
+done
+
+resume=()
+[ -f "$out/run/last.pt" ] && resume=(--resume)
+start=$(date +%s)
+if [ "$procs" = 1 ]; then
+  statedrive-export train --config "$config" --data "$out"/data/w* --out "$out/run" "${resume[@]}"
+else
+  python -m torch.distributed.run --standalone --nproc-per-node "$procs" -m statedrive_export.cli \
+    train --config "$config" --data "$out"/data/w* --out "$out/run" "${resume[@]}"
+fi
+echo "train-reference: trained in $(( $(date +%s) - start )) s"
+rm -rf "$out/bundle"
+statedrive-export export --checkpoint "$out/run/best.pt" --out "$out/bundle"
+"$STATEDRIVE_BIN" check-bundle "$out/bundle"
