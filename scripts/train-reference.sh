@@ -9,7 +9,8 @@
 # weather and density, compact (200 x 88). Then `statedrive-export train`
 # with export/configs/reference.toml ($PROCS processes, default 1) and
 # `export` of the best checkpoint. Outputs under $OUT (default
-# ./out/reference): data/, run/, bundle/.
+# ./out/reference): data/, run/, bundle/. COLLECT_ONLY=1 stops after the data;
+# a rerun reuses collected data and resumes an unfinished run.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -42,6 +43,10 @@ for weather in 1 3 6 8; do
   done
 done
 
+if [ "${COLLECT_ONLY:-}" = 1 ]; then
+  echo "train-reference: data collected in $out/data (COLLECT_ONLY=1)"
+  exit 0
+fi
 resume=()
 [ -f "$out/run/last.pt" ] && resume=(--resume)
 start=$(date +%s)

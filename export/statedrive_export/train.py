@@ -560,7 +560,7 @@ def train(
         cfg = dataclasses.replace(cfg, ablation=dataclasses.replace(cfg.ablation, no_stop_loss=True))
     model_cfg = dataclasses.replace(cfg.model, stages=1) if cfg.ablation.single_stage else cfg.model
     cfg = dataclasses.replace(cfg, model=model_cfg)
-    info(f"data: {len(d.samples)} frames, {len(d.train)} training and {len(d.val)} validation samples")
+    info(f"data: {len(d.samples)} frames, {len(d.train)} training and {len(d.val)} validation samples; {w.size} process{'es' if w.size > 1 else ''} on {w.device}")
 
     agent = build(cfg.model, cfg.seed).to(w.device).train()
     for p in agent.ccm.parameters():
@@ -618,7 +618,7 @@ def train(
         sampler.set_epoch(epoch)
         positions = np.fromiter(iter(sampler), np.int64)
         batches = [d.train[positions[i : i + local]] for i in range(0, len(positions), local)]
-        sums = torch.zeros(6, dtype=torch.float64)
+        sums = torch.zeros(6, dtype=torch.float64)  # this process's loss sums and counts
         t0 = time.perf_counter()
         bar = _progress(w.main, len(batches), f"epoch {epoch + 1}/{cfg.optim.epochs}")
         for k, rows in enumerate(batches):
@@ -638,7 +638,7 @@ def train(
             loss.backward()
             opt.step()
             step += 1
-            sums += torch.cat([part, got[:3]])
+            sums += torch.cat([part, torch.tensor([terms.n, terms.n_ccm, terms.n_stop], dtype=torch.float64)])
             if on_step is not None:
                 on_step(step)
             if w.main:

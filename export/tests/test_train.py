@@ -282,7 +282,9 @@ def test_two_processes_reach_the_weights_of_one_and_a_killed_two_process_run_res
     m1 = [json.loads(x) for x in (tmp_path / "one" / "metrics.jsonl").read_text().splitlines()]
     m2 = [json.loads(x) for x in (tmp_path / "two" / "metrics.jsonl").read_text().splitlines()]
     assert m1[-1]["val_samples"] == m2[-1]["val_samples"] == 16  # exact: no padded duplicates
-    assert abs(m1[-1]["val_mae"] - m2[-1]["val_mae"]) < 1e-4
+    for key in ("val_mae", "loss", "loss_controls", "loss_ccm", "loss_stop"):
+        assert abs(m1[-1][key] - m2[-1][key]) < 1e-4, key
+    assert "2 processes" in r.stderr
     # 48 samples, global batch 8 as 2 x 4: 6 steps an epoch; both killed at step 8.
     r = _torchrun(str(driver), str(config), str(dataset), str(tmp_path / "cut"), "8")
     assert r.returncode != 0
