@@ -11,9 +11,11 @@ as the runtime's preprocessing does, then is rounded to 8 bits, as the
 world's compact form is; a frame already 200 × 88 in an episode whose
 ``metadata.json`` says ``"compact": true`` is taken as it is. Decoded once
 per dataset into a cache folder (``$STATEDRIVE_CACHE/data/KEY``, the key a
-SHA-256 of every file's path, size and modification time, the
-preprocessing and this format's version) and memory-mapped from then on,
-so that epochs never decode a PNG.
+SHA-256 of the name, size and modification time of every file in each
+episode folder, the preprocessing, ``skip_bad`` and this format's version)
+and memory-mapped from then on, so that epochs never decode a PNG; the
+measurements are parsed once into ``rows.npz`` beside it, so that a warm
+load reads no JSON.
 
 **Per sample**:
 - ``speed``: m/s (CARLA100's ``forwardSpeed``; CoRL2017's column 10 is km/h);
@@ -60,7 +62,7 @@ COLOUR_ORDER = "RGB"
 #: The model input's rows, columns and channels.
 IMAGE_SHAPE = (88, 200, 3)
 #: Bumped whenever the cache's layout or contents change.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 #: Where the state token's previous controls come from.
 Previous = Literal["applied", "expert"]
 
@@ -113,13 +115,50 @@ def cache_root() -> Path:
     return Path(base) / "data"
 
 
-def _key(paths: Sequence[Path], pre: Preprocessing) -> str:
+def _key(episodes: Sequence[Path], pre: Preprocessing, skip_bad: bool) -> str:
+    """The cache key of a CARLA100 dataset: every file's name, size and
+    modification time in each episode folder (a listing, so that a warm
+    cache reads no measurement), the preprocessing, ``skip_bad`` and the
+    cache's version."""
     h = hashlib.sha256(f"statedrive-data-v{CACHE_VERSION}\n".encode())
     h.update(json.dumps(pre.to_dict(), sort_keys=True).encode())
-    for p in paths:
-        st = p.stat()
-        h.update(f"{p.resolve()}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    h.update(b"skip-bad\n" if skip_bad else b"strict\n")
+    for root in episodes:
+        root = Path(root)
+        h.update(f"{root.resolve()}\n".encode())
+        try:
+            entries = sorted(os.scandir(root), key=lambda e: e.name)
+        except OSError:
+            h.update(b"unreadable\n")
+            continue
+        for ent in entries:
+            st = ent.stat()
+            h.update(f"{ent.name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return h.hexdigest()[:24]
+
+
+_ROWS = "rows.npz"
+
+
+def _read_rows(folder: Path | None) -> dict[str, np.ndarray] | None:
+    if folder is None or not (folder / _ROWS).is_file():
+        return None
+    try:
+        with np.load(folder / _ROWS, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError):
+        return None
+
+
+def _write_rows(folder: Path, rows: dict[str, np.ndarray]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".rows.tmp-{os.getpid()}.npz"
+    try:
+        np.savez(tmp, **rows)
+        tmp.replace(folder / _ROWS)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def _decode_all(out: np.ndarray, n: int, decode, skip_bad: bool) -> list[list]:
@@ -205,37 +244,28 @@ def load_carla100(
     pre = pre or Preprocessing()
     if not episodes:
         raise EpisodeError("no episodes given")
-    rows: list[tuple[float, ...]] = []
-    images: list[tuple[Path, bool]] = []
-    files: list[Path] = []
-    skipped: list[str] = []
-    for e, root in enumerate(episodes):
-        try:
-            got_rows, got_images, got_files = _episode_rows(Path(root), e)
-        except EpisodeError as err:
-            if not skip_bad:
-                raise
-            skipped.append(str(err))
-            continue
-        rows += got_rows
-        images += got_images
-        files += got_files
-    if not rows:
-        raise EpisodeError(f"no frames: every one of the {len(episodes)} episodes was skipped")
-    table = np.asarray([r[:10] for r in rows], np.float64)
-    command = np.asarray([r[10] for r in rows], np.int8)
-    episode = np.asarray([r[11] for r in rows], np.int32)
+    folder = cache_root() / _key(episodes, pre, skip_bad) if cache else None
+    parsed = _read_rows(folder)
+    if parsed is None:
+        parsed = _parse_carla100(episodes, skip_bad)
+        if folder is not None:
+            _write_rows(folder, parsed)
+    table = parsed["table"]
+    command = parsed["command"].astype(np.int8)
+    episode = parsed["episode"].astype(np.int32)
+    image_paths = [Path(p) for p in parsed["image_path"].tolist()]
+    compact = parsed["compact"]
+    skipped = [str(x) for x in parsed["skipped"].tolist()]
     first = np.r_[True, episode[1:] != episode[:-1]]
     last = np.r_[episode[1:] != episode[:-1], True]
     speed = table[:, 0].astype(np.float32)
     applied = table[:, 1:4].astype(np.float32)
     controls = table[:, 4:7].astype(np.float32)
     source = applied if previous == "applied" else controls
-    key = _key(files, pre) if cache else None
     imgs, bad = _images(
-        [p for p, _ in images],
-        cache_root() / key if key else None,
-        lambda i: _model_image(images[i][0], images[i][1], pre),
+        image_paths,
+        folder,
+        lambda i: _model_image(image_paths[i], bool(compact[i]), pre),
         skip_bad,
     )
     next_speed = np.r_[speed[1:], np.float32(0.0)]
@@ -261,10 +291,36 @@ def load_carla100(
     )
 
 
-def _episode_rows(root: Path, e: int) -> tuple[list[tuple[float, ...]], list[tuple[Path, bool]], list[Path]]:
+def _parse_carla100(episodes: Sequence[Path], skip_bad: bool) -> dict[str, np.ndarray]:
+    """Every episode's measurements as arrays (what the rows cache holds)."""
     rows: list[tuple[float, ...]] = []
     images: list[tuple[Path, bool]] = []
-    files: list[Path] = []
+    skipped: list[str] = []
+    for e, root in enumerate(episodes):
+        try:
+            got_rows, got_images = _episode_rows(Path(root), e)
+        except EpisodeError as err:
+            if not skip_bad:
+                raise
+            skipped.append(str(err))
+            continue
+        rows += got_rows
+        images += got_images
+    if not rows:
+        raise EpisodeError(f"no frames: every one of the {len(episodes)} episodes was skipped")
+    return {
+        "table": np.asarray([r[:10] for r in rows], np.float64),
+        "command": np.asarray([r[10] for r in rows], np.int8),
+        "episode": np.asarray([r[11] for r in rows], np.int32),
+        "image_path": np.asarray([str(p) for p, _ in images]),
+        "compact": np.asarray([c for _, c in images], bool),
+        "skipped": np.asarray(skipped, dtype=str) if skipped else np.zeros(0, dtype="<U1"),
+    }
+
+
+def _episode_rows(root: Path, e: int) -> tuple[list[tuple[float, ...]], list[tuple[Path, bool]]]:
+    rows: list[tuple[float, ...]] = []
+    images: list[tuple[Path, bool]] = []
     ep = Episode(root)
     compact = ep.metadata.get("compact") is True
     for frame in ep:
@@ -278,8 +334,7 @@ def _episode_rows(root: Path, e: int) -> tuple[list[tuple[float, ...]], list[tup
             applied.append(float(v))
         rows.append((m.speed, *applied, m.steer, m.throttle, m.brake, *m.stop, m.directions, e))
         images.append((frame.image_path, compact))
-        files += [frame.image_path, Path(where)]
-    return rows, images, files
+    return rows, images
 
 
 def load_corl2017(paths: Sequence[Path], previous: Previous = "applied", colour_order: str = "RGB", skip_bad: bool = False) -> Samples:

@@ -464,12 +464,20 @@ def validate(cfg: TrainConfig, agent: nn.Module, ccm: CCM | None, d: RunData, w:
 
 
 def mean_baseline(d: RunData) -> dict[str, float]:
-    """The validation MAE per control of predicting the training labels' mean."""
+    """What a model that ignores its input scores on validation: the MAE per
+    control of predicting the training labels' mean, and the stop accuracy
+    per cause of predicting the training set's more frequent intention."""
     if len(d.val) == 0:
         return {}
-    mean = d.samples.controls[d.train].mean(axis=0)
-    mae = np.abs(d.samples.controls[d.val] - mean).mean(axis=0)
-    return {f"baseline_mae_{name}": float(v) for name, v in zip(CONTROL_ORDER, mae)}
+    s = d.samples
+    mean = s.controls[d.train].mean(axis=0)
+    mae = np.abs(s.controls[d.val] - mean).mean(axis=0)
+    out = {f"baseline_mae_{name}": float(v) for name, v in zip(CONTROL_ORDER, mae)}
+    if s.stop is not None:
+        majority = (1.0 - s.stop[d.train] > 0.5).mean(axis=0) > 0.5
+        acc = ((1.0 - s.stop[d.val] > 0.5) == majority).mean(axis=0)
+        out.update({f"baseline_stop_acc_{name}": float(v) for name, v in zip(STOP_ORDER, acc)})
+    return out
 
 
 def _config_diff(a: dict[str, Any], b: dict[str, Any], at: str = "") -> str | None:
@@ -560,7 +568,9 @@ def train(
         cfg = dataclasses.replace(cfg, ablation=dataclasses.replace(cfg.ablation, no_stop_loss=True))
     model_cfg = dataclasses.replace(cfg.model, stages=1) if cfg.ablation.single_stage else cfg.model
     cfg = dataclasses.replace(cfg, model=model_cfg)
-    info(f"data: {len(d.samples)} frames, {len(d.train)} training and {len(d.val)} validation samples; {w.size} process{'es' if w.size > 1 else ''} on {w.device}")
+    info(
+        f"data: {len(d.samples)} frames, {len(d.train)} training and {len(d.val)} validation samples; {w.size} process{'es' if w.size > 1 else ''} on {w.device}"
+    )
 
     agent = build(cfg.model, cfg.seed).to(w.device).train()
     for p in agent.ccm.parameters():

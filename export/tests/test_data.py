@@ -145,3 +145,21 @@ def test_bad_inputs_name_the_file(tmp_path):
         data.load_carla100([a], previous="noisy")
     with pytest.raises(EpisodeError, match="no HDF5 files given"):
         data.load_corl2017([])
+
+
+def test_a_warm_cache_reads_no_measurement_and_a_changed_file_is_another_dataset(tmp_path, monkeypatch):
+    a = episode(tmp_path / "a", 3)
+    first = data.load_carla100([a])
+
+    def no_parsing(*args):
+        raise AssertionError("parsed the measurements again")
+
+    with monkeypatch.context() as m:
+        m.setattr(data, "_episode_rows", no_parsing)
+        again = data.load_carla100([a])
+    np.testing.assert_array_equal(again.controls, first.controls)
+    np.testing.assert_array_equal(again.images, first.images)
+    # A rewritten measurement changes the listing: parsed anew.
+    (a / "measurements_00001.json").write_text((a / "measurements_00001.json").read_text().replace('"steer": 0.01', '"steer": 0.5'))
+    changed = data.load_carla100([a])
+    assert changed.controls[1, 0] == 0.5

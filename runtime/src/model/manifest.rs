@@ -69,6 +69,24 @@ pub struct ModelInfo {
     pub mlp_dim: usize,
     /// Branches, in order.
     pub commands: Vec<String>,
+    /// 2: a stop/go stage then a command stage; 1: the single-stage
+    /// ablation, whose `stage1.onnx` is the token embedding alone (its stop
+    /// output is zero and its attention uniform: the model has neither).
+    /// Bundles written before the field existed are two-stage.
+    #[serde(default = "two_stages")]
+    pub stages: usize,
+}
+
+const fn two_stages() -> usize {
+    2
+}
+
+impl ModelInfo {
+    /// Whether the model has the stop/go stage (its stop intentions and
+    /// first attention map are the model's own).
+    pub fn has_stop_stage(&self) -> bool {
+        self.stages == 2
+    }
 }
 
 /// The resize step of the preprocessing.
@@ -332,6 +350,12 @@ impl Manifest {
             return Err(field(
                 "model.dim",
                 format!("{}; this runtime is built for {DIM}", m.dim),
+            ));
+        }
+        if !(1..=2).contains(&m.stages) {
+            return Err(field(
+                "model.stages",
+                format!("{}; expected 1 (single stage) or 2", m.stages),
             ));
         }
         // The exporter's ranges (`statedrive_export.config.INT_RANGES`): the
@@ -687,6 +711,10 @@ mod tests {
                 Box::new(|m| m["feature_map"] = json!([5, 18])),
             ),
             ("model.dim", Box::new(|m| m["model"]["dim"] = json!(32))),
+            (
+                "model.stages",
+                Box::new(|m| m["model"]["stages"] = json!(3)),
+            ),
             (
                 "model.mlp_dim",
                 Box::new(|m| m["model"]["mlp_dim"] = json!(2_000_000)),

@@ -252,6 +252,13 @@ fn check_bundle(dir: &Path, kernels: bool) -> Result<()> {
         m.opset,
         m.files.len()
     );
+    if m.model.has_stop_stage() {
+        println!("  stages 2: stop/go, then command");
+    } else {
+        println!(
+            "  stages 1: the single-stage ablation (no stop intentions; stage1 is the token embedding)"
+        );
+    }
     println!(
         "  {:<24} {:<9} {:>10} {:>10}  {:<16}  io",
         "part", "role", "params", "stored", "sha256"
@@ -354,17 +361,20 @@ fn infer(dir: &Path, image: &Path, command: &str, state: VehicleState) -> Result
     let next_speed = policy.next_speed(out.steer, out.throttle, out.brake, state.speed)?;
     let ccm_us = t.elapsed().as_secs_f64() * 1e6;
     let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
+    let two_stage = bundle.manifest().model.has_stop_stage();
     let report = json!({
         "bundle": bundle.root(),
         "image": image,
         "command": command.name(),
         "code": command.code(),
         "state": state.to_array(),
-        "stop": out.stop,
+        "stages": bundle.manifest().model.stages,
+        // A single-stage model has no stop intentions and one map.
+        "stop": two_stage.then_some(out.stop),
         "steer": out.steer,
         "throttle": out.throttle,
         "brake": out.brake,
-        "attention1": out.attention1.to_vec(),
+        "attention1": two_stage.then(|| out.attention1.to_vec()),
         "attention2": out.attention2.to_vec(),
         "ccm_next_speed": next_speed,
         "timings_us": {
