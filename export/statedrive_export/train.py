@@ -653,9 +653,14 @@ def train(
                 on_step(step)
             if w.main:
                 done = (k + 1) * cfg.optim.batch_size
+                running = [float(sums[i]) / max(float(sums[3 + i]), 1.0) for i in range(3)]
+                shown = f"L_c {running[0]:.3f}"
+                if ccm is not None:
+                    shown += f" L_CCM {running[1]:.3f}"
+                if cfg.stop_loss:
+                    shown += f" L_SG {running[2]:.3f}"
                 bar.set_postfix_str(
-                    f"step {step} {done / max(time.perf_counter() - t0, 1e-9):.0f} samples/s "
-                    f"L_c {float(sums[0]) / max(float(sums[3]), 1):.3f}"
+                    f"step {step} {done / max(time.perf_counter() - t0, 1e-9):.0f} samples/s {shown} (this process's running means)"
                 )
                 bar.update(1)
         bar.close()
