@@ -24,7 +24,7 @@ import torch
 
 from . import files
 from .config import ConfigError, ModelConfig
-from .errors import CheckpointError, describe, one_line
+from .errors import CheckpointError, ExportError, describe, one_line
 from .model import Agent
 
 FORMAT = "statedrive-checkpoint"
@@ -55,15 +55,21 @@ def _names(keys: list[Any]) -> str:
     return f"[{', '.join(shown)}{', ...' if len(keys) > 5 else ''}]"
 
 
+def read(path: Path, error: type[ExportError] = CheckpointError) -> Any:
+    """What ``torch.save`` wrote to ``path`` (a regular file of at most
+    `LIMIT` bytes), loaded with ``weights_only=True``, or ``error``."""
+    f, _size = files.open_regular(Path(path), LIMIT, error)
+    with f:
+        try:
+            return torch.load(f, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise error(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {one_line(e, 300)})") from None
+
+
 def load(path: Path) -> Agent:
     """Read a checkpoint into an `Agent` in eval mode, or raise `CheckpointError`."""
     path = Path(path)
-    f, _size = files.open_regular(path, LIMIT, CheckpointError)
-    with f:
-        try:
-            payload = torch.load(f, map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise CheckpointError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {one_line(e, 300)})") from None
+    payload = read(path)
     if not isinstance(payload, dict):
         raise CheckpointError(f"{path}: expected a dict, got {describe(payload)}")
     if "state_dict" in payload:

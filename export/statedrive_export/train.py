@@ -54,6 +54,7 @@ from a rank other than 0.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -136,12 +137,14 @@ def world(device: str = "auto") -> World:
 # --- data -------------------------------------------------------------------------
 
 
+def _is_episode(path: Path) -> bool:
+    return (path / "measurements_00000.json").is_file() or (path / "metadata.json").is_file()
+
+
 def _episode_dirs(path: Path) -> list[Path]:
-    if (path / "measurements_00000.json").is_file() or (path / "metadata.json").is_file():
+    if _is_episode(path):
         return [path]
-    found = sorted(
-        p for p in path.iterdir() if p.is_dir() and ((p / "measurements_00000.json").is_file() or (p / "metadata.json").is_file())
-    )
+    found = sorted(p for p in path.iterdir() if p.is_dir() and _is_episode(p))
     if not found:
         raise TrainError(f"{path}: no CARLA100 episode in it (a folder with metadata.json or measurements_00000.json)")
     return found
@@ -203,7 +206,7 @@ def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
         h.update(np.ascontiguousarray(a).tobytes())
     if samples.stop is not None:
         h.update(np.ascontiguousarray(samples.stop).tobytes())
-    skipped = list(getattr(samples, "skipped", []))
+    skipped = list(samples.skipped)
     provenance = {
         "format": cfg.data.format,
         "paths": [str(Path(p).resolve()) for p in paths],
@@ -231,8 +234,10 @@ def _f(a: np.ndarray, device: torch.device) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)
 
 
+@functools.lru_cache(maxsize=2)
 def _table(seed: int, epoch: int, salt: int, n: int) -> Tensor:
-    """A standard-normal [n, 4] table for (seed, epoch, salt): one row per sample."""
+    """A standard-normal [n, 4] table for (seed, epoch, salt): one row per
+    sample; drawn once and kept while an epoch's batches index it."""
     g = torch.Generator().manual_seed((seed * 1_000_003 + epoch * 7919 + salt) % (2**63))
     return torch.randn(n, 4, generator=g)
 
@@ -327,12 +332,7 @@ def train_ccm(cfg: TrainConfig, d: RunData, out: Path | None, log: Callable[[str
 
 def load_ccm(path: Path, cfg: TrainConfig) -> tuple[dict[str, Tensor], dict[str, Any]]:
     """A CCM saved by `train_ccm`: its weights (checked against the config) and report."""
-    f, _ = checkpoint.files.open_regular(Path(path), checkpoint.LIMIT, TrainError)
-    with f:
-        try:
-            payload = torch.load(f, map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise TrainError(f"{path}: not a readable torch file ({type(e).__name__})") from None
+    payload = checkpoint.read(Path(path), TrainError)
     if not isinstance(payload, dict) or payload.get("format") != CCM_FORMAT or payload.get("version") != CCM_VERSION:
         raise TrainError(
             f"{path}: not a CCM written by train-ccm (format {describe(payload.get('format') if isinstance(payload, dict) else payload)})"
@@ -373,6 +373,8 @@ class Terms:
     controls: Tensor
     ccm: Tensor
     stop: Tensor
+    #: The unweighted absolute error of each control, summed over the rows [3].
+    err: Tensor
     n: float
     n_ccm: float
     n_stop: float
@@ -408,7 +410,7 @@ def losses(
             pred = ccm(torch.cat([out["controls"], speed], dim=1))
             ccm_sum = ((pred - _f(s.next_speed[rows, None], device)).abs().squeeze(1) * has).sum()
             n_ccm = float(has.sum())
-    return Terms(controls, ccm_sum, stop, float(len(rows)), n_ccm, n_stop), out
+    return Terms(controls, ccm_sum, stop, err.detach().sum(dim=0), float(len(rows)), n_ccm, n_stop), out
 
 
 def _total(cfg: TrainConfig, t: Terms, counts: Tensor, size: int) -> Tensor:
@@ -436,8 +438,7 @@ def validate(cfg: TrainConfig, agent: nn.Module, ccm: CCM | None, d: RunData, w:
         for i in range(0, len(rows), batch):
             r = rows[i : i + batch]
             t, out = losses(cfg, agent, ccm, d, r, 0, False, w.device)
-            err = (out["controls"] - _f(d.samples.controls[r], w.device)).abs().sum(dim=0)
-            sums[0:3] += err.double().cpu()
+            sums[0:3] += t.err.double().cpu()
             if d.samples.stop is not None and cfg.model.stages == 2:
                 want = (1.0 - _f(d.samples.stop[r], w.device)) > 0.5
                 sums[3:6] += ((out["stop"] > 0.5) == want).sum(dim=0).double().cpu()
@@ -733,12 +734,7 @@ def train(
 
 
 def _load_run(path: Path) -> dict[str, Any]:
-    f, _ = checkpoint.files.open_regular(path, checkpoint.LIMIT, TrainError)
-    with f:
-        try:
-            payload = torch.load(f, map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise TrainError(f"{path}: not a readable torch checkpoint ({type(e).__name__})") from None
+    payload = checkpoint.read(path, TrainError)
     if not isinstance(payload, dict) or not isinstance(payload.get("train"), dict):
         raise TrainError(f"{path}: not a training checkpoint (no 'train' state)")
     return payload
