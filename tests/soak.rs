@@ -9,7 +9,12 @@
 //! counting starts. Under qemu-user (the aarch64 run) the first run of a
 //! path translates it into the emulator's code buffer, a page fault the
 //! native process never takes; a warm-up that skipped the override path
-//! counted that one translation as the tick's.
+//! counted that one translation as the tick's. Even warmed, the emulator
+//! takes faults of its own now and then (a translation-buffer flush and
+//! retranslation, its own allocator): getrusage counts the qemu process, not
+//! our code, so under emulation the fault count is printed and only the
+//! allocation and heap checks (counted inside the guest, exact) are
+//! asserted. The native run of this same test asserts all three.
 // Test code: a failed unwrap is a failed test (the library denies them).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -97,7 +102,9 @@ fn a_hundred_thousand_ticks_allocate_nothing() {
     );
     assert_eq!(allocations, 0, "our code allocated on the tick");
     assert_eq!(growth, 0, "the heap grew");
-    assert_eq!(page_faults, 0, "steady state took new page faults");
+    if !support::emulated() {
+        assert_eq!(page_faults, 0, "steady state took new page faults");
+    }
     assert_eq!(ticks, TICKS, "one tick per camera frame");
     assert!(
         engaged_ticks > TICKS / 2,
