@@ -5,7 +5,10 @@
 //!
 //! Owns [`VehicleSender`], the one sender of vehicle frames: `statedrive
 //! replay` (the recorded speed and command), the HIL simulator and the
-//! tests all use it. The schedule is per *message*, not per signal: a
+//! tests all use it; and [`VehicleReceiver`], the one reader of the
+//! runtime's frames on the vehicle's side (the drive command and the status
+//! heartbeat, their checksums and counters checked), which the HIL
+//! simulator and the closed-loop world bridge share. The schedule is per *message*, not per signal: a
 //! message that carries several of the runtime's inputs (three override
 //! bits in one `PEDALS` frame) goes out as one frame with all of them. Time
 //! is passed in (µs); nothing here reads a clock, does I/O, allocates after
@@ -340,6 +343,133 @@ impl VehicleSender {
     pub fn frame_now(&mut self, message: usize, signals: &VehicleSignals) -> Option<CanFrame> {
         let slot = self.slots.iter().position(|s| s.message == message)?;
         self.send(slot, signals, Tamper::default())
+    }
+}
+
+/// The runtime's drive command as the vehicle reads it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveCommand {
+    /// Steer, [−1, 1] (positive right, CARLA's sign).
+    pub steer: f64,
+    /// Throttle, [0, 1].
+    pub throttle: f64,
+    /// Brake, [0, 1].
+    pub brake: f64,
+    /// The runtime is in control.
+    pub engaged: bool,
+}
+
+/// One frame from the runtime, read.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FromRuntime {
+    /// A drive command with a good checksum; `counter_ok` is false when its
+    /// counter did not step by one (frozen, or frames lost).
+    Drive {
+        /// The command.
+        command: DriveCommand,
+        /// Its counter stepped by one.
+        counter_ok: bool,
+    },
+    /// A status heartbeat with a good checksum.
+    Status {
+        /// The guard's state code, when the signal reads.
+        guard_state: Option<u8>,
+        /// Its counter stepped by one.
+        counter_ok: bool,
+    },
+    /// A drive command or heartbeat whose checksum is wrong: ignored.
+    BadChecksum,
+    /// A frame of another message, an unknown id or a wrong length.
+    Other,
+}
+
+/// What the receiver read since it was made.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReceiverStats {
+    /// Drive commands read (good checksum).
+    pub drive: u64,
+    /// Heartbeats read (good checksum).
+    pub status: u64,
+    /// Drive commands and heartbeats with a bad checksum.
+    pub bad_checksums: u64,
+    /// Drive commands and heartbeats whose counter did not step by one.
+    pub counter_errors: u64,
+}
+
+/// The vehicle's receiver of the runtime's frames.
+#[derive(Debug, Clone)]
+pub struct VehicleReceiver {
+    db: Database,
+    map: VehicleMapping,
+    drive_check: e2e::CounterCheck,
+    status_check: e2e::CounterCheck,
+    stats: ReceiverStats,
+}
+
+impl VehicleReceiver {
+    /// A receiver of the drive and status messages `map` names in `db`.
+    pub fn new(db: Database, map: VehicleMapping) -> VehicleReceiver {
+        let bits = |i: usize| {
+            let m = &db.messages()[i];
+            m.counter.map_or(4, |c| m.signals[c].size)
+        };
+        let (d, s) = (bits(map.drive_message()), bits(map.status_message()));
+        VehicleReceiver {
+            db,
+            map,
+            drive_check: e2e::CounterCheck::new(d, 0),
+            status_check: e2e::CounterCheck::new(s, 0),
+            stats: ReceiverStats::default(),
+        }
+    }
+
+    /// What it read so far.
+    pub fn stats(&self) -> ReceiverStats {
+        self.stats
+    }
+
+    /// Read one frame from the bus.
+    pub fn read(&mut self, f: &CanFrame) -> FromRuntime {
+        let (db, map) = (&self.db, &self.map);
+        let Some((mi, msg)) = db.by_id(f.id, f.extended) else {
+            return FromRuntime::Other;
+        };
+        let data = f.payload();
+        let ours = mi == map.drive_message() || mi == map.status_message();
+        if !ours || data.len() != usize::from(msg.dlc) {
+            return FromRuntime::Other;
+        }
+        if e2e::checksum_ok(msg, data) == Some(false) {
+            self.stats.bad_checksums += 1;
+            return FromRuntime::BadChecksum;
+        }
+        let check = if mi == map.drive_message() {
+            &mut self.drive_check
+        } else {
+            &mut self.status_check
+        };
+        let counter_ok = e2e::counter(msg, data)
+            .is_none_or(|c| matches!(check.check(c), e2e::CounterStep::Accepted { .. }));
+        self.stats.counter_errors += u64::from(!counter_ok);
+        if mi == map.drive_message() {
+            let read = |b: &Binding| b.read(db, data).ok().flatten().unwrap_or(f64::NAN);
+            self.stats.drive += 1;
+            FromRuntime::Drive {
+                command: DriveCommand {
+                    steer: read(&map.drive[0]),
+                    throttle: read(&map.drive[1]),
+                    brake: read(&map.drive[2]),
+                    engaged: read(&map.drive[3]) >= 0.5,
+                },
+                counter_ok,
+            }
+        } else {
+            self.stats.status += 1;
+            FromRuntime::Status {
+                guard_state: map.status[0].read(db, data).ok().flatten().map(|v| v as u8),
+                counter_ok,
+            }
+        }
     }
 }
 

@@ -7,7 +7,9 @@
 //! ([`statedrive_can::vehicle::VehicleSender`]: each message at its DBC
 //! cycle time, counters and checksums, values encoded through the vehicle
 //! mapping), reads the runtime's drive commands and status heartbeats
-//! (checking their checksums, counters and periods), and integrates a
+//! through the one vehicle-side receiver
+//! ([`statedrive_can::vehicle::VehicleReceiver`]: checksums and counters;
+//! the periods here), and integrates a
 //! simple vehicle model: `a = 3.5·throttle − 7·brake − 0.02·v` (m/s²) and
 //! yaw rate `v·tan(steer·35°)/2.7 m` while the runtime is engaged; a driver
 //! holding `cruise` m/s otherwise. Faults are injected on a schedule
@@ -17,10 +19,9 @@
 //! [`crate::Runtime`].
 
 use statedrive_can::database::Database;
-use statedrive_can::e2e::{self, CounterCheck, CounterStep};
 use statedrive_can::frame::CanFrame;
 use statedrive_can::mapping::{Binding, VehicleMapping};
-use statedrive_can::vehicle::{Tamper, VehicleSender, VehicleSignals};
+use statedrive_can::vehicle::{FromRuntime, Tamper, VehicleReceiver, VehicleSender, VehicleSignals};
 
 /// Which vehicle message a fault applies to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -78,7 +79,7 @@ pub struct RuntimeView {
     pub drive_frames: u64,
     /// Receive times of the drive commands, µs (for periods).
     pub drive_times_us: Vec<u64>,
-    /// Drive commands with a bad checksum.
+    /// Drive commands and heartbeats with a bad checksum.
     pub bad_checksums: u64,
     /// Drive and status counter steps other than +1.
     pub counter_errors: u64,
@@ -123,8 +124,7 @@ pub struct VehicleSim {
     pub nav: u8,
     faults: Vec<Fault>,
     sender: VehicleSender,
-    drive_check: CounterCheck,
-    status_check: CounterCheck,
+    receiver: VehicleReceiver,
     watch_from_us: Option<u64>,
     /// Scheduled navigation changes `(at_us, code)`, in time order.
     nav_changes: Vec<(u64, u8)>,
@@ -145,20 +145,14 @@ const MESSAGES: [Message; 3] = [Message::Speed, Message::Overrides, Message::Nav
 impl VehicleSim {
     /// A vehicle at `speed` m/s on this interface.
     pub fn new(db: Database, map: VehicleMapping, speed: f64) -> VehicleSim {
-        let bits = |i: usize| {
-            let m = &db.messages()[i];
-            m.counter.map_or(4, |c| m.signals[c].size)
-        };
-        let (d, s) = (bits(map.drive_message()), bits(map.status_message()));
         VehicleSim {
             speed,
             yaw: 0.0,
             cruise: speed,
             nav: 2,
             faults: Vec::new(),
+            receiver: VehicleReceiver::new(db.clone(), map.clone()),
             sender: VehicleSender::new(db, map),
-            drive_check: CounterCheck::new(d, 0),
-            status_check: CounterCheck::new(s, 0),
             watch_from_us: None,
             nav_changes: Vec::new(),
             view: RuntimeView::default(),
@@ -242,75 +236,66 @@ impl VehicleSim {
 
     /// Take one frame from the runtime.
     pub fn on_frame(&mut self, f: &CanFrame, now: u64) {
-        let (db, map) = (self.sender.database(), self.sender.mapping());
-        let Some((mi, msg)) = db.by_id(f.id, f.extended) else {
-            return;
-        };
-        let data = f.payload();
-        if data.len() != usize::from(msg.dlc) {
-            return;
-        }
-        let cs_ok = e2e::checksum_ok(msg, data) != Some(false);
-        let counter = e2e::counter(msg, data);
-        if mi == map.drive_message() {
-            if !cs_ok {
+        let (command, counter_ok) = match self.receiver.read(f) {
+            FromRuntime::Drive {
+                command,
+                counter_ok,
+            } => (command, counter_ok),
+            FromRuntime::Status {
+                guard_state,
+                counter_ok,
+            } => {
+                self.view.counter_errors += u64::from(!counter_ok);
+                self.view.status_frames += 1;
+                self.view.last_status_us = Some(now);
+                self.view.guard_state = guard_state;
+                return;
+            }
+            FromRuntime::BadChecksum => {
                 self.view.bad_checksums += 1;
                 return;
             }
-            if let Some(c) = counter
-                && !matches!(self.drive_check.check(c), CounterStep::Accepted { .. })
-            {
-                self.view.counter_errors += 1;
-            }
-            let read = |b: &Binding| b.read(db, data).ok().flatten().unwrap_or(f64::NAN);
-            let d = [
-                read(&map.drive[0]),
-                read(&map.drive[1]),
-                read(&map.drive[2]),
-                read(&map.drive[3]),
-            ];
-            self.view.drive_frames += 1;
-            self.view.drive_times_us.push(now);
-            if d[3] < 0.5 && d[1] > 0.0 {
-                self.view.throttle_while_disengaged += 1;
-            }
-            match self.watch_from_us {
-                Some(from) if now < from => {
-                    self.view.engaged_before_watch = Some(d[3] >= 0.5);
-                    self.view.steer_before_watch = Some(d[0]);
-                }
-                Some(_) => {
-                    if let Some(s0) = self.view.steer_before_watch
-                        && (d[0] - s0).abs() > 1e-3
-                        && self.view.first_steer_change_after_us.is_none()
-                    {
-                        self.view.first_steer_change_after_us = Some(now);
-                    }
-                }
-                None => {}
-            }
-            if self.view.first_brake_after_us.is_some() && d[1] > 0.0 {
-                self.view.throttle_after_brake += 1;
-            }
-            if let Some(from) = self.watch_from_us
-                && now >= from
-                && self.view.first_brake_after_us.is_none()
-                && d[1] == 0.0
-                && (d[2] > 0.0 || d[3] < 0.5)
-            {
-                self.view.first_brake_after_us = Some(now);
-            }
-            self.view.last_drive = Some(d);
-        } else if mi == map.status_message() && cs_ok {
-            if let Some(c) = counter
-                && !matches!(self.status_check.check(c), CounterStep::Accepted { .. })
-            {
-                self.view.counter_errors += 1;
-            }
-            self.view.status_frames += 1;
-            self.view.last_status_us = Some(now);
-            self.view.guard_state = map.status[0].read(db, data).ok().flatten().map(|v| v as u8);
+            FromRuntime::Other => return,
+        };
+        self.view.counter_errors += u64::from(!counter_ok);
+        let d = [
+            command.steer,
+            command.throttle,
+            command.brake,
+            if command.engaged { 1.0 } else { 0.0 },
+        ];
+        self.view.drive_frames += 1;
+        self.view.drive_times_us.push(now);
+        if d[3] < 0.5 && d[1] > 0.0 {
+            self.view.throttle_while_disengaged += 1;
         }
+        match self.watch_from_us {
+            Some(from) if now < from => {
+                self.view.engaged_before_watch = Some(d[3] >= 0.5);
+                self.view.steer_before_watch = Some(d[0]);
+            }
+            Some(_) => {
+                if let Some(s0) = self.view.steer_before_watch
+                    && (d[0] - s0).abs() > 1e-3
+                    && self.view.first_steer_change_after_us.is_none()
+                {
+                    self.view.first_steer_change_after_us = Some(now);
+                }
+            }
+            None => {}
+        }
+        if self.view.first_brake_after_us.is_some() && d[1] > 0.0 {
+            self.view.throttle_after_brake += 1;
+        }
+        if let Some(from) = self.watch_from_us
+            && now >= from
+            && self.view.first_brake_after_us.is_none()
+            && d[1] == 0.0
+            && (d[2] > 0.0 || d[3] < 0.5)
+        {
+            self.view.first_brake_after_us = Some(now);
+        }
+        self.view.last_drive = Some(d);
     }
 
     /// Move the vehicle `dt` seconds on.

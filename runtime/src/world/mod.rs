@@ -29,6 +29,7 @@ pub mod camera;
 pub mod classes;
 pub mod collect;
 pub mod draw;
+pub mod drive;
 pub mod episode;
 pub mod expert;
 pub mod map;

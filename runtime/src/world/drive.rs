@@ -1,0 +1,748 @@
+//! The closed loop in lockstep: the world on the runtime's real interfaces,
+//! the world's clock driving the runtime's loop.
+//!
+//! Owns [`drive`], which runs one episode of a [`Scenario`] through a
+//! [`Runtime`] (the vehicle's RX checks, control core, guard, TX schedule
+//! and encoding), the [`Score`] it ends with (NoCrash's outcome and the
+//! infractions), and the oracle policies whose outcome is known ([`Oracle`]:
+//! the expert, a car that never moves, one that steers into the kerb, one
+//! that runs red lights). What crosses between the world and the runtime
+//! crosses as on the vehicle:
+//!
+//! - the central camera (800 × 600, CARLA100's mount) is rendered at
+//!   [`CAMERA_HZ`] and handed to the runtime's camera path as RGB24, with
+//!   its capture time;
+//! - the ego car's speed, the driver overrides (none) and the route
+//!   planner's high-level command go out as CAN frames through the
+//!   vehicle-side sender ([`VehicleSender`]: each message at its DBC cycle
+//!   time, counters, checksums, the vehicle mapping);
+//! - the runtime's `DRIVE_COMMAND` frames are read by the vehicle-side
+//!   receiver ([`VehicleReceiver`]: checksum, counter) and applied to the
+//!   ego car from the first world step *after* their arrival: the world
+//!   steps every [`STEP_US`] (50 ms, the drive command's cycle), so a
+//!   camera frame at `t` acts from `t + 50 ms` at the earliest, and a
+//!   command that waits for its TX slot waits as it would on the bus.
+//!   A command with `engaged` clear applies no throttle (its brake and
+//!   steer are the runtime's zeros, or the soft-disable ramp).
+//!
+//! The runtime's tick latency on the manual clock is 0: the loop runs as
+//! fast as the renderer and the policy allow, and the same scenario, policy
+//! and interface give the same frames, byte for byte, and the same score.
+//! The driver engages whenever the guard is disengaged or latched
+//! (disengagements are counted, not ended on): the score says how often
+//! the guard took control back.
+//!
+//! **The score** ([`Score`]), NoCrash's rules: the episode ends at the goal
+//! (success), at the first collision (by kind: vehicle, pedestrian, other),
+//! or at the time-out (the route's length at 5 km/h plus 20 s). Kept on the
+//! way: red lights crossed; lane invasions (the car's share over the other
+//! lane rising above 0.4) and sidewalk invasions (its share off the road
+//! rising above 0.3), CARLA 0.8's benchmark thresholds, each an event when
+//! it starts; route completion; the guard's interventions and faults (in
+//! ticks); and **inertia**: the car still (below 0.1 m/s) for 8 s while
+//! nothing requires it to stop — no light, pedestrian, vehicle or junction
+//! in the expert's attention ([`Expert::decide`]'s speed factors all 1).
+//!
+//! Allocates per episode (the runtime, the renderer's buffers), not per
+//! step beyond what the sink does with what it is handed; does no I/O
+//! itself (the [`Sink`] does); never panics on any policy output.
+
+use std::cell::Cell;
+use std::rc::Rc;
+
+use statedrive_can::database::Database;
+use statedrive_can::frame::CanFrame;
+use statedrive_can::mapping::VehicleMapping;
+use statedrive_can::vehicle::{
+    DriveCommand, FromRuntime, Tamper, VehicleReceiver, VehicleSender, VehicleSignals,
+};
+
+use crate::Runtime;
+use crate::control::TickOutput;
+use crate::control::clock::ManualClock;
+use crate::control::config::VehicleConfig;
+use crate::control::guard::{Faults, Interventions, Mode};
+use crate::model::contract::Command;
+use crate::model::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+use crate::world::camera::Camera;
+use crate::world::episode::{Episode, Route};
+use crate::world::expert::Expert;
+use crate::world::render::{Frame, Renderer, Solid};
+use crate::world::town::Town;
+use crate::world::traffic::Density;
+use crate::world::vehicle::Control;
+use crate::world::weather::Weather;
+
+/// The camera's rate, Hz: CARLA100's, the rate the agent is trained at.
+pub const CAMERA_HZ: f64 = 10.0;
+/// The world's step, µs: the drive command's cycle in the default DBC.
+pub const STEP_US: u64 = 50_000;
+/// Below this the car is still, m/s.
+pub const STILL_SPEED: f64 = 0.1;
+/// Still this long while nothing requires a stop is inertia, s.
+pub const INERTIA_S: f64 = 8.0;
+/// A lane invasion starts when the share over the other lane rises above this.
+pub const OTHERLANE_THRESHOLD: f64 = 0.4;
+/// A sidewalk invasion starts when the share off the road rises above this.
+pub const OFFROAD_THRESHOLD: f64 = 0.3;
+
+/// NoCrash's time-out for a route of `length` m: at 5 km/h, plus 20 s.
+pub fn timeout_s(length: f64) -> f64 {
+    length / (5.0 / 3.6) + 20.0
+}
+
+/// One episode to drive.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    /// The route.
+    pub route: Route,
+    /// The weather.
+    pub weather: Weather,
+    /// The traffic.
+    pub density: Density,
+    /// The seed of the traffic (and the lights' phases).
+    pub seed: u64,
+}
+
+/// The vehicle interface the runtime drives through.
+#[derive(Debug, Clone)]
+pub struct Interface {
+    /// The runtime's vehicle config.
+    pub cfg: VehicleConfig,
+    /// The DBC.
+    pub db: Database,
+    /// The mapping resolved against it.
+    pub map: VehicleMapping,
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// At the goal.
+    Success,
+    /// On a collision.
+    Collision,
+    /// At the time-out.
+    Timeout,
+}
+
+impl Outcome {
+    /// Its name in tables and files.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::Collision => "collision",
+            Outcome::Timeout => "timeout",
+        }
+    }
+}
+
+/// What an episode was: NoCrash's outcome and everything counted on the way.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Score {
+    /// How it ended.
+    pub outcome: Outcome,
+    /// The collision's kind (`vehicle`, `pedestrian`, `other`), if one ended it.
+    pub collision: Option<&'static str>,
+    /// The car was still for [`INERTIA_S`] while nothing required a stop.
+    pub inertia: bool,
+    /// When that first happened, s.
+    pub inertia_at_s: Option<f64>,
+    /// Simulated time, s.
+    pub time_s: f64,
+    /// The time-out, s.
+    pub timeout_s: f64,
+    /// The route's length, m.
+    pub route_m: f64,
+    /// The share of the route driven, 0–1.
+    pub completion: f64,
+    /// Distance driven, m.
+    pub distance_m: f64,
+    /// Red lights crossed.
+    pub red_lights: u32,
+    /// Lane invasions (events).
+    pub lane_invasions: u32,
+    /// Sidewalk invasions (events).
+    pub sidewalk_invasions: u32,
+    /// The greatest share over the other lane, 0–1.
+    pub otherlane_max: f64,
+    /// The greatest share off the road, 0–1.
+    pub offroad_max: f64,
+    /// Collision impulse against vehicles, pedestrians, other, kg·m/s.
+    pub impulse: [f64; 3],
+    /// Ticks the runtime ran.
+    pub ticks: u64,
+    /// Ticks it was engaged.
+    pub engaged_ticks: u64,
+    /// Times the guard left `engaged`.
+    pub disengagements: u32,
+    /// Inertia events the guard raised.
+    pub guard_inertia_events: u32,
+    /// Ticks with each intervention, in [`Interventions::ALL`]'s order.
+    pub interventions: Vec<(&'static str, u64)>,
+    /// Ticks with each fault, in [`Faults::ALL`]'s order (only those seen).
+    pub faults: Vec<(&'static str, u64)>,
+    /// CAN frames the vehicle sent.
+    pub vehicle_frames: u64,
+    /// Drive commands the vehicle read.
+    pub drive_frames: u64,
+    /// The runtime's frames the vehicle found bad (checksum, counter).
+    pub bad_runtime_frames: u64,
+    /// The vehicle's frames the runtime rejected.
+    pub rx_rejects: u64,
+}
+
+/// One tick as the trace keeps it.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct TraceRow {
+    /// Simulated time, s.
+    pub time: f64,
+    /// Speed, m/s.
+    pub speed: f64,
+    /// Position, m.
+    pub at: [f64; 2],
+    /// The navigation command (CARLA code).
+    pub nav: u8,
+    /// The policy's raw steer, throttle, brake (none when it did not run).
+    pub raw: Option<[f32; 3]>,
+    /// Its stop intentions: light, pedestrian, vehicle.
+    pub stop: Option<[f32; 3]>,
+    /// The guarded steer, throttle, brake.
+    pub guarded: [f32; 3],
+    /// The guard's mode.
+    pub mode: &'static str,
+    /// Fault bits.
+    pub faults: u16,
+    /// Intervention bits.
+    pub interventions: u8,
+    /// Red lights crossed so far.
+    pub red_lights: u32,
+}
+
+/// Where the loop's products go: the CAN log, the trace, the camera.
+pub trait Sink {
+    /// A frame on the bus at `at_us`, either way.
+    fn can(&mut self, _at_us: u64, _frame: &CanFrame) {}
+    /// One tick.
+    fn tick(&mut self, _row: &TraceRow) {}
+    /// A camera frame, as the runtime was handed it.
+    fn camera(&mut self, _at_us: u64, _frame: &Frame) {}
+}
+
+/// A sink that keeps nothing.
+pub struct NoSink;
+
+impl Sink for NoSink {}
+
+/// What an oracle policy answers with, from the world's state: the
+/// bridge sets it before each camera frame ([`Oracle::observe`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OracleKind {
+    /// The expert (privileged: the route, the lights, the traffic).
+    Expert,
+    /// Never moves: every output zero.
+    Still,
+    /// Full right lock at a third throttle: off the road.
+    Kerb,
+    /// The expert's steering at a steady 20 km/h, stopping for nothing.
+    RedRunner,
+}
+
+impl OracleKind {
+    /// Every kind.
+    pub const ALL: [OracleKind; 4] = [
+        OracleKind::Expert,
+        OracleKind::Still,
+        OracleKind::Kerb,
+        OracleKind::RedRunner,
+    ];
+
+    /// Its name.
+    pub const fn name(self) -> &'static str {
+        match self {
+            OracleKind::Expert => "expert",
+            OracleKind::Still => "still",
+            OracleKind::Kerb => "kerb",
+            OracleKind::RedRunner => "red-runner",
+        }
+    }
+
+    /// The kind named `s`.
+    pub fn parse(s: &str) -> Option<OracleKind> {
+        OracleKind::ALL.into_iter().find(|k| k.name() == s)
+    }
+
+    /// Its output in `ep` now.
+    pub fn decide(self, ep: &Episode<'_>) -> PolicyOutput {
+        let mut out = PolicyOutput::default();
+        match self {
+            OracleKind::Still => {}
+            OracleKind::Kerb => {
+                out.steer = 1.0;
+                out.throttle = 0.35;
+            }
+            OracleKind::Expert => {
+                let d = Expert.decide(ep);
+                out.steer = d.control.steer as f32;
+                out.throttle = d.control.throttle as f32;
+                out.brake = d.control.brake as f32;
+                out.stop = [
+                    (1.0 - d.stop_traffic_lights) as f32,
+                    (1.0 - d.stop_pedestrian) as f32,
+                    (1.0 - d.stop_vehicle) as f32,
+                ];
+            }
+            OracleKind::RedRunner => {
+                let d = Expert.decide(ep);
+                out.steer = d.control.steer as f32;
+                let err = 20.0 / 3.6 - ep.ego.speed;
+                out.throttle = (0.3 * err).clamp(0.0, 0.75) as f32;
+            }
+        }
+        out
+    }
+}
+
+/// A policy that answers with what its [`OracleKind`] decided from the
+/// world (its shared cell, set by the bridge before each camera frame).
+/// Its CCM is the scripted policy's point mass.
+pub struct Oracle {
+    kind: OracleKind,
+    out: Rc<Cell<PolicyOutput>>,
+}
+
+impl Oracle {
+    /// An oracle of `kind`, and the cell the bridge writes.
+    pub fn new(kind: OracleKind) -> Oracle {
+        Oracle {
+            kind,
+            out: Rc::new(Cell::new(PolicyOutput::default())),
+        }
+    }
+
+    /// The observer the bridge calls with the world before each frame.
+    pub fn observer(&self) -> impl FnMut(&Episode<'_>) + use<> {
+        let (kind, out) = (self.kind, Rc::clone(&self.out));
+        move |ep| out.set(kind.decide(ep))
+    }
+}
+
+impl Policy for Oracle {
+    fn step(&mut self, _input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        *out = self.out.get();
+        Ok(())
+    }
+
+    fn next_speed(
+        &mut self,
+        _steer: f32,
+        throttle: f32,
+        brake: f32,
+        speed: f32,
+    ) -> Result<f32, PolicyError> {
+        Ok((speed + (3.5 * throttle - 7.0 * brake) * 0.1).max(0.0))
+    }
+
+    fn has_branch(&self, _command: Command) -> bool {
+        true
+    }
+}
+
+/// Running counts of an episode.
+#[derive(Default)]
+struct Tally {
+    ticks: u64,
+    engaged: u64,
+    disengagements: u32,
+    guard_inertia: u32,
+    interventions: [u64; Interventions::ALL.len()],
+    faults: [u64; Faults::ALL.len()],
+}
+
+impl Tally {
+    fn tick(&mut self, t: &TickOutput) {
+        let g = &t.guard;
+        self.ticks += 1;
+        self.engaged += u64::from(g.mode == Mode::Engaged);
+        if let Some(tr) = g.transition
+            && tr.from == Mode::Engaged
+        {
+            self.disengagements += 1;
+        }
+        self.guard_inertia += u32::from(g.inertia_event);
+        for (k, (iv, _)) in Interventions::ALL.iter().enumerate() {
+            self.interventions[k] += u64::from(g.interventions.contains(*iv));
+        }
+        for (k, (f, _)) in Faults::ALL.iter().enumerate() {
+            self.faults[k] += u64::from(g.faults.contains(*f));
+        }
+    }
+}
+
+/// Drive one episode of `scenario` in `town` (its `statics`: the
+/// buildings) through a runtime running `policy` on `iface`; `observe`
+/// sees the world before each camera frame (an [`Oracle`]'s observer, or
+/// nothing); `sink` gets the bus, the ticks and the frames.
+pub fn drive<P: Policy>(
+    town: &Town,
+    statics: &[Solid],
+    scenario: &Scenario,
+    policy: P,
+    iface: &Interface,
+    observe: &mut dyn FnMut(&Episode<'_>),
+    sink: &mut dyn Sink,
+) -> Score {
+    let camera = Camera::carla100_central();
+    let renderer = Renderer::new(camera, town.id, &scenario.weather);
+    let mut frame = Frame::new(&camera);
+    let size = (frame.width as usize, frame.height as usize);
+    let (vehicles, pedestrians) = scenario.density.counts(town.id);
+    let route_m = scenario.route.length(town);
+    let timeout = timeout_s(route_m);
+    let mut ep = Episode::new(
+        town,
+        scenario.route.clone(),
+        vehicles,
+        pedestrians,
+        scenario.seed,
+        statics,
+    );
+    let mut rt = Runtime::new(
+        policy,
+        iface.cfg,
+        iface.db.clone(),
+        iface.map.clone(),
+        size,
+    );
+    let mut sender = VehicleSender::new(iface.db.clone(), iface.map.clone());
+    let mut receiver = VehicleReceiver::new(iface.db.clone(), iface.map.clone());
+    let clock = ManualClock::at(0);
+    let camera_us = (1e6 / CAMERA_HZ).round() as u64;
+    let (mut next_camera, mut next_step, mut seq) = (0u64, STEP_US, 0u64);
+    let mut command: Option<DriveCommand> = None;
+    let mut tally = Tally::default();
+    let mut vehicle_frames = 0u64;
+    let (mut still_us, mut inertia_at) = (0u64, None);
+    let (mut lane_inv, mut side_inv) = (0u32, 0u32);
+    let (mut otherlane_max, mut offroad_max, mut distance) = (0f64, 0f64, 0f64);
+    let (mut over_lane, mut over_side) = (false, false);
+    let mut last = 0u64;
+    let outcome = loop {
+        let t = next_camera
+            .min(next_step)
+            .min(sender.next_due_us())
+            .min(rt.poll_at())
+            .max(last);
+        last = t;
+        if t == next_step {
+            // The world moves under the last command the vehicle read.
+            let control = command.map_or(Control::default(), |c| Control {
+                steer: finite(c.steer).clamp(-1.0, 1.0),
+                throttle: if c.engaged {
+                    finite(c.throttle).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                },
+                brake: finite(c.brake).clamp(0.0, 1.0),
+            });
+            let dt = STEP_US as f64 / 1e6;
+            let before = [ep.ego.pose.x, ep.ego.pose.y];
+            ep.step(&control, dt);
+            next_step += STEP_US;
+            distance += (ep.ego.pose.x - before[0]).hypot(ep.ego.pose.y - before[1]);
+            let m = ep.measurements;
+            otherlane_max = otherlane_max.max(m.intersection_otherlane);
+            offroad_max = offroad_max.max(m.intersection_offroad);
+            let (lane_now, side_now) = (
+                m.intersection_otherlane > OTHERLANE_THRESHOLD,
+                m.intersection_offroad > OFFROAD_THRESHOLD,
+            );
+            lane_inv += u32::from(lane_now && !over_lane);
+            side_inv += u32::from(side_now && !over_side);
+            (over_lane, over_side) = (lane_now, side_now);
+            let d = Expert.decide(&ep);
+            let free = d.stop_traffic_lights >= 1.0
+                && d.stop_pedestrian >= 1.0
+                && d.stop_vehicle >= 1.0;
+            still_us = if ep.ego.speed < STILL_SPEED && free {
+                still_us + STEP_US
+            } else {
+                0
+            };
+            if still_us as f64 >= INERTIA_S * 1e6 && inertia_at.is_none() {
+                inertia_at = Some(ep.time);
+            }
+            if m.collided() {
+                break Outcome::Collision;
+            }
+            if ep.at_goal() {
+                break Outcome::Success;
+            }
+            if ep.time >= timeout - 1e-9 {
+                break Outcome::Timeout;
+            }
+        }
+        let signals = VehicleSignals {
+            speed: ep.ego.speed.max(0.0),
+            nav: ep.command(),
+            ..VehicleSignals::default()
+        };
+        sender.poll(t, &signals, |_| Tamper::default(), &mut |f| {
+            sink.can(t, &f);
+            vehicle_frames += 1;
+            // A rejection is the runtime's to count (the score shows it).
+            let _ = rt.receive(&f, t);
+        });
+        if t == next_camera {
+            observe(&ep);
+            let pose = ep.ego.pose;
+            let solids: [&[Solid]; 3] =
+                [statics, ep.traffic.lights.solids(), ep.traffic.solids()];
+            renderer.render(town, &pose, &solids, ep.tick, &mut frame);
+            sink.camera(t, &frame);
+            // The frame is the runtime's own size: this cannot be refused.
+            let _ = rt.camera_frame(&frame.rgb, seq, t);
+            seq += 1;
+            next_camera += camera_us;
+        }
+        if matches!(rt.mode(), Mode::Disengaged | Mode::Fault) {
+            rt.request_engage();
+        }
+        clock.set(t);
+        let p = rt.poll(&clock);
+        for f in &p.tx {
+            sink.can(t, f);
+            if let FromRuntime::Drive { command: c, .. } = receiver.read(f) {
+                command = Some(c);
+            }
+        }
+        if let Some(out) = p.tick {
+            tally.tick(&out);
+            let g = out.guard;
+            sink.tick(&TraceRow {
+                time: t as f64 / 1e6,
+                speed: ep.ego.speed,
+                at: [ep.ego.pose.x, ep.ego.pose.y],
+                nav: ep.command(),
+                raw: out.policy.map(|p| [p.steer, p.throttle, p.brake]),
+                stop: out.policy.map(|p| p.stop),
+                guarded: [g.command.steer(), g.command.throttle(), g.command.brake()],
+                mode: g.mode.name(),
+                faults: g.faults.0,
+                interventions: g.interventions.0,
+                red_lights: ep.measurements.red_lights,
+            });
+        }
+    };
+    let m = ep.measurements;
+    let collision = if m.collision_vehicles > 0.0 {
+        Some("vehicle")
+    } else if m.collision_pedestrians > 0.0 {
+        Some("pedestrian")
+    } else if m.collision_other > 0.0 {
+        Some("other")
+    } else {
+        None
+    };
+    let rs = receiver.stats();
+    Score {
+        outcome,
+        collision,
+        inertia: inertia_at.is_some(),
+        inertia_at_s: inertia_at,
+        time_s: ep.time,
+        timeout_s: timeout,
+        route_m,
+        completion: if outcome == Outcome::Success {
+            1.0
+        } else {
+            (1.0 - ep.remaining() / route_m.max(1e-9)).clamp(0.0, 1.0)
+        },
+        distance_m: distance,
+        red_lights: m.red_lights,
+        lane_invasions: lane_inv,
+        sidewalk_invasions: side_inv,
+        otherlane_max,
+        offroad_max,
+        impulse: [
+            m.collision_vehicles,
+            m.collision_pedestrians,
+            m.collision_other,
+        ],
+        ticks: tally.ticks,
+        engaged_ticks: tally.engaged,
+        disengagements: tally.disengagements,
+        guard_inertia_events: tally.guard_inertia,
+        interventions: Interventions::ALL
+            .iter()
+            .zip(tally.interventions)
+            .map(|((_, n), k)| (*n, k))
+            .collect(),
+        faults: Faults::ALL
+            .iter()
+            .zip(tally.faults)
+            .filter(|(_, k)| *k > 0)
+            .map(|((_, n), k)| (*n, k))
+            .collect(),
+        vehicle_frames,
+        drive_frames: rs.drive,
+        bad_runtime_frames: rs.bad_checksums + rs.counter_errors,
+        rx_rejects: rt.rx().rejects.total(),
+    }
+}
+
+/// `v`, or 0 when it is not finite (a decoded signal that did not read).
+fn finite(v: f64) -> f64 {
+    if v.is_finite() { v } else { 0.0 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::draw::{Draw, stream};
+    use crate::world::episode::draw_route;
+    use crate::world::render::buildings;
+    use crate::world::town::TownId;
+
+    fn iface() -> Interface {
+        let db = Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
+        let map = VehicleMapping::parse(statedrive_can::STATEDRIVE_MAPPING, &db).unwrap();
+        Interface {
+            cfg: VehicleConfig::default(),
+            db,
+            map,
+        }
+    }
+
+    /// The first route drawn from `seed` between `min` and `max` m long.
+    fn route(town: &Town, seed: u64, min: f64, max: f64) -> Route {
+        let mut d = Draw::new(seed, stream::ROUTES);
+        loop {
+            let r = draw_route(town, &mut d, min).unwrap();
+            if r.length(town) <= max {
+                return r;
+            }
+        }
+    }
+
+    fn run(kind: OracleKind, town: &Town, scenario: &Scenario) -> Score {
+        let statics = buildings(town);
+        let oracle = Oracle::new(kind);
+        let mut observe = oracle.observer();
+        drive(town, &statics, scenario, oracle, &iface(), &mut observe, &mut NoSink)
+    }
+
+    fn scenario(town: &Town, seed: u64, density: Density) -> Scenario {
+        Scenario {
+            route: route(town, seed, 150.0, 400.0),
+            weather: Weather::ALL[0],
+            density,
+            seed,
+        }
+    }
+
+    #[test]
+    fn the_expert_reaches_the_goal_through_the_runtime_without_an_infraction() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        for seed in [1, 15] {
+            let s = run(OracleKind::Expert, &town, &scenario(&town, seed, Density::Empty));
+            assert_eq!(s.outcome, Outcome::Success, "{s:?}");
+            assert_eq!(
+                (s.red_lights, s.lane_invasions, s.sidewalk_invasions),
+                (0, 0, 0),
+                "{s:?}"
+            );
+            assert!(!s.inertia && s.completion == 1.0, "{s:?}");
+            assert_eq!(s.disengagements, 0, "{s:?}");
+            assert_eq!((s.bad_runtime_frames, s.rx_rejects), (0, 0), "{s:?}");
+            assert!(s.distance_m > 0.9 * s.route_m, "{s:?}");
+            // A drive command every 50 ms, from the first tick on.
+            let expected = s.time_s / 0.05;
+            assert!((s.drive_frames as f64 - expected).abs() < 3.0, "{s:?}");
+            assert!(s.engaged_ticks + 5 >= s.ticks, "engaged throughout: {s:?}");
+        }
+    }
+
+    #[test]
+    fn a_car_that_never_moves_times_out_with_inertia_at_eight_seconds() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let sc = scenario(&town, 1, Density::Empty);
+        let s = run(OracleKind::Still, &town, &sc);
+        assert_eq!(s.outcome, Outcome::Timeout, "{s:?}");
+        assert!((s.time_s - timeout_s(sc.route.length(&town))).abs() < 0.06);
+        assert!(s.inertia, "{s:?}");
+        let at = s.inertia_at_s.unwrap();
+        assert!((INERTIA_S - 0.01..INERTIA_S + 0.2).contains(&at), "{at}");
+        assert!(s.completion < 0.01 && s.distance_m < 0.5, "{s:?}");
+    }
+
+    #[test]
+    fn steering_into_the_kerb_ends_off_the_road_in_a_collision() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let s = run(OracleKind::Kerb, &town, &scenario(&town, 1, Density::Empty));
+        assert_eq!(s.outcome, Outcome::Collision, "{s:?}");
+        assert_eq!(s.collision, Some("other"), "a building or a pole: {s:?}");
+        assert!(s.sidewalk_invasions >= 1 && s.offroad_max > OFFROAD_THRESHOLD, "{s:?}");
+        assert!(!s.inertia);
+    }
+
+    #[test]
+    fn driving_through_red_lights_is_counted_where_the_expert_stops() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let sc = scenario(&town, 15, Density::Empty);
+        let runner = run(OracleKind::RedRunner, &town, &sc);
+        let expert = run(OracleKind::Expert, &town, &sc);
+        assert_eq!(runner.outcome, Outcome::Success, "{runner:?}");
+        assert!(runner.red_lights >= 1, "{runner:?}");
+        assert_eq!(expert.red_lights, 0, "{expert:?}");
+        assert!(
+            expert.time_s > runner.time_s + 5.0,
+            "the expert waited at the light: {expert:?} {runner:?}"
+        );
+    }
+
+    /// Every frame on the bus as candump lines, every tick as JSON.
+    #[derive(Default)]
+    struct Keep {
+        can: String,
+        ticks: String,
+        frames: u64,
+    }
+
+    impl Sink for Keep {
+        fn can(&mut self, at_us: u64, f: &CanFrame) {
+            let _ = statedrive_can::candump::write_frame(&mut self.can, f, at_us, "world0");
+            self.can.push('\n');
+        }
+        fn tick(&mut self, row: &TraceRow) {
+            self.ticks.push_str(&serde_json::to_string(row).unwrap());
+            self.ticks.push('\n');
+        }
+        fn camera(&mut self, _at_us: u64, _frame: &Frame) {
+            self.frames += 1;
+        }
+    }
+
+    #[test]
+    fn one_scenario_gives_one_bus_log_one_trace_and_one_score() {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let statics = buildings(&town);
+        let sc = scenario(&town, 2, Density::Regular);
+        let once = || {
+            let oracle = Oracle::new(OracleKind::Expert);
+            let mut observe = oracle.observer();
+            let mut keep = Keep::default();
+            let s = drive(&town, &statics, &sc, oracle, &iface(), &mut observe, &mut keep);
+            (s, keep)
+        };
+        let (a, ka) = once();
+        let (b, kb) = once();
+        assert_eq!(a, b);
+        assert!(ka.can == kb.can && ka.ticks == kb.ticks);
+        assert!(ka.can.lines().count() > 1000 && ka.frames > 100, "{a:?}");
+        assert_eq!(ka.frames, a.ticks, "one tick per camera frame");
+        // The runtime's drive commands are on the bus with the vehicle's.
+        assert!(ka.can.contains(" world0 200#"), "{}", &ka.can[..200]);
+    }
+}
