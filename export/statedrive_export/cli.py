@@ -22,6 +22,7 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export world collect --town T --weather W --density D --episodes N --seed S
         --format carla100|corl2017 --out DIR [--frames N] [--compact] [--noise] [--lateral] [--jobs N] [--shard I/N]
     statedrive-export world show --town T --weather W --density D --seed S --seconds T --out PNG
+    statedrive-export world plot EPISODE_DIR [--out PNG]
 
 ``world`` runs the ``statedrive`` binary built with its ``world`` feature
 (``$STATEDRIVE_BIN`` or ``PATH``) and, for ``--format corl2017``, packs its
@@ -346,6 +347,13 @@ def cmd_world_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_world_plot(args: argparse.Namespace) -> int:
+    from .closed_loop import plot_episode
+
+    print(json.dumps({"plot": str(plot_episode(args.episode, args.out))}))
+    return 0
+
+
 def cmd_world_show(args: argparse.Namespace) -> int:
     from .world import run_world
 
@@ -449,6 +457,12 @@ def parser() -> argparse.ArgumentParser:
     scene(w)
     w.add_argument("--seconds", type=float, default=20.0, help="seconds the expert drives first (0..600)")
     w.set_defaults(func=cmd_world_show)
+
+    w = wsub.add_parser("plot", help="plot a closed-loop episode of `statedrive world benchmark` over time")
+    w.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback on failure")
+    w.add_argument("episode", type=Path, help="an episode folder: OUT/AGENT/EPISODE")
+    w.add_argument("--out", type=Path, help="the PNG (default: EPISODE/plot.png)")
+    w.set_defaults(func=cmd_world_plot)
     return p
 
 

@@ -202,6 +202,28 @@ impl<F: FnMut(&PolicyInput<'_>) -> PolicyOutput> Policy for ScriptedPolicy<F> {
     }
 }
 
+/// A policy lent to a runtime: one loaded policy drives runtime after
+/// runtime (the closed-loop benchmark's episodes) without being loaded again.
+impl<P: Policy + ?Sized> Policy for &mut P {
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        (**self).step(input, out)
+    }
+
+    fn next_speed(
+        &mut self,
+        steer: f32,
+        throttle: f32,
+        brake: f32,
+        speed: f32,
+    ) -> Result<f32, PolicyError> {
+        (**self).next_speed(steer, throttle, brake, speed)
+    }
+
+    fn has_branch(&self, command: Command) -> bool {
+        (**self).has_branch(command)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -21,7 +21,9 @@
 use statedrive_can::database::Database;
 use statedrive_can::frame::CanFrame;
 use statedrive_can::mapping::{Binding, VehicleMapping};
-use statedrive_can::vehicle::{FromRuntime, Tamper, VehicleReceiver, VehicleSender, VehicleSignals};
+use statedrive_can::vehicle::{
+    FromRuntime, Tamper, VehicleReceiver, VehicleSender, VehicleSignals,
+};
 
 /// Which vehicle message a fault applies to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -102,6 +102,9 @@ pub struct Scenario {
     pub density: Density,
     /// The seed of the traffic (and the lights' phases).
     pub seed: u64,
+    /// End the episode (as a time-out) by this time if NoCrash's time-out
+    /// comes later, s: quick checks, not scores.
+    pub time_limit_s: Option<f64>,
 }
 
 /// The vehicle interface the runtime drives through.
@@ -116,7 +119,7 @@ pub struct Interface {
 }
 
 /// How an episode ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Outcome {
     /// At the goal.
@@ -139,19 +142,19 @@ impl Outcome {
 }
 
 /// What an episode was: NoCrash's outcome and everything counted on the way.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Score {
     /// How it ended.
     pub outcome: Outcome,
     /// The collision's kind (`vehicle`, `pedestrian`, `other`), if one ended it.
-    pub collision: Option<&'static str>,
+    pub collision: Option<String>,
     /// The car was still for [`INERTIA_S`] while nothing required a stop.
     pub inertia: bool,
     /// When that first happened, s.
     pub inertia_at_s: Option<f64>,
     /// Simulated time, s.
     pub time_s: f64,
-    /// The time-out, s.
+    /// The time-out (NoCrash's, or the scenario's time limit if sooner), s.
     pub timeout_s: f64,
     /// The route's length, m.
     pub route_m: f64,
@@ -180,9 +183,9 @@ pub struct Score {
     /// Inertia events the guard raised.
     pub guard_inertia_events: u32,
     /// Ticks with each intervention, in [`Interventions::ALL`]'s order.
-    pub interventions: Vec<(&'static str, u64)>,
+    pub interventions: Vec<(String, u64)>,
     /// Ticks with each fault, in [`Faults::ALL`]'s order (only those seen).
-    pub faults: Vec<(&'static str, u64)>,
+    pub faults: Vec<(String, u64)>,
     /// CAN frames the vehicle sent.
     pub vehicle_frames: u64,
     /// Drive commands the vehicle read.
@@ -329,7 +332,11 @@ impl Oracle {
 }
 
 impl Policy for Oracle {
-    fn step(&mut self, _input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+    fn step(
+        &mut self,
+        _input: &PolicyInput<'_>,
+        out: &mut PolicyOutput,
+    ) -> Result<(), PolicyError> {
         *out = self.out.get();
         Ok(())
     }
@@ -399,7 +406,7 @@ pub fn drive<P: Policy>(
     let size = (frame.width as usize, frame.height as usize);
     let (vehicles, pedestrians) = scenario.density.counts(town.id);
     let route_m = scenario.route.length(town);
-    let timeout = timeout_s(route_m);
+    let timeout = timeout_s(route_m).min(scenario.time_limit_s.unwrap_or(f64::INFINITY));
     let mut ep = Episode::new(
         town,
         scenario.route.clone(),
@@ -408,13 +415,7 @@ pub fn drive<P: Policy>(
         scenario.seed,
         statics,
     );
-    let mut rt = Runtime::new(
-        policy,
-        iface.cfg,
-        iface.db.clone(),
-        iface.map.clone(),
-        size,
-    );
+    let mut rt = Runtime::new(policy, iface.cfg, iface.db.clone(), iface.map.clone(), size);
     let mut sender = VehicleSender::new(iface.db.clone(), iface.map.clone());
     let mut receiver = VehicleReceiver::new(iface.db.clone(), iface.map.clone());
     let clock = ManualClock::at(0);
@@ -462,9 +463,8 @@ pub fn drive<P: Policy>(
             side_inv += u32::from(side_now && !over_side);
             (over_lane, over_side) = (lane_now, side_now);
             let d = Expert.decide(&ep);
-            let free = d.stop_traffic_lights >= 1.0
-                && d.stop_pedestrian >= 1.0
-                && d.stop_vehicle >= 1.0;
+            let free =
+                d.stop_traffic_lights >= 1.0 && d.stop_pedestrian >= 1.0 && d.stop_vehicle >= 1.0;
             still_us = if ep.ego.speed < STILL_SPEED && free {
                 still_us + STEP_US
             } else {
@@ -497,8 +497,7 @@ pub fn drive<P: Policy>(
         if t == next_camera {
             observe(&ep);
             let pose = ep.ego.pose;
-            let solids: [&[Solid]; 3] =
-                [statics, ep.traffic.lights.solids(), ep.traffic.solids()];
+            let solids: [&[Solid]; 3] = [statics, ep.traffic.lights.solids(), ep.traffic.solids()];
             renderer.render(town, &pose, &solids, ep.tick, &mut frame);
             sink.camera(t, &frame);
             // The frame is the runtime's own size: this cannot be refused.
@@ -548,7 +547,7 @@ pub fn drive<P: Policy>(
     let rs = receiver.stats();
     Score {
         outcome,
-        collision,
+        collision: collision.map(str::to_string),
         inertia: inertia_at.is_some(),
         inertia_at_s: inertia_at,
         time_s: ep.time,
@@ -577,13 +576,13 @@ pub fn drive<P: Policy>(
         interventions: Interventions::ALL
             .iter()
             .zip(tally.interventions)
-            .map(|((_, n), k)| (*n, k))
+            .map(|((_, n), k)| (n.to_string(), k))
             .collect(),
         faults: Faults::ALL
             .iter()
             .zip(tally.faults)
             .filter(|(_, k)| *k > 0)
-            .map(|((_, n), k)| (*n, k))
+            .map(|((_, n), k)| (n.to_string(), k))
             .collect(),
         vehicle_frames,
         drive_frames: rs.drive,
@@ -630,7 +629,15 @@ mod tests {
         let statics = buildings(town);
         let oracle = Oracle::new(kind);
         let mut observe = oracle.observer();
-        drive(town, &statics, scenario, oracle, &iface(), &mut observe, &mut NoSink)
+        drive(
+            town,
+            &statics,
+            scenario,
+            oracle,
+            &iface(),
+            &mut observe,
+            &mut NoSink,
+        )
     }
 
     fn scenario(town: &Town, seed: u64, density: Density) -> Scenario {
@@ -639,6 +646,7 @@ mod tests {
             weather: Weather::ALL[0],
             density,
             seed,
+            time_limit_s: None,
         }
     }
 
@@ -646,7 +654,11 @@ mod tests {
     fn the_expert_reaches_the_goal_through_the_runtime_without_an_infraction() {
         let town = Town::build(TownId::Town01, 1).unwrap();
         for seed in [1, 15] {
-            let s = run(OracleKind::Expert, &town, &scenario(&town, seed, Density::Empty));
+            let s = run(
+                OracleKind::Expert,
+                &town,
+                &scenario(&town, seed, Density::Empty),
+            );
             assert_eq!(s.outcome, Outcome::Success, "{s:?}");
             assert_eq!(
                 (s.red_lights, s.lane_invasions, s.sidewalk_invasions),
@@ -682,8 +694,15 @@ mod tests {
         let town = Town::build(TownId::Town01, 1).unwrap();
         let s = run(OracleKind::Kerb, &town, &scenario(&town, 1, Density::Empty));
         assert_eq!(s.outcome, Outcome::Collision, "{s:?}");
-        assert_eq!(s.collision, Some("other"), "a building or a pole: {s:?}");
-        assert!(s.sidewalk_invasions >= 1 && s.offroad_max > OFFROAD_THRESHOLD, "{s:?}");
+        assert_eq!(
+            s.collision.as_deref(),
+            Some("other"),
+            "a building or a pole: {s:?}"
+        );
+        assert!(
+            s.sidewalk_invasions >= 1 && s.offroad_max > OFFROAD_THRESHOLD,
+            "{s:?}"
+        );
         assert!(!s.inertia);
     }
 
@@ -733,7 +752,15 @@ mod tests {
             let oracle = Oracle::new(OracleKind::Expert);
             let mut observe = oracle.observer();
             let mut keep = Keep::default();
-            let s = drive(&town, &statics, &sc, oracle, &iface(), &mut observe, &mut keep);
+            let s = drive(
+                &town,
+                &statics,
+                &sc,
+                oracle,
+                &iface(),
+                &mut observe,
+                &mut keep,
+            );
             (s, keep)
         };
         let (a, ka) = once();

@@ -25,6 +25,7 @@
 //! once, in [`camera::Mount::carla`]. Pure computation: no I/O, no clock,
 //! no allocation, never panics.
 
+pub mod benchmark;
 pub mod camera;
 pub mod classes;
 pub mod collect;

@@ -24,6 +24,8 @@
 static HEAP: statedrive::io::heap::FixedHeap = statedrive::io::heap::FixedHeap::new();
 
 mod can;
+#[cfg(feature = "world")]
+mod closed_loop;
 mod logger;
 mod replay;
 mod run;

@@ -45,6 +45,11 @@ pub enum WorldCmd {
     /// Drive the expert on many routes in every town and density and
     /// count what happened (collisions, red lights, goals): a table.
     Survey(SurveyArgs),
+    /// Drive a NoCrash-form suite in closed loop (the runtime, lockstep)
+    /// with a bundle or an oracle; per-episode files and the tables.
+    Benchmark(crate::closed_loop::BenchmarkArgs),
+    /// The tables of every agent under a benchmark's output folder.
+    Report(crate::closed_loop::ReportArgs),
     /// Write one PNG of every weather in both towns: the central camera
     /// and its segmentation, 320 × 240 each, a row per weather.
     Gallery(GalleryArgs),
@@ -161,7 +166,7 @@ fn density(s: &str) -> Result<Density, String> {
     Density::parse(s).ok_or_else(|| format!("{s:?} is not a density (empty, regular, dense)"))
 }
 
-fn shard(s: &str) -> Result<(u64, u64), String> {
+pub(crate) fn shard(s: &str) -> Result<(u64, u64), String> {
     let (i, n) = s
         .split_once('/')
         .ok_or_else(|| format!("{s:?} is not I/N"))?;
@@ -182,6 +187,8 @@ pub fn run(cmd: WorldCmd) -> Result<()> {
         WorldCmd::Show(args) => show(args),
         WorldCmd::Survey(args) => survey(args),
         WorldCmd::Gallery(args) => gallery(args),
+        WorldCmd::Benchmark(args) => crate::closed_loop::benchmark(args),
+        WorldCmd::Report(args) => crate::closed_loop::report_cmd(args),
     }
 }
 
@@ -287,14 +294,14 @@ fn collect(args: CollectArgs) -> Result<()> {
 
 /// A progress bar on stderr when it is a terminal (redrawn at most every
 /// 200 ms); nothing otherwise, where the per-episode lines are the record.
-struct Bar {
+pub(crate) struct Bar {
     on: bool,
     start: std::time::Instant,
     last: Mutex<f64>,
 }
 
 impl Bar {
-    fn new() -> Bar {
+    pub(crate) fn new() -> Bar {
         use std::io::IsTerminal;
         Bar {
             on: std::io::stderr().is_terminal(),
@@ -303,7 +310,7 @@ impl Bar {
         }
     }
 
-    fn show(&self, done: usize, total: usize, frames: usize) {
+    pub(crate) fn show(&self, done: usize, total: usize, frames: usize) {
         if !self.on {
             return;
         }
@@ -324,7 +331,7 @@ impl Bar {
         );
     }
 
-    fn clear(&self) {
+    pub(crate) fn clear(&self) {
         if self.on {
             eprint!("\r{}\r", " ".repeat(80));
         }

@@ -1,0 +1,106 @@
+"""Plots of closed-loop episodes: what ``statedrive world benchmark`` wrote.
+
+Owns `plot_episode`, which reads an episode folder (``score.json`` and
+``trace.jsonl``, one line per runtime tick) and draws, over the episode's
+time, the speed, the steer, throttle and brake (the policy's raw outputs
+and what the guard sent), the three stop intentions, and the guard's mode
+with the ticks where it intervened, titled with the episode's outcome.
+Reads files and writes one PNG (matplotlib, Agg); never drives anything.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from .errors import InputError, one_line
+
+MODES = ("disengaged", "engaged", "soft_disable", "fault")
+
+
+def _read(episode: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    score_path, trace_path = episode / "score.json", episode / "trace.jsonl"
+    for p in (score_path, trace_path):
+        if not p.is_file():
+            raise InputError(f"{p}: missing (not an episode folder of `statedrive world benchmark`)")
+    try:
+        score = json.loads(score_path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{score_path}: not JSON: {one_line(e)}") from e
+    rows = []
+    with trace_path.open() as f:
+        for n, line in enumerate(f, 1):
+            try:
+                row = json.loads(line)
+                float(row["time"]), float(row["speed"])
+            except (ValueError, KeyError, TypeError) as e:
+                raise InputError(f"{trace_path}:{n}: not a trace row: {one_line(e)}") from e
+            rows.append(row)
+    if not rows:
+        raise InputError(f"{trace_path}: no ticks")
+    if not isinstance(score, dict) or not isinstance(score.get("score"), dict):
+        raise InputError(f"{score_path}: no `score` object")
+    return score, rows
+
+
+def plot_episode(episode: Path, out: Path | None = None) -> Path:
+    """Draw `episode`'s plot into `out` (default ``EPISODE/plot.png``); returns the path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    doc, rows = _read(episode)
+    out = out or episode / "plot.png"
+    s = doc["score"]
+    t = [r["time"] for r in rows]
+
+    def col(key: str, i: int) -> list[float]:
+        return [r[key][i] if r.get(key) is not None else math.nan for r in rows]
+
+    fig, ax = plt.subplots(5, 1, figsize=(10, 9), sharex=True)
+    ax[0].plot(t, [r["speed"] * 3.6 for r in rows], color="k")
+    ax[0].set_ylabel("speed, km/h")
+    ax[1].plot(t, col("raw", 0), color="tab:gray", lw=0.8, label="policy")
+    ax[1].plot(t, col("guarded", 0), color="tab:blue", label="sent")
+    ax[1].set_ylabel("steer")
+    ax[1].set_ylim(-1.05, 1.05)
+    ax[1].legend(fontsize=7, loc="upper right")
+    for i, (name, c) in enumerate((("throttle", "tab:green"), ("brake", "tab:red")), start=1):
+        ax[2].plot(t, col("raw", i), color=c, lw=0.8, alpha=0.5, label=f"{name} (policy)")
+        ax[2].plot(t, col("guarded", i), color=c, label=f"{name} (sent)")
+    ax[2].set_ylabel("pedals")
+    ax[2].set_ylim(-0.05, 1.05)
+    ax[2].legend(fontsize=7, loc="upper right", ncol=2)
+    for i, name in enumerate(("traffic light", "pedestrian", "vehicle")):
+        ax[3].plot(t, col("stop", i), label=name)
+    ax[3].set_ylabel("stop intention")
+    ax[3].set_ylim(-0.05, 1.05)
+    ax[3].legend(fontsize=7, loc="upper right", ncol=3)
+    ax[4].step(t, [MODES.index(r["mode"]) if r["mode"] in MODES else math.nan for r in rows], where="post", color="k")
+    hit = [(r["time"], MODES.index(r["mode"]) if r["mode"] in MODES else 0) for r in rows if r.get("interventions")]
+    if hit:
+        ax[4].scatter(*zip(*hit, strict=True), s=4, color="tab:orange", label="guard intervened")
+        ax[4].legend(fontsize=7, loc="upper right")
+    ax[4].set_yticks(range(len(MODES)), MODES)
+    ax[4].set_ylabel("guard")
+    ax[4].set_xlabel("time, s")
+    if s.get("inertia_at_s") is not None:
+        for a in ax:
+            a.axvline(s["inertia_at_s"], color="tab:purple", ls="--", lw=0.8)
+    outcome = s.get("outcome", "?") + (f" ({s['collision']})" if s.get("collision") else "") + (", inertia" if s.get("inertia") else "")
+    fig.suptitle(
+        f"{doc.get('agent', '?')} · {doc.get('episode', episode.name)}: {outcome}; "
+        f"{100 * s.get('completion', 0):.0f} % of {s.get('route_m', 0):.0f} m, {s.get('red_lights', 0)} red light(s)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out

@@ -1,0 +1,491 @@
+//! `statedrive world benchmark` and `statedrive world report`: the runtime
+//! driving the world in closed loop (lockstep, `statedrive::world::drive`),
+//! episode after episode of a NoCrash-form suite
+//! (`statedrive::world::benchmark`), and the tables.
+//!
+//! The agent is a bundle (`--bundle`, driven by the tract backend, as on the
+//! vehicle) or an oracle (`--oracle expert|still|kerb|red-runner`: the
+//! sanity rows and the scoring checks). Each episode is written all or
+//! nothing into `OUT/AGENT/EPISODE/`: `score.json` (the suite, the agent,
+//! the episode's condition, task, town, weather, route and seed, its
+//! [`Score`], and the wall time), `trace.jsonl` (one line per tick: speed,
+//! position, command, raw and guarded controls, stop intentions, guard
+//! mode, faults and interventions), `can.log` (every frame on the bus,
+//! both ways, candump format, on the episode's clock from a fixed epoch)
+//! and `sheet.png` (12 camera frames, 200 × 150, evenly over the episode,
+//! row by row). An episode whose `score.json` exists is not driven again,
+//! so a stopped run resumes and shards (`--shard I/N`: the episodes whose
+//! number is I modulo N) merge by their files. `--jobs` threads each load
+//! the bundle once. Progress goes to stderr (a bar on a terminal, a line
+//! per episode); the tables of every agent under `OUT` go to stdout and
+//! `OUT/report.md`. File I/O on every tick: a tool, not the vehicle's loop.
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::{Context, Result, bail};
+use serde_json::json;
+
+use statedrive::files::OutputDir;
+use statedrive::model::policy::Policy;
+use statedrive::model::tract_policy::TractPolicy;
+use statedrive::world::benchmark::{EpisodeSpec, Scored, Suite, report};
+use statedrive::world::drive::{
+    CAMERA_HZ, Interface, Oracle, OracleKind, Scenario, Score, Sink, TraceRow, drive,
+};
+use statedrive::world::episode::Episode;
+use statedrive::world::render::{Frame, Solid, buildings};
+use statedrive::world::town::{Town, TownId};
+use statedrive_can::candump;
+use statedrive_can::frame::CanFrame;
+
+use crate::vehicle::VehicleArgs;
+use crate::world::Bar;
+
+/// `statedrive world benchmark` arguments.
+#[derive(clap::Args)]
+#[command(group(clap::ArgGroup::new("agent").required(true).args(["bundle", "oracle"])))]
+pub struct BenchmarkArgs {
+    /// The bundle to drive.
+    #[arg(long)]
+    pub bundle: Option<PathBuf>,
+    /// Or an oracle: expert, still, kerb, red-runner.
+    #[arg(long, value_parser = oracle)]
+    pub oracle: Option<OracleKind>,
+    /// The agent's name in the tables and under OUT (default: the bundle
+    /// folder's name, or the oracle's).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// The suite: nocrash-small or nocrash.
+    #[arg(long, default_value = "nocrash-small", value_parser = suite)]
+    pub suite: Suite,
+    /// The seed of the suite's routes, towns and traffic.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Only the episodes whose name contains one of these (repeatable).
+    #[arg(long)]
+    pub only: Vec<String>,
+    /// This machine's share: I/N drives the episodes whose number is I modulo N.
+    #[arg(long, value_parser = crate::world::shard)]
+    pub shard: Option<(u64, u64)>,
+    /// End each episode by this many simulated seconds (1 to 3600) if its
+    /// NoCrash time-out is later: for quick checks; the tables then are not
+    /// NoCrash's.
+    #[arg(long, value_parser = crate::within(1.0, 3600.0))]
+    pub time_limit: Option<f64>,
+    /// Threads (1 to 64), each with its own policy.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    pub jobs: u64,
+    /// Output folder (shared by agents and shards).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The vehicle: config, DBC and mapping.
+    #[command(flatten)]
+    pub vehicle: VehicleArgs,
+}
+
+/// `statedrive world report` arguments.
+#[derive(clap::Args)]
+pub struct ReportArgs {
+    /// A benchmark's output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn oracle(s: &str) -> Result<OracleKind, String> {
+    OracleKind::parse(s).ok_or_else(|| {
+        let names: Vec<&str> = OracleKind::ALL.iter().map(|k| k.name()).collect();
+        format!("`{s}` is not an oracle ({})", names.join(", "))
+    })
+}
+
+fn suite(s: &str) -> Result<Suite, String> {
+    Suite::parse(s).ok_or_else(|| format!("`{s}` is not a suite (nocrash-small, nocrash)"))
+}
+
+/// The files an episode folder holds.
+const OUTPUTS: [&str; 4] = ["score.json", "trace.jsonl", "can.log", "sheet.png"];
+/// µs added to the episode's clock in the CAN log.
+const LOG_EPOCH_US: u64 = 1_700_000_000_000_000;
+/// Contact sheet: tiles, columns, tile size.
+const SHEET: (usize, usize, u32, u32) = (12, 4, 200, 150);
+
+/// The episode's files as it runs.
+struct Files {
+    can: std::io::BufWriter<std::fs::File>,
+    trace: std::io::BufWriter<std::fs::File>,
+    line: String,
+    thumbs: Vec<image::RgbImage>,
+    frames: u64,
+    error: Option<std::io::Error>,
+    progress: Box<dyn FnMut() + Send>,
+}
+
+impl Files {
+    fn create(dir: &Path, progress: Box<dyn FnMut() + Send>) -> Result<Files> {
+        let open = |name: &str| -> Result<std::io::BufWriter<std::fs::File>> {
+            let p = dir.join(name);
+            Ok(std::io::BufWriter::new(
+                std::fs::File::create(&p)
+                    .with_context(|| format!("{}: cannot create", p.display()))?,
+            ))
+        };
+        Ok(Files {
+            can: open("can.log")?,
+            trace: open("trace.jsonl")?,
+            line: String::with_capacity(128),
+            thumbs: Vec::new(),
+            frames: 0,
+            error: None,
+            progress,
+        })
+    }
+
+    fn keep(&mut self, r: std::io::Result<()>) {
+        if let Err(e) = r {
+            self.error.get_or_insert(e);
+        }
+    }
+
+    fn finish(mut self, dir: &Path) -> Result<()> {
+        let r = self.can.flush().and(self.trace.flush());
+        self.keep(r);
+        if let Some(e) = self.error {
+            bail!("{}: write failed: {e}", dir.display());
+        }
+        let (tiles, cols, w, h) = SHEET;
+        let n = self.thumbs.len();
+        let rows = tiles.div_ceil(cols) as u32;
+        let mut sheet = image::RgbImage::new(w * cols as u32, h * rows);
+        for k in 0..tiles.min(n) {
+            // Evenly from the first to the last.
+            let i = if tiles.min(n) == 1 {
+                0
+            } else {
+                k * (n - 1) / (tiles.min(n) - 1)
+            };
+            let (x, y) = ((k % cols) as u32 * w, (k / cols) as u32 * h);
+            image::imageops::replace(&mut sheet, &self.thumbs[i], i64::from(x), i64::from(y));
+        }
+        let p = dir.join("sheet.png");
+        sheet
+            .save(&p)
+            .with_context(|| format!("{}: cannot write", p.display()))?;
+        Ok(())
+    }
+}
+
+impl Sink for Files {
+    fn can(&mut self, at_us: u64, f: &CanFrame) {
+        self.line.clear();
+        let _ = candump::write_frame(&mut self.line, f, LOG_EPOCH_US + at_us, "world0");
+        self.line.push('\n');
+        let r = self.can.write_all(self.line.as_bytes());
+        self.keep(r);
+    }
+
+    fn tick(&mut self, row: &TraceRow) {
+        let r = serde_json::to_writer(&mut self.trace, row)
+            .map_err(std::io::Error::other)
+            .and_then(|()| self.trace.write_all(b"\n"));
+        self.keep(r);
+    }
+
+    fn camera(&mut self, _at_us: u64, frame: &Frame) {
+        // One thumbnail a second.
+        if self.frames.is_multiple_of(CAMERA_HZ as u64)
+            && let Some(img) =
+                image::RgbImage::from_raw(frame.width, frame.height, frame.rgb.clone())
+        {
+            self.thumbs
+                .push(image::imageops::thumbnail(&img, SHEET.2, SHEET.3));
+        }
+        self.frames += 1;
+        (self.progress)();
+    }
+}
+
+/// The agent: a bundle's policy or an oracle.
+enum Agent {
+    Bundle(Box<TractPolicy>),
+    Oracle(Oracle),
+}
+
+pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
+    let (cfg, db, map) = a.vehicle.load()?;
+    let iface = Interface { cfg, db, map };
+    let name = match (&a.name, &a.bundle, a.oracle) {
+        (Some(n), _, _) => n.clone(),
+        (None, Some(b), _) => b
+            .canonicalize()
+            .ok()
+            .and_then(|p| p.file_name().map(|f| f.to_string_lossy().into_owned()))
+            .unwrap_or_else(|| "model".into()),
+        (None, None, Some(k)) => k.name().to_string(),
+        (None, None, None) => bail!("give --bundle or --oracle"),
+    };
+    if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
+        bail!("--name `{name}`: a folder name, without / and not starting with .");
+    }
+    // Refuse a bad bundle before any work.
+    let size = (800, 600);
+    if let Some(b) = &a.bundle {
+        TractPolicy::load(b, size.0, size.1)?;
+    }
+    let towns: Vec<(Town, Vec<Solid>)> = [TownId::Town01, TownId::Town02]
+        .into_iter()
+        .map(|id| {
+            let t = Town::build(id, a.seed)?;
+            let s = buildings(&t);
+            Ok((t, s))
+        })
+        .collect::<Result<_, statedrive::world::town::TownError>>()?;
+    let town = |id: TownId| towns.iter().find(|(t, _)| t.id == id);
+    let routes = |id: TownId| town(id).map_or(Vec::new(), |(t, _)| a.suite.routes_of(t, a.seed));
+    let all = a.suite.episodes(a.seed, &routes);
+    let (si, sn) = a.shard.unwrap_or((0, 1));
+    let mine: Vec<&EpisodeSpec> = all
+        .iter()
+        .enumerate()
+        .filter(|(k, e)| {
+            *k as u64 % sn == si
+                && (a.only.is_empty() || a.only.iter().any(|o| e.id.contains(o.as_str())))
+        })
+        .map(|(_, e)| e)
+        .collect();
+    if mine.is_empty() {
+        bail!(
+            "no episode of {} matches{}",
+            a.suite.name(),
+            if a.only.is_empty() {
+                String::new()
+            } else {
+                format!(" --only {}", a.only.join(", "))
+            }
+        );
+    }
+    let matched = mine.len();
+    let root = a.out.join(&name);
+    std::fs::create_dir_all(&root).with_context(|| format!("{}: cannot create", root.display()))?;
+    let todo: Vec<&EpisodeSpec> = mine
+        .into_iter()
+        .filter(|e| !root.join(&e.id).join("score.json").is_file())
+        .collect();
+    let total = todo.len();
+    let next = AtomicUsize::new(0);
+    let finished = AtomicUsize::new(0);
+    let frames = std::sync::Arc::new(AtomicUsize::new(0));
+    let bar = std::sync::Arc::new(Bar::new());
+    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    let started = std::time::Instant::now();
+    std::thread::scope(|scope| {
+        for _ in 0..a.jobs.min(total as u64).max(1) {
+            scope.spawn(|| {
+                let work = || -> Result<()> {
+                    let mut agent = match (&a.bundle, a.oracle) {
+                        (Some(b), _) => Agent::Bundle(Box::new(TractPolicy::load(b, size.0, size.1)?.1)),
+                        (None, Some(k)) => Agent::Oracle(Oracle::new(k)),
+                        (None, None) => bail!("give --bundle or --oracle"),
+                    };
+                    loop {
+                        if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
+                            return Ok(());
+                        }
+                        let k = next.fetch_add(1, Ordering::SeqCst);
+                        let Some(spec) = todo.get(k) else { return Ok(()) };
+                        let Some((t, statics)) = town(spec.condition.town) else {
+                            bail!("{}: no town", spec.id);
+                        };
+                        let (count, shown) = (frames.clone(), bar.clone());
+                        let done = finished.load(Ordering::Relaxed);
+                        let progress = Box::new(move || {
+                            let n = count.fetch_add(1, Ordering::Relaxed) + 1;
+                            shown.show(done, total, n);
+                        });
+                        let t0 = std::time::Instant::now();
+                        let score = episode(&root, spec, t, statics, &iface, &mut agent, &name, &a, progress)?;
+                        bar.clear();
+                        eprintln!(
+                            "world benchmark: {name} {} ({}/{total}): {}{}{}, {:.0} s of {:.0}, {:.0} % of {:.0} m, {} red lights, {:.1} s wall",
+                            spec.id,
+                            k + 1,
+                            score.outcome.name(),
+                            score.collision.as_deref().map(|c| format!(" ({c})")).unwrap_or_default(),
+                            if score.inertia { ", inertia" } else { "" },
+                            score.time_s,
+                            score.timeout_s,
+                            100.0 * score.completion,
+                            score.route_m,
+                            score.red_lights,
+                            t0.elapsed().as_secs_f64(),
+                        );
+                        finished.fetch_add(1, Ordering::Relaxed);
+                    }
+                };
+                if let Err(e) = work()
+                    && let Ok(mut f) = failure.lock()
+                {
+                    f.get_or_insert(e);
+                }
+            });
+        }
+    });
+    bar.clear();
+    if let Some(e) = failure.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    eprintln!(
+        "world benchmark: {name}: {total} episode(s) driven in {:.0} s ({} already there)",
+        started.elapsed().as_secs_f64(),
+        matched - total
+    );
+    write_report(&a.out)
+}
+
+/// Drive one episode and write its folder.
+#[allow(clippy::too_many_arguments)]
+fn episode(
+    root: &Path,
+    spec: &EpisodeSpec,
+    town: &Town,
+    statics: &[Solid],
+    iface: &Interface,
+    agent: &mut Agent,
+    name: &str,
+    args: &BenchmarkArgs,
+    progress: Box<dyn FnMut() + Send>,
+) -> Result<Score> {
+    let out = OutputDir::create(&root.join(&spec.id), &OUTPUTS)?;
+    let dir = out.path().to_path_buf();
+    let mut files = Files::create(&dir, progress)?;
+    let scenario = Scenario {
+        route: spec.route.clone(),
+        weather: spec.weather,
+        density: spec.task,
+        seed: spec.seed,
+        time_limit_s: args.time_limit,
+    };
+    let t0 = std::time::Instant::now();
+    let score = match agent {
+        Agent::Bundle(p) => run(
+            town,
+            statics,
+            &scenario,
+            &mut **p,
+            iface,
+            &mut |_| {},
+            &mut files,
+        ),
+        Agent::Oracle(o) => {
+            let mut observe = o.observer();
+            run(town, statics, &scenario, o, iface, &mut observe, &mut files)
+        }
+    };
+    let wall = t0.elapsed().as_secs_f64();
+    files.finish(&dir)?;
+    let doc = json!({
+        "suite": args.suite.name(),
+        "suite_seed": args.seed,
+        "time_limit_s": args.time_limit,
+        "bundle": args.bundle.as_ref().map(|b| b.display().to_string()),
+        "agent": name,
+        "episode": spec.id,
+        "condition": spec.condition.name,
+        "task": spec.task.name(),
+        "town": spec.condition.town.name(),
+        "weather": spec.weather.id,
+        "weather_name": spec.weather.name,
+        "route_index": spec.route_index,
+        "seed": spec.seed,
+        "score": score,
+        "wall_s": wall,
+        "ticks_per_wall_s": score.ticks as f64 / wall.max(1e-9),
+    });
+    let p = dir.join("score.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&doc)? + "\n")
+        .with_context(|| format!("{}: cannot write", p.display()))?;
+    out.commit()?;
+    Ok(score)
+}
+
+fn run<P: Policy>(
+    town: &Town,
+    statics: &[Solid],
+    scenario: &Scenario,
+    policy: &mut P,
+    iface: &Interface,
+    observe: &mut dyn FnMut(&Episode<'_>),
+    sink: &mut dyn Sink,
+) -> Score {
+    drive(town, statics, scenario, policy, iface, observe, sink)
+}
+
+/// Every `score.json` under `out/AGENT/EPISODE/`.
+fn read_scores(out: &Path) -> Result<Vec<Scored>> {
+    let mut scores = Vec::new();
+    let agents =
+        std::fs::read_dir(out).with_context(|| format!("{}: cannot read", out.display()))?;
+    let mut dirs: Vec<PathBuf> = agents
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    for agent in dirs {
+        let mut eps: Vec<PathBuf> = std::fs::read_dir(&agent)
+            .with_context(|| format!("{}: cannot read", agent.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path().join("score.json")))
+            .filter(|p| p.is_file())
+            .collect();
+        eps.sort();
+        for p in eps {
+            let text = std::fs::read_to_string(&p)
+                .with_context(|| format!("{}: cannot read", p.display()))?;
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not JSON", p.display()))?;
+            let field = |k: &str| -> Result<String> {
+                v.get(k)
+                    .and_then(|x| x.as_str())
+                    .map(str::to_string)
+                    .with_context(|| format!("{}: no `{k}`", p.display()))
+            };
+            let score: Score = serde_json::from_value(v.get("score").cloned().unwrap_or_default())
+                .with_context(|| format!("{}: `score` is not a score", p.display()))?;
+            scores.push(Scored {
+                agent: field("agent")?,
+                condition: field("condition")?,
+                task: field("task")?,
+                score,
+            });
+        }
+    }
+    Ok(scores)
+}
+
+fn write_report(out: &Path) -> Result<()> {
+    let scores = read_scores(out)?;
+    if scores.is_empty() {
+        bail!(
+            "{}: no episode scores (AGENT/EPISODE/score.json) under it",
+            out.display()
+        );
+    }
+    let mut text = String::new();
+    let _ = writeln!(
+        text,
+        "# Closed-loop benchmark: {}\n\n{} episode(s).\n",
+        out.display(),
+        scores.len()
+    );
+    text.push_str(&report(&scores, &["expert"]));
+    let p = out.join("report.md");
+    std::fs::write(&p, &text).with_context(|| format!("{}: cannot write", p.display()))?;
+    print!("{text}");
+    Ok(())
+}
+
+pub fn report_cmd(a: ReportArgs) -> Result<()> {
+    write_report(&a.out)
+}

@@ -1,0 +1,474 @@
+//! The closed-loop benchmark in NoCrash's form: which episodes a suite has,
+//! and the tables its scores make.
+//!
+//! Owns [`Suite`] (`nocrash`: 25 routes per town, every weather of each
+//! condition, as NoCrash runs them; `nocrash-small`: 3 routes per town, one
+//! weather per route, the condition's weathers in turn), the four
+//! [`Condition`]s (training town and weathers; new weathers; new town; new
+//! town and weathers), the three tasks (empty, regular, dense:
+//! [`Density`]), [`Suite::episodes`] (every [`EpisodeSpec`] of a suite, in
+//! one order, each with its own seed) and [`report`] (the success table in
+//! the paper's layout and the infractions table, as Markdown, from the
+//! scores of any number of agents).
+//!
+//! **Routes** are ours, not NoCrash's poses (this world's towns are not
+//! CARLA's): per town, drawn from the suite's seed as data collection draws
+//! them, 150 to 600 m long, the same routes for every task, weather and
+//! agent. An episode's traffic and lights come from a seed of its own, the
+//! same for every agent, so two agents meet the same world. Towns are built
+//! with the suite's seed (the buildings; the roads are the town's).
+//! Pure computation: no I/O, no clock, never panics.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use crate::world::draw::{Draw, stream};
+use crate::world::drive::Score;
+use crate::world::episode::{Route, draw_route};
+use crate::world::town::{Town, TownId};
+use crate::world::traffic::Density;
+use crate::world::weather::Weather;
+
+/// The shortest route, m.
+pub const MIN_ROUTE: f64 = 150.0;
+/// The longest route, m (bounds the time-out: 600 m is 452 s).
+pub const MAX_ROUTE: f64 = 600.0;
+
+/// A benchmark suite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Suite {
+    /// NoCrash's size: 25 routes per town, every weather of each condition.
+    NoCrash,
+    /// 3 routes per town, one weather per route.
+    NoCrashSmall,
+}
+
+/// A condition: a town and a set of weathers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Condition {
+    /// Its name in files.
+    pub name: &'static str,
+    /// Its title in tables.
+    pub title: &'static str,
+    /// The town.
+    pub town: TownId,
+    /// The weathers (CARLA ids).
+    pub weathers: &'static [u8],
+}
+
+/// NoCrash's four conditions.
+pub const CONDITIONS: [Condition; 4] = [
+    Condition {
+        name: "training",
+        title: "Training conditions",
+        town: TownId::Town01,
+        weathers: &Weather::TRAINING,
+    },
+    Condition {
+        name: "new-weather",
+        title: "New weather",
+        town: TownId::Town01,
+        weathers: &Weather::NEW,
+    },
+    Condition {
+        name: "new-town",
+        title: "New town",
+        town: TownId::Town02,
+        weathers: &Weather::TRAINING,
+    },
+    Condition {
+        name: "new-town-weather",
+        title: "New weather & new town",
+        town: TownId::Town02,
+        weathers: &Weather::NEW,
+    },
+];
+
+/// The tasks, in the tables' order.
+pub const TASKS: [Density; 3] = [Density::Empty, Density::Regular, Density::Dense];
+
+/// One episode of a suite.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeSpec {
+    /// Its name: `condition-task-rNN-wW`, unique in the suite.
+    pub id: String,
+    /// The condition.
+    pub condition: Condition,
+    /// The task.
+    pub task: Density,
+    /// The route's number in its town.
+    pub route_index: usize,
+    /// The route.
+    pub route: Route,
+    /// The weather.
+    pub weather: Weather,
+    /// The traffic's seed.
+    pub seed: u64,
+}
+
+impl Suite {
+    /// The suite named `s` (`nocrash`, `nocrash-small`).
+    pub fn parse(s: &str) -> Option<Suite> {
+        match s {
+            "nocrash" => Some(Suite::NoCrash),
+            "nocrash-small" => Some(Suite::NoCrashSmall),
+            _ => None,
+        }
+    }
+
+    /// Its name.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Suite::NoCrash => "nocrash",
+            Suite::NoCrashSmall => "nocrash-small",
+        }
+    }
+
+    /// Routes per town.
+    pub const fn routes(self) -> usize {
+        match self {
+            Suite::NoCrash => 25,
+            Suite::NoCrashSmall => 3,
+        }
+    }
+
+    /// The routes of `town` (built with the suite's seed), drawn from `seed`.
+    pub fn routes_of(self, town: &Town, seed: u64) -> Vec<Route> {
+        let mut d = Draw::new(seed ^ (town.id as u64 + 1) << 32, stream::ROUTES);
+        let mut out = Vec::with_capacity(self.routes());
+        for _ in 0..self.routes() * 100 {
+            if out.len() == self.routes() {
+                break;
+            }
+            if let Some(r) = draw_route(town, &mut d, MIN_ROUTE)
+                && r.length(town) <= MAX_ROUTE
+            {
+                out.push(r);
+            }
+        }
+        out
+    }
+
+    /// Every episode, given the routes of each town
+    /// (`routes(town) = Suite::routes_of(&town, seed)`), in order:
+    /// condition, task, route, weather.
+    pub fn episodes(self, seed: u64, routes: &dyn Fn(TownId) -> Vec<Route>) -> Vec<EpisodeSpec> {
+        let mut out = Vec::new();
+        for condition in CONDITIONS {
+            let town_routes = routes(condition.town);
+            for task in TASKS {
+                for (k, route) in town_routes.iter().enumerate() {
+                    let weathers: Vec<u8> = match self {
+                        Suite::NoCrash => condition.weathers.to_vec(),
+                        Suite::NoCrashSmall => {
+                            vec![condition.weathers[k % condition.weathers.len()]]
+                        }
+                    };
+                    for w in weathers {
+                        let Some(weather) = Weather::by_id(w) else {
+                            continue;
+                        };
+                        let mut d = Draw::new(
+                            seed ^ (condition.town as u64 + 1) << 40
+                                ^ (task as u64 + 1) << 48
+                                ^ (k as u64) << 8
+                                ^ u64::from(w),
+                            stream::ROUTES,
+                        );
+                        out.push(EpisodeSpec {
+                            id: format!("{}-{}-r{k:02}-w{w}", condition.name, task.name()),
+                            condition,
+                            task,
+                            route_index: k,
+                            route: route.clone(),
+                            weather,
+                            seed: (d.unit() * (1u64 << 53) as f64) as u64,
+                        });
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One scored episode, as the report reads it back.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scored {
+    /// The agent's name.
+    pub agent: String,
+    /// The condition's name.
+    pub condition: String,
+    /// The task's name.
+    pub task: String,
+    /// The score.
+    pub score: Score,
+}
+
+#[derive(Default, Clone, Copy)]
+struct Cell {
+    n: u32,
+    success: u32,
+    pedestrian: u32,
+    vehicle: u32,
+    other: u32,
+    timeout: u32,
+    inertia: u32,
+    red_lights: u32,
+    lane: u32,
+    sidewalk: u32,
+    completion: f64,
+    km: f64,
+    disengagements: u32,
+    incoherent: u64,
+    ticks: u64,
+}
+
+impl Cell {
+    fn add(&mut self, s: &Score) {
+        use crate::world::drive::Outcome;
+        self.n += 1;
+        self.success += u32::from(s.outcome == Outcome::Success);
+        self.timeout += u32::from(s.outcome == Outcome::Timeout);
+        self.inertia += u32::from(s.outcome == Outcome::Timeout && s.inertia);
+        match s.collision.as_deref() {
+            Some("pedestrian") => self.pedestrian += 1,
+            Some("vehicle") => self.vehicle += 1,
+            Some(_) => self.other += 1,
+            None => {}
+        }
+        self.red_lights += s.red_lights;
+        self.lane += s.lane_invasions;
+        self.sidewalk += s.sidewalk_invasions;
+        self.completion += s.completion;
+        self.km += s.distance_m / 1000.0;
+        self.disengagements += s.disengagements;
+        self.incoherent += s
+            .interventions
+            .iter()
+            .find(|(n, _)| *n == "incoherent")
+            .map_or(0, |(_, k)| *k);
+        self.ticks += s.ticks;
+    }
+
+    fn pct(&self, k: u32) -> String {
+        if self.n == 0 {
+            "–".into()
+        } else {
+            format!("{:.0}", 100.0 * f64::from(k) / f64::from(self.n))
+        }
+    }
+}
+
+/// The success table (per agent: each condition's empty, regular and dense
+/// success %, and the episodes behind each) and the infractions table (per
+/// agent and task, all conditions: how episodes ended, inertia, red
+/// lights, invasions, completion, distance, the guard's part), as Markdown.
+/// Agents appear in `order` first, then any other in name order.
+pub fn report(scores: &[Scored], order: &[&str]) -> String {
+    let mut agents: Vec<String> = order
+        .iter()
+        .filter(|a| scores.iter().any(|s| s.agent == **a))
+        .map(|a| a.to_string())
+        .collect();
+    let mut rest: Vec<String> = scores
+        .iter()
+        .map(|s| s.agent.clone())
+        .filter(|a| !agents.contains(a))
+        .collect();
+    rest.sort();
+    rest.dedup();
+    agents.extend(rest);
+    let mut cells: BTreeMap<(String, String, String), Cell> = BTreeMap::new();
+    for s in scores {
+        cells
+            .entry((s.agent.clone(), s.condition.clone(), s.task.clone()))
+            .or_default()
+            .add(&s.score);
+        cells
+            .entry((s.agent.clone(), "all".into(), s.task.clone()))
+            .or_default()
+            .add(&s.score);
+    }
+    let get = |a: &str, c: &str, t: &str| {
+        cells
+            .get(&(a.to_string(), c.to_string(), t.to_string()))
+            .copied()
+            .unwrap_or_default()
+    };
+    let mut out = String::new();
+    let _ = writeln!(out, "Success rate, % (episodes in brackets)\n");
+    let _ = writeln!(out, "| agent | condition | empty | regular | dense |");
+    let _ = writeln!(out, "|---|---|---:|---:|---:|");
+    for a in &agents {
+        for c in CONDITIONS {
+            let _ = write!(out, "| {a} | {} |", c.title);
+            for t in TASKS {
+                let cell = get(a, c.name, t.name());
+                let _ = write!(out, " {} ({}) |", cell.pct(cell.success), cell.n);
+            }
+            let _ = writeln!(out);
+        }
+    }
+    let _ = writeln!(
+        out,
+        "\nHow episodes ended and what happened on the way (all conditions)\n"
+    );
+    let _ = writeln!(
+        out,
+        "| agent | task | episodes | success | pedestrian col. | vehicle col. | other col. | \
+         time-out | of which inertia | red lights | lane inv. | sidewalk inv. | completion % | \
+         km | disengagements | incoherent ticks % |"
+    );
+    let _ = writeln!(
+        out,
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    );
+    for a in &agents {
+        for t in TASKS {
+            let c = get(a, "all", t.name());
+            if c.n == 0 {
+                continue;
+            }
+            let _ = writeln!(
+                out,
+                "| {a} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.2} | {} | {:.1} |",
+                t.name(),
+                c.n,
+                c.success,
+                c.pedestrian,
+                c.vehicle,
+                c.other,
+                c.timeout,
+                c.inertia,
+                c.red_lights,
+                c.lane,
+                c.sidewalk,
+                100.0 * c.completion / f64::from(c.n),
+                c.km,
+                c.disengagements,
+                100.0 * c.incoherent as f64 / c.ticks.max(1) as f64,
+            );
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_small_suite_has_every_condition_task_and_route_once_with_one_world_each() {
+        let towns: Vec<Town> = [TownId::Town01, TownId::Town02]
+            .into_iter()
+            .map(|t| Town::build(t, 1).unwrap())
+            .collect();
+        let routes = |id: TownId| {
+            let t = towns.iter().find(|t| t.id == id).unwrap();
+            Suite::NoCrashSmall.routes_of(t, 1)
+        };
+        let eps = Suite::NoCrashSmall.episodes(1, &routes);
+        assert_eq!(eps.len(), 4 * 3 * 3);
+        let mut ids: Vec<&str> = eps.iter().map(|e| e.id.as_str()).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        assert_eq!(ids.len(), eps.len(), "unique ids");
+        for e in &eps {
+            let town = towns.iter().find(|t| t.id == e.condition.town).unwrap();
+            let len = e.route.length(town);
+            assert!((MIN_ROUTE..=MAX_ROUTE).contains(&len), "{}: {len}", e.id);
+            assert!(e.condition.weathers.contains(&e.weather.id));
+        }
+        // One route set per town, shared by the tasks; seeds differ.
+        assert_eq!(eps[0].route, eps[3].route);
+        assert_ne!(eps[0].seed, eps[3].seed);
+        // The same suite again is the same suite.
+        assert_eq!(eps, Suite::NoCrashSmall.episodes(1, &routes));
+        // The full suite runs every weather of a condition.
+        let full = Suite::NoCrash.episodes(1, &routes);
+        assert_eq!(full.len(), 3 * 3 * (4 + 2 + 4 + 2));
+    }
+
+    fn score(
+        outcome: crate::world::drive::Outcome,
+        collision: Option<&str>,
+        inertia: bool,
+    ) -> Score {
+        Score {
+            outcome,
+            collision: collision.map(str::to_string),
+            inertia,
+            inertia_at_s: inertia.then_some(8.0),
+            time_s: 10.0,
+            timeout_s: 100.0,
+            route_m: 200.0,
+            completion: 0.5,
+            distance_m: 100.0,
+            red_lights: 1,
+            lane_invasions: 0,
+            sidewalk_invasions: 2,
+            otherlane_max: 0.0,
+            offroad_max: 0.5,
+            impulse: [0.0; 3],
+            ticks: 100,
+            engaged_ticks: 100,
+            disengagements: 0,
+            guard_inertia_events: 0,
+            interventions: vec![("incoherent".into(), 10)],
+            faults: vec![],
+            vehicle_frames: 0,
+            drive_frames: 0,
+            bad_runtime_frames: 0,
+            rx_rejects: 0,
+        }
+    }
+
+    #[test]
+    fn the_tables_count_each_agent_condition_and_task_apart() {
+        use crate::world::drive::Outcome::{Collision, Success, Timeout};
+        let at = |agent: &str, condition: &str, task: &str, score: Score| Scored {
+            agent: agent.into(),
+            condition: condition.into(),
+            task: task.into(),
+            score,
+        };
+        let scores = vec![
+            at("m", "training", "empty", score(Success, None, false)),
+            at("m", "training", "empty", score(Timeout, None, true)),
+            at(
+                "m",
+                "new-town",
+                "dense",
+                score(Collision, Some("pedestrian"), false),
+            ),
+            at("expert", "training", "empty", score(Success, None, false)),
+        ];
+        let t = report(&scores, &["expert"]);
+        let lines: Vec<&str> = t.lines().collect();
+        let row = |prefix: &str| *lines.iter().find(|l| l.starts_with(prefix)).unwrap();
+        assert_eq!(
+            row("| m | Training conditions |"),
+            "| m | Training conditions | 50 (2) | – (0) | – (0) |"
+        );
+        assert_eq!(
+            row("| m | New town |"),
+            "| m | New town | – (0) | – (0) | 0 (1) |"
+        );
+        assert!(
+            t.find("| expert |").unwrap() < t.find("| m |").unwrap(),
+            "the order asked for"
+        );
+        // episodes, success, ped., veh., other, time-out, inertia, red, lane, sidewalk, completion, km
+        assert!(
+            row("| m | empty |").starts_with(
+                "| m | empty | 2 | 1 | 0 | 0 | 0 | 1 | 1 | 2 | 0 | 4 | 50 | 0.20 | 0 | 10.0 |"
+            ),
+            "{t}"
+        );
+        assert!(
+            row("| m | dense |").starts_with("| m | dense | 1 | 0 | 1 | 0 | 0 | 0 | 0 | 1 |"),
+            "{t}"
+        );
+    }
+}
