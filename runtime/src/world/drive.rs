@@ -54,7 +54,7 @@ use statedrive_can::database::Database;
 use statedrive_can::frame::CanFrame;
 use statedrive_can::mapping::VehicleMapping;
 use statedrive_can::vehicle::{
-    DriveCommand, FromRuntime, Tamper, VehicleReceiver, VehicleSender, VehicleSignals,
+    DriveCommand, FromRuntime, Tamper, VehicleReceiver, VehicleSender, VehicleSignals, next_on_grid,
 };
 
 use crate::Runtime;
@@ -387,6 +387,232 @@ impl Tally {
     }
 }
 
+/// The world as the vehicle: the episode, its camera and its judge, on a
+/// clock the caller passes in (µs from the episode's start). The lockstep
+/// loop ([`drive`]) and the simulator on a real bus (`statedrive sim
+/// --world`) both run it: [`Live::advance`] steps the world every
+/// [`STEP_US`] under the last drive command read ([`Live::command`]),
+/// [`Live::camera`] renders the frame due, [`Live::signals`] is what the
+/// vehicle reports, [`Live::score`] what came of it.
+pub struct Live<'t> {
+    ep: Episode<'t>,
+    statics: &'t [Solid],
+    renderer: Renderer,
+    frame: Frame,
+    camera_us: u64,
+    next_camera: u64,
+    next_step: u64,
+    command: Option<DriveCommand>,
+    timeout: f64,
+    route_m: f64,
+    outcome: Option<Outcome>,
+    still_us: u64,
+    inertia_at: Option<f64>,
+    invasions: (u32, u32),
+    over: (bool, bool),
+    max: (f64, f64),
+    distance: f64,
+}
+
+impl<'t> Live<'t> {
+    /// `scenario` in `town` (its `statics`: the buildings), seen by `camera`
+    /// at `camera_hz`.
+    pub fn new(
+        town: &'t Town,
+        statics: &'t [Solid],
+        scenario: &Scenario,
+        camera: Camera,
+        camera_hz: f64,
+    ) -> Live<'t> {
+        let (vehicles, pedestrians) = scenario.density.counts(town.id);
+        let route_m = scenario.route.length(town);
+        Live {
+            ep: Episode::new(
+                town,
+                scenario.route.clone(),
+                vehicles,
+                pedestrians,
+                scenario.seed,
+                statics,
+            ),
+            statics,
+            renderer: Renderer::new(camera, town.id, &scenario.weather),
+            frame: Frame::new(&camera),
+            camera_us: (1e6 / camera_hz).round().max(1.0) as u64,
+            next_camera: 0,
+            next_step: STEP_US,
+            command: None,
+            timeout: timeout_s(route_m).min(scenario.time_limit_s.unwrap_or(f64::INFINITY)),
+            route_m,
+            outcome: None,
+            still_us: 0,
+            inertia_at: None,
+            invasions: (0, 0),
+            over: (false, false),
+            max: (0.0, 0.0),
+            distance: 0.0,
+        }
+    }
+
+    /// The episode.
+    pub fn episode(&self) -> &Episode<'t> {
+        &self.ep
+    }
+
+    /// How it ended, once it has.
+    pub fn outcome(&self) -> Option<Outcome> {
+        self.outcome
+    }
+
+    /// The next time the world has something to do: a step or a frame, µs.
+    pub fn next_event(&self) -> u64 {
+        self.next_step.min(self.next_camera)
+    }
+
+    /// What the vehicle reports now: its speed and the planner's command.
+    pub fn signals(&self) -> VehicleSignals {
+        VehicleSignals {
+            speed: self.ep.ego.speed.max(0.0),
+            nav: self.ep.command(),
+            ..VehicleSignals::default()
+        }
+    }
+
+    /// A drive command the vehicle read: it applies from the next step.
+    pub fn command(&mut self, c: DriveCommand) {
+        self.command = Some(c);
+    }
+
+    /// Step the world up to `now` (every step due, under the last command
+    /// read); the outcome once the episode has ended (then nothing moves).
+    pub fn advance(&mut self, now: u64) -> Option<Outcome> {
+        while self.outcome.is_none() && now >= self.next_step {
+            self.step();
+            self.next_step += STEP_US;
+        }
+        self.outcome
+    }
+
+    fn step(&mut self) {
+        let control = self.command.map_or(Control::default(), |c| Control {
+            steer: finite(c.steer).clamp(-1.0, 1.0),
+            throttle: if c.engaged {
+                finite(c.throttle).clamp(0.0, 1.0)
+            } else {
+                0.0
+            },
+            brake: finite(c.brake).clamp(0.0, 1.0),
+        });
+        let ep = &mut self.ep;
+        let before = [ep.ego.pose.x, ep.ego.pose.y];
+        ep.step(&control, STEP_US as f64 / 1e6);
+        self.distance += (ep.ego.pose.x - before[0]).hypot(ep.ego.pose.y - before[1]);
+        let m = ep.measurements;
+        self.max.0 = self.max.0.max(m.intersection_otherlane);
+        self.max.1 = self.max.1.max(m.intersection_offroad);
+        let now = (
+            m.intersection_otherlane > OTHERLANE_THRESHOLD,
+            m.intersection_offroad > OFFROAD_THRESHOLD,
+        );
+        self.invasions.0 += u32::from(now.0 && !self.over.0);
+        self.invasions.1 += u32::from(now.1 && !self.over.1);
+        self.over = now;
+        let d = Expert.decide(ep);
+        let free =
+            d.stop_traffic_lights >= 1.0 && d.stop_pedestrian >= 1.0 && d.stop_vehicle >= 1.0;
+        self.still_us = if ep.ego.speed < STILL_SPEED && free {
+            self.still_us + STEP_US
+        } else {
+            0
+        };
+        if self.still_us as f64 >= INERTIA_S * 1e6 && self.inertia_at.is_none() {
+            self.inertia_at = Some(ep.time);
+        }
+        self.outcome = if m.collided() {
+            Some(Outcome::Collision)
+        } else if ep.at_goal() {
+            Some(Outcome::Success)
+        } else if ep.time >= self.timeout - 1e-9 {
+            Some(Outcome::Timeout)
+        } else {
+            None
+        };
+    }
+
+    /// The camera frame due at `now`, rendered (`observe` sees the world
+    /// first), or `None` when none is due.
+    pub fn camera(&mut self, now: u64, observe: &mut dyn FnMut(&Episode<'_>)) -> Option<&Frame> {
+        if now < self.next_camera {
+            return None;
+        }
+        self.next_camera = next_on_grid(self.next_camera, self.camera_us, now);
+        observe(&self.ep);
+        let ep = &self.ep;
+        let pose = ep.ego.pose;
+        let solids: [&[Solid]; 3] = [
+            self.statics,
+            ep.traffic.lights.solids(),
+            ep.traffic.solids(),
+        ];
+        self.renderer
+            .render(ep.town, &pose, &solids, ep.tick, &mut self.frame);
+        Some(&self.frame)
+    }
+
+    /// The score so far (the final one once [`Live::outcome`] is set; a
+    /// time-out before that). The runtime's part (ticks, guard) is zero:
+    /// the caller that sees the runtime fills it in.
+    pub fn score(&self) -> Score {
+        let ep = &self.ep;
+        let m = ep.measurements;
+        let outcome = self.outcome.unwrap_or(Outcome::Timeout);
+        let collision = if m.collision_vehicles > 0.0 {
+            Some("vehicle")
+        } else if m.collision_pedestrians > 0.0 {
+            Some("pedestrian")
+        } else if m.collision_other > 0.0 {
+            Some("other")
+        } else {
+            None
+        };
+        Score {
+            outcome,
+            collision: collision.map(str::to_string),
+            inertia: self.inertia_at.is_some(),
+            inertia_at_s: self.inertia_at,
+            time_s: ep.time,
+            timeout_s: self.timeout,
+            route_m: self.route_m,
+            completion: if outcome == Outcome::Success {
+                1.0
+            } else {
+                (1.0 - ep.remaining() / self.route_m.max(1e-9)).clamp(0.0, 1.0)
+            },
+            distance_m: self.distance,
+            red_lights: m.red_lights,
+            lane_invasions: self.invasions.0,
+            sidewalk_invasions: self.invasions.1,
+            otherlane_max: self.max.0,
+            offroad_max: self.max.1,
+            impulse: [
+                m.collision_vehicles,
+                m.collision_pedestrians,
+                m.collision_other,
+            ],
+            ticks: 0,
+            engaged_ticks: 0,
+            disengagements: 0,
+            guard_inertia_events: 0,
+            interventions: Vec::new(),
+            faults: Vec::new(),
+            vehicle_frames: 0,
+            drive_frames: 0,
+            bad_runtime_frames: 0,
+            rx_rejects: 0,
+        }
+    }
+}
+
 /// Drive one episode of `scenario` in `town` (its `statics`: the
 /// buildings) through a runtime running `policy` on `iface`; `observe`
 /// sees the world before each camera frame (an [`Oracle`]'s observer, or
@@ -401,109 +627,38 @@ pub fn drive<P: Policy>(
     sink: &mut dyn Sink,
 ) -> Score {
     let camera = Camera::carla100_central();
-    let renderer = Renderer::new(camera, town.id, &scenario.weather);
-    let mut frame = Frame::new(&camera);
-    let size = (frame.width as usize, frame.height as usize);
-    let (vehicles, pedestrians) = scenario.density.counts(town.id);
-    let route_m = scenario.route.length(town);
-    let timeout = timeout_s(route_m).min(scenario.time_limit_s.unwrap_or(f64::INFINITY));
-    let mut ep = Episode::new(
-        town,
-        scenario.route.clone(),
-        vehicles,
-        pedestrians,
-        scenario.seed,
-        statics,
-    );
+    let mut live = Live::new(town, statics, scenario, camera, CAMERA_HZ);
+    let size = (camera.width as usize, camera.height as usize);
     let mut rt = Runtime::new(policy, iface.cfg, iface.db.clone(), iface.map.clone(), size);
     let mut sender = VehicleSender::new(iface.db.clone(), iface.map.clone());
     let mut receiver = VehicleReceiver::new(iface.db.clone(), iface.map.clone());
     let clock = ManualClock::at(0);
-    let camera_us = (1e6 / CAMERA_HZ).round() as u64;
-    let (mut next_camera, mut next_step, mut seq) = (0u64, STEP_US, 0u64);
-    let mut command: Option<DriveCommand> = None;
+    let mut seq = 0u64;
     let mut tally = Tally::default();
     let mut vehicle_frames = 0u64;
-    let (mut still_us, mut inertia_at) = (0u64, None);
-    let (mut lane_inv, mut side_inv) = (0u32, 0u32);
-    let (mut otherlane_max, mut offroad_max, mut distance) = (0f64, 0f64, 0f64);
-    let (mut over_lane, mut over_side) = (false, false);
     let mut last = 0u64;
-    let outcome = loop {
-        let t = next_camera
-            .min(next_step)
+    loop {
+        let t = live
+            .next_event()
             .min(sender.next_due_us())
             .min(rt.poll_at())
             .max(last);
         last = t;
-        if t == next_step {
-            // The world moves under the last command the vehicle read.
-            let control = command.map_or(Control::default(), |c| Control {
-                steer: finite(c.steer).clamp(-1.0, 1.0),
-                throttle: if c.engaged {
-                    finite(c.throttle).clamp(0.0, 1.0)
-                } else {
-                    0.0
-                },
-                brake: finite(c.brake).clamp(0.0, 1.0),
-            });
-            let dt = STEP_US as f64 / 1e6;
-            let before = [ep.ego.pose.x, ep.ego.pose.y];
-            ep.step(&control, dt);
-            next_step += STEP_US;
-            distance += (ep.ego.pose.x - before[0]).hypot(ep.ego.pose.y - before[1]);
-            let m = ep.measurements;
-            otherlane_max = otherlane_max.max(m.intersection_otherlane);
-            offroad_max = offroad_max.max(m.intersection_offroad);
-            let (lane_now, side_now) = (
-                m.intersection_otherlane > OTHERLANE_THRESHOLD,
-                m.intersection_offroad > OFFROAD_THRESHOLD,
-            );
-            lane_inv += u32::from(lane_now && !over_lane);
-            side_inv += u32::from(side_now && !over_side);
-            (over_lane, over_side) = (lane_now, side_now);
-            let d = Expert.decide(&ep);
-            let free =
-                d.stop_traffic_lights >= 1.0 && d.stop_pedestrian >= 1.0 && d.stop_vehicle >= 1.0;
-            still_us = if ep.ego.speed < STILL_SPEED && free {
-                still_us + STEP_US
-            } else {
-                0
-            };
-            if still_us as f64 >= INERTIA_S * 1e6 && inertia_at.is_none() {
-                inertia_at = Some(ep.time);
-            }
-            if m.collided() {
-                break Outcome::Collision;
-            }
-            if ep.at_goal() {
-                break Outcome::Success;
-            }
-            if ep.time >= timeout - 1e-9 {
-                break Outcome::Timeout;
-            }
+        // The world moves first, under the last command the vehicle read.
+        if live.advance(t).is_some() {
+            break;
         }
-        let signals = VehicleSignals {
-            speed: ep.ego.speed.max(0.0),
-            nav: ep.command(),
-            ..VehicleSignals::default()
-        };
-        sender.poll(t, &signals, |_| Tamper::default(), &mut |f| {
+        sender.poll(t, &live.signals(), |_| Tamper::default(), &mut |f| {
             sink.can(t, &f);
             vehicle_frames += 1;
             // A rejection is the runtime's to count (the score shows it).
             let _ = rt.receive(&f, t);
         });
-        if t == next_camera {
-            observe(&ep);
-            let pose = ep.ego.pose;
-            let solids: [&[Solid]; 3] = [statics, ep.traffic.lights.solids(), ep.traffic.solids()];
-            renderer.render(town, &pose, &solids, ep.tick, &mut frame);
-            sink.camera(t, &frame);
+        if let Some(frame) = live.camera(t, observe) {
+            sink.camera(t, frame);
             // The frame is the runtime's own size: this cannot be refused.
             let _ = rt.camera_frame(&frame.rgb, seq, t);
             seq += 1;
-            next_camera += camera_us;
         }
         if matches!(rt.mode(), Mode::Disengaged | Mode::Fault) {
             rt.request_engage();
@@ -513,12 +668,13 @@ pub fn drive<P: Policy>(
         for f in &p.tx {
             sink.can(t, f);
             if let FromRuntime::Drive { command: c, .. } = receiver.read(f) {
-                command = Some(c);
+                live.command(c);
             }
         }
         if let Some(out) = p.tick {
             tally.tick(&out);
             let g = out.guard;
+            let ep = live.episode();
             sink.tick(&TraceRow {
                 time: t as f64 / 1e6,
                 speed: ep.ego.speed,
@@ -533,42 +689,9 @@ pub fn drive<P: Policy>(
                 red_lights: ep.measurements.red_lights,
             });
         }
-    };
-    let m = ep.measurements;
-    let collision = if m.collision_vehicles > 0.0 {
-        Some("vehicle")
-    } else if m.collision_pedestrians > 0.0 {
-        Some("pedestrian")
-    } else if m.collision_other > 0.0 {
-        Some("other")
-    } else {
-        None
-    };
+    }
     let rs = receiver.stats();
     Score {
-        outcome,
-        collision: collision.map(str::to_string),
-        inertia: inertia_at.is_some(),
-        inertia_at_s: inertia_at,
-        time_s: ep.time,
-        timeout_s: timeout,
-        route_m,
-        completion: if outcome == Outcome::Success {
-            1.0
-        } else {
-            (1.0 - ep.remaining() / route_m.max(1e-9)).clamp(0.0, 1.0)
-        },
-        distance_m: distance,
-        red_lights: m.red_lights,
-        lane_invasions: lane_inv,
-        sidewalk_invasions: side_inv,
-        otherlane_max,
-        offroad_max,
-        impulse: [
-            m.collision_vehicles,
-            m.collision_pedestrians,
-            m.collision_other,
-        ],
         ticks: tally.ticks,
         engaged_ticks: tally.engaged,
         disengagements: tally.disengagements,
@@ -588,6 +711,7 @@ pub fn drive<P: Policy>(
         drive_frames: rs.drive,
         bad_runtime_frames: rs.bad_checksums + rs.counter_errors,
         rx_rejects: rt.rx().rejects.total(),
+        ..live.score()
     }
 }
 
