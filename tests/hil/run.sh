@@ -13,7 +13,8 @@
 # packages (can-utils natively; the guest's set otherwise).
 #
 # Scenarios (scenarios.txt): nominal, speed lost, silent start, override,
-# corrupted checksums and frozen counters, navigation change, killed, with
+# corrupted checksums and frozen counters, navigation change, killed, the
+# world's ego car as the vehicle (the closed loop's live mode), with
 # the scripted policy (emulation cannot run the model at camera rate; see
 # docs/hil.md). The run's end is read from HIL-RESULT lines, never from
 # qemu's exit code; the verdict is verdict.py's.
@@ -49,8 +50,9 @@ case $mode in
   *) echo "hil: HIL_MODE=$mode: expected auto, native or guest" >&2; exit 1 ;;
 esac
 
-# The simulator is a test tool: the vehicle binary is built without it.
-cargo build --release -q -p statedrive --features sim --manifest-path "$root/Cargo.toml"
+# The simulator and the world are test tools: the vehicle binary is built
+# without them.
+cargo build --release -q -p statedrive --features sim,world --manifest-path "$root/Cargo.toml"
 bin=$CARGO_TARGET_DIR/release/statedrive
 rm -rf "$out"; mkdir -p "$out"
 work=$(mktemp -d)

@@ -66,6 +66,9 @@ def good_report(name: str) -> dict:
         r["first_steer_change_after_s"] = 6.15
     if name == "killed":
         r["heartbeat_lost_at_s"], r["last_status_s"] = 6.5, 6.0
+    if name == "world":
+        score = {"distance_m": 61.0, "time_s": 16.0, "outcome": "timeout", "collision": None, "sidewalk_invasions": 0}
+        r["world"] = {"episode": "training-empty-r00-w1", "ended": False, "score": score}
     return r
 
 
@@ -95,7 +98,7 @@ def drive_line_engaged() -> str:
 def test_the_list_is_read_once_with_its_camera_rate_and_watch_times(plan):
     assert plan.fps == 10
     names = [s.name for s in plan.scenarios]
-    assert names == ["nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed"]
+    assert names == ["nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed", "world"]
     by = {s.name: s for s in plan.scenarios}
     assert by["speed_lost"].watch_s == 6.0
     assert by["nominal"].watch_s is None
@@ -137,6 +140,8 @@ def test_good_figures_pass_and_the_report_has_them(tmp_path, db, plan):
     "breaks, expect",
     [
         (lambda n, r, c: n == "speed_lost" and r.update(first_brake_after_s=6.8), "last_speed_to_first_brake_ms: 800.0 ms (> 450 + 250)"),
+        (lambda n, r, c: n == "world" and r.pop("world"), "world: the simulator's report has no world score"),
+        (lambda n, r, c: n == "world" and r["world"]["score"].update(distance_m=1.0), "world: the ego car moved 1.0 m"),
         (lambda n, r, c: n == "override" and r.update(engaged_before_watch=False), "override: not engaged before the change at 6.0 s"),
         (lambda n, r, c: n == "nav_change" and r.update(first_steer_change_after_s=None), "never showed"),
         (

@@ -241,6 +241,21 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
                 problems.append("killed: the simulator never saw the heartbeat stop")
             else:
                 lines.append(f"hil killed: heartbeat lost {1e3 * (lost - last):.0f} ms after the last one")
+        elif s.name == "world":
+            w = r.get("world")
+            if not w:
+                problems.append("world: the simulator's report has no world score (built without the world feature?)")
+            else:
+                sc = w["score"]
+                if not engaged:
+                    problems.append("world: the runtime never engaged")
+                if sc["distance_m"] < 5.0:
+                    problems.append(f"world: the ego car moved {sc['distance_m']:.1f} m under the runtime's commands")
+                how = sc["outcome"] + (f" ({sc['collision']})" if sc.get("collision") else "") if w["ended"] else "still driving"
+                lines.append(
+                    f"hil world: {w['episode']} live on the bus with the scripted policy: {sc['distance_m']:.0f} m "
+                    f"in {sc['time_s']:.1f} s of world time, {how}, {sc['sidewalk_invasions']} sidewalk invasion(s)"
+                )
         else:
             problems.append(f"{s.name}: no verdict is defined for this scenario")
     full = {

@@ -8,6 +8,18 @@
 //! since start. At the end it prints a JSON report: drive-command periods
 //! (median, worst, jitter), counter and checksum errors, the first braking
 //! command after `--watch`, throttle while disengaged, heartbeat loss.
+//!
+//! With `--world EPISODE` (a name of the `nocrash` suite, e.g.
+//! `training-empty-r00-w1`; binaries built with the `world` feature) the
+//! vehicle is the world's ego car instead of the point-mass model: the
+//! closed loop's live mode. Its speed and the route planner's command go on
+//! the bus, the drive commands read move it (`statedrive::world::drive::Live`,
+//! the same world and scoring as the lockstep benchmark, on the wall
+//! clock), the camera frames written to `--camera-out` are its central
+//! camera rendered at `--camera-size`, and the report gains the episode's
+//! score (`world`). The run lasts `--duration`: once the episode has ended
+//! (goal, collision, time-out) the car stands still where it ended.
+//! Faults are injected as without it.
 
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -77,6 +89,82 @@ pub struct SimArgs {
     /// Write the report here too.
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// Be the world's ego car in this episode of the nocrash suite (e.g.
+    /// training-empty-r00-w1) instead of the point-mass vehicle.
+    #[cfg(feature = "world")]
+    #[arg(long)]
+    pub world: Option<String>,
+    /// The suite's seed (routes, towns, traffic) for --world.
+    #[cfg(feature = "world")]
+    #[arg(long, default_value_t = 1, requires = "world")]
+    pub world_seed: u64,
+}
+
+/// The world's ego car as the simulated vehicle (`--world`).
+#[cfg(feature = "world")]
+mod live {
+    use anyhow::{Context, Result};
+    use statedrive::world::benchmark::Suite;
+    use statedrive::world::camera::Camera;
+    use statedrive::world::drive::{Live, Scenario};
+    use statedrive::world::render::{Solid, buildings};
+    use statedrive::world::town::{Town, TownId};
+
+    /// The towns and the scenario of `id` in the nocrash suite.
+    pub struct World {
+        pub town: Town,
+        pub statics: Vec<Solid>,
+        pub scenario: Scenario,
+        pub id: String,
+    }
+
+    impl World {
+        pub fn load(id: &str, seed: u64) -> Result<World> {
+            let towns: Vec<Town> = [TownId::Town01, TownId::Town02]
+                .into_iter()
+                .map(|t| Town::build(t, seed))
+                .collect::<Result<_, _>>()?;
+            let routes = |t: TownId| {
+                towns
+                    .iter()
+                    .find(|x| x.id == t)
+                    .map_or(Vec::new(), |x| Suite::NoCrash.routes_of(x, seed))
+            };
+            let spec = Suite::NoCrash
+                .episodes(seed, &routes)
+                .into_iter()
+                .find(|e| e.id == id)
+                .with_context(|| {
+                    format!("--world {id:?}: not an episode of the nocrash suite (e.g. training-empty-r00-w1)")
+                })?;
+            let town = towns
+                .into_iter()
+                .find(|t| t.id == spec.condition.town)
+                .context("--world: the episode's town was not built")?;
+            let statics = buildings(&town);
+            Ok(World {
+                town,
+                statics,
+                scenario: Scenario {
+                    route: spec.route,
+                    weather: spec.weather,
+                    density: spec.task,
+                    seed: spec.seed,
+                    time_limit_s: None,
+                },
+                id: spec.id,
+            })
+        }
+
+        pub fn live(&self, width: usize, height: usize, fps: f64) -> Live<'_> {
+            let camera = Camera {
+                width: width as u32,
+                height: height as u32,
+                ..Camera::carla100_central()
+            };
+            Live::new(&self.town, &self.statics, &self.scenario, camera, fps)
+        }
+    }
 }
 
 /// A time in seconds on the command line: 0 to a day.
@@ -216,6 +304,14 @@ pub fn run(a: SimArgs) -> Result<()> {
         ),
         None => None,
     };
+    #[cfg(feature = "world")]
+    let world = a
+        .world
+        .as_deref()
+        .map(|id| live::World::load(id, a.world_seed))
+        .transpose()?;
+    #[cfg(feature = "world")]
+    let mut live = world.as_ref().map(|w| w.live(cw, ch, a.fps));
     let mut image = vec![0u8; cw * ch * 3];
     let frame_period = (1e6 / a.fps) as u64;
     let mut next_frame = 0u64;
@@ -230,6 +326,15 @@ pub fn run(a: SimArgs) -> Result<()> {
         if now >= end {
             break;
         }
+        #[cfg(feature = "world")]
+        if let Some(l) = live.as_mut() {
+            // Once the episode has ended the car stands where it ended and
+            // the bus goes on until --duration (the runtime is not cut off).
+            l.advance(now);
+            let v = l.signals();
+            sim.speed = v.speed;
+            sim.nav = v.nav;
+        }
         let mut out = Vec::new();
         sim.due_frames(now, &mut |f| out.push(f));
         for f in &out {
@@ -242,26 +347,55 @@ pub fn run(a: SimArgs) -> Result<()> {
                 sim.on_frame(&f, now_us(&clock));
             }
         }
+        #[cfg(feature = "world")]
+        if let (Some(l), Some([steer, throttle, brake, engaged])) =
+            (live.as_mut(), sim.view.last_drive)
+        {
+            l.command(statedrive_can::vehicle::DriveCommand {
+                steer,
+                throttle,
+                brake,
+                engaged: engaged >= 0.5,
+            });
+        }
         if let Some(last) = sim.view.last_status_us
             && heartbeat_lost_at.is_none()
             && now.saturating_sub(last) > a.heartbeat_timeout_ms * 1000
         {
             heartbeat_lost_at = Some(now);
         }
-        if let Some(cam) = camera.as_mut()
-            && now >= next_frame
-        {
-            frame_image(cw, ch, distance, &mut image);
-            if let Err(e) = cam.write_all(&image) {
-                // The runtime stopped reading (it exited or was killed): keep
-                // simulating the bus, e.g. to see its heartbeat stop.
-                log::warn!("--camera-out: the runtime's camera input closed ({e}); no more frames");
-                camera = None;
+        #[cfg(feature = "world")]
+        let rendered = live
+            .as_mut()
+            .map(|l| l.camera(now, &mut |_| {}).map(|f| f.rgb.as_slice()));
+        #[cfg(not(feature = "world"))]
+        let rendered: Option<Option<&[u8]>> = None;
+        let frame: Option<&[u8]> = match rendered {
+            // The world's camera: its frame when one is due.
+            Some(f) => f,
+            None if now >= next_frame => {
+                frame_image(cw, ch, distance, &mut image);
+                next_frame = now + frame_period;
+                Some(&image)
             }
-            next_frame = now + frame_period;
+            None => None,
+        };
+        if let (Some(cam), Some(frame)) = (camera.as_mut(), frame)
+            && let Err(e) = cam.write_all(frame)
+        {
+            // The runtime stopped reading (it exited or was killed): keep
+            // simulating the bus, e.g. to see its heartbeat stop.
+            log::warn!("--camera-out: the runtime's camera input closed ({e}); no more frames");
+            camera = None;
         }
         let dt = 0.001;
-        sim.integrate(dt);
+        #[cfg(feature = "world")]
+        let in_world = live.is_some();
+        #[cfg(not(feature = "world"))]
+        let in_world = false;
+        if !in_world {
+            sim.integrate(dt);
+        }
         distance += sim.speed * dt;
         std::thread::sleep(Duration::from_micros(800));
     }
@@ -273,6 +407,13 @@ pub fn run(a: SimArgs) -> Result<()> {
     periods.sort_by(f64::total_cmp);
     let median = periods.get(periods.len() / 2).copied();
     let worst = periods.last().copied();
+    #[cfg(feature = "world")]
+    let world_score = live
+        .as_ref()
+        .zip(world.as_ref())
+        .map(|(l, w)| json!({"episode": w.id, "ended": l.outcome().is_some(), "score": l.score()}));
+    #[cfg(not(feature = "world"))]
+    let world_score: Option<serde_json::Value> = None;
     let report = json!({
         "duration_s": a.duration,
         "drive_frames": sim.view.drive_frames,
@@ -291,6 +432,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         "last_status_s": sim.view.last_status_us.map(|t| t as f64 / 1e6),
         "final_speed": sim.speed,
         "tx_errors": tx_errors,
+        "world": world_score,
     });
     println!("{report}");
     if let Some(p) = &a.report {
