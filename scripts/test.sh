@@ -3,7 +3,8 @@
 #
 # Installs what the tests need (the Python environment, see setup-python.sh),
 # builds the runtime, then runs the training side's pytest suite and a tiny
-# training run end to end (scripts/train-tiny.sh), the
+# training run end to end (scripts/train-tiny.sh) and a tiny closed-loop
+# benchmark on its bundle (scripts/benchmark.sh), the
 # cross-checks of the CAN codec against cantools (tests/test_cantools.py),
 # the Rust workspace's tests, including those that call the exporter, and
 # the hardware-in-the-loop scenarios on vcan in a qemu guest (tests/hil/,
@@ -39,6 +40,11 @@ echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 
 echo "== training end to end, tiny (scripts/train-tiny.sh: world data, two epochs on 1 and 2 processes, export, check-bundle, replay)"
 OUT=$root/out/train-tiny scripts/train-tiny.sh
+
+echo "== closed loop, tiny (scripts/benchmark.sh: the expert, a car that never moves and the tiny bundle on one route for 20 s, the tables, the plots)"
+rm -rf "$root/out/closed-loop-tiny"
+OUT=$root/out/closed-loop-tiny BUNDLE=$root/out/train-tiny/bundle-1 NAME=tiny ONLY=training-empty-r00 TIME_LIMIT=20 \
+  scripts/benchmark.sh > /dev/null
 
 echo "== vehicle side: cargo test (workspace, release, with the exporter tests, the simulator and the world)"
 cargo test --release --workspace --features "$features"
