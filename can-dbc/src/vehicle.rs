@@ -726,4 +726,67 @@ mod tests {
             .unwrap();
         assert_eq!(v, f64::from(f32::MAX));
     }
+
+    /// A drive command as the runtime encodes it: values, counter, checksum.
+    fn drive_frame(db: &Database, map: &VehicleMapping, v: [f64; 4], counter: u8) -> CanFrame {
+        let mi = map.drive_message();
+        let msg = &db.messages()[mi];
+        let mut data = vec![0u8; usize::from(msg.dlc)];
+        for (b, x) in map.drive[..4].iter().zip(v) {
+            b.write(db, &mut data, x).unwrap();
+        }
+        e2e::protect(msg, &mut data, counter);
+        CanFrame::new(msg.id, msg.extended, &data).unwrap()
+    }
+
+    #[test]
+    fn the_receiver_reads_drive_commands_and_counts_bad_checksums_and_counters() {
+        let s = statedrive();
+        let (db, map) = (s.database().clone(), s.mapping().clone());
+        let mut r = VehicleReceiver::new(db.clone(), map.clone());
+        let f0 = drive_frame(&db, &map, [-0.25, 0.5, 0.0, 1.0], 0);
+        match r.read(&f0) {
+            FromRuntime::Drive {
+                command,
+                counter_ok: true,
+            } => {
+                assert!((command.steer + 0.25).abs() < 1e-3, "{command:?}");
+                assert!((command.throttle - 0.5).abs() < 1e-3, "{command:?}");
+                assert!(command.brake.abs() < 1e-3 && command.engaged, "{command:?}");
+            }
+            other => panic!("{other:?}"),
+        }
+        // The next counter is fine; the same counter again is not.
+        let f1 = drive_frame(&db, &map, [0.0, 0.0, 0.3, 0.0], 1);
+        assert!(
+            matches!(r.read(&f1), FromRuntime::Drive { counter_ok: true, command } if !command.engaged)
+        );
+        assert!(matches!(
+            r.read(&f1),
+            FromRuntime::Drive {
+                counter_ok: false,
+                ..
+            }
+        ));
+        // A flipped payload bit breaks the checksum: ignored and counted.
+        let mut bad = f1.payload().to_vec();
+        bad[0] ^= 0x01;
+        let bad = CanFrame::new(f1.id, f1.extended, &bad).unwrap();
+        assert_eq!(r.read(&bad), FromRuntime::BadChecksum);
+        // The vehicle's own frames are not the runtime's.
+        let mut vs = statedrive();
+        let speed = vs
+            .frame_now(map.speed.message, &VehicleSignals::default())
+            .unwrap();
+        assert_eq!(r.read(&speed), FromRuntime::Other);
+        assert_eq!(
+            r.stats(),
+            ReceiverStats {
+                drive: 3,
+                status: 0,
+                bad_checksums: 1,
+                counter_errors: 1,
+            }
+        );
+    }
 }
