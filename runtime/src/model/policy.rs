@@ -154,9 +154,15 @@ pub trait Policy {
     fn has_branch(&self, command: Command) -> bool;
 }
 
+/// The CCM of policies without a model: a point mass,
+/// `v + (3.5·throttle − 7·brake)·dt` with `dt` = 0.1 s, floored at 0.
+pub fn point_mass_next_speed(throttle: f32, brake: f32, speed: f32) -> f32 {
+    (speed + (3.5 * throttle - 7.0 * brake) * 0.1).max(0.0)
+}
+
 /// A policy whose outputs come from a function: for tests, soaks and
-/// benches of the control loop without a model. Its CCM is a point-mass
-/// model: `v + (3.5·throttle − 7·brake)·dt`, `dt` = 0.1 s, floored at 0.
+/// benches of the control loop without a model. Its CCM is
+/// [`point_mass_next_speed`].
 pub struct ScriptedPolicy<F> {
     script: F,
     branches: [bool; 4],
@@ -194,7 +200,7 @@ impl<F: FnMut(&PolicyInput<'_>) -> PolicyOutput> Policy for ScriptedPolicy<F> {
         brake: f32,
         speed: f32,
     ) -> Result<f32, PolicyError> {
-        Ok((speed + (3.5 * throttle - 7.0 * brake) * 0.1).max(0.0))
+        Ok(point_mass_next_speed(throttle, brake, speed))
     }
 
     fn has_branch(&self, command: Command) -> bool {

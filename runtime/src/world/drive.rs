@@ -309,7 +309,7 @@ impl OracleKind {
 
 /// A policy that answers with what its [`OracleKind`] decided from the
 /// world (its shared cell, set by the bridge before each camera frame).
-/// Its CCM is the scripted policy's point mass.
+/// Its CCM is [`crate::model::policy::point_mass_next_speed`].
 pub struct Oracle {
     kind: OracleKind,
     out: Rc<Cell<PolicyOutput>>,
@@ -348,7 +348,9 @@ impl Policy for Oracle {
         brake: f32,
         speed: f32,
     ) -> Result<f32, PolicyError> {
-        Ok((speed + (3.5 * throttle - 7.0 * brake) * 0.1).max(0.0))
+        Ok(crate::model::policy::point_mass_next_speed(
+            throttle, brake, speed,
+        ))
     }
 
     fn has_branch(&self, _command: Command) -> bool {
@@ -566,18 +568,9 @@ impl<'t> Live<'t> {
         let ep = &self.ep;
         let m = ep.measurements;
         let outcome = self.outcome.unwrap_or(Outcome::Timeout);
-        let collision = if m.collision_vehicles > 0.0 {
-            Some("vehicle")
-        } else if m.collision_pedestrians > 0.0 {
-            Some("pedestrian")
-        } else if m.collision_other > 0.0 {
-            Some("other")
-        } else {
-            None
-        };
         Score {
             outcome,
-            collision: collision.map(str::to_string),
+            collision: m.collision_kind().map(str::to_string),
             inertia: self.inertia_at.is_some(),
             inertia_at_s: self.inertia_at,
             time_s: ep.time,

@@ -184,6 +184,20 @@ pub struct Measurements {
 }
 
 impl Measurements {
+    /// The kind of the collision counted, if any: `vehicle`,
+    /// `pedestrian` or `other` (the first of them that has an impulse).
+    pub fn collision_kind(&self) -> Option<&'static str> {
+        if self.collision_vehicles > 0.0 {
+            Some("vehicle")
+        } else if self.collision_pedestrians > 0.0 {
+            Some("pedestrian")
+        } else if self.collision_other > 0.0 {
+            Some("other")
+        } else {
+            None
+        }
+    }
+
     /// Whether any collision has been counted.
     pub fn collided(&self) -> bool {
         self.collision_vehicles > 0.0

@@ -111,16 +111,8 @@ pub fn survey(
             }
         }
         let m = ep.measurements;
-        let what = if m.collision_vehicles > 0.0 {
-            Some("vehicle")
-        } else if m.collision_pedestrians > 0.0 {
-            Some("pedestrian")
-        } else if m.collision_other > 0.0 {
-            Some("other")
-        } else {
-            None
-        };
-        let end = what
+        let end = m
+            .collision_kind()
             .or((!ep.at_goal()).then_some("timeout"))
             .map(|what| Failure {
                 route: k,

@@ -23,7 +23,6 @@
 use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{Context, Result, bail};
@@ -279,19 +278,15 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
     let finished = AtomicUsize::new(0);
     let frames = std::sync::Arc::new(AtomicUsize::new(0));
     let bar = std::sync::Arc::new(Bar::new());
-    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
     let started = std::time::Instant::now();
-    std::thread::scope(|scope| {
-        for _ in 0..a.jobs.min(total as u64).max(1) {
-            scope.spawn(|| {
-                let work = || -> Result<()> {
+    crate::world::on_threads(a.jobs, total, |stopped| {
                     let mut agent = match (&a.bundle, a.oracle) {
                         (Some(b), _) => Agent::Bundle(Box::new(TractPolicy::load(b, size.0, size.1)?.1)),
                         (None, Some(k)) => Agent::Oracle(Oracle::new(k)),
                         (None, None) => bail!("give --bundle or --oracle"),
                     };
                     loop {
-                        if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
+                        if stopped() {
                             return Ok(());
                         }
                         let k = next.fetch_add(1, Ordering::SeqCst);
@@ -324,19 +319,9 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
                         );
                         finished.fetch_add(1, Ordering::Relaxed);
                     }
-                };
-                if let Err(e) = work()
-                    && let Ok(mut f) = failure.lock()
-                {
-                    f.get_or_insert(e);
-                }
-            });
-        }
-    });
+    })
+    .inspect_err(|_| bar.clear())?;
     bar.clear();
-    if let Some(e) = failure.into_inner().ok().flatten() {
-        return Err(e);
-    }
     eprintln!(
         "world benchmark: {name}: {total} episode(s) driven in {:.0} s ({} already there)",
         started.elapsed().as_secs_f64(),

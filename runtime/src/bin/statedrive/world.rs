@@ -215,60 +215,52 @@ fn collect(args: CollectArgs) -> Result<()> {
     let finished = AtomicUsize::new(0);
     let bar = Bar::new();
     let done = Mutex::new(Vec::new());
-    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
     let total = mine.len();
-    std::thread::scope(|scope| {
-        for _ in 0..args.jobs.min(total as u64).max(1) {
-            scope.spawn(|| {
-                let work = || -> Result<()> {
-                    let mut c = Collector::new(options).map_err(anyhow::Error::from)?;
-                    loop {
-                        if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
-                            return Ok(());
-                        }
-                        let k = next.fetch_add(1, Ordering::SeqCst);
-                        let Some(&index) = mine.get(k) else { return Ok(()) };
-                        let mut attempt = 0;
-                        let summary = loop {
-                            let mut tick = |_| {
-                                let n = frames.fetch_add(1, Ordering::Relaxed) + 1;
-                                bar.show(finished.load(Ordering::Relaxed), total, n);
-                            };
-                            match c.episode(&args.out, index, attempt, &mut tick) {
-                                Ok(s) => break s,
-                                Err(CollectError::Collision { .. }) if attempt + 1 < ATTEMPTS => {
-                                    attempt += 1;
-                                }
-                                Err(e) => return Err(e.into()),
-                            }
-                        };
-                        bar.clear();
-                        eprintln!(
-                            "world collect: episode {index:05} ({}/{total}): {} frames, {}, {:.0} m{}",
-                            k + 1,
-                            summary.frames,
-                            summary.outcome.name(),
-                            summary.route,
-                            if attempt > 0 { format!(", attempt {attempt}") } else { String::new() }
-                        );
-                        finished.fetch_add(1, Ordering::Relaxed);
-                        if let Ok(mut d) = done.lock() {
-                            d.push((index, summary, attempt));
-                        }
-                    }
+    crate::world::on_threads(args.jobs, total, |stopped| {
+        let mut c = Collector::new(options).map_err(anyhow::Error::from)?;
+        loop {
+            if stopped() {
+                return Ok(());
+            }
+            let k = next.fetch_add(1, Ordering::SeqCst);
+            let Some(&index) = mine.get(k) else {
+                return Ok(());
+            };
+            let mut attempt = 0;
+            let summary = loop {
+                let mut tick = |_| {
+                    let n = frames.fetch_add(1, Ordering::Relaxed) + 1;
+                    bar.show(finished.load(Ordering::Relaxed), total, n);
                 };
-                if let Err(e) = work()
-                    && let Ok(mut f) = failure.lock()
-                {
-                    f.get_or_insert(e);
+                match c.episode(&args.out, index, attempt, &mut tick) {
+                    Ok(s) => break s,
+                    Err(CollectError::Collision { .. }) if attempt + 1 < ATTEMPTS => {
+                        attempt += 1;
+                    }
+                    Err(e) => return Err(e.into()),
                 }
-            });
+            };
+            bar.clear();
+            eprintln!(
+                "world collect: episode {index:05} ({}/{total}): {} frames, {}, {:.0} m{}",
+                k + 1,
+                summary.frames,
+                summary.outcome.name(),
+                summary.route,
+                if attempt > 0 {
+                    format!(", attempt {attempt}")
+                } else {
+                    String::new()
+                }
+            );
+            finished.fetch_add(1, Ordering::Relaxed);
+            if let Ok(mut d) = done.lock() {
+                d.push((index, summary, attempt));
+            }
         }
-    });
+    })
+    .inspect_err(|_| bar.clear())?;
     bar.clear();
-    if let Some(e) = failure.into_inner().ok().flatten() {
-        return Err(e);
-    }
     let mut done = done
         .into_inner()
         .map_err(|_| anyhow::anyhow!("a collection thread panicked"))?;
@@ -290,6 +282,33 @@ fn collect(args: CollectArgs) -> Result<()> {
         })
     );
     Ok(())
+}
+
+/// Run `worker` on `jobs` threads (no more than `total`, at least one),
+/// each told by `stopped()` once another has failed; the first failure is
+/// the result.
+pub(crate) fn on_threads<W>(jobs: u64, total: usize, worker: W) -> Result<()>
+where
+    W: Fn(&dyn Fn() -> bool) -> Result<()> + Sync,
+{
+    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.min(total as u64).max(1) {
+            scope.spawn(|| {
+                let stopped = || failure.lock().map(|f| f.is_some()).unwrap_or(true);
+                if let Err(e) = worker(&stopped)
+                    && let Ok(mut f) = failure.lock()
+                {
+                    f.get_or_insert(e);
+                }
+            });
+        }
+    });
+    match failure.into_inner() {
+        Ok(None) => Ok(()),
+        Ok(Some(e)) => Err(e),
+        Err(_) => bail!("a worker thread panicked"),
+    }
 }
 
 /// A progress bar on stderr when it is a terminal (redrawn at most every
