@@ -399,7 +399,9 @@ def losses(
     n_stop = 0.0
     stop = zero
     if cfg.stop_loss and s.stop is not None:
-        target = 1.0 - _f(s.stop[rows], device)
+        # `Samples.stop` already holds intentions (1 − CARLA100's speed
+        # factors; 1 = stop), the bundle's meaning of the stop outputs.
+        target = _f(s.stop[rows], device)
         stop = (out["stop"] - target).abs().mean(dim=1).sum()
         n_stop = float(len(rows))
     ccm_sum, n_ccm = zero, 0.0
@@ -440,7 +442,7 @@ def validate(cfg: TrainConfig, agent: nn.Module, ccm: CCM | None, d: RunData, w:
             t, out = losses(cfg, agent, ccm, d, r, 0, False, w.device)
             sums[0:3] += t.err.double().cpu()
             if d.samples.stop is not None and cfg.model.stages == 2:
-                want = (1.0 - _f(d.samples.stop[r], w.device)) > 0.5
+                want = _f(d.samples.stop[r], w.device) > 0.5
                 sums[3:6] += ((out["stop"] > 0.5) == want).sum(dim=0).double().cpu()
             sums[6:9] += torch.tensor([float(t.controls), float(t.ccm), float(t.stop)], dtype=torch.float64)
             sums[9:12] += torch.tensor([t.n, t.n_ccm, t.n_stop], dtype=torch.float64)
@@ -475,8 +477,8 @@ def mean_baseline(d: RunData) -> dict[str, float]:
     mae = np.abs(s.controls[d.val] - mean).mean(axis=0)
     out = {f"baseline_mae_{name}": float(v) for name, v in zip(CONTROL_ORDER, mae)}
     if s.stop is not None:
-        majority = (1.0 - s.stop[d.train] > 0.5).mean(axis=0) > 0.5
-        acc = ((1.0 - s.stop[d.val] > 0.5) == majority).mean(axis=0)
+        majority = (s.stop[d.train] > 0.5).mean(axis=0) > 0.5
+        acc = ((s.stop[d.val] > 0.5) == majority).mean(axis=0)
         out.update({f"baseline_stop_acc_{name}": float(v) for name, v in zip(STOP_ORDER, acc)})
     return out
 

@@ -150,6 +150,23 @@ def test_noise_is_on_the_state_token_only_with_the_papers_sigmas_and_clipped(dat
     assert not torch.equal(rand, clean) and rand.shape == clean.shape
 
 
+def test_a_frame_that_must_stop_is_trained_toward_a_stop_intention_of_one(tmp_path):
+    # One frame: the light's speed factor 0 (must stop), the others 1 (free).
+    for e in range(2):
+        w = EpisodeWriter(tmp_path / f"episode_{e:05d}", {"fps": 10.0, "compact": True})
+        for _ in range(4):
+            m = Measurement(0.0, 0.0, 1.0, 3.0, 2, 1.0, 1.0, 0.0)
+            w.write(np.zeros((88, 200, 3), np.uint8), m, {"steer_noise": 0.0, "throttle_noise": 0.0, "brake_noise": 1.0})
+    cfg = tiny()
+    d = train.load_data(cfg, [tmp_path])
+    np.testing.assert_array_equal(d.samples.stop[0], [1.0, 0.0, 0.0])
+    agent = train.build(cfg.model, 0)
+    rows = np.array([0])
+    t, out = train.losses(cfg, agent, agent.ccm, d, rows, 0, False, torch.device("cpu"))
+    want = (out["stop"][0] - torch.tensor([1.0, 0.0, 0.0])).abs().mean()
+    np.testing.assert_allclose(float(t.stop.detach()), float(want.detach()), rtol=1e-5)
+
+
 def test_the_loss_is_the_papers_weighted_sum(dataset):
     cfg = tiny()
     d = train.load_data(cfg, [dataset])
@@ -159,7 +176,9 @@ def test_the_loss_is_the_papers_weighted_sum(dataset):
     s = d.samples
     err = (out["controls"] - torch.from_numpy(s.controls[rows])).abs()
     np.testing.assert_allclose(float(t.controls), float((err @ torch.tensor([0.5, 0.45, 0.05])).sum()), rtol=1e-5)
-    stop = (out["stop"] - (1 - torch.from_numpy(s.stop[rows]))).abs().mean(dim=1).sum()
+    # The targets are the intentions the data holds (1 = stop: the bundle's
+    # meaning, which the runtime's guard reads), not inverted again.
+    stop = (out["stop"] - torch.from_numpy(s.stop[rows])).abs().mean(dim=1).sum()
     np.testing.assert_allclose(float(t.stop), float(stop), rtol=1e-5)
     x = torch.cat([out["controls"], torch.from_numpy(s.speed[rows, None])], dim=1)
     ccm = ((agent.ccm(x) - torch.from_numpy(s.next_speed[rows, None])).abs().squeeze(1) * torch.from_numpy(s.has_next[rows])).sum()
