@@ -158,6 +158,26 @@ fn oracles_score_through_the_binary_and_shards_merge_into_the_tables() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    // An episode still being written (a hidden sibling) is not counted.
+    let hidden = out.join("kerb/.training-empty-r00-w1.partial");
+    std::fs::create_dir_all(&hidden).unwrap();
+    std::fs::copy(
+        out.join("kerb/training-empty-r00-w1/score.json"),
+        hidden.join("score.json"),
+    )
+    .unwrap();
+    let o = statedrive()
+        .args(["world", "report", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stdout)
+            .contains("| kerb | Training conditions | 0 (3) | – (0) | – (0) |"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
     // A car that never moves times out, and its inertia is counted.
     let report = ok(
         &out,

@@ -408,20 +408,30 @@ fn run<P: Policy>(
     drive(town, statics, scenario, policy, iface, observe, sink)
 }
 
-/// Every `score.json` under `out/AGENT/EPISODE/`.
+/// Whether `p` is a folder the benchmark wrote: not a hidden one (an
+/// episode being written lives in a hidden sibling until it is complete).
+fn visible_dir(p: &Path) -> bool {
+    p.is_dir()
+        && p.file_name()
+            .is_some_and(|n| !n.to_string_lossy().starts_with('.'))
+}
+
+/// Every `score.json` under `out/AGENT/EPISODE/` (complete episodes only).
 fn read_scores(out: &Path) -> Result<Vec<Scored>> {
     let mut scores = Vec::new();
     let agents =
         std::fs::read_dir(out).with_context(|| format!("{}: cannot read", out.display()))?;
     let mut dirs: Vec<PathBuf> = agents
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir())
+        .filter(|p| visible_dir(p))
         .collect();
     dirs.sort();
     for agent in dirs {
         let mut eps: Vec<PathBuf> = std::fs::read_dir(&agent)
             .with_context(|| format!("{}: cannot read", agent.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path().join("score.json")))
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| visible_dir(p))
+            .map(|p| p.join("score.json"))
             .filter(|p| p.is_file())
             .collect();
         eps.sort();
