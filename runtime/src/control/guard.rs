@@ -341,6 +341,44 @@ pub struct GuardOutput {
     pub inertia_event: bool,
 }
 
+/// What the guard did over many ticks, counted from their outputs (for
+/// summaries: replay's, the closed loop's). Fixed arrays, no allocation.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GuardTally {
+    /// Ticks counted.
+    pub ticks: u64,
+    /// Ticks engaged.
+    pub engaged: u64,
+    /// Transitions out of `Engaged`.
+    pub disengagements: u32,
+    /// Inertia events raised.
+    pub inertia_events: u32,
+    /// Ticks with each intervention, in [`Interventions::ALL`]'s order.
+    pub interventions: [u64; Interventions::ALL.len()],
+    /// Ticks with each fault, in [`Faults::ALL`]'s order.
+    pub faults: [u64; Faults::ALL.len()],
+}
+
+impl GuardTally {
+    /// Count one tick's output.
+    pub fn add(&mut self, g: &GuardOutput) {
+        self.ticks += 1;
+        self.engaged += u64::from(g.mode == Mode::Engaged);
+        if let Some(tr) = g.transition
+            && tr.from == Mode::Engaged
+        {
+            self.disengagements += 1;
+        }
+        self.inertia_events += u32::from(g.inertia_event);
+        for (k, (iv, _)) in Interventions::ALL.iter().enumerate() {
+            self.interventions[k] += u64::from(g.interventions.contains(*iv));
+        }
+        for (k, (f, _)) in Faults::ALL.iter().enumerate() {
+            self.faults[k] += u64::from(g.faults.contains(*f));
+        }
+    }
+}
+
 /// The guard's state across ticks.
 #[derive(Debug, Clone)]
 pub struct Guard {

@@ -58,10 +58,9 @@ use statedrive_can::vehicle::{
 };
 
 use crate::Runtime;
-use crate::control::TickOutput;
 use crate::control::clock::ManualClock;
 use crate::control::config::VehicleConfig;
-use crate::control::guard::{Faults, Interventions, Mode};
+use crate::control::guard::{Faults, GuardTally, Interventions, Mode};
 use crate::model::contract::Command;
 use crate::model::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 use crate::world::camera::Camera;
@@ -358,37 +357,6 @@ impl Policy for Oracle {
     }
 }
 
-/// Running counts of an episode.
-#[derive(Default)]
-struct Tally {
-    ticks: u64,
-    engaged: u64,
-    disengagements: u32,
-    guard_inertia: u32,
-    interventions: [u64; Interventions::ALL.len()],
-    faults: [u64; Faults::ALL.len()],
-}
-
-impl Tally {
-    fn tick(&mut self, t: &TickOutput) {
-        let g = &t.guard;
-        self.ticks += 1;
-        self.engaged += u64::from(g.mode == Mode::Engaged);
-        if let Some(tr) = g.transition
-            && tr.from == Mode::Engaged
-        {
-            self.disengagements += 1;
-        }
-        self.guard_inertia += u32::from(g.inertia_event);
-        for (k, (iv, _)) in Interventions::ALL.iter().enumerate() {
-            self.interventions[k] += u64::from(g.interventions.contains(*iv));
-        }
-        for (k, (f, _)) in Faults::ALL.iter().enumerate() {
-            self.faults[k] += u64::from(g.faults.contains(*f));
-        }
-    }
-}
-
 /// The world as the vehicle: the episode, its camera and its judge, on a
 /// clock the caller passes in (µs from the episode's start). The lockstep
 /// loop ([`drive`]) and the simulator on a real bus (`statedrive sim
@@ -627,7 +595,7 @@ pub fn drive<P: Policy>(
     let mut receiver = VehicleReceiver::new(iface.db.clone(), iface.map.clone());
     let clock = ManualClock::at(0);
     let mut seq = 0u64;
-    let mut tally = Tally::default();
+    let mut tally = GuardTally::default();
     let mut vehicle_frames = 0u64;
     let mut last = 0u64;
     loop {
@@ -665,7 +633,7 @@ pub fn drive<P: Policy>(
             }
         }
         if let Some(out) = p.tick {
-            tally.tick(&out);
+            tally.add(&out.guard);
             let g = out.guard;
             let ep = live.episode();
             sink.tick(&TraceRow {
@@ -688,7 +656,7 @@ pub fn drive<P: Policy>(
         ticks: tally.ticks,
         engaged_ticks: tally.engaged,
         disengagements: tally.disengagements,
-        guard_inertia_events: tally.guard_inertia,
+        guard_inertia_events: tally.inertia_events,
         interventions: Interventions::ALL
             .iter()
             .zip(tally.interventions)

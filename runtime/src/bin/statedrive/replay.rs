@@ -28,7 +28,7 @@ use serde_json::json;
 
 use statedrive::Runtime;
 use statedrive::control::clock::{ManualClock, MonotonicClock, now_us};
-use statedrive::control::guard::{Faults, Interventions, Mode};
+use statedrive::control::guard::{Faults, GuardTally, Interventions};
 use statedrive::files::OutputDir;
 use statedrive::io::camera::RgbImage;
 use statedrive::io::episode::Episode;
@@ -121,13 +121,10 @@ pub fn run(a: ReplayArgs) -> Result<()> {
     );
     let mut latencies = Vec::with_capacity(n);
     let mut misses = 0u64;
-    let mut interventions = [0u64; Interventions::ALL.len()];
-    let mut fault_ticks = [0u64; Faults::ALL.len()];
+    let mut tally = GuardTally::default();
     let mut transitions = Vec::new();
-    let mut inertia = 0u64;
     let mut abs_err = [0f64; 3];
     let mut predicted = 0u64;
-    let mut ever_engaged = false;
     let mut tx_frames = 0u64;
     let mut next_frame = 0usize;
 
@@ -168,7 +165,7 @@ pub fn run(a: ReplayArgs) -> Result<()> {
             rt.camera_frame(&img.rgb, i as u64, t)?;
             next_frame += 1;
         }
-        if !ever_engaged {
+        if tally.engaged == 0 {
             rt.request_engage();
         }
         clock.set(t);
@@ -185,14 +182,7 @@ pub fn run(a: ReplayArgs) -> Result<()> {
             misses += 1;
         }
         let g = out.guard;
-        ever_engaged |= g.mode == Mode::Engaged;
-        for (k, (iv, _)) in Interventions::ALL.iter().enumerate() {
-            interventions[k] += u64::from(g.interventions.contains(*iv));
-        }
-        for (k, (f, _)) in Faults::ALL.iter().enumerate() {
-            fault_ticks[k] += u64::from(g.faults.contains(*f));
-        }
-        inertia += u64::from(g.inertia_event);
+        tally.add(&g);
         if let Some(tr) = g.transition {
             transitions.push(format!(
                 "tick {i}: {} -> {} ({})",
@@ -301,20 +291,20 @@ pub fn run(a: ReplayArgs) -> Result<()> {
             s,
             "  {:<40} {}",
             format!("guard intervention: {name} (ticks)"),
-            interventions[k]
+            tally.interventions[k]
         );
     }
     for (k, (_, name)) in Faults::ALL.iter().enumerate() {
-        if fault_ticks[k] > 0 {
+        if tally.faults[k] > 0 {
             let _ = writeln!(
                 s,
                 "  {:<40} {}",
                 format!("fault: {name} (ticks)"),
-                fault_ticks[k]
+                tally.faults[k]
             );
         }
     }
-    let _ = writeln!(s, "  {:<40} {}", "inertia events", inertia);
+    let _ = writeln!(s, "  {:<40} {}", "inertia events", tally.inertia_events);
     let p = predicted.max(1) as f64;
     let _ = writeln!(
         s,
