@@ -24,5 +24,13 @@ if [ ! -f "$venv/.complete" ]; then
   "$venv/bin/pip" install -q --disable-pip-version-check -r "$lock" >&2
   touch "$venv/.complete"
 fi
+# The CAN reference tools, on top (keyed by their own file's hash).
+can_lock=$root/export/constraints-can.txt
+can_key=$(sha256sum "$can_lock" | cut -c1-12)
+if [ ! -f "$venv/.complete-can-$can_key" ]; then
+  echo "setup-python: installing the CAN reference tools (opendbc) into $venv" >&2
+  "$venv/bin/pip" install -q --disable-pip-version-check -c "$lock" -r "$can_lock" >&2
+  touch "$venv/.complete-can-$can_key"
+fi
 "$venv/bin/pip" install -q --disable-pip-version-check --no-deps --no-build-isolation -e "$root/export" >&2
 echo "$venv"

@@ -5,7 +5,9 @@
 # builds the runtime, then runs the training side's pytest suite and a tiny
 # training run end to end (scripts/train-tiny.sh) and a tiny closed-loop
 # benchmark on its bundle (scripts/benchmark.sh), the
-# cross-checks of the CAN codec against cantools (tests/test_cantools.py),
+# cross-checks of the CAN codec against cantools (tests/test_cantools.py)
+# and against real vehicles' DBCs, checksums and logs from opendbc and
+# python-can (tests/test_opendbc.py),
 # the Rust workspace's tests, including those that call the exporter, and
 # the hardware-in-the-loop scenarios on vcan in a qemu guest (tests/hil/,
 # installing qemu and the guest's packages with apt when missing), and the

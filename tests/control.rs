@@ -146,7 +146,12 @@ fn a_command_without_a_branch_or_an_unknown_code_is_a_fault() {
     let mut f = r.vehicle.frame_now(nav, &r.signals).unwrap();
     f.data[2] = 9;
     let m = r.rt.rx().database().messages()[nav].clone();
-    f.data[0] = e2e::checksum(&m, f.payload()).unwrap();
+    f.data[0] = e2e::checksum(
+        &m,
+        &statedrive_can::e2e::Protection::default_for(&m),
+        f.payload(),
+    )
+    .unwrap() as u8;
     let t = r.now();
     r.rt.receive(&f, t).unwrap();
     // The vehicle's next regular NAV_COMMAND must not overwrite it first.
@@ -198,7 +203,14 @@ fn the_tx_path_encodes_the_guarded_command() {
     };
     assert!((back("THROTTLE") - f64::from(out.guard.command.throttle())).abs() < 1e-4);
     assert_eq!(back("ENGAGED"), 1.0);
-    assert_eq!(e2e::checksum(m, f.payload()), Some(f.data[0]));
+    assert_eq!(
+        e2e::checksum(
+            m,
+            &statedrive_can::e2e::Protection::default_for(m),
+            f.payload()
+        ),
+        Some(u16::from(f.data[0]))
+    );
     // And the runtime puts exactly that command on the bus at its next slot.
     let mut sent = None;
     let until = r.now() + 50_000;
@@ -244,7 +256,13 @@ fn split_overrides() -> (
         &dbc[end..]
     );
     let db = statedrive_can::database::Database::parse(&dbc).unwrap();
-    let mapping = statedrive_can::STATEDRIVE_MAPPING
+    // Without the engage buttons (they live in DRIVER_OVERRIDES, split here).
+    let full = statedrive_can::STATEDRIVE_MAPPING;
+    let (a, b) = (
+        full.find("[rx.engage]").unwrap(),
+        full.find("[rx.nav_command]").unwrap(),
+    );
+    let mapping = format!("{}{}", &full[..a], &full[b..])
         .replace(
             "message = \"DRIVER_OVERRIDES\"\nsignal = \"ACCEL_PEDAL\"",
             "message = \"GAS\"\nsignal = \"ACCEL_PEDAL\"",

@@ -117,9 +117,13 @@ fn replay_writes_a_log_every_line_of_which_decodes() {
         let (_, m) = db
             .by_id(f.id, f.extended)
             .expect("every frame is in the DBC");
-        let cs = m.signals[m.checksum.unwrap()].raw(f.payload()) as u8;
+        let cs = m.signals[m.checksum.unwrap()].raw(f.payload()) as u16;
         assert_eq!(
-            statedrive_can::e2e::checksum(m, f.payload()),
+            statedrive_can::e2e::checksum(
+                m,
+                &statedrive_can::e2e::Protection::default_for(m),
+                f.payload()
+            ),
             Some(cs),
             "{line}"
         );

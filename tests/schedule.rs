@@ -41,7 +41,14 @@ fn sent(r: &mut Lockstep<ScriptedPolicy<Script>>, until: u64) -> (Vec<u64>, Vec<
             ticks += u64::from(p.tick.is_some());
             for f in &p.tx {
                 let (_, m) = db.by_id(f.id, f.extended).unwrap();
-                assert_eq!(e2e::checksum_ok(m, f.payload()), Some(true));
+                assert_eq!(
+                    e2e::checksum_ok(
+                        m,
+                        &statedrive_can::e2e::Protection::default_for(m),
+                        f.payload()
+                    ),
+                    Some(true)
+                );
                 match f.id {
                     DRIVE_ID => drive.push(t),
                     STATUS_ID => status.push(t),
@@ -276,7 +283,14 @@ fn a_late_poll_sends_each_message_once_and_keeps_the_grid() {
     let drive = &db.messages()[map.drive_message()];
     let counters: Vec<u8> = [&p.tx[0]]
         .iter()
-        .map(|f| e2e::counter(drive, f.payload()).unwrap())
+        .map(|f| {
+            e2e::counter(
+                drive,
+                &statedrive_can::e2e::Protection::default_for(drive),
+                f.payload(),
+            )
+            .unwrap()
+        })
         .collect();
     assert_eq!(counters, [1], "the counter steps by one per frame sent");
 }

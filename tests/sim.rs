@@ -53,6 +53,17 @@ fn hil_with(
     sim_setup: impl FnOnce(&mut VehicleSim),
     seconds: f64,
 ) -> (VehicleSim, Vec<(u64, Mode, Faults)>) {
+    hil_run(policy, sim_setup, seconds, true)
+}
+
+/// [`hil_with`], asking to engage (as `--engage` does) until engaged once
+/// when `request`, else never (the vehicle's engage button must).
+fn hil_run(
+    policy: fn(&PolicyInput<'_>) -> PolicyOutput,
+    sim_setup: impl FnOnce(&mut VehicleSim),
+    seconds: f64,
+    request: bool,
+) -> (VehicleSim, Vec<(u64, Mode, Faults)>) {
     let (db, map) = interface();
     let mut sim = VehicleSim::new(db.clone(), map.clone(), 5.0);
     sim_setup(&mut sim);
@@ -78,7 +89,7 @@ fn hil_with(
         if now % 50_000 == 0 {
             rt.camera_frame(&pixels, now / 50_000, now).unwrap();
         }
-        if !engaged_once {
+        if request && !engaged_once {
             rt.request_engage();
         }
         let p = rt.poll(&clock);
@@ -152,7 +163,12 @@ fn drive_frame(db: &Database, map: &VehicleMapping, d: [f64; 4], counter: u8) ->
     for (b, v) in map.drive.iter().zip(d) {
         b.write(db, &mut data, v).unwrap();
     }
-    e2e::protect(msg, &mut data, counter);
+    e2e::protect(
+        msg,
+        &statedrive_can::e2e::Protection::default_for(msg),
+        &mut data,
+        counter,
+    );
     CanFrame::new(msg.id, msg.extended, &data).unwrap()
 }
 
@@ -224,6 +240,46 @@ fn corrupted_checksums_frozen_counters_and_floods_are_rejected() {
             "{kind:?}: {soft:?}"
         );
     }
+}
+
+#[test]
+fn the_engage_button_engages_and_the_cancel_button_disengages() {
+    let press = |kind, from_us: u64| Fault {
+        kind,
+        from_us,
+        to_us: from_us + 200_000,
+    };
+    let (sim, modes) = hil_run(
+        go,
+        |s| {
+            s.inject(press(FaultKind::EngagePress, 1_000_000));
+            s.inject(press(FaultKind::CancelPress, 2_000_000));
+        },
+        3.0,
+        false,
+    );
+    // Nobody else asks: disengaged until the press, engaged from the tick
+    // after the press's first frame (DRIVER_OVERRIDES every 20 ms), then
+    // disengaged by the cancel press, with its reason.
+    let mode_at = |t: u64| modes.iter().rev().find(|m| m.0 <= t).unwrap().1;
+    assert!(
+        modes
+            .iter()
+            .filter(|m| m.0 < 1_000_000)
+            .all(|m| m.1 == Mode::Disengaged)
+    );
+    assert_eq!(mode_at(1_100_000), Mode::Engaged);
+    assert_eq!(mode_at(1_900_000), Mode::Engaged);
+    assert_eq!(mode_at(2_100_000), Mode::Disengaged);
+    let on = sim.view.first_engaged_us.unwrap();
+    let off = sim.view.first_disengaged_after_engaged_us.unwrap();
+    assert!((1_000_000..1_100_000).contains(&on), "{on}");
+    assert!((2_000_000..2_100_000).contains(&off), "{off}");
+    assert_eq!(sim.view.bad_checksums + sim.view.counter_errors, 0);
+    // Without a press it never engages.
+    let (sim, modes) = hil_run(go, |_| {}, 1.5, false);
+    assert!(modes.iter().all(|m| m.1 == Mode::Disengaged));
+    assert_eq!(sim.view.first_engaged_us, None);
 }
 
 #[test]

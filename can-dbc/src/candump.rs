@@ -8,22 +8,27 @@
 //!
 //! Every line is one of three kinds ([`FrameKind`]), and only a data frame
 //! carries a payload to decode ([`LogFrame::data_frame`]):
-//! - **data**: `123#0011…`, at most 8 bytes (16 hex digits);
+//! - **data**: `123#0011…`, at most 8 bytes (16 hex digits); a CAN FD
+//!   data frame is `123##<flags><data>`: one hex digit of FD flags (BRS 1,
+//!   ESI 2, FDF 4, as candump writes `cf->flags`) and 0 to 64 bytes of one of
+//!   the FD lengths ([`crate::frame::FD_LENGTHS`]), kept and written back as
+//!   read;
 //! - **remote** (RTR): `123#R` or `123#R5` (the requested length, 0 to 8):
 //!   no payload ([`LogFrame::payload`] is empty), never four zero bytes;
 //! - **error frame**: an 8-digit ID with the error flag `0x20000000`
 //!   (`20000080#0000000000000000`, as candump logs them): the ID is the
 //!   error class, the bytes its details, not a message of any DBC.
 //!
-//! Refused, each by its own [`LogError`]: CAN FD lines (`123##1…`, the codec
-//! handles classic CAN only), more than 8 data bytes, an odd number of hex
+//! Refused, each by its own [`LogError`]: more than 8 data bytes on a
+//! classic line, an FD length that is not one, an FD flag digit above 7, an
+//! FD remote or error frame (CAN FD has neither), an odd number of hex
 //! digits or anything but hex after `#`, a remote length above 8, IDs of
 //! other lengths or with other flag bits. Never panics.
 
 use core::fmt;
 
-use crate::frame::CanFrame;
-use crate::layout::MAX_DLC;
+use crate::frame::{CanFrame, is_fd_len};
+use crate::layout::{MAX_DLC, MAX_PAYLOAD};
 
 /// Largest timestamp, in seconds, whose microseconds fit in a `u64`.
 pub const MAX_SECONDS: u64 = (u64::MAX - 999_999) / 1_000_000;
@@ -58,10 +63,14 @@ pub struct LogFrame<'a> {
     pub extended: bool,
     /// Data, remote or error frame.
     pub kind: FrameKind,
+    /// A CAN FD frame (`##`).
+    pub fd: bool,
+    /// Its FD flags (the digit after `##`; 0 for classic frames).
+    pub flags: u8,
     /// Payload length (a remote frame's requested length).
     pub len: u8,
     /// Payload (the first `len` bytes).
-    pub data: [u8; MAX_DLC],
+    pub data: [u8; MAX_PAYLOAD],
 }
 
 impl<'a> LogFrame<'a> {
@@ -75,6 +84,8 @@ impl<'a> LogFrame<'a> {
             id: frame.id,
             extended: frame.extended,
             kind: FrameKind::Data,
+            fd: frame.fd,
+            flags: frame.flags,
             len: frame.len,
             data: frame.data,
         }
@@ -95,6 +106,9 @@ impl<'a> LogFrame<'a> {
     /// frame, which carries no message data.
     pub fn data_frame(&self) -> Option<CanFrame> {
         match self.kind {
+            FrameKind::Data if self.fd => {
+                CanFrame::new_fd(self.id, self.extended, self.payload(), self.flags)
+            }
             FrameKind::Data => CanFrame::new(self.id, self.extended, self.payload()),
             FrameKind::Remote | FrameKind::Error => None,
         }
@@ -122,7 +136,8 @@ pub enum LogError {
     /// The data is not an even number of hex digits, or more than 8 bytes,
     /// or a remote length above 8, or a remote error frame.
     Data,
-    /// A CAN FD frame (`##`), which this codec does not handle.
+    /// A CAN FD line (`##`) whose flag digit is not 0 to 7, whose length is
+    /// not an FD length, or that is a remote or error frame.
     CanFd,
 }
 
@@ -139,7 +154,10 @@ impl fmt::Display for LogError {
                 "bad data: expected an even number of hex digits, at most 8 bytes, or R \
                  with a length of 0 to 8 (a remote frame)"
             }
-            LogError::CanFd => "CAN FD frames (`##`) are not supported",
+            LogError::CanFd => {
+                "bad CAN FD frame: expected `ID##F` then hex data, F a flag digit 0 to 7 and the \
+                 length one of 0-8, 12, 16, 20, 24, 32, 48, 64 bytes (no remote or error FD frames)"
+            }
         })
     }
 }
@@ -187,9 +205,18 @@ pub fn parse_line(line: &str) -> Result<LogFrame<'_>, LogError> {
         micros *= 10;
     }
     let (id_text, rest) = frame.split_once('#').ok_or(LogError::Shape)?;
-    if rest.starts_with('#') {
-        return Err(LogError::CanFd);
-    }
+    let (fd, flags, rest) = match rest.strip_prefix('#') {
+        None => (false, 0, rest),
+        Some(r) => {
+            let mut it = r.bytes();
+            let flags = it
+                .next()
+                .and_then(hex)
+                .filter(|f| *f <= 7)
+                .ok_or(LogError::CanFd)?;
+            (true, flags, &r[1..])
+        }
+    };
     let extended = match id_text.len() {
         3 => false,
         8 => true,
@@ -205,8 +232,22 @@ pub fn parse_line(line: &str) -> Result<LogFrame<'_>, LogError> {
     } else if (extended && id > 0x1FFF_FFFF) || (!extended && id > 0x7FF) {
         return Err(LogError::Id);
     }
-    let mut data = [0u8; MAX_DLC];
-    let (kind, len) = if let Some(r) = rest.strip_prefix('R') {
+    let mut data = [0u8; MAX_PAYLOAD];
+    if fd && error_frame {
+        return Err(LogError::CanFd);
+    }
+    let (kind, len) = if fd {
+        let bytes = rest.as_bytes();
+        if !bytes.len().is_multiple_of(2) || !is_fd_len(bytes.len() / 2) {
+            return Err(LogError::CanFd);
+        }
+        for (i, pair) in bytes.chunks(2).enumerate() {
+            let hi = hex(pair[0]).ok_or(LogError::Data)?;
+            let lo = hex(pair[1]).ok_or(LogError::Data)?;
+            data[i] = (hi << 4) | lo;
+        }
+        (FrameKind::Data, (bytes.len() / 2) as u8)
+    } else if let Some(r) = rest.strip_prefix('R') {
         let len = match r.as_bytes() {
             [] => 0,
             [d] if d.is_ascii_digit() && *d <= b'8' => d - b'0',
@@ -240,6 +281,8 @@ pub fn parse_line(line: &str) -> Result<LogFrame<'_>, LogError> {
         id,
         extended: extended && !error_frame,
         kind,
+        fd,
+        flags,
         len,
         data,
     })
@@ -259,7 +302,9 @@ pub fn write_line(f: &mut impl fmt::Write, frame: &LogFrame<'_>) -> fmt::Result 
     } else {
         write!(f, "{:03X}#", frame.id)?;
     }
-    if frame.kind == FrameKind::Remote {
+    if frame.fd && frame.kind == FrameKind::Data {
+        write!(f, "#{:X}", frame.flags & 0xF)?;
+    } else if frame.kind == FrameKind::Remote {
         f.write_char('R')?;
         if frame.len > 0 {
             write!(f, "{}", frame.len)?;
@@ -348,11 +393,42 @@ mod tests {
             ("(1.0) vcan0 123#0G", Data),
             ("(1.0) vcan0 123#000102030405060708", Data),
             ("(1.0) vcan0 123#R9", Data),
-            ("(1.0) vcan0 123##10011", CanFd),
+            ("(1.0) vcan0 123##8", CanFd),
+            ("(1.0) vcan0 123##", CanFd),
+            ("(1.0) vcan0 123##G00", CanFd),
+            ("(1.0) vcan0 123##1000102030405060708", CanFd),
+            ("(1.0) vcan0 123##1R", CanFd),
+            ("(1.0) vcan0 123##10G", Data),
             ("(1.0) vcan0 123", Shape),
         ] {
             assert_eq!(parse_line(line), Err(want), "{line:?}");
         }
+    }
+
+    #[test]
+    fn fd_lines_keep_their_flags_and_lengths() {
+        for n in crate::frame::FD_LENGTHS {
+            let data: String = (0..n).map(|i| format!("{:02X}", i as u8)).collect();
+            for flags in 0..=7u8 {
+                let line = format!("(1700000000.000001) vcan0 050##{flags:X}{data}");
+                let f = parse_line(&line).unwrap();
+                assert_eq!((f.fd, f.flags, usize::from(f.len)), (true, flags, n));
+                assert_eq!(f.to_string(), line);
+                let frame = f.data_frame().unwrap();
+                assert_eq!(
+                    (frame.fd, frame.flags, frame.payload()),
+                    (true, flags, f.payload())
+                );
+                assert_eq!(
+                    LogFrame::of(&frame, f.timestamp_us(), "vcan0").to_string(),
+                    line
+                );
+            }
+        }
+        // An FD frame of 8 bytes or fewer is still FD, never a classic line.
+        let f = parse_line("(1.000000) can0 12345678##40011").unwrap();
+        assert_eq!((f.fd, f.extended, f.len), (true, true, 2));
+        assert_eq!(f.to_string(), "(1.000000) can0 12345678##40011");
     }
 
     #[test]
@@ -393,7 +469,7 @@ mod tests {
             ("(1.0) vcan0 20000080#R", LogError::Data),
             // Still at most 8 bytes, and FD is FD.
             ("(1.0) vcan0 20000080#000000000000000000", LogError::Data),
-            ("(1.0) vcan0 123##1001122", LogError::CanFd),
+            ("(1.0) vcan0 20000080##100", LogError::CanFd),
             ("(1.0) vcan0 123#R4AB", LogError::Data),
             ("(1.0) vcan0 123#1122_9", LogError::Data),
         ] {

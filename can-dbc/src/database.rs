@@ -1,22 +1,37 @@
 //! A DBC parsed once, at start, into fixed message layouts.
 //!
 //! Owns the translation from the `can-dbc` crate's AST to [`MessageLayout`]s:
-//! IDs, DLCs, cycle times (`GenMsgCycleTime`, message value or default),
-//! signals with their byte order, sign, float type (`SIG_VALTYPE_`), range,
-//! value table and multiplexing, and the counter and checksum signals, found
-//! by name. Everything the codec cannot honour is refused here, with an
-//! error naming the message and signal: CAN FD lengths, extended
-//! multiplexing, signals outside their message, floats of the wrong width,
-//! checksums that are not a whole byte, two messages with one name or ID,
-//! two signals with one name, signals whose bits overlap (outside
-//! multiplexing: signals of different pages may share bits), a multiplexed
-//! signal without a multiplexor. The `GenMsgCycleTime` values honour the
-//! attribute's declared range (`BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535`,
-//! when `min < max`) and, whatever it declares, the runtime's
-//! [`CYCLE_MS_RANGE`] (0 is "not given"); a DBC text longer than
-//! [`MAX_DBC_BYTES`] is refused before it is parsed. This module does no
-//! I/O: the caller reads the file, with the same limit (never a device or a
-//! FIFO read whole). Loading allocates; lookups do not.
+//! IDs, lengths (classic CAN up to 8 bytes, CAN FD up to 64, the DBC's
+//! `VFrameFormat` and `CANFD_BRS`), cycle times (`GenMsgCycleTime`, message
+//! value or default), signals with their byte order, sign, float type
+//! (`SIG_VALTYPE_`), range, value table and multiplexing, and the counter and
+//! checksum signals, found by name.
+//!
+//! A real vehicle's DBC holds hundreds of messages, some of which the codec
+//! cannot honour; the runtime uses a handful. So a message the codec cannot
+//! honour is **left out, not the file**: it is listed in
+//! [`Database::skipped`] with a [`SkipReason`] and words naming the message
+//! and signal, which the binaries print as warnings, and a mapping that binds
+//! it is refused naming it ([`crate::mapping`]). The reasons: Vector's
+//! `VECTOR__INDEPENDENT_SIG_MSG` pseudo-message, a standard ID above 11 bits,
+//! an ID or name defined twice (the second is left out), a length no frame
+//! has, an unusable cycle time, extended multiplexing, signals outside their
+//! message, floats of the wrong width, two signals with one name, signals
+//! whose bits overlap (outside multiplexing: signals of different pages may
+//! share bits), a multiplexed signal without a multiplexor, two counters or
+//! two checksums, a counter that is not unsigned ≤ 8 bits, a checksum that is
+//! not unsigned ≤ 16 bits (which checksum shape each end-to-end scheme needs
+//! is checked where the scheme is chosen, [`crate::e2e`]).
+//!
+//! The whole file is refused only when it does not parse, is longer than
+//! [`MAX_DBC_BYTES`], or its `GenMsgCycleTime` default or declared range is
+//! unusable. The `GenMsgCycleTime` values honour the attribute's declared
+//! range (`BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535`, when `min < max`)
+//! and, whatever it declares, the runtime's [`CYCLE_MS_RANGE`] (0 is "not
+//! given"). A file's bytes are UTF-8 or, failing that, Windows-1252 (as
+//! CANdb++ writes them; Latin-1 is its subset). This module does no I/O: the
+//! caller reads the file, with the same limit (never a device or a FIFO read
+//! whole). Loading allocates; lookups do not.
 
 use core::ops::RangeInclusive;
 
@@ -25,7 +40,10 @@ use can_dbc::{
     MultiplexIndicator, NumericValue, SignalExtendedValueType, ValueDescription, ValueType,
 };
 
-use crate::layout::{ByteOrder, MAX_DLC, MessageLayout, Multiplex, Role, SignalLayout, ValueKind};
+use crate::frame::is_fd_len;
+use crate::layout::{
+    ByteOrder, MAX_DLC, MAX_PAYLOAD, MessageLayout, Multiplex, Role, SignalLayout, ValueKind,
+};
 
 /// Why a DBC cannot be used.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -49,30 +67,13 @@ pub enum DbcError {
         /// What is wrong.
         problem: String,
     },
-    /// A message uses what the codec does not support, or is inconsistent.
-    #[error("message {message}: {problem}")]
-    Message {
-        /// Message name.
-        message: String,
-        /// What is wrong.
-        problem: String,
-    },
-    /// A signal uses what the codec does not support, or is inconsistent.
-    #[error("message {message}, signal {signal}: {problem}")]
-    Signal {
-        /// Message name.
-        message: String,
-        /// Signal name.
-        signal: String,
-        /// What is wrong.
-        problem: String,
-    },
 }
 
 /// Every message of a DBC, as fixed layouts.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Database {
     messages: Vec<MessageLayout>,
+    skipped: Vec<Skipped>,
 }
 
 fn numeric(v: &NumericValue) -> f64 {
@@ -192,15 +193,148 @@ fn role_of(name: &str) -> Role {
     let lower = name.to_ascii_lowercase();
     if lower.ends_with("counter") {
         Role::Counter
-    } else if lower.ends_with("checksum") || lower.ends_with("crc") {
+    } else if lower.ends_with("checksum") || lower.ends_with("chksum") || lower.ends_with("crc") {
         Role::Checksum
     } else {
         Role::Data
     }
 }
 
+/// Why one message of a DBC is left out (the rest of the file loads).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SkipReason {
+    /// Vector's `VECTOR__INDEPENDENT_SIG_MSG`, the editor's holder of
+    /// signals that belong to no message: not a frame.
+    PseudoMessage,
+    /// A standard ID above 11 bits.
+    IdRange,
+    /// Another message of the file has this ID.
+    DuplicateId,
+    /// Another message of the file has this name.
+    DuplicateName,
+    /// A length no CAN or CAN FD frame has.
+    Length,
+    /// Its `GenMsgCycleTime` is unusable.
+    CycleTime,
+    /// A signal the codec cannot represent (width, float width, factor).
+    Signal,
+    /// A signal whose bits fall outside the message.
+    SignalOutside,
+    /// Two signals with one name.
+    DuplicateSignal,
+    /// Two signals present together share bits.
+    Overlap,
+    /// Multiplexing the codec does not support (extended multiplexing,
+    /// two multiplexors, a multiplexed signal without one).
+    Multiplexing,
+    /// Two counter signals, or a counter that is not unsigned ≤ 8 bits.
+    Counter,
+    /// Two checksum signals, or a checksum that is not unsigned ≤ 16 bits.
+    Checksum,
+}
+
+impl SkipReason {
+    /// A short name for reports and tests.
+    pub const fn name(self) -> &'static str {
+        match self {
+            SkipReason::PseudoMessage => "pseudo_message",
+            SkipReason::IdRange => "id_range",
+            SkipReason::DuplicateId => "duplicate_id",
+            SkipReason::DuplicateName => "duplicate_name",
+            SkipReason::Length => "length",
+            SkipReason::CycleTime => "cycle_time",
+            SkipReason::Signal => "signal",
+            SkipReason::SignalOutside => "signal_outside",
+            SkipReason::DuplicateSignal => "duplicate_signal",
+            SkipReason::Overlap => "overlap",
+            SkipReason::Multiplexing => "multiplexing",
+            SkipReason::Counter => "counter",
+            SkipReason::Checksum => "checksum",
+        }
+    }
+}
+
+/// A message of the DBC that did not load, and why: a warning at start,
+/// an error only if the mapping binds it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Skipped {
+    /// Message name.
+    pub message: String,
+    /// Its CAN ID.
+    pub id: u32,
+    /// Whether the ID is extended.
+    pub extended: bool,
+    /// The signal at fault, when one is.
+    pub signal: Option<String>,
+    /// The kind of problem.
+    pub reason: SkipReason,
+    /// What is wrong, in words.
+    pub problem: String,
+}
+
+impl core::fmt::Display for Skipped {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match &self.signal {
+            Some(s) => write!(f, "message {}, signal {s}: {}", self.message, self.problem),
+            None => write!(f, "message {}: {}", self.message, self.problem),
+        }
+    }
+}
+
+/// The name Vector's editors give the holder of unassigned signals.
+pub const PSEUDO_MESSAGE: &str = "VECTOR__INDEPENDENT_SIG_MSG";
+
+/// The value of an attribute for a message, resolved through its `ENUM`
+/// list (an enum value is stored as its index) and its default.
+fn message_attribute(dbc: &Dbc, attribute: &str, id: MessageId) -> Option<String> {
+    let enum_values = dbc.attribute_definitions.iter().find_map(|d| match d {
+        AttributeDefinition::Message(name, AttributeValueType::Enum(values))
+            if name == attribute =>
+        {
+            Some(values)
+        }
+        _ => None,
+    });
+    let text = |v: &AttributeValue| -> Option<String> {
+        match (v, enum_values) {
+            (AttributeValue::String(t), _) => Some(t.clone()),
+            (AttributeValue::Uint(i), Some(values)) => values.get(*i as usize).cloned(),
+            (AttributeValue::Int(i), Some(values)) => {
+                values.get(usize::try_from(*i).ok()?).cloned()
+            }
+            (AttributeValue::Uint(i), None) => Some(i.to_string()),
+            (AttributeValue::Int(i), None) => Some(i.to_string()),
+            (AttributeValue::Double(d), _) => Some(d.to_string()),
+        }
+    };
+    dbc.attribute_values_message
+        .iter()
+        .find(|a| a.name == attribute && a.message_id == id)
+        .and_then(|a| text(&a.value))
+        .or_else(|| {
+            dbc.attribute_defaults
+                .iter()
+                .find(|d| d.name == attribute)
+                .and_then(|d| text(&d.value))
+        })
+}
+
+/// Decode DBC bytes to text: UTF-8 when they are, else Windows-1252 (which
+/// CANdb++ writes; every byte decodes, Latin-1's included).
+pub fn decode_text(bytes: &[u8]) -> std::borrow::Cow<'_, str> {
+    match core::str::from_utf8(bytes) {
+        Ok(t) => std::borrow::Cow::Borrowed(t.strip_prefix('\u{feff}').unwrap_or(t)),
+        Err(_) => {
+            encoding_rs::WINDOWS_1252
+                .decode_without_bom_handling(bytes)
+                .0
+        }
+    }
+}
+
 impl Database {
-    /// Parse DBC text and build every layout.
+    /// Parse DBC text and build every layout; messages the codec cannot
+    /// honour are left out and listed in [`Database::skipped`].
     pub fn parse(text: &str) -> Result<Database, DbcError> {
         if text.len() > MAX_DBC_BYTES {
             return Err(DbcError::TooLarge {
@@ -212,176 +346,82 @@ impl Database {
         Database::from_ast(&dbc)
     }
 
-    /// Build layouts from a parsed DBC.
-    pub fn from_ast(dbc: &Dbc) -> Result<Database, DbcError> {
-        if let Some(x) = dbc.extended_multiplex.first() {
-            let message = dbc
-                .messages
-                .iter()
-                .find(|m| m.id == x.message_id)
-                .map_or_else(|| format!("{:?}", x.message_id), |m| m.name.clone());
-            return Err(DbcError::Signal {
-                message,
-                signal: x.signal_name.clone(),
-                problem: "extended multiplexing (SG_MUL_VAL_) is not supported".into(),
+    /// Parse a DBC file's bytes: UTF-8, or Windows-1252 / Latin-1 as
+    /// Vector's CANdb++ writes them ([`decode_text`]).
+    pub fn parse_bytes(bytes: &[u8]) -> Result<Database, DbcError> {
+        if bytes.len() > MAX_DBC_BYTES {
+            return Err(DbcError::TooLarge {
+                bytes: bytes.len(),
+                limit: MAX_DBC_BYTES,
             });
         }
+        Database::parse(&decode_text(bytes))
+    }
+
+    /// Build layouts from a parsed DBC.
+    pub fn from_ast(dbc: &Dbc) -> Result<Database, DbcError> {
         let declared = declared_cycle_range(dbc);
         let default_cycle = default_cycle_ms(dbc, declared)?;
         let mut messages: Vec<MessageLayout> = Vec::with_capacity(dbc.messages.len());
+        let mut skipped: Vec<Skipped> = Vec::new();
         for m in &dbc.messages {
             let (id, extended) = match m.id {
                 MessageId::Standard(id) => (u32::from(id), false),
                 MessageId::Extended(id) => (id, true),
             };
-            let merr = |problem: String| DbcError::Message {
+            let skip = |reason: SkipReason, signal: Option<&str>, problem: String| Skipped {
                 message: m.name.clone(),
-                problem,
-            };
-            if !extended && id > 0x7FF {
-                return Err(merr(format!("standard ID {id:#x} exceeds 11 bits")));
-            }
-            if messages
-                .iter()
-                .any(|o| o.id == id && o.extended == extended)
-            {
-                return Err(merr(format!("ID {id:#x} is defined twice")));
-            }
-            if let Some(o) = messages.iter().find(|o| o.name == m.name) {
-                return Err(merr(format!(
-                    "the name is used twice (IDs {:#x} and {id:#x})",
-                    o.id
-                )));
-            }
-            let dlc = usize::try_from(m.size).unwrap_or(usize::MAX);
-            if dlc > MAX_DLC {
-                return Err(merr(format!(
-                    "{} bytes: CAN FD messages are not supported (at most {MAX_DLC})",
-                    m.size
-                )));
-            }
-            let mut values = dbc
-                .attribute_values_message
-                .iter()
-                .filter(|a| a.name == CYCLE_ATTRIBUTE && a.message_id == m.id);
-            let cycle_time_ms = match values.next() {
-                None => default_cycle,
-                Some(a) => {
-                    if values.next().is_some() {
-                        return Err(merr(format!("{CYCLE_ATTRIBUTE} is given twice")));
-                    }
-                    cycle_ms(&a.value, declared)
-                        .map_err(merr)?
-                        .or(default_cycle)
-                }
-            };
-            let mut signals: Vec<SignalLayout> = Vec::with_capacity(m.signals.len());
-            for s in &m.signals {
-                let layout = signal_layout(dbc, m, s, dlc)?;
-                if signals.iter().any(|o| o.name == layout.name) {
-                    return Err(sig_err(m, &layout, "defined twice in the message"));
-                }
-                signals.push(layout);
-            }
-            let sets: Vec<[u64; 8]> = signals.iter().map(|s| bit_set(s, dlc)).collect();
-            for (i, (a, sa)) in signals.iter().zip(&sets).enumerate() {
-                for (b, sb) in signals.iter().zip(&sets).take(i) {
-                    let shared = sa.iter().zip(sb).position(|(x, y)| x & y != 0);
-                    if let Some(w) = shared
-                        && coexist(a.multiplex, b.multiplex)
-                    {
-                        let bit = w * 64 + (sa[w] & sb[w]).trailing_zeros() as usize;
-                        return Err(sig_err(
-                            m,
-                            a,
-                            &format!(
-                                "its bits overlap signal {} (payload bit {bit}, byte {} bit {})",
-                                b.name,
-                                bit / 8,
-                                bit % 8
-                            ),
-                        ));
-                    }
-                }
-            }
-            let find = |role: Role, what: &str| -> Result<Option<usize>, DbcError> {
-                let mut it = signals.iter().enumerate().filter(|(_, s)| s.role == role);
-                let first = it.next().map(|(i, _)| i);
-                if let Some((_, second)) = it.next() {
-                    return Err(merr(format!(
-                        "two {what} signals (the second is {})",
-                        second.name
-                    )));
-                }
-                Ok(first)
-            };
-            let counter = find(Role::Counter, "counter")?;
-            let checksum = find(Role::Checksum, "checksum")?;
-            let mut muxes = signals
-                .iter()
-                .enumerate()
-                .filter(|(_, s)| s.multiplex == Multiplex::Multiplexor);
-            let multiplexor = muxes.next().map(|(i, _)| i);
-            if let Some((_, second)) = muxes.next() {
-                return Err(sig_err(
-                    m,
-                    second,
-                    "a second multiplexor (only simple multiplexing is supported)",
-                ));
-            }
-            if multiplexor.is_none()
-                && let Some(s) = signals
-                    .iter()
-                    .find(|s| matches!(s.multiplex, Multiplex::Multiplexed(_)))
-            {
-                return Err(sig_err(
-                    m,
-                    s,
-                    "multiplexed, but the message has no multiplexor signal",
-                ));
-            }
-            if let Some(i) = counter {
-                let s = &signals[i];
-                if s.kind != ValueKind::Unsigned || s.size > 8 {
-                    return Err(sig_err(
-                        m,
-                        s,
-                        "a counter must be unsigned and at most 8 bits",
-                    ));
-                }
-            }
-            if let Some(i) = checksum {
-                let s = &signals[i];
-                let aligned = match s.byte_order {
-                    ByteOrder::Intel => s.start_bit.is_multiple_of(8),
-                    ByteOrder::Motorola => s.start_bit % 8 == 7,
-                };
-                if s.kind != ValueKind::Unsigned || s.size != 8 || !aligned {
-                    return Err(sig_err(
-                        m,
-                        s,
-                        "a checksum must be an unsigned, byte-aligned 8-bit signal (CRC-8)",
-                    ));
-                }
-            }
-            messages.push(MessageLayout {
                 id,
                 extended,
-                name: m.name.clone(),
-                dlc: dlc as u8,
-                cycle_time_ms,
-                signals,
-                multiplexor,
-                counter,
-                checksum,
-            });
+                signal: signal.map(str::to_owned),
+                reason,
+                problem,
+            };
+            if m.name == PSEUDO_MESSAGE {
+                skipped.push(skip(
+                    SkipReason::PseudoMessage,
+                    None,
+                    "Vector's holder of signals that belong to no message, not a frame".into(),
+                ));
+                continue;
+            }
+            if let Some(o) = messages
+                .iter()
+                .find(|o| o.id == id && o.extended == extended)
+            {
+                skipped.push(skip(
+                    SkipReason::DuplicateId,
+                    None,
+                    format!("ID {id:#x} is defined twice (first by {})", o.name),
+                ));
+                continue;
+            }
+            if let Some(o) = messages.iter().find(|o| o.name == m.name) {
+                skipped.push(skip(
+                    SkipReason::DuplicateName,
+                    None,
+                    format!("the name is used twice (IDs {:#x} and {id:#x})", o.id),
+                ));
+                continue;
+            }
+            match message_layout(dbc, m, id, extended, declared, default_cycle) {
+                Ok(layout) => messages.push(layout),
+                Err((reason, signal, problem)) => {
+                    skipped.push(skip(reason, signal.as_deref(), problem));
+                }
+            }
         }
-        Ok(Database { messages })
+        Ok(Database { messages, skipped })
     }
 
     /// Every message, in DBC order.
     pub fn messages(&self) -> &[MessageLayout] {
         &self.messages
+    }
+
+    /// The messages left out, in DBC order, each with its reason.
+    pub fn skipped(&self) -> &[Skipped] {
+        &self.skipped
     }
 
     /// The message with this ID (standard or extended), and its index.
@@ -399,14 +439,176 @@ impl Database {
             .enumerate()
             .find(|(_, m)| m.name == name)
     }
+
+    /// Why the message named `name` was left out, if it was.
+    pub fn skipped_named(&self, name: &str) -> Option<&Skipped> {
+        self.skipped.iter().find(|s| s.message == name)
+    }
 }
 
-fn sig_err(m: &can_dbc::Message, s: &SignalLayout, problem: &str) -> DbcError {
-    DbcError::Signal {
-        message: m.name.clone(),
-        signal: s.name.clone(),
-        problem: problem.into(),
+/// A message's problem: its kind, the signal at fault, the words.
+type MessageProblem = (SkipReason, Option<String>, String);
+
+fn message_layout(
+    dbc: &Dbc,
+    m: &can_dbc::Message,
+    id: u32,
+    extended: bool,
+    declared: Option<(f64, f64)>,
+    default_cycle: Option<u32>,
+) -> Result<MessageLayout, MessageProblem> {
+    let merr = |reason: SkipReason, problem: String| (reason, None, problem);
+    if !extended && id > 0x7FF {
+        return Err(merr(
+            SkipReason::IdRange,
+            format!("standard ID {id:#x} exceeds 11 bits"),
+        ));
     }
+    let dlc = usize::try_from(m.size).unwrap_or(usize::MAX);
+    if dlc > MAX_PAYLOAD || !is_fd_len(dlc) {
+        return Err(merr(
+            SkipReason::Length,
+            format!(
+                "{} bytes is not a CAN length (0 to 8) or a CAN FD one (12, 16, 20, 24, 32, 48, 64)",
+                m.size
+            ),
+        ));
+    }
+    let format = message_attribute(dbc, "VFrameFormat", m.id);
+    let fd = dlc > MAX_DLC || format.as_deref().is_some_and(|f| f.ends_with("CAN_FD"));
+    let brs = fd && message_attribute(dbc, "CANFD_BRS", m.id).is_none_or(|v| v.trim() == "1");
+    let mut values = dbc
+        .attribute_values_message
+        .iter()
+        .filter(|a| a.name == CYCLE_ATTRIBUTE && a.message_id == m.id);
+    let cycle_time_ms = match values.next() {
+        None => default_cycle,
+        Some(a) => {
+            if values.next().is_some() {
+                return Err(merr(
+                    SkipReason::CycleTime,
+                    format!("{CYCLE_ATTRIBUTE} is given twice"),
+                ));
+            }
+            cycle_ms(&a.value, declared)
+                .map_err(|p| merr(SkipReason::CycleTime, p))?
+                .or(default_cycle)
+        }
+    };
+    if let Some(x) = dbc.extended_multiplex.iter().find(|x| x.message_id == m.id) {
+        return Err((
+            SkipReason::Multiplexing,
+            Some(x.signal_name.clone()),
+            "extended multiplexing (SG_MUL_VAL_) is not supported".into(),
+        ));
+    }
+    let mut signals: Vec<SignalLayout> = Vec::with_capacity(m.signals.len());
+    for s in &m.signals {
+        let layout = signal_layout(dbc, m, s, dlc)?;
+        if signals.iter().any(|o| o.name == layout.name) {
+            return Err(sig_err(
+                SkipReason::DuplicateSignal,
+                &layout,
+                "defined twice in the message",
+            ));
+        }
+        signals.push(layout);
+    }
+    let sets: Vec<[u64; 8]> = signals.iter().map(|s| bit_set(s, dlc)).collect();
+    for (i, (a, sa)) in signals.iter().zip(&sets).enumerate() {
+        for (b, sb) in signals.iter().zip(&sets).take(i) {
+            let shared = sa.iter().zip(sb).position(|(x, y)| x & y != 0);
+            if let Some(w) = shared
+                && coexist(a.multiplex, b.multiplex)
+            {
+                let bit = w * 64 + (sa[w] & sb[w]).trailing_zeros() as usize;
+                return Err(sig_err(
+                    SkipReason::Overlap,
+                    a,
+                    &format!(
+                        "its bits overlap signal {} (payload bit {bit}, byte {} bit {})",
+                        b.name,
+                        bit / 8,
+                        bit % 8
+                    ),
+                ));
+            }
+        }
+    }
+    let find =
+        |role: Role, reason: SkipReason, what: &str| -> Result<Option<usize>, MessageProblem> {
+            let mut it = signals.iter().enumerate().filter(|(_, s)| s.role == role);
+            let first = it.next().map(|(i, _)| i);
+            if let Some((_, second)) = it.next() {
+                return Err(merr(
+                    reason,
+                    format!("two {what} signals (the second is {})", second.name),
+                ));
+            }
+            Ok(first)
+        };
+    let counter = find(Role::Counter, SkipReason::Counter, "counter")?;
+    let checksum = find(Role::Checksum, SkipReason::Checksum, "checksum")?;
+    let mut muxes = signals
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.multiplex == Multiplex::Multiplexor);
+    let multiplexor = muxes.next().map(|(i, _)| i);
+    if let Some((_, second)) = muxes.next() {
+        return Err(sig_err(
+            SkipReason::Multiplexing,
+            second,
+            "a second multiplexor (only simple multiplexing is supported)",
+        ));
+    }
+    if multiplexor.is_none()
+        && let Some(s) = signals
+            .iter()
+            .find(|s| matches!(s.multiplex, Multiplex::Multiplexed(_)))
+    {
+        return Err(sig_err(
+            SkipReason::Multiplexing,
+            s,
+            "multiplexed, but the message has no multiplexor signal",
+        ));
+    }
+    if let Some(i) = counter {
+        let s = &signals[i];
+        if s.kind != ValueKind::Unsigned || s.size > 8 {
+            return Err(sig_err(
+                SkipReason::Counter,
+                s,
+                "a counter must be unsigned and at most 8 bits",
+            ));
+        }
+    }
+    if let Some(i) = checksum {
+        let s = &signals[i];
+        if s.kind != ValueKind::Unsigned || s.size > 16 {
+            return Err(sig_err(
+                SkipReason::Checksum,
+                s,
+                "a checksum must be unsigned and at most 16 bits",
+            ));
+        }
+    }
+    Ok(MessageLayout {
+        id,
+        extended,
+        name: m.name.clone(),
+        dlc: dlc as u8,
+        fd,
+        brs,
+        cycle_time_ms,
+        signals,
+        multiplexor,
+        counter,
+        checksum,
+    })
+}
+
+fn sig_err(reason: SkipReason, s: &SignalLayout, problem: &str) -> MessageProblem {
+    (reason, Some(s.name.clone()), problem.into())
 }
 
 fn signal_layout(
@@ -414,12 +616,8 @@ fn signal_layout(
     m: &can_dbc::Message,
     s: &can_dbc::Signal,
     dlc: usize,
-) -> Result<SignalLayout, DbcError> {
-    let serr = |problem: String| DbcError::Signal {
-        message: m.name.clone(),
-        signal: s.name.clone(),
-        problem,
-    };
+) -> Result<SignalLayout, MessageProblem> {
+    let serr = |problem: String| (SkipReason::Signal, Some(s.name.clone()), problem);
     if !(1..=64).contains(&s.size) {
         return Err(serr(format!("{} bits; 1 to 64 are supported", s.size)));
     }
@@ -461,7 +659,9 @@ fn signal_layout(
         MultiplexIndicator::Multiplexor => Multiplex::Multiplexor,
         MultiplexIndicator::MultiplexedSignal(v) => Multiplex::Multiplexed(v),
         MultiplexIndicator::MultiplexorAndMultiplexedSignal(_) => {
-            return Err(serr(
+            return Err((
+                SkipReason::Multiplexing,
+                Some(s.name.clone()),
                 "extended multiplexing (a multiplexed multiplexor) is not supported".into(),
             ));
         }
@@ -508,16 +708,20 @@ fn signal_layout(
         values,
     };
     if layout.bit_positions(dlc).is_none() {
-        return Err(serr(format!(
-            "bits {}|{}@{} fall outside the {dlc}-byte message",
-            s.start_bit,
-            s.size,
-            if layout.byte_order == ByteOrder::Intel {
-                1
-            } else {
-                0
-            }
-        )));
+        return Err((
+            SkipReason::SignalOutside,
+            Some(s.name.clone()),
+            format!(
+                "bits {}|{}@{} fall outside the {dlc}-byte message",
+                s.start_bit,
+                s.size,
+                if layout.byte_order == ByteOrder::Intel {
+                    1
+                } else {
+                    0
+                }
+            ),
+        ));
     }
     Ok(layout)
 }

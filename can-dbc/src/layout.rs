@@ -24,8 +24,12 @@
 
 use core::fmt;
 
-/// Largest classic CAN payload; the codec does not handle CAN FD.
+/// Largest classic CAN payload.
 pub const MAX_DLC: usize = 8;
+
+/// Largest CAN FD payload: the codec handles messages of every FD length
+/// up to this ([`crate::frame::FD_LENGTHS`]).
+pub const MAX_PAYLOAD: usize = 64;
 
 /// Bit numbering and byte order of a signal.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -402,8 +406,14 @@ pub struct MessageLayout {
     pub extended: bool,
     /// Name in the DBC.
     pub name: String,
-    /// Payload length in bytes (the DLC), 0 to 8.
+    /// Payload length in bytes, 0 to 8 for classic CAN, one of the FD
+    /// lengths up to 64 for CAN FD.
     pub dlc: u8,
+    /// A CAN FD message: longer than 8 bytes, or declared FD by the DBC
+    /// (`VFrameFormat` `StandardCAN_FD` / `ExtendedCAN_FD`).
+    pub fd: bool,
+    /// Sent with the FD bit-rate switch (`CANFD_BRS` 1; FD messages only).
+    pub brs: bool,
     /// `GenMsgCycleTime` in ms, if the DBC gives one.
     pub cycle_time_ms: Option<u32>,
     /// Signals in DBC order.

@@ -3,17 +3,24 @@
 //!
 //! This crate depends on nothing in the workspace. The layers, in order:
 //!
-//! - [`database`]: a DBC parsed once at start (the `can-dbc` crate) into
-//!   fixed layouts; everything the codec cannot honour is refused there,
-//!   naming the message and signal;
+//! - [`database`]: a DBC parsed once at start (the `can-dbc` crate; UTF-8
+//!   or Windows-1252) into fixed layouts; a message the codec cannot honour
+//!   is left out with its reason, naming the message and signal, and the
+//!   rest of the file loads;
+//! - [`frame`]: classic and CAN FD frames by value;
 //! - [`layout`]: decode and encode without allocating (Intel and Motorola,
 //!   signed and unsigned, 1 to 64 bits, floats, factor and offset, value
-//!   tables, simple multiplexing), one rounding rule, clamping that never wraps;
-//! - [`e2e`]: counters and CRC-8 checksums, generated on transmit and checked
-//!   on receive, rejected frames counted by reason;
-//! - [`candump`]: the `candump -l` log format, read and written losslessly;
+//!   tables, simple multiplexing, payloads up to CAN FD's 64 bytes), one
+//!   rounding rule, clamping that never wraps;
+//! - [`e2e`]: counters and the checksum schemes of real vehicle families
+//!   (AUTOSAR E2E P1, Toyota, Honda, VW MQB, Hyundai / Kia, Subaru, Tesla,
+//!   Chrysler…), chosen per message, generated on transmit and checked on
+//!   receive, rejected frames counted by reason;
+//! - [`candump`]: the `candump -l` log format, classic and CAN FD, read and
+//!   written losslessly;
 //! - [`mapping`]: the runtime's logical signals bound to any DBC by a TOML
-//!   file, with unit conversion;
+//!   file, with unit conversion, each message's end-to-end scheme and the
+//!   vehicle's engage inputs;
 //! - [`vehicle`]: the vehicle's side of the interface, the frames it sends
 //!   the runtime at their cycle times (replay, the HIL simulator, tests).
 //!

@@ -9,7 +9,16 @@
 //! nothing here does I/O (the caller reads the file, at most
 //! [`MAX_MAPPING_BYTES`]).
 //!
-//! Resolution checks every name against the DBC, and then the meaning of
+//! The optional `[e2e]` table chooses each message's end-to-end protection
+//! ([`E2eFile`]: a default scheme, AUTOSAR E2E P1 when not given, and
+//! per-message schemes, checksum and counter signals, counter steps, lost
+//! frames tolerated, VW magic values). The optional `rx.engage` (`mode`
+//! "button" or "level") and `rx.disengage` bindings are the vehicle's engage
+//! inputs ([`EngageInputs`]): their edges ask the guard to engage or to hand
+//! control back.
+//!
+//! Resolution checks every name against the DBC (a message the DBC holds but
+//! the codec left out is named with its reason), and then the meaning of
 //! the bindings, each error naming the logical signal:
 //! - **direction**: the runtime transmits exactly two messages, the drive
 //!   command's (`tx.steer`, `tx.throttle`, `tx.brake`, `tx.engaged`,
@@ -18,7 +27,8 @@
 //!   the two are different messages, and no `rx.*` binding may be in either
 //!   (the vehicle sends what the runtime reads);
 //! - **one binding per signal**: no two logical signals on one DBC signal,
-//!   none on the message's counter or checksum (the E2E layer writes them),
+//!   none on the message's counter or checksum under its protection (the
+//!   E2E layer writes them),
 //!   no `tx.*` on a multiplexor or multiplexed signal (the runtime's frames
 //!   do not set a multiplexor);
 //! - **conversion**: `scale` finite and non-zero, `offset` finite; `values`
@@ -29,8 +39,8 @@
 //! - **range**: what the signal can carry (its DBC `[min, max]` when given,
 //!   intersected with what its bits hold), through `scale` and `offset`,
 //!   must cover the logical signal's range in the runtime's units, see
-//!   [`LOGICAL_RANGES`]: steer [−1, 1]; throttle, brake and the flags
-//!   [0, 1]; the guard state [0, 3]; the fault field [0, 65535] (its 16
+//!   [`LOGICAL_RANGES`]: steer [−1, 1]; throttle, brake, the flags and the
+//!   engage inputs [0, 1]; the guard state [0, 3]; the fault field [0, 65535] (its 16
 //!   bits: a clamped bit field would report faults that are not there);
 //!   speed, tick latency and deadline misses have no upper bound the
 //!   runtime can require, and must hold 0 (a stopped vehicle, no latency, no
@@ -41,7 +51,8 @@ use std::collections::BTreeMap;
 use serde::Deserialize;
 
 use crate::database::Database;
-use crate::layout::{Clamp, CodecError, MessageLayout, Multiplex, Role, SignalLayout, ValueKind};
+use crate::e2e::{Protection, Scheme};
+use crate::layout::{Clamp, CodecError, MessageLayout, Multiplex, SignalLayout, ValueKind};
 
 /// The largest mapping text [`VehicleMapping::parse`] takes, bytes (1 MiB;
 /// the shipped mappings are 2 KiB).
@@ -50,8 +61,10 @@ pub const MAX_MAPPING_BYTES: usize = 1024 * 1024;
 /// The range each logical signal takes in the runtime's units, which its
 /// binding must be able to carry: `(logical, low, high)`. `rx.nav_command`
 /// is checked by its `values` instead.
-pub const LOGICAL_RANGES: [(&str, f64, f64); 15] = [
+pub const LOGICAL_RANGES: [(&str, f64, f64); 17] = [
     ("rx.speed", 0.0, 0.0),
+    ("rx.engage", 0.0, 1.0),
+    ("rx.disengage", 0.0, 1.0),
     ("rx.brake_pedal", 0.0, 1.0),
     ("rx.accel_pedal", 0.0, 1.0),
     ("rx.steer_override", 0.0, 1.0),
@@ -67,6 +80,27 @@ pub const LOGICAL_RANGES: [(&str, f64, f64); 15] = [
     ("tx.tick_latency", 0.0, 0.0),
     ("tx.deadline_misses", 0.0, 0.0),
 ];
+
+/// How the engage input's signal asks for control.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EngageMode {
+    /// A momentary button: each press (the value rising through 0.5) is an
+    /// engage request.
+    Button,
+    /// A level, such as a cruise-control "active" signal: rising through
+    /// 0.5 is an engage request, falling is a disengage request.
+    Level,
+}
+
+/// The optional engage and disengage inputs (a deployed unit leaves shadow
+/// mode on them, without `--engage`); the guard's engage rules decide.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EngageInputs {
+    /// The engage signal and how it asks.
+    pub engage: Option<(Binding, EngageMode)>,
+    /// A cancel button: each press is a disengage request.
+    pub disengage: Option<Binding>,
+}
 
 /// The navigation commands, in [`NavValues`] order.
 pub const NAV_COMMANDS: [&str; 4] = ["follow_lane", "left", "right", "straight"];
@@ -107,6 +141,9 @@ struct BindingFile {
     offset: f64,
     #[serde(default)]
     values: BTreeMap<String, i64>,
+    /// `rx.engage` only: "button" or "level".
+    #[serde(default)]
+    mode: Option<String>,
 }
 
 fn one() -> f64 {
@@ -121,6 +158,10 @@ struct RxFile {
     accel_pedal: BindingFile,
     steer_override: BindingFile,
     nav_command: BindingFile,
+    #[serde(default)]
+    engage: Option<BindingFile>,
+    #[serde(default)]
+    disengage: Option<BindingFile>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -139,13 +180,199 @@ struct TxFile {
     deadline_misses: BindingFile,
 }
 
+/// One message's end-to-end protection in a mapping's `[e2e.messages.NAME]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MessageE2eFile {
+    scheme: Option<String>,
+    checksum: Option<String>,
+    counter: Option<String>,
+    counter_step: Option<u8>,
+    max_lost: Option<u8>,
+    magic: Option<Magic>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+enum Magic {
+    One(u8),
+    Table(Vec<u8>),
+}
+
+/// A mapping's `[e2e]` table (also a file of its own for `statedrive can
+/// --e2e FILE`).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct E2eFile {
+    scheme: Option<String>,
+    max_lost: Option<u8>,
+    #[serde(default)]
+    messages: BTreeMap<String, MessageE2eFile>,
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct MappingFile {
     #[serde(default)]
     dbc: Option<String>,
+    #[serde(default)]
+    e2e: E2eFile,
     rx: RxFile,
     tx: TxFile,
+}
+
+/// A file read for its `[e2e]` table only: a mapping, or a file holding
+/// just the table (other tables are not read).
+#[derive(Debug, Clone, Deserialize)]
+struct E2eOnlyFile {
+    e2e: E2eFile,
+}
+
+fn scheme_named(logical: &str, name: &str) -> Result<Scheme, MappingError> {
+    Scheme::parse(name).ok_or_else(|| {
+        binding_err(
+            logical,
+            format!("unknown scheme {name:?} (the schemes: {})", Scheme::names()),
+        )
+    })
+}
+
+/// The message named `name`, or an error that says whether the DBC lacks
+/// it or left it out (and why).
+fn message_named<'a>(
+    db: &'a Database,
+    logical: &str,
+    name: &str,
+) -> Result<(usize, &'a MessageLayout), MappingError> {
+    db.by_name(name).ok_or_else(|| {
+        binding_err(
+            logical,
+            match db.skipped_named(name) {
+                Some(skip) => format!(
+                    "message {name} is in the DBC but cannot be used ({}): {skip}",
+                    skip.reason.name()
+                ),
+                None => format!("the DBC has no message {name:?}"),
+            },
+        )
+    })
+}
+
+impl E2eFile {
+    /// Every message's protection: the `[e2e.messages.NAME]` entries, and
+    /// the default `scheme` (AUTOSAR E2E P1 when none is given) on each other
+    /// message's own checksum and counter. A message in `required` (those the
+    /// runtime reads or writes) whose checksum does not fit the default is an
+    /// error naming it; any other such message gets no checksum check.
+    pub fn resolve(
+        &self,
+        db: &Database,
+        required: &[usize],
+    ) -> Result<Vec<Protection>, MappingError> {
+        let default = match &self.scheme {
+            Some(name) => scheme_named("e2e.scheme", name)?,
+            None => Scheme::AutosarP1,
+        };
+        let max_lost = self.max_lost.unwrap_or(1);
+        let mut out = Vec::with_capacity(db.messages().len());
+        for (i, m) in db.messages().iter().enumerate() {
+            let p = match Protection::new(m, default) {
+                Ok(p) => p,
+                Err(why) if required.contains(&i) => {
+                    return Err(binding_err(
+                        "e2e.scheme",
+                        format!(
+                            "message {} (which the runtime uses): {why}; choose its scheme in \
+                             [e2e.messages.{}]",
+                            m.name, m.name
+                        ),
+                    ));
+                }
+                Err(_) => Protection {
+                    counter: m.counter,
+                    ..Protection::NONE
+                },
+            };
+            out.push(Protection { max_lost, ..p });
+        }
+        for (name, entry) in &self.messages {
+            let logical = format!("e2e.messages.{name}");
+            let (i, m) = message_named(db, &logical, name)?;
+            let scheme = match &entry.scheme {
+                Some(s) => scheme_named(&logical, s)?,
+                None => default,
+            };
+            let signal = |what: &str, given: &Option<String>, found: Option<usize>| match given {
+                None => Ok(found),
+                Some(n) if n.is_empty() => Ok(None),
+                Some(n) => m.signal_index(n).map(Some).ok_or_else(|| {
+                    binding_err(
+                        &logical,
+                        format!("message {} has no {what} signal {n:?}", m.name),
+                    )
+                }),
+            };
+            let checksum = if scheme == Scheme::None {
+                signal("checksum", &entry.checksum, None)?
+            } else {
+                signal("checksum", &entry.checksum, m.checksum)?
+            };
+            let magic = match &entry.magic {
+                None => None,
+                Some(Magic::One(b)) => Some([*b; 16]),
+                Some(Magic::Table(t)) => {
+                    Some(<[u8; 16]>::try_from(t.as_slice()).map_err(|_| {
+                        binding_err(
+                            &logical,
+                            format!(
+                                "magic: {} values; one per counter value, 16, or a single one",
+                                t.len()
+                            ),
+                        )
+                    })?)
+                }
+            };
+            let p = Protection {
+                scheme,
+                checksum,
+                counter: signal("counter", &entry.counter, m.counter)?,
+                counter_step: entry.counter_step.unwrap_or(1),
+                max_lost: entry.max_lost.unwrap_or(max_lost),
+                magic,
+            };
+            p.validate(m)
+                .map_err(|why| binding_err(&logical, format!("message {}: {why}", m.name)))?;
+            out[i] = p;
+        }
+        Ok(out)
+    }
+}
+
+/// Parse the `[e2e]` table of a file (a mapping, or a file holding only the
+/// table) and resolve it against `db` (no message is required to fit the
+/// default).
+pub fn parse_e2e(text: &str, db: &Database) -> Result<Vec<Protection>, MappingError> {
+    if text.len() > MAX_MAPPING_BYTES {
+        return Err(MappingError::TooLarge {
+            bytes: text.len(),
+            limit: MAX_MAPPING_BYTES,
+        });
+    }
+    let f: E2eOnlyFile = deserialize(text)?;
+    f.e2e.resolve(db, &[])
+}
+
+fn deserialize<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, MappingError> {
+    let de = toml::Deserializer::parse(text).map_err(|e| MappingError::Parse(e.to_string()))?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner().to_string();
+        MappingError::Parse(if path == "." || path.is_empty() {
+            inner
+        } else {
+            format!("{path}: {inner}")
+        })
+    })
 }
 
 /// One logical signal resolved to a message and signal index.
@@ -210,6 +437,10 @@ pub struct VehicleMapping {
     pub drive: [Binding; 7],
     /// Status signals: guard state, faults, tick latency (ms), deadline misses.
     pub status: [Binding; 4],
+    /// The engage and disengage inputs, when the vehicle has them.
+    pub engage: EngageInputs,
+    /// Every message's end-to-end protection, by message index.
+    pub e2e: Vec<Protection>,
 }
 
 /// Names of the drive command's bindings, in `VehicleMapping::drive` order.
@@ -234,9 +465,7 @@ fn binding_err(logical: &str, problem: String) -> MappingError {
 
 fn resolve(db: &Database, logical: &str, b: &BindingFile) -> Result<Binding, MappingError> {
     let err = |problem: String| binding_err(logical, problem);
-    let (mi, m): (usize, &MessageLayout) = db
-        .by_name(&b.message)
-        .ok_or_else(|| err(format!("the DBC has no message {:?}", b.message)))?;
+    let (mi, m): (usize, &MessageLayout) = message_named(db, logical, &b.message)?;
     let si = m
         .signal_index(&b.signal)
         .ok_or_else(|| err(format!("message {} has no signal {:?}", m.name, b.signal)))?;
@@ -249,18 +478,10 @@ fn resolve(db: &Database, logical: &str, b: &BindingFile) -> Result<Binding, Map
     if !b.values.is_empty() && logical != "rx.nav_command" {
         return Err(err("`values` is only for rx.nav_command".into()));
     }
-    let s = &m.signals[si];
-    let what = match s.role {
-        Role::Counter => Some("counter"),
-        Role::Checksum => Some("checksum"),
-        Role::Data => None,
-    };
-    if let Some(what) = what {
-        return Err(err(format!(
-            "signal {} of {} is the message's {what}, which the E2E layer writes; bind a data signal",
-            s.name, m.name
-        )));
+    if b.mode.is_some() && logical != "rx.engage" {
+        return Err(err("`mode` is only for rx.engage".into()));
     }
+    let s = &m.signals[si];
     if logical.starts_with("tx.") && s.multiplex != Multiplex::Plain {
         return Err(err(format!(
             "signal {} of {} is multiplexed or the multiplexor; the runtime's frames do not set a multiplexor",
@@ -413,16 +634,7 @@ impl VehicleMapping {
                 limit: MAX_MAPPING_BYTES,
             });
         }
-        let de = toml::Deserializer::parse(text).map_err(|e| MappingError::Parse(e.to_string()))?;
-        let f: MappingFile = serde_path_to_error::deserialize(de).map_err(|e| {
-            let path = e.path().to_string();
-            let inner = e.into_inner().to_string();
-            MappingError::Parse(if path == "." || path.is_empty() {
-                inner
-            } else {
-                format!("{path}: {inner}")
-            })
-        })?;
+        let f: MappingFile = deserialize(text)?;
         let r = |name: &str, b: &BindingFile| resolve(db, name, b);
         let t = &f.tx;
         let drive = [
@@ -441,6 +653,34 @@ impl VehicleMapping {
             r("tx.deadline_misses", &t.deadline_misses)?,
         ];
         let x = &f.rx;
+        let engage = match &x.engage {
+            None => None,
+            Some(b) => {
+                let mode = match b.mode.as_deref() {
+                    None | Some("button") => EngageMode::Button,
+                    Some("level") => EngageMode::Level,
+                    Some(other) => {
+                        return Err(binding_err(
+                            "rx.engage",
+                            format!("mode {other:?}: \"button\" or \"level\""),
+                        ));
+                    }
+                };
+                Some((r("rx.engage", b)?, mode))
+            }
+        };
+        let disengage = x
+            .disengage
+            .as_ref()
+            .map(|b| r("rx.disengage", b))
+            .transpose()?;
+        let mut optional: Vec<(&str, Binding)> = Vec::new();
+        if let Some((b, _)) = engage {
+            optional.push(("rx.engage", b));
+        }
+        if let Some(b) = disengage {
+            optional.push(("rx.disengage", b));
+        }
         let rx = [
             ("rx.speed", r("rx.speed", &x.speed)?),
             ("rx.brake_pedal", r("rx.brake_pedal", &x.brake_pedal)?),
@@ -482,7 +722,7 @@ impl VehicleMapping {
                 ),
             ));
         }
-        for (name, b) in &rx {
+        for (name, b) in rx.iter().chain(&optional) {
             if b.message == drive_msg || b.message == status_msg {
                 let which = if b.message == drive_msg {
                     "drive command"
@@ -506,6 +746,7 @@ impl VehicleMapping {
             .collect();
         let all: Vec<(&str, Binding)> = rx
             .iter()
+            .chain(&optional)
             .map(|(n, b)| (*n, *b))
             .chain(tx.iter().map(|(n, b)| (n.as_str(), *b)))
             .collect();
@@ -524,6 +765,26 @@ impl VehicleMapping {
                 ));
             }
         }
+        let mut used: Vec<usize> = all.iter().map(|(_, b)| b.message).collect();
+        used.sort_unstable();
+        used.dedup();
+        let e2e = f.e2e.resolve(db, &used)?;
+        for (name, b) in &all {
+            let p = &e2e[b.message];
+            let m = &db.messages()[b.message];
+            for (what, i) in [("counter", p.counter), ("checksum", p.checksum)] {
+                if i == Some(b.signal) {
+                    return Err(binding_err(
+                        name,
+                        format!(
+                            "signal {} of {} is the message's {what}, which the E2E layer writes; \
+                             bind a data signal",
+                            m.signals[b.signal].name, m.name
+                        ),
+                    ));
+                }
+            }
+        }
         for (name, b) in &all {
             check_range(db, name, b)?;
         }
@@ -539,7 +800,14 @@ impl VehicleMapping {
             nav_values,
             drive,
             status,
+            engage: EngageInputs { engage, disengage },
+            e2e,
         })
+    }
+
+    /// The end-to-end protection of message `message` (by index).
+    pub fn protection(&self, message: usize) -> &Protection {
+        self.e2e.get(message).unwrap_or(&Protection::NONE)
     }
 
     /// The CARLA code (2–5) of a raw navigation value, if it is one of the four.
@@ -568,6 +836,8 @@ impl VehicleMapping {
         let mut v: Vec<usize> = [self.speed, self.nav_command]
             .into_iter()
             .chain(self.overrides())
+            .chain(self.engage.engage.map(|(b, _)| b))
+            .chain(self.engage.disengage)
             .map(|b| b.message)
             .collect();
         v.sort_unstable();

@@ -31,7 +31,7 @@
 use crate::database::Database;
 use crate::e2e;
 use crate::frame::CanFrame;
-use crate::layout::{Clamp, CodecError};
+use crate::layout::{Clamp, CodecError, MAX_PAYLOAD};
 use crate::mapping::{Binding, VehicleMapping};
 
 /// Why a vehicle frame was not encoded.
@@ -94,6 +94,11 @@ pub struct VehicleSignals {
     /// Navigation command, CARLA code (2 follow lane, 3 left, 4 right, 5
     /// straight); any other code leaves the signal at raw 0.
     pub nav: u8,
+    /// The engage input (a button held, or cruise control on), when the
+    /// mapping binds one.
+    pub engage: bool,
+    /// The disengage (cancel) button held, when the mapping binds one.
+    pub disengage: bool,
 }
 
 impl Default for VehicleSignals {
@@ -104,6 +109,8 @@ impl Default for VehicleSignals {
             accel_pedal: false,
             steer_override: false,
             nav: 2,
+            engage: false,
+            disengage: false,
         }
     }
 }
@@ -239,7 +246,7 @@ impl VehicleSender {
             .messages()
             .get(message)
             .ok_or(VehicleError::UnknownMessage(message))?;
-        let mut data = [0u8; 8];
+        let mut data = [0u8; MAX_PAYLOAD];
         let payload = data
             .get_mut(..usize::from(m.dlc))
             .ok_or(VehicleError::UnknownMessage(message))?;
@@ -259,6 +266,22 @@ impl VehicleSender {
             ("rx.accel_pedal", signals.accel_pedal),
             ("rx.steer_override", signals.steer_override),
         ];
+        let controls = [
+            (
+                map.engage.engage.map(|(b, _)| b),
+                "rx.engage",
+                signals.engage,
+            ),
+            (map.engage.disengage, "rx.disengage", signals.disengage),
+        ];
+        for (b, logical, v) in controls {
+            if let Some(b) = b
+                && b.message == message
+            {
+                let v = if v { 1.0 } else { 0.0 };
+                write(&b, db, payload, logical, v, &mut clamped)?;
+            }
+        }
         for (b, (logical, v)) in map.overrides().iter().zip(pressed) {
             if b.message == message {
                 let v = if v { 1.0 } else { 0.0 };
@@ -280,15 +303,15 @@ impl VehicleSender {
                 clamped = Some(("rx.nav_command", c));
             }
         }
-        e2e::protect(m, payload, counter);
-        if corrupt && let Some(ci) = m.checksum {
-            let byte = usize::from(m.signals[ci].start_bit / 8);
-            if let Some(b) = payload.get_mut(byte) {
-                *b ^= 0x5A;
-            }
+        let protection = map.protection(message);
+        e2e::protect(m, protection, payload, counter);
+        if corrupt && let Some(cs) = protection.checksum.and_then(|i| m.signals.get(i)) {
+            // Every bit of the checksum flipped: wrong under every scheme.
+            let raw = cs.raw(payload);
+            cs.put_raw(payload, !raw);
         }
-        let frame = CanFrame::new(m.id, m.extended, payload)
-            .ok_or(VehicleError::UnknownMessage(message))?;
+        let frame =
+            CanFrame::for_message(m, payload).ok_or(VehicleError::UnknownMessage(message))?;
         Ok(Encoded { frame, clamped })
     }
 
@@ -300,7 +323,8 @@ impl VehicleSender {
         match self.try_encode(s.message, signals, s.counter, tamper.corrupt_checksum) {
             Ok(e) => {
                 if !tamper.freeze_counter {
-                    self.slots[slot].counter = s.counter.wrapping_add(1);
+                    let step = self.map.protection(s.message).counter_step;
+                    self.slots[slot].counter = s.counter.wrapping_add(step);
                 }
                 self.stats.sent += 1;
                 if e.clamped.is_some() {
@@ -409,16 +433,20 @@ pub struct VehicleReceiver {
 impl VehicleReceiver {
     /// A receiver of the drive and status messages `map` names in `db`.
     pub fn new(db: Database, map: VehicleMapping) -> VehicleReceiver {
-        let bits = |i: usize| {
-            let m = &db.messages()[i];
-            m.counter.map_or(4, |c| m.signals[c].size)
+        // Every frame of the runtime's must step its counter: no loss tolerated.
+        let check = |i: usize| {
+            let p = e2e::Protection {
+                max_lost: 0,
+                ..*map.protection(i)
+            };
+            e2e::counter_check(&db.messages()[i], &p).unwrap_or(e2e::CounterCheck::new(4, 0))
         };
-        let (d, s) = (bits(map.drive_message()), bits(map.status_message()));
+        let (drive_check, status_check) = (check(map.drive_message()), check(map.status_message()));
         VehicleReceiver {
             db,
             map,
-            drive_check: e2e::CounterCheck::new(d, 0),
-            status_check: e2e::CounterCheck::new(s, 0),
+            drive_check,
+            status_check,
             stats: ReceiverStats::default(),
         }
     }
@@ -436,10 +464,11 @@ impl VehicleReceiver {
         };
         let data = f.payload();
         let ours = mi == map.drive_message() || mi == map.status_message();
-        if !ours || data.len() != usize::from(msg.dlc) {
+        if !ours || data.len() != usize::from(msg.dlc) || f.fd != msg.fd {
             return FromRuntime::Other;
         }
-        if e2e::checksum_ok(msg, data) == Some(false) {
+        let protection = map.protection(mi);
+        if e2e::checksum_ok(msg, protection, data) == Some(false) {
             self.stats.bad_checksums += 1;
             return FromRuntime::BadChecksum;
         }
@@ -448,7 +477,7 @@ impl VehicleReceiver {
         } else {
             &mut self.status_check
         };
-        let counter_ok = e2e::counter(msg, data)
+        let counter_ok = e2e::counter(msg, protection, data)
             .is_none_or(|c| matches!(check.check(c), e2e::CounterStep::Accepted { .. }));
         self.stats.counter_errors += u64::from(!counter_ok);
         if mi == map.drive_message() {
@@ -511,7 +540,10 @@ mod tests {
         for (t, f) in &seen {
             let (mi, m) = db.by_id(f.id, f.extended).unwrap();
             assert_eq!(t % m.period_us(), 0, "on the grid");
-            assert_eq!(e2e::checksum_ok(m, f.payload()), Some(true));
+            assert_eq!(
+                e2e::checksum_ok(m, &e2e::Protection::default_for(m), f.payload()),
+                Some(true)
+            );
             if mi == map.speed.message {
                 let v = map.speed.read(&db, f.payload()).unwrap().unwrap();
                 assert!((v - 4.2).abs() < 0.006);
@@ -524,7 +556,14 @@ mod tests {
         let speed: Vec<u8> = seen
             .iter()
             .filter(|(_, f)| f.id == 0x1A0)
-            .map(|(_, f)| e2e::counter(db.by_id(0x1A0, false).unwrap().1, f.payload()).unwrap())
+            .map(|(_, f)| {
+                e2e::counter(
+                    db.by_id(0x1A0, false).unwrap().1,
+                    &e2e::Protection::default_for(db.by_id(0x1A0, false).unwrap().1),
+                    f.payload(),
+                )
+                .unwrap()
+            })
             .collect();
         assert!(speed.windows(2).all(|w| w[1] == (w[0] + 1) % 16));
     }
@@ -627,14 +666,23 @@ mod tests {
         assert_eq!(got.len(), 3, "the dropped frame is not sent");
         let counters: Vec<u8> = got
             .iter()
-            .map(|f| e2e::counter(&m, f.payload()).unwrap())
+            .map(|f| e2e::counter(&m, &e2e::Protection::default_for(&m), f.payload()).unwrap())
             .collect();
         // 0, then (dropped: no step) 1 corrupted and frozen, then 1 again.
         assert_eq!(counters, [0, 1, 1]);
-        assert_eq!(e2e::checksum_ok(&m, got[1].payload()), Some(false));
-        assert_eq!(e2e::checksum_ok(&m, got[2].payload()), Some(true));
+        assert_eq!(
+            e2e::checksum_ok(&m, &e2e::Protection::default_for(&m), got[1].payload()),
+            Some(false)
+        );
+        assert_eq!(
+            e2e::checksum_ok(&m, &e2e::Protection::default_for(&m), got[2].payload()),
+            Some(true)
+        );
         let f = s.frame_now(speed, &sig).unwrap();
-        assert_eq!(e2e::counter(&m, f.payload()), Some(2));
+        assert_eq!(
+            e2e::counter(&m, &e2e::Protection::default_for(&m), f.payload()),
+            Some(2)
+        );
     }
 
     #[test]
@@ -688,7 +736,14 @@ mod tests {
         assert_eq!(s.stats().clamped, 1);
         // The refused frame did not step the counter: 0 went out at 10 ms.
         let f = s.frame_now(speed, &VehicleSignals::default()).unwrap();
-        assert_eq!(e2e::counter(&db.messages()[speed], f.payload()), Some(1));
+        assert_eq!(
+            e2e::counter(
+                &db.messages()[speed],
+                &e2e::Protection::default_for(&db.messages()[speed]),
+                f.payload()
+            ),
+            Some(1)
+        );
     }
 
     #[test]
@@ -735,7 +790,7 @@ mod tests {
         for (b, x) in map.drive[..4].iter().zip(v) {
             b.write(db, &mut data, x).unwrap();
         }
-        e2e::protect(msg, &mut data, counter);
+        e2e::protect(msg, &e2e::Protection::default_for(msg), &mut data, counter);
         CanFrame::new(msg.id, msg.extended, &data).unwrap()
     }
 

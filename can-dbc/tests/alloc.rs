@@ -34,9 +34,9 @@ fn the_codec_allocates_nothing_after_loading() {
             for i in 0..m.signals.len() {
                 let _ = m.encode_signal(data, i, f64::from(round) * 0.37 - 100.0);
             }
-            e2e::protect(m, data, round as u8);
+            e2e::protect(m, &e2e::Protection::default_for(m), data, round as u8);
             m.decode(data, &mut out).unwrap();
-            if e2e::checksum(m, data).is_none() {
+            if e2e::checksum(m, &e2e::Protection::default_for(m), data).is_none() {
                 rejects.add(e2e::Reject::BadChecksum);
             }
             let _ = check.check(round as u8 & 0xF);

@@ -146,36 +146,81 @@ fn checksum_and_counter_on_transmit_and_receive() {
     for counter in 0..40u8 {
         let mut data = [0u8; 4];
         m.encode_signal(&mut data, 2, 7.25).unwrap();
-        e2e::protect(m, &mut data, counter);
-        let cs = m.signals[m.checksum.unwrap()].raw(&data) as u8;
-        assert_eq!(Some(cs), e2e::checksum(m, &data));
+        e2e::protect(m, &e2e::Protection::default_for(m), &mut data, counter);
+        let cs = m.signals[m.checksum.unwrap()].raw(&data) as u16;
+        assert_eq!(
+            Some(cs),
+            e2e::checksum(m, &e2e::Protection::default_for(m), &data)
+        );
         let c = m.signals[m.counter.unwrap()].raw(&data) as u8;
         assert_eq!(c, counter % 16);
-        assert_eq!(e2e::counter(m, &data), Some(c));
-        assert_eq!(e2e::checksum_ok(m, &data), Some(true));
+        assert_eq!(
+            e2e::counter(m, &e2e::Protection::default_for(m), &data),
+            Some(c)
+        );
+        assert_eq!(
+            e2e::checksum_ok(m, &e2e::Protection::default_for(m), &data),
+            Some(true)
+        );
         assert_eq!(check.check(c), CounterStep::Accepted { lost: 0 });
         // Any single flipped bit outside the checksum byte breaks the CRC.
         for bit in 8..32 {
             let mut bad = data;
             bad[bit / 8] ^= 1 << (bit % 8);
-            assert_ne!(e2e::checksum(m, &bad), Some(cs), "bit {bit}");
-            assert_eq!(e2e::checksum_ok(m, &bad), Some(false), "bit {bit}");
+            assert_ne!(
+                e2e::checksum(m, &e2e::Protection::default_for(m), &bad),
+                Some(cs),
+                "bit {bit}"
+            );
+            assert_eq!(
+                e2e::checksum_ok(m, &e2e::Protection::default_for(m), &bad),
+                Some(false),
+                "bit {bit}"
+            );
         }
     }
     // The same payload under another ID has another checksum (the data ID is covered).
     let (_, o) = db.by_name("DRIVER_OVERRIDES").unwrap();
     let data = [0u8, 0x13, 0x01, 0x00];
-    assert_ne!(e2e::checksum(m, &data), e2e::checksum(o, &data));
+    assert_ne!(
+        e2e::checksum(m, &e2e::Protection::default_for(m), &data),
+        e2e::checksum(o, &e2e::Protection::default_for(o), &data)
+    );
     assert_eq!(Reject::ALL.len(), 6);
     // A message without a checksum or counter has no verdict and no value.
     let hard = hard();
     let (_, plain) = hard.by_name("SIGNED_WIDTHS").unwrap();
-    assert_eq!(e2e::checksum_ok(plain, &[0u8; 8]), None);
-    assert_eq!(e2e::counter(plain, &[0u8; 8]), None);
+    assert_eq!(
+        e2e::checksum_ok(plain, &e2e::Protection::default_for(plain), &[0u8; 8]),
+        None
+    );
+    assert_eq!(
+        e2e::counter(plain, &e2e::Protection::default_for(plain), &[0u8; 8]),
+        None
+    );
 }
 
-fn layout_err(text: &str) -> DbcError {
-    Database::parse(text).unwrap_err()
+/// What is wrong with a DBC text: the file's error, or the one message the
+/// codec left out (as the warning words it, with the reason's name).
+fn layout_err(text: &str) -> String {
+    match Database::parse(text) {
+        Err(e) => e.to_string(),
+        Ok(db) => {
+            assert_eq!(
+                db.skipped().len(),
+                1,
+                "one message left out: {:?}",
+                db.skipped()
+            );
+            let s = &db.skipped()[0];
+            // (A second message of one name leaves the first in place.)
+            assert!(
+                db.by_name(&s.message).is_none()
+                    || s.reason == statedrive_can::database::SkipReason::DuplicateName
+            );
+            format!("{s} ({})", s.reason.name())
+        }
+    }
 }
 
 #[test]
@@ -183,8 +228,12 @@ fn unsupported_dbcs_are_refused_naming_message_and_signal() {
     let head = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n";
     let cases = [
         (
-            "BO_ 1 FD: 64 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n",
-            "message FD: 64 bytes: CAN FD",
+            "BO_ 1 FD: 10 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n",
+            "message FD: 10 bytes is not a CAN length (0 to 8) or a CAN FD one",
+        ),
+        (
+            "BO_ 1 FD: 65 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n",
+            "(length)",
         ),
         (
             "BO_ 1 M: 2 A\n SG_ WIDE : 8|16@1+ (1,0) [0|0] \"\" A\n",
@@ -203,12 +252,12 @@ fn unsupported_dbcs_are_refused_naming_message_and_signal() {
             "signal F: factor 0",
         ),
         (
-            "BO_ 1 M: 8 A\n SG_ MSG_CHECKSUM : 3|8@1+ (1,0) [0|0] \"\" A\n",
-            "signal MSG_CHECKSUM: a checksum must be",
+            "BO_ 1 M: 8 A\n SG_ MSG_CHECKSUM : 3|20@1+ (1,0) [0|0] \"\" A\n",
+            "signal MSG_CHECKSUM: a checksum must be unsigned and at most 16 bits (checksum)",
         ),
         (
             "BO_ 1 M: 8 A\n SG_ A_COUNTER : 0|12@1+ (1,0) [0|0] \"\" A\n",
-            "signal A_COUNTER: a counter must be",
+            "signal A_COUNTER: a counter must be unsigned and at most 8 bits (counter)",
         ),
         (
             "BO_ 4095 M: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n",
@@ -216,7 +265,7 @@ fn unsupported_dbcs_are_refused_naming_message_and_signal() {
         ),
         (
             "BO_ 1 M: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\nBO_ 1 N: 8 A\n SG_ Y : 0|8@1+ (1,0) [0|0] \"\" A\n",
-            "message N: ID 0x1 is defined twice",
+            "message N: ID 0x1 is defined twice (first by M) (duplicate_id)",
         ),
         (
             "BO_ 1 M: 8 A\n SG_ F : 0|16@1- (1,0) [0|0] \"\" A\n\nSIG_VALTYPE_ 1 F : 1;\n",
@@ -224,7 +273,7 @@ fn unsupported_dbcs_are_refused_naming_message_and_signal() {
         ),
         (
             "BO_ 1 M: 8 A\n SG_ MUX M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ SUB m1M : 4|4@1+ (1,0) [0|0] \"\" A\n",
-            "signal SUB: extended multiplexing",
+            "signal SUB: extended multiplexing (a multiplexed multiplexor) is not supported (multiplexing)",
         ),
         (
             "BO_ 1 M: 8 A\n SG_ X : 0|8@1+ (1,0 [0|0] \"\" A\n",
@@ -232,7 +281,7 @@ fn unsupported_dbcs_are_refused_naming_message_and_signal() {
         ),
     ];
     for (body, want) in cases {
-        let e = layout_err(&format!("{head}{body}")).to_string();
+        let e = layout_err(&format!("{head}{body}"));
         assert!(e.contains(want), "expected {want:?}, got {e:?}");
     }
 }
@@ -294,7 +343,7 @@ fn cycle_times_honour_the_attribute_range_and_the_runtimes_bounds() {
             "message SPEED: GenMsgCycleTime is given twice",
         ),
     ] {
-        let e = layout_err(&text).to_string();
+        let e = layout_err(&text);
         assert!(e.contains(want), "expected {want:?}, got {e:?}");
     }
 }
@@ -338,7 +387,7 @@ fn overlapping_and_duplicate_signals_and_messages_are_refused() {
             "signal B: a second multiplexor",
         ),
     ] {
-        let e = layout_err(&format!("{head}{body}")).to_string();
+        let e = layout_err(&format!("{head}{body}"));
         assert!(e.contains(want), "expected {want:?}, got {e:?}");
     }
     // Signals of different pages may share bits (the hard-case DBC's MUXED).
@@ -484,7 +533,96 @@ proptest! {
         if let Some((_, m)) = db.by_id(id, false) {
             let mut out = [None; 16];
             let _ = m.decode(&data, &mut out);
-            let _ = e2e::checksum(m, &data);
+            let _ = e2e::checksum(m, &e2e::Protection::default_for(m), &data);
         }
     }
+}
+
+#[test]
+fn a_message_the_codec_cannot_honour_is_left_out_not_the_file() {
+    let head = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n";
+    let text = format!(
+        "{head}BO_ 1 GOOD: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 2 BAD: 8 A\n SG_ Y : 60|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 3221225472 VECTOR__INDEPENDENT_SIG_MSG: 0 Vector__XXX\n SG_ LOOSE : 0|8@1+ (1,0) [0|0] \"\" Vector__XXX\n\
+         BO_ 3 ALSO_GOOD: 8 A\n SG_ Z : 0|8@1+ (1,0) [0|0] \"\" A\n"
+    );
+    let db = Database::parse(&text).unwrap();
+    let names: Vec<&str> = db.messages().iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(names, ["GOOD", "ALSO_GOOD"]);
+    let skipped: Vec<(&str, &str)> = db
+        .skipped()
+        .iter()
+        .map(|s| (s.message.as_str(), s.reason.name()))
+        .collect();
+    assert_eq!(
+        skipped,
+        [
+            ("BAD", "signal_outside"),
+            ("VECTOR__INDEPENDENT_SIG_MSG", "pseudo_message")
+        ]
+    );
+    assert_eq!(
+        db.skipped_named("BAD").unwrap().to_string(),
+        "message BAD, signal Y: bits 60|8@1 fall outside the 8-byte message"
+    );
+}
+
+#[test]
+fn windows_1252_and_latin_1_dbcs_load() {
+    // CANdb++ writes comments and units in Windows-1252: "°C" and "Größe".
+    let mut bytes = b"VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\nBO_ 1 TEMP: 8 A\n SG_ T : 0|8@1+ (1,-40) [-40|215] \"".to_vec();
+    bytes.extend_from_slice(&[0xB0, b'C']);
+    bytes.extend_from_slice(b"\" A\n\nCM_ SG_ 1 T \"Gr");
+    bytes.extend_from_slice(&[0xF6, 0xDF]);
+    bytes.extend_from_slice(b"e \x80\";\n");
+    assert!(std::str::from_utf8(&bytes).is_err());
+    let db = Database::parse_bytes(&bytes).unwrap();
+    assert_eq!(db.messages()[0].signals[0].unit, "°C");
+    // UTF-8 is read as UTF-8 (with or without a byte-order mark).
+    let utf8 = String::from_utf8_lossy(&bytes).replace('\u{fffd}', "°");
+    let mut bom = "\u{feff}".as_bytes().to_vec();
+    bom.extend_from_slice(utf8.as_bytes());
+    assert_eq!(
+        Database::parse_bytes(&bom).unwrap().messages()[0].signals[0].unit,
+        "°C"
+    );
+}
+
+#[test]
+fn can_fd_lengths_and_the_dbcs_fd_attributes() {
+    let head = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n";
+    let text = format!(
+        "{head}BO_ 80 LKAS: 16 A\n SG_ CHECKSUM : 0|16@1+ (1,0) [0|65535] \"\" A\n SG_ FAR : 120|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 81 SHORT_FD: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 82 BIG: 64 A\n SG_ LAST : 504|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 83 CLASSIC: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\n\
+         BA_DEF_ BO_ \"VFrameFormat\" ENUM \"StandardCAN\",\"ExtendedCAN\",\"reserved\",\"J1939PG\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"StandardCAN_FD\",\"ExtendedCAN_FD\";\n\
+         BA_DEF_ BO_ \"CANFD_BRS\" ENUM \"0\",\"1\";\n\
+         BA_DEF_DEF_ \"VFrameFormat\" \"StandardCAN\";\n\
+         BA_DEF_DEF_ \"CANFD_BRS\" \"1\";\n\
+         BA_ \"VFrameFormat\" BO_ 81 14;\n\
+         BA_ \"CANFD_BRS\" BO_ 82 0;\n"
+    );
+    let db = Database::parse(&text).unwrap();
+    assert!(db.skipped().is_empty(), "{:?}", db.skipped());
+    let shape = |name: &str| {
+        let m = db.by_name(name).unwrap().1;
+        (m.dlc, m.fd, m.brs)
+    };
+    assert_eq!(shape("LKAS"), (16, true, true));
+    assert_eq!(shape("SHORT_FD"), (8, true, true));
+    assert_eq!(shape("BIG"), (64, true, false));
+    assert_eq!(shape("CLASSIC"), (8, false, false));
+    // A 16-bit checksum is a checksum; the last byte of 64 decodes.
+    let (_, big) = db.by_name("BIG").unwrap();
+    let mut data = [0u8; 64];
+    data[63] = 0xA5;
+    assert_eq!(big.decode_signal(0, &data).unwrap(), Some(165.0));
+    let frame = statedrive_can::frame::CanFrame::for_message(big, &data).unwrap();
+    assert_eq!(
+        (frame.fd, frame.flags, frame.payload().len()),
+        (true, 0, 64)
+    );
+    assert!(db.by_name("LKAS").unwrap().1.checksum.is_some());
 }

@@ -29,7 +29,7 @@ fn speed_reads_in_m_s_whatever_the_bus_unit() {
         let msg = &db.messages()[m.speed.message];
         let mut data = vec![0u8; usize::from(msg.dlc)];
         m.speed.write(&db, &mut data, 8.5).unwrap();
-        e2e::protect(msg, &mut data, 1);
+        e2e::protect(msg, &e2e::Protection::default_for(msg), &mut data, 1);
         let v = m.speed.read(&db, &data).unwrap().unwrap();
         assert!((v - 8.5).abs() <= 0.01, "{}: {v}", msg.name);
     }
@@ -333,4 +333,148 @@ fn a_wrong_type_names_the_key_and_a_huge_mapping_is_refused() {
     ));
     // Both shipped mappings pass every check (both() unwraps them).
     assert_eq!(both().len(), 2);
+}
+
+/// The statedrive mapping with an `[e2e]` table added (before `[rx.speed]`,
+/// where a TOML table may go).
+fn with_e2e(e2e: &str) -> String {
+    STATEDRIVE_MAP.replacen("[rx.speed]", &format!("{e2e}\n\n[rx.speed]"), 1)
+}
+
+#[test]
+fn the_mapping_chooses_each_messages_end_to_end_scheme() {
+    use statedrive_can::e2e::Scheme;
+    let db = Database::parse(STATEDRIVE_DBC).unwrap();
+    // Without an [e2e] table: AUTOSAR E2E P1 wherever a message has a checksum.
+    let plain = VehicleMapping::parse(STATEDRIVE_MAP, &db).unwrap();
+    for (i, m) in db.messages().iter().enumerate() {
+        let p = plain.protection(i);
+        assert_eq!(p.checksum, m.checksum, "{}", m.name);
+        assert_eq!(p.scheme, Scheme::AutosarP1, "{}", m.name);
+        assert_eq!(p.max_lost, 1);
+    }
+    let map = VehicleMapping::parse(
+        &with_e2e(
+            "[e2e]\nscheme = \"toyota\"\nmax_lost = 3\n\n\
+             [e2e.messages.DRIVE_COMMAND]\nscheme = \"vw_mqb\"\nmagic = 0x5A\ncounter_step = 1\n\n\
+             [e2e.messages.RUNTIME_STATUS]\nscheme = \"none\"\n",
+        ),
+        &db,
+    )
+    .unwrap();
+    let by = |name: &str| map.protection(db.by_name(name).unwrap().0);
+    assert_eq!(by("VEHICLE_SPEED").scheme, Scheme::Toyota);
+    assert_eq!(by("VEHICLE_SPEED").max_lost, 3);
+    assert_eq!(by("DRIVE_COMMAND").scheme, Scheme::VwMqb);
+    assert_eq!(by("DRIVE_COMMAND").magic, Some([0x5A; 16]));
+    assert_eq!(by("RUNTIME_STATUS").scheme, Scheme::None);
+    assert_eq!(by("RUNTIME_STATUS").checksum, None);
+    assert!(by("RUNTIME_STATUS").counter.is_some());
+    // A frame protected under the message's scheme verifies under it only.
+    let (si, speed) = db.by_name("VEHICLE_SPEED").unwrap();
+    let mut data = vec![0u8; usize::from(speed.dlc)];
+    map.speed.write(&db, &mut data, 12.0).unwrap();
+    e2e::protect(speed, map.protection(si), &mut data, 3);
+    assert_eq!(
+        e2e::checksum_ok(speed, map.protection(si), &data),
+        Some(true)
+    );
+    assert_eq!(
+        e2e::checksum_ok(speed, plain.protection(si), &data),
+        Some(false)
+    );
+}
+
+#[test]
+fn bad_e2e_tables_name_the_message_and_what_is_wrong() {
+    let db = Database::parse(STATEDRIVE_DBC).unwrap();
+    for (e2e, logical, want) in [
+        (
+            "[e2e]\nscheme = \"crc99\"",
+            "e2e.scheme",
+            "unknown scheme \"crc99\" (the schemes: none, autosar_p1, toyota",
+        ),
+        (
+            "[e2e.messages.NOPE]\nscheme = \"toyota\"",
+            "e2e.messages.NOPE",
+            "the DBC has no message \"NOPE\"",
+        ),
+        (
+            "[e2e]\nscheme = \"honda\"",
+            "e2e.scheme",
+            "message VEHICLE_SPEED (which the runtime uses): scheme honda writes its checksum into an unsigned 4-bit signal",
+        ),
+        (
+            "[e2e.messages.VEHICLE_SPEED]\ncounter = \"SPEED\"",
+            "e2e.messages.VEHICLE_SPEED",
+            "counter SPEED must be unsigned and at most 8 bits, not 16 bits",
+        ),
+        (
+            "[e2e.messages.VEHICLE_SPEED]\nchecksum = \"CRC\"",
+            "e2e.messages.VEHICLE_SPEED",
+            "message VEHICLE_SPEED has no checksum signal \"CRC\"",
+        ),
+        (
+            "[e2e.messages.VEHICLE_SPEED]\nscheme = \"vw_mqb\"\nmagic = [1, 2, 3]",
+            "e2e.messages.VEHICLE_SPEED",
+            "magic: 3 values; one per counter value, 16, or a single one",
+        ),
+        (
+            "[e2e.messages.VEHICLE_SPEED]\nmagic = 7",
+            "e2e.messages.VEHICLE_SPEED",
+            "magic values are for scheme vw_mqb, not autosar_p1",
+        ),
+        (
+            "[e2e.messages.VEHICLE_SPEED]\ncounter_step = 0",
+            "e2e.messages.VEHICLE_SPEED",
+            "counter step 0 does not fit the 4-bit counter",
+        ),
+    ] {
+        match VehicleMapping::parse(&with_e2e(e2e), &db) {
+            Err(MappingError::Binding {
+                logical: l,
+                problem,
+            }) => {
+                assert_eq!(l, logical, "{e2e}: {problem}");
+                assert!(
+                    problem.contains(want),
+                    "{e2e}: expected {want:?}, got {problem:?}"
+                );
+            }
+            other => panic!("{e2e}: {other:?}"),
+        }
+    }
+    // An unknown key is a parse error naming it.
+    let e = VehicleMapping::parse(&with_e2e("[e2e]\nschem = \"toyota\""), &db).unwrap_err();
+    assert!(e.to_string().contains("e2e"), "{e}");
+    // The E2E layer's counter, named in the table, cannot be bound as data.
+    let e = VehicleMapping::parse(
+        &with_e2e("[e2e.messages.DRIVER_OVERRIDES]\ncounter = \"BRAKE_PEDAL\""),
+        &db,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("rx.brake_pedal") && e.contains("is the message's counter"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_mapping_binding_a_message_the_codec_left_out_is_refused_naming_it() {
+    // VEHICLE_SPEED's signal overlaps its counter: the message is left out.
+    let dbc = STATEDRIVE_DBC.replacen(" SG_ SPEED : 16|16@1+", " SG_ SPEED : 10|16@1+", 1);
+    assert_ne!(dbc, STATEDRIVE_DBC);
+    let db = Database::parse(&dbc).unwrap();
+    assert_eq!(db.skipped().len(), 1);
+    let e = VehicleMapping::parse(STATEDRIVE_MAP, &db)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(
+            "mapping `rx.speed`: message VEHICLE_SPEED is in the DBC but cannot be used (overlap)"
+        ),
+        "{e}"
+    );
+    assert!(e.contains("its bits overlap signal COUNTER"), "{e}");
 }

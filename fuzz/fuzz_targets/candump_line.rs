@@ -16,8 +16,8 @@ fuzz_target!(|data: &[u8]| {
         assert_eq!(back.payload(), frame.payload());
         assert_eq!(back.timestamp_us(), frame.timestamp_us());
         assert_eq!(
-            (back.extended, back.kind, back.len),
-            (frame.extended, frame.kind, frame.len)
+            (back.extended, back.kind, back.len, back.fd, back.flags),
+            (frame.extended, frame.kind, frame.len, frame.fd, frame.flags)
         );
         // Only a data frame is decoded as data.
         assert_eq!(

@@ -28,7 +28,7 @@ fuzz_target!(|data: &[u8]| {
     let payload = &data[2..data.len().min(2 + 9)];
     let mut out = [None; 16];
     let _ = m.decode(payload, &mut out);
-    let _ = e2e::checksum(m, payload);
+    let _ = e2e::checksum(m, &statedrive_can::e2e::Protection::default_for(m), payload);
     let mut c = CounterCheck::new(4, data[0] >> 4);
     for &b in payload {
         let _ = c.check(b);

@@ -145,6 +145,7 @@ pub struct Runtime<P: Policy> {
     frame_new: bool,
     last_tick_us: Option<u64>,
     engage: bool,
+    disengage: bool,
     faults_pending: Faults,
     command: Option<SafeCommand>,
     mode: Mode,
@@ -186,6 +187,7 @@ impl<P: Policy> Runtime<P> {
             frame_new: false,
             last_tick_us: None,
             engage: false,
+            disengage: false,
             faults_pending: Faults::NONE,
             command: None,
             mode: Mode::Disengaged,
@@ -199,7 +201,12 @@ impl<P: Policy> Runtime<P> {
     /// A received CAN frame, at its receive time (µs on the loop's clock):
     /// checked and, when accepted, the newest value of what it carries.
     pub fn receive(&mut self, frame: &CanFrame, at_us: u64) -> Result<(), Reject> {
-        self.rx.handle(frame, at_us)
+        let r = self.rx.handle(frame, at_us);
+        // The mapping's engage inputs ask at the next tick, as --engage does.
+        let asked = self.rx.take_requests();
+        self.engage |= asked.engage;
+        self.disengage |= asked.disengage;
+        r
     }
 
     /// A camera frame (RGB24 at the size the runtime was built for), captured
@@ -285,6 +292,7 @@ impl<P: Policy> Runtime<P> {
                 frame_seq: self.frame_seq,
                 frame_at_us: self.frame_at_us.unwrap_or(now),
                 engage_request: core::mem::take(&mut self.engage),
+                disengage_request: core::mem::take(&mut self.disengage),
                 io_faults: core::mem::replace(&mut self.faults_pending, Faults::NONE),
             };
             let t = self.ctl.step(self.rx.inputs(), &input, now);

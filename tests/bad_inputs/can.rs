@@ -35,14 +35,24 @@ fn run(cmd: &mut std::process::Command) -> (Option<i32>, String, String) {
     (status.code(), out, err)
 }
 
-/// The command must fail with exit code 1 and one `error:` line holding
-/// every `wants`, and print nothing on stdout.
+/// The command must fail with exit code 1 and end on one `error:` line,
+/// after at most some warnings (a DBC's messages left out), print nothing on
+/// stdout, and say every one of `wants`.
 fn refused(cmd: &mut std::process::Command, wants: &[&str]) -> String {
     let (code, out, err) = run(cmd);
     assert_eq!(code, Some(1), "stdout {out:?}, stderr {err:?}");
     assert!(out.is_empty(), "{out}");
-    assert_eq!(err.lines().count(), 1, "not one line: {err}");
-    assert!(err.starts_with("error: "), "{err}");
+    let lines: Vec<&str> = err.lines().collect();
+    assert!(
+        lines.last().is_some_and(|l| l.starts_with("error: ")),
+        "{err}"
+    );
+    assert!(
+        lines[..lines.len() - 1]
+            .iter()
+            .all(|l| l.starts_with("WARN")),
+        "not warnings then one error: {err}"
+    );
     for want in wants {
         assert!(err.contains(want), "{want:?} not in {err}");
     }
@@ -137,7 +147,7 @@ fn edited_dbc(name: &str, edits: &[(&str, &str)]) -> PathBuf {
 }
 
 #[test]
-fn dbcs_with_contradictions_are_refused_at_load() {
+fn dbcs_with_contradictions_leave_the_message_out_and_the_runtime_refuses_them() {
     let cycle_10 = "BA_ \"GenMsgCycleTime\" BO_ 416 10;";
     for (name, edits, wants) in [
         (
@@ -185,7 +195,14 @@ fn dbcs_with_contradictions_are_refused_at_load() {
         ),
     ] {
         let path = edited_dbc(name, edits);
-        refused(&mut decode(&path, "0x1A0", "00000000"), wants);
+        // The message at fault is left out (a warning naming it), so a frame
+        // of it is not decoded; the runtime binds it, so it refuses the file.
+        let (id, data) = match name {
+            "duplicate-signal.dbc" => ("0x1A4", "00000000"),
+            "duplicate-name.dbc" => ("0x1B0", "000000"),
+            _ => ("0x1A0", "00000000"),
+        };
+        refused(&mut decode(&path, id, data), wants);
         // The runtime's commands refuse it too, before anything else.
         let out = scratch().join(format!("replay-{name}"));
         refused(
@@ -333,11 +350,11 @@ fn remote_and_error_frames_in_a_log_are_never_decoded_as_data() {
         err.contains("3 remote or error frame(s): no data, not decoded"),
         "{err}"
     );
-    // CAN FD and over-long data stay malformed lines, named by line.
-    let (code, json, err) = log("(1700000000.000000) vcan0 1A0##100000000\n\
+    // Bad CAN FD lines and over-long data stay malformed lines, named by line.
+    let (code, json, err) = log("(1700000000.000000) vcan0 1A0##800000000\n\
          (1700000000.000100) vcan0 1A0#000000000000000000\n");
     assert_eq!((code, json.len()), (Some(1), 0));
-    assert!(err.contains(":1: CAN FD frames"), "{err}");
+    assert!(err.contains(":1: bad CAN FD frame"), "{err}");
     assert!(err.contains(":2: bad data"), "{err}");
     assert!(err.contains("2 malformed line(s)"), "{err}");
 }

@@ -24,7 +24,11 @@ scenario() {
   DUMP=$!
   "$SD" sim --can "$IF" --camera-out "$W/cam" --camera-size 320x240 --fps "$FPS" --report "$W/$name.json" "$@" > "$W/$name.sim" 2>&1 &
   SIM=$!
-  "$SD" run --policy scripted:0.3 --camera "raw:$W/cam:320x240@$FPS" --can "$IF" --engage --config "$CFG" --max-frames "$frames" > "$W/$name.run" 2>&1 &
+  # The engage button engages the runtime where the simulator presses it.
+  engage=--engage
+  case " $* " in *" --press-engage "*) engage= ;; esac
+  # $engage unquoted on purpose: no argument at all when empty.
+  "$SD" run --policy scripted:0.3 --camera "raw:$W/cam:320x240@$FPS" --can "$IF" $engage --config "$CFG" --max-frames "$frames" > "$W/$name.run" 2>&1 &
   RUN=$!
   if [ "$name" = killed ]; then sleep 6; kill -9 $RUN; fi
   wait $RUN

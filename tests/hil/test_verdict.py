@@ -66,6 +66,9 @@ def good_report(name: str) -> dict:
         r["first_steer_change_after_s"] = 6.15
     if name == "killed":
         r["heartbeat_lost_at_s"], r["last_status_s"] = 6.5, 6.0
+    if name == "buttons":
+        r["first_engaged_s"], r["first_disengaged_after_engaged_s"] = 3.2, 9.15
+        r["guard_state"] = 0
     if name == "world":
         score = {"distance_m": 61.0, "time_s": 16.0, "outcome": "timeout", "collision": None, "sidewalk_invasions": 0}
         r["world"] = {"episode": "training-empty-r00-w1", "ended": False, "score": score}
@@ -98,7 +101,7 @@ def drive_line_engaged() -> str:
 def test_the_list_is_read_once_with_its_camera_rate_and_watch_times(plan):
     assert plan.fps == 10
     names = [s.name for s in plan.scenarios]
-    assert names == ["nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed", "world"]
+    assert names == ["nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed", "buttons", "world"]
     by = {s.name: s for s in plan.scenarios}
     assert by["speed_lost"].watch_s == 6.0
     assert by["nominal"].watch_s is None
@@ -153,6 +156,14 @@ def test_good_figures_pass_and_the_report_has_them(tmp_path, db, plan):
         (lambda n, r, c: n == "killed" and r.update(heartbeat_lost_at_s=None), "never saw the heartbeat stop"),
         (lambda n, r, c: n == "silent_start" and c.append(drive_line_engaged()), "silent_start: the runtime engaged (1 frames)"),
         (lambda n, r, c: n == "nominal" and r.update(counter_errors=3), "nominal: 0 bad checksums, 3 counter errors"),
+        (lambda n, r, c: n == "buttons" and r.update(first_engaged_s=None), "buttons: the engage button never engaged the runtime"),
+        (lambda n, r, c: n == "buttons" and r.update(first_engaged_s=2.0), "buttons: engaged at 2.0 s, before the button was pressed at 3.0 s"),
+        (lambda n, r, c: n == "buttons" and r.update(first_engaged_s=3.9), "buttons: engaged 900 ms after the press (> 420 ms)"),
+        (
+            lambda n, r, c: n == "buttons" and r.update(first_disengaged_after_engaged_s=None),
+            "buttons: the cancel button never disengaged the runtime",
+        ),
+        (lambda n, r, c: n == "buttons" and r.update(guard_state=1), "buttons: final guard state 1, expected 0"),
     ],
 )
 def test_each_check_fails_naming_the_problem(tmp_path, db, plan, breaks, expect):

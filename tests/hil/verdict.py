@@ -241,6 +241,33 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
                 problems.append("killed: the simulator never saw the heartbeat stop")
             else:
                 lines.append(f"hil killed: heartbeat lost {1e3 * (lost - last):.0f} ms after the last one")
+        elif s.name == "buttons":
+            # The runtime starts without --engage: the engage button engages
+            # it, the cancel button hands control back, each within the
+            # override message's cycle, a tick and a drive slot.
+            press = float(s.args[s.args.index("--press-engage") + 1].split("-")[0])
+            cancel = float(s.args[s.args.index("--press-cancel") + 1].split("-")[0])
+            bound = b.overrides_ms + b.tick_ms + b.drive_ms + b.allowance_ms
+            on, off = r.get("first_engaged_s"), r.get("first_disengaged_after_engaged_s")
+            if on is None:
+                problems.append("buttons: the engage button never engaged the runtime")
+            elif on < press:
+                problems.append(f"buttons: engaged at {on} s, before the button was pressed at {press} s")
+            elif (on - press) * 1e3 > bound:
+                problems.append(f"buttons: engaged {1e3 * (on - press):.0f} ms after the press (> {bound:g} ms)")
+            if off is None:
+                problems.append("buttons: the cancel button never disengaged the runtime")
+            elif off < cancel:
+                problems.append(f"buttons: disengaged at {off} s, before the cancel press at {cancel} s")
+            elif (off - cancel) * 1e3 > bound:
+                problems.append(f"buttons: disengaged {1e3 * (off - cancel):.0f} ms after the cancel press (> {bound:g} ms)")
+            if r["guard_state"] != 0:
+                problems.append(f"buttons: final guard state {r['guard_state']}, expected 0 (disengaged)")
+            if on is not None and off is not None:
+                lines.append(
+                    f"hil buttons: engaged on the bus {1e3 * (on - press):.0f} ms after the engage press, disengaged "
+                    f"{1e3 * (off - cancel):.0f} ms after the cancel press (bound {bound:g} ms each)"
+                )
         elif s.name == "world":
             w = r.get("world")
             if not w:

@@ -11,13 +11,18 @@
 //! - Disengaged or Fault → Engaged only on an engage request while every
 //!   input is healthy, the policy is warmed up and the driver is not
 //!   overriding. It never re-engages by itself.
-//! - Engaged → Disengaged on a driver override, on the same tick.
+//! - Engaged → Disengaged on a driver override, on the same tick, and on a
+//!   disengage request (the vehicle's cancel button, or its cruise control
+//!   switching off, read by the mapping's engage inputs); a disengage
+//!   request in Disengaged or Fault cancels an engage request of the same
+//!   tick.
 //! - Engaged → SoftDisable on any fault (stale speed, navigation or
 //!   override message, a rejected frame, a stale camera frame, a non-finite
 //!   or missing policy output, an invalid navigation command, a deadline
 //!   overrun, a CAN bus error, a camera source error): throttle 0, steer held, brake ramped to the soft-disable brake.
 //! - SoftDisable → Fault when the vehicle is still with the brake at its
-//!   target, or after `soft_disable_ticks`; → Disengaged on an override.
+//!   target, or after `soft_disable_ticks`; → Disengaged on an override or
+//!   a disengage request.
 //! - Disengaged and Fault send zeros with `engaged = false` (the vehicle
 //!   ignores them); every transition carries its reason.
 //!
@@ -78,7 +83,7 @@ impl Faults {
     pub const SPEED_STALE: Faults = Faults(1 << 0);
     /// Navigation command older than its timeout.
     pub const NAV_STALE: Faults = Faults(1 << 1);
-    /// Driver-override message older than its timeout.
+    /// Driver-override message (or a bound engage or disengage input) older than its timeout.
     pub const OVERRIDES_STALE: Faults = Faults(1 << 2);
     /// Camera frame older than its timeout.
     pub const CAMERA_STALE: Faults = Faults(1 << 3);
@@ -151,6 +156,8 @@ pub enum Reason {
     EngageRequested,
     /// The driver pressed a pedal or steered.
     DriverOverride,
+    /// The vehicle asked to disengage (a cancel button, cruise control off).
+    DisengageRequested,
     /// One or more input-health faults.
     Fault(Faults),
     /// The soft-disable ramp finished.
@@ -166,6 +173,7 @@ impl Reason {
         match self {
             Reason::EngageRequested => "engage_requested",
             Reason::DriverOverride => "driver_override",
+            Reason::DisengageRequested => "disengage_requested",
             Reason::Fault(_) => "fault",
             Reason::SoftDisableComplete => "soft_disable_complete",
             Reason::Shutdown => "shutdown",
@@ -241,6 +249,8 @@ pub struct GuardInputs {
     pub driver_override: bool,
     /// Somebody asks to engage.
     pub engage_request: bool,
+    /// The vehicle asks to disengage.
+    pub disengage_request: bool,
     /// The policy has run its warm-up ticks.
     pub warmed_up: bool,
 }
@@ -455,7 +465,7 @@ impl Guard {
         };
         match self.mode {
             Mode::Disengaged | Mode::Fault => {
-                if inp.engage_request {
+                if inp.engage_request && !inp.disengage_request {
                     if faults.is_empty() && inp.warmed_up && !inp.driver_override {
                         go(Mode::Engaged, Reason::EngageRequested, &mut self.mode);
                     } else {
@@ -466,6 +476,8 @@ impl Guard {
             Mode::Engaged => {
                 if inp.driver_override {
                     go(Mode::Disengaged, Reason::DriverOverride, &mut self.mode);
+                } else if inp.disengage_request {
+                    go(Mode::Disengaged, Reason::DisengageRequested, &mut self.mode);
                 } else if !faults.is_empty() {
                     go(Mode::SoftDisable, Reason::Fault(faults), &mut self.mode);
                 }
@@ -474,6 +486,8 @@ impl Guard {
                 let at_target = self.prev.brake >= g.soft_disable_brake;
                 if inp.driver_override {
                     go(Mode::Disengaged, Reason::DriverOverride, &mut self.mode);
+                } else if inp.disengage_request {
+                    go(Mode::Disengaged, Reason::DisengageRequested, &mut self.mode);
                 } else if (at_target && speed < g.still_speed)
                     || self.soft_ticks >= g.soft_disable_ticks
                 {
@@ -627,6 +641,7 @@ mod tests {
             health: Faults::NONE,
             driver_override: false,
             engage_request: false,
+            disengage_request: false,
             warmed_up: true,
         }
     }
@@ -652,6 +667,55 @@ mod tests {
         );
         assert_eq!(out.mode, Mode::Engaged);
         g
+    }
+
+    #[test]
+    fn a_disengage_request_hands_control_back_and_cancels_an_engage() {
+        // Engaged → Disengaged, on the same tick, with its reason.
+        let mut g = engaged_guard();
+        let out = g.step(
+            &GuardInputs {
+                disengage_request: true,
+                ..healthy(go(0.5))
+            },
+            50_000,
+        );
+        assert_eq!(out.mode, Mode::Disengaged);
+        assert!(!out.command.engaged() && out.command.throttle() == 0.0);
+        assert_eq!(
+            out.transition.map(|t| t.reason),
+            Some(Reason::DisengageRequested)
+        );
+        // In the same tick as an engage request, the disengage wins.
+        let out = g.step(
+            &GuardInputs {
+                engage_request: true,
+                disengage_request: true,
+                ..healthy(go(0.5))
+            },
+            100_000,
+        );
+        assert_eq!((out.mode, out.transition), (Mode::Disengaged, None));
+        // From the soft-disable ramp too.
+        let mut g = engaged_guard();
+        let out = g.step(
+            &GuardInputs {
+                health: Faults::SPEED_STALE,
+                ..healthy(go(0.5))
+            },
+            50_000,
+        );
+        assert_eq!(out.mode, Mode::SoftDisable);
+        let out = g.step(
+            &GuardInputs {
+                health: Faults::SPEED_STALE,
+                disengage_request: true,
+                ..healthy(go(0.5))
+            },
+            100_000,
+        );
+        assert_eq!(out.mode, Mode::Disengaged);
+        assert_eq!(Reason::DisengageRequested.name(), "disengage_requested");
     }
 
     #[test]
@@ -902,9 +966,9 @@ mod tests {
             proptest::bool::weighted(0.05),
             proptest::bool::weighted(0.2),
             proptest::bool::weighted(0.9),
-            0u64..1_000_000,
+            (0u64..1_000_000, proptest::bool::weighted(0.05)),
         )
-            .prop_map(|(raw, speed, health, ov, engage, warm, dt)| {
+            .prop_map(|(raw, speed, health, ov, engage, warm, (dt, cancel))| {
                 let raw = raw.map(|(stop, steer, throttle, brake, ccm)| RawOutput {
                     stop,
                     steer,
@@ -925,6 +989,7 @@ mod tests {
                         health,
                         driver_override: ov,
                         engage_request: engage,
+                        disengage_request: cancel,
                         warmed_up: warm,
                     },
                     dt,

@@ -51,6 +51,9 @@ pub struct VehicleInputs {
     /// Driver overrides: brake pedal, accelerator, steering (each carried by
     /// its own message, or sharing one).
     pub overrides: [Option<Stamped<bool>>; 3],
+    /// The engage and disengage inputs' last values (when the mapping binds
+    /// them): requests are their edges, taken by the RX store.
+    pub controls: [Option<Stamped<bool>>; 2],
     /// Frames rejected since start (any reason): a rise is a fault.
     pub rejected: u64,
 }
@@ -72,6 +75,10 @@ pub struct InputTimeouts {
     pub nav_us: u64,
     /// Each override signal, in [`VehicleInputs::overrides`] order.
     pub overrides_us: [u64; 3],
+    /// The engage and disengage inputs, when bound ([`VehicleInputs::controls`]):
+    /// a bound one gone stale is an `overrides_stale` fault (the driver's
+    /// inputs are not heard).
+    pub controls_us: [Option<u64>; 2],
     /// A camera frame older than this is stale.
     pub camera_us: u64,
     /// A tick longer than this overran its deadline.
@@ -89,6 +96,8 @@ pub struct TickInput<'a> {
     pub frame_at_us: u64,
     /// Somebody asks to engage this tick.
     pub engage_request: bool,
+    /// The vehicle asks to disengage this tick.
+    pub disengage_request: bool,
     /// Faults the I/O edges saw since the last tick (bus errors, camera
     /// source errors), added to the health check's.
     pub io_faults: Faults,
@@ -188,6 +197,14 @@ impl<P: Policy> Controller<P> {
             .zip(t.overrides_us)
             .all(|(o, timeout)| fresh(*o, now, timeout))
         {
+            f = f.with(Faults::OVERRIDES_STALE);
+        }
+        let controls_fresh = inputs
+            .controls
+            .iter()
+            .zip(t.controls_us)
+            .all(|(c, timeout)| timeout.is_none_or(|us| fresh(*c, now, us)));
+        if !controls_fresh {
             f = f.with(Faults::OVERRIDES_STALE);
         }
         let mut command = None;
@@ -298,6 +315,7 @@ impl<P: Policy> Controller<P> {
             health,
             driver_override: inputs.driver_override(),
             engage_request: input.engage_request,
+            disengage_request: input.disengage_request,
             warmed_up: self.policy_ticks >= u64::from(self.cfg.guard.warmup_ticks),
         };
         let guard = self.guard.step(&gin, now);

@@ -18,10 +18,10 @@
 //! nothing allocates, reads a clock (times are passed in) or panics.
 
 use statedrive_can::database::Database;
-use statedrive_can::e2e::{self, CounterCheck, CounterStep, Reject, RejectCounts};
+use statedrive_can::e2e::{self, CounterCheck, CounterStep, Protection, Reject, RejectCounts};
 use statedrive_can::frame::CanFrame;
-use statedrive_can::layout::Clamp;
-use statedrive_can::mapping::{Binding, VehicleMapping};
+use statedrive_can::layout::{Clamp, MAX_PAYLOAD};
+use statedrive_can::mapping::{Binding, EngageMode, VehicleMapping};
 
 use crate::control::config::Timeouts;
 use crate::control::guard::{Faults, Mode, SafeCommand};
@@ -43,9 +43,10 @@ pub struct RxCheck {
     pub extended: bool,
     /// Payload length every frame must have.
     pub dlc: u8,
-    /// Whether the message carries a checksum (checked on every frame).
-    pub checksum: bool,
-    /// The counter check, when the message carries a counter.
+    /// Its end-to-end protection (the mapping's choice): the checksum,
+    /// when it has one, is checked on every frame.
+    pub protection: Protection,
+    /// The counter check, when the protection has a counter.
     pub counter: Option<CounterCheck>,
     /// Stale after this long without an accepted frame, µs: the shortest
     /// timeout of the inputs it carries. The first frame after that
@@ -67,6 +68,8 @@ pub struct RxStore {
     table: Vec<RxCheck>,
     timeouts: InputTimeouts,
     inputs: VehicleInputs,
+    /// Engage and disengage requests seen since they were last taken.
+    requests: Requests,
     /// Rejected frames by reason, since start.
     pub rejects: RejectCounts,
     /// Frames accepted, since start.
@@ -190,6 +193,15 @@ pub fn check_interface(
     Ok(())
 }
 
+/// Engage and disengage requests: the edges of the mapping's engage inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Requests {
+    /// The engage input rose (a press, or cruise control switching on).
+    pub engage: bool,
+    /// The disengage button was pressed, or a level engage input fell.
+    pub disengage: bool,
+}
+
 fn read_bool(b: &Binding, db: &Database, data: &[u8]) -> Option<bool> {
     b.read(db, data).ok().flatten().map(|v| v >= 0.5)
 }
@@ -204,6 +216,9 @@ impl RxStore {
             nav_us: input_timeout(&db, map.nav_command.message, cfg.nav_ms, cfg.stale_periods),
             overrides_us: overrides
                 .map(|b| input_timeout(&db, b.message, cfg.overrides_ms, cfg.stale_periods)),
+            controls_us: [map.engage.engage.map(|(b, _)| b), map.engage.disengage].map(|b| {
+                b.map(|b| input_timeout(&db, b.message, cfg.overrides_ms, cfg.stale_periods))
+            }),
             camera_us: u64::from(cfg.camera_ms) * 1000,
             deadline_us: u64::from(cfg.deadline_ms) * 1000,
         };
@@ -214,7 +229,13 @@ impl RxStore {
             (map.nav_command, timeouts.nav_us),
         ]
         .into_iter()
-        .chain(overrides.into_iter().zip(timeouts.overrides_us));
+        .chain(overrides.into_iter().zip(timeouts.overrides_us))
+        .chain(
+            [map.engage.engage.map(|(b, _)| b), map.engage.disengage]
+                .into_iter()
+                .zip(timeouts.controls_us)
+                .filter_map(|(b, us)| Some((b?, us?))),
+        );
         let carried = |mi: usize| {
             inputs
                 .clone()
@@ -228,13 +249,14 @@ impl RxStore {
             .into_iter()
             .map(|mi| {
                 let m = &db.messages()[mi];
+                let protection = *map.protection(mi);
                 RxCheck {
                     message: mi,
                     id: m.id,
                     extended: m.extended,
                     dlc: m.dlc,
-                    checksum: m.checksum.is_some(),
-                    counter: m.counter.map(|c| CounterCheck::new(m.signals[c].size, 1)),
+                    protection,
+                    counter: e2e::counter_check(m, &protection),
                     timeout_us: carried(mi),
                     last_us: None,
                     accepted: 0,
@@ -248,6 +270,7 @@ impl RxStore {
             table,
             timeouts,
             inputs: VehicleInputs::default(),
+            requests: Requests::default(),
             rejects: RejectCounts::default(),
             accepted: 0,
         }
@@ -276,6 +299,12 @@ impl RxStore {
     /// The newest accepted inputs with their receive times.
     pub fn inputs(&self) -> &VehicleInputs {
         &self.inputs
+    }
+
+    /// The engage and disengage requests seen since the last call (each
+    /// edge once).
+    pub fn take_requests(&mut self) -> Requests {
+        core::mem::take(&mut self.requests)
     }
 
     /// Check one received frame against its row (ID, DLC, checksum, counter,
@@ -326,14 +355,17 @@ impl RxStore {
             .ok_or(Reject::UnknownId)?;
         let r = &mut self.table[row];
         let data = frame.payload();
-        if data.len() != usize::from(r.dlc) {
+        let m = &self.db.messages()[r.message];
+        // A classic frame of an FD message (or the reverse) is as wrong as
+        // one of another length.
+        if data.len() != usize::from(r.dlc) || frame.fd != m.fd {
             return Err(Reject::WrongDlc);
         }
-        let m = &self.db.messages()[r.message];
-        if r.checksum && e2e::checksum_ok(m, data) != Some(true) {
+        let p = &r.protection;
+        if p.checksum.is_some() && e2e::checksum_ok(m, p, data) != Some(true) {
             return Err(Reject::BadChecksum);
         }
-        if let (Some(value), Some(check)) = (e2e::counter(m, data), r.counter.as_mut()) {
+        if let (Some(value), Some(check)) = (e2e::counter(m, p, data), r.counter.as_mut()) {
             if r.last_us
                 .is_some_and(|last| at_us.saturating_sub(last) > r.timeout_us)
             {
@@ -376,6 +408,35 @@ impl RxStore {
             {
                 *slot = Some(Stamped { value, at_us });
             }
+        }
+        // The engage inputs ask on their edges (never on the first value
+        // read: a cruise control already on at start does not engage).
+        let controls = [
+            map.engage.engage.map(|(b, m)| (b, Some(m))),
+            map.engage.disengage.map(|b| (b, None)),
+        ];
+        for (slot, control) in self.inputs.controls.iter_mut().zip(controls) {
+            let Some((b, mode)) = control else {
+                continue;
+            };
+            if b.message != mi {
+                continue;
+            }
+            let Some(value) = read_bool(&b, db, data) else {
+                continue;
+            };
+            let was = slot.map(|s| s.value);
+            let rose = was == Some(false) && value;
+            let fell = was == Some(true) && !value;
+            match mode {
+                Some(EngageMode::Button) => self.requests.engage |= rose,
+                Some(EngageMode::Level) => {
+                    self.requests.engage |= rose;
+                    self.requests.disengage |= fell;
+                }
+                None => self.requests.disengage |= rose,
+            }
+            *slot = Some(Stamped { value, at_us });
         }
     }
 }
@@ -425,13 +486,14 @@ impl Default for TxEncoder {
 /// (the frame is not sent, rather than sent with that signal at 0).
 fn encode(
     db: &Database,
+    protection: &Protection,
     bindings: &[Binding],
     values: &[f64],
     counter: u8,
 ) -> Option<(CanFrame, bool)> {
     let mi = bindings.first()?.message;
     let m = &db.messages()[mi];
-    let mut data = [0u8; 8];
+    let mut data = [0u8; MAX_PAYLOAD];
     let payload = &mut data[..usize::from(m.dlc)];
     let mut clamped = false;
     for (b, &v) in bindings.iter().zip(values) {
@@ -439,8 +501,8 @@ fn encode(
         // (a tick latency beyond its signal) clamps in practice.
         clamped |= b.write(db, payload, v).ok()? != Clamp::None;
     }
-    e2e::protect(m, payload, counter);
-    CanFrame::new(m.id, m.extended, payload).map(|f| (f, clamped))
+    e2e::protect(m, protection, payload, counter);
+    CanFrame::for_message(m, payload).map(|f| (f, clamped))
 }
 
 impl TxEncoder {
@@ -471,8 +533,9 @@ impl TxEncoder {
             b(s[1]),
             b(s[2]),
         ];
-        let f = encode(db, &map.drive, &values, self.drive_counter);
-        self.drive_counter = self.drive_counter.wrapping_add(1);
+        let p = map.protection(map.drive_message());
+        let f = encode(db, p, &map.drive, &values, self.drive_counter);
+        self.drive_counter = self.drive_counter.wrapping_add(p.counter_step);
         self.count(f)
     }
 
@@ -484,8 +547,9 @@ impl TxEncoder {
             f64::from(st.tick_latency_ms),
             f64::from(st.deadline_misses),
         ];
-        let f = encode(db, &map.status, &values, self.status_counter);
-        self.status_counter = self.status_counter.wrapping_add(1);
+        let p = map.protection(map.status_message());
+        let f = encode(db, p, &map.status, &values, self.status_counter);
+        self.status_counter = self.status_counter.wrapping_add(p.counter_step);
         self.count(f)
     }
 
@@ -555,6 +619,117 @@ mod tests {
     }
 
     #[test]
+    fn the_engage_inputs_ask_on_their_edges_never_on_the_first_value() {
+        let mut rx = store();
+        let vehicle = VehicleSender::new(rx.database().clone(), rx.mapping().clone());
+        let m = rx.mapping().overrides()[0].message;
+        let send = |rx: &mut RxStore, counter: u8, engage: bool, disengage: bool| {
+            let s = VehicleSignals {
+                engage,
+                disengage,
+                ..VehicleSignals::default()
+            };
+            let f = vehicle.encode(m, &s, counter, false).unwrap();
+            rx.handle(&f, u64::from(counter) * 20_000).unwrap();
+            rx.take_requests()
+        };
+        let none = Requests::default();
+        let engage = Requests {
+            engage: true,
+            disengage: false,
+        };
+        let cancel = Requests {
+            engage: false,
+            disengage: true,
+        };
+        // Held from the first frame: no request (a button stuck at start).
+        assert_eq!(send(&mut rx, 0, true, false), none);
+        assert_eq!(send(&mut rx, 1, false, false), none);
+        assert_eq!(send(&mut rx, 2, true, false), engage);
+        assert_eq!(send(&mut rx, 3, true, false), none); // held: once
+        assert_eq!(send(&mut rx, 4, false, true), cancel);
+        assert_eq!(send(&mut rx, 5, false, true), none);
+        assert_eq!(send(&mut rx, 6, false, false), none);
+        // The message carries the overrides too: its timeout is theirs.
+        let t = rx.timeouts();
+        assert_eq!(t.controls_us, [Some(t.overrides_us[0]); 2]);
+        // A "level" input (cruise control): rising engages, falling disengages.
+        let db = Database::parse(statedrive_can::STATEDRIVE_DBC).unwrap();
+        let text =
+            statedrive_can::STATEDRIVE_MAPPING.replace("mode = \"button\"", "mode = \"level\"");
+        let map = VehicleMapping::parse(&text, &db).unwrap();
+        let mut rx = RxStore::new(db, map, &Timeouts::default());
+        assert_eq!(send(&mut rx, 0, false, false), none);
+        assert_eq!(send(&mut rx, 1, true, false), engage);
+        assert_eq!(send(&mut rx, 2, true, false), none);
+        assert_eq!(send(&mut rx, 3, false, false), cancel);
+    }
+
+    /// The shipped real-vehicle interfaces: (DBC, mapping).
+    const VEHICLES: [(&str, &str); 2] = [
+        (
+            include_str!("../../../can-dbc/vehicles/toyota_nodsu_pt.dbc"),
+            include_str!("../../../can-dbc/mappings/toyota_nodsu.toml"),
+        ),
+        (
+            include_str!("../../../can-dbc/vehicles/vw_mqb.dbc"),
+            include_str!("../../../can-dbc/mappings/vw_mqb.toml"),
+        ),
+    ];
+
+    #[test]
+    fn the_shipped_vehicles_frames_pass_the_rx_checks_and_engage_on_their_edges() {
+        for (dbc, mapping) in VEHICLES {
+            let db = Database::parse(dbc).unwrap();
+            let map = VehicleMapping::parse(mapping, &db).unwrap();
+            assert_eq!(check_interface(&db, &map, &Timeouts::default()), Ok(()));
+            let vehicle = VehicleSender::new(db.clone(), map.clone());
+            let mut rx = RxStore::new(db.clone(), map.clone(), &Timeouts::default());
+            let rows: Vec<usize> = rx.table().iter().map(|r| r.message).collect();
+            let mut asked = Requests::default();
+            for step in 0..40u8 {
+                // Speed 12.5 m/s; the engage input on from frame 10 (a level
+                // rises, a button is pressed) and off from frame 20; the
+                // cancel button pressed from frame 30.
+                let signals = VehicleSignals {
+                    speed: 12.5,
+                    engage: (10..20).contains(&step),
+                    disengage: step >= 30,
+                    ..VehicleSignals::default()
+                };
+                for &mi in &rows {
+                    let f = vehicle.encode(mi, &signals, step, false).unwrap();
+                    let at = u64::from(step) * 10_000;
+                    assert_eq!(
+                        rx.handle(&f, at),
+                        Ok(()),
+                        "{} frame {step}",
+                        db.messages()[mi].name
+                    );
+                    let r = rx.take_requests();
+                    asked.engage |= r.engage;
+                    asked.disengage |= r.disengage;
+                    if step == 10 && r.engage {
+                        assert!(!r.disengage);
+                    }
+                }
+                // A corrupted checksum is refused under each message's scheme.
+                for &mi in &rows {
+                    if map.protection(mi).checksum.is_some() {
+                        let bad = vehicle.encode(mi, &signals, step, true).unwrap();
+                        let at = u64::from(step) * 10_000 + 1;
+                        assert_eq!(rx.handle(&bad, at), Err(Reject::BadChecksum));
+                    }
+                }
+            }
+            assert!(asked.engage && asked.disengage, "{asked:?}");
+            let v = rx.inputs().speed.unwrap().value;
+            assert!((v - 12.5).abs() < 0.01, "{v}");
+            assert!(!rx.inputs().driver_override());
+        }
+    }
+
+    #[test]
     fn an_implausible_speed_is_rejected_not_read() {
         let mut rx = store();
         let vehicle = VehicleSender::new(rx.database().clone(), rx.mapping().clone());
@@ -578,7 +753,15 @@ mod tests {
         let rows: Vec<(u32, u8, bool, bool, u64)> = rx
             .table()
             .iter()
-            .map(|r| (r.id, r.dlc, r.checksum, r.counter.is_some(), r.timeout_us))
+            .map(|r| {
+                (
+                    r.id,
+                    r.dlc,
+                    r.protection.checksum.is_some(),
+                    r.counter.is_some(),
+                    r.timeout_us,
+                )
+            })
             .collect();
         // 10 cycle times each: 10 ms, 20 ms, 100 ms.
         assert_eq!(

@@ -67,6 +67,10 @@ pub enum FaultKind {
     Silence,
     /// The driver presses the brake pedal.
     DriverOverride,
+    /// The driver holds the engage button (when the mapping binds one).
+    EngagePress,
+    /// The driver holds the cancel button (when the mapping binds one).
+    CancelPress,
     /// Extra frames with bad checksums, `per_ms` of them every millisecond.
     Flood {
         /// Frames per millisecond.
@@ -111,6 +115,10 @@ pub struct RuntimeView {
     /// Whether the last drive command before `watch_from_us` was engaged:
     /// a scenario that watches a change must start it engaged.
     pub engaged_before_watch: Option<bool>,
+    /// The first engaged drive command, µs.
+    pub first_engaged_us: Option<u64>,
+    /// The first disengaged drive command after `first_engaged_us`, µs.
+    pub first_disengaged_after_engaged_us: Option<u64>,
 }
 
 /// The simulated vehicle.
@@ -200,6 +208,8 @@ impl VehicleSim {
             accel_pedal: false,
             steer_override: false,
             nav: self.nav.clamp(2, 5),
+            engage: self.active(now, |k| matches!(k, FaultKind::EngagePress)),
+            disengage: self.active(now, |k| matches!(k, FaultKind::CancelPress)),
         };
         let silent = self.active(now, |k| matches!(k, FaultKind::Silence));
         let map = self.sender.mapping();
@@ -268,6 +278,15 @@ impl VehicleSim {
         ];
         self.view.drive_frames += 1;
         self.view.drive_times_us.push(now);
+        if d[3] >= 0.5 && self.view.first_engaged_us.is_none() {
+            self.view.first_engaged_us = Some(now);
+        }
+        if d[3] < 0.5
+            && self.view.first_engaged_us.is_some()
+            && self.view.first_disengaged_after_engaged_us.is_none()
+        {
+            self.view.first_disengaged_after_engaged_us = Some(now);
+        }
         if d[3] < 0.5 && d[1] > 0.0 {
             self.view.throttle_while_disengaged += 1;
         }

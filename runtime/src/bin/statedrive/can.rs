@@ -22,8 +22,10 @@ use serde_json::{Map, Value, json};
 use statedrive::files;
 use statedrive_can::candump::{self, FrameKind, LogFrame};
 use statedrive_can::database::{Database, MAX_DBC_BYTES};
-use statedrive_can::e2e::{self, CounterCheck, CounterStep};
+use statedrive_can::e2e::{self, CounterCheck, CounterStep, Protection, Scheme};
+use statedrive_can::frame::CanFrame;
 use statedrive_can::layout::{Clamp, MessageLayout};
+use statedrive_can::mapping::{MAX_MAPPING_BYTES, parse_e2e};
 
 /// The longest candump line read, bytes: a classic-CAN line is under 80
 /// (a 20-digit timestamp, an interface name of at most 15, 8 ID digits, 16
@@ -34,14 +36,35 @@ pub const MAX_LINE_BYTES: usize = 512;
 /// message's 8 are checked against its DLC).
 pub const MAX_DATA_BYTES: usize = 64;
 
+/// How checksums are checked and written: a scheme for every message, or a
+/// file with an `[e2e]` table as in a mapping (per-message schemes, signals,
+/// VW magic values).
+#[derive(clap::Args, Clone, Debug)]
+pub struct E2eArg {
+    /// End-to-end scheme for every message (autosar_p1, toyota, honda,
+    /// vw_mqb, xor, hyundai_crc8, hyundai_nibble, hyundai_canfd, subaru,
+    /// tesla, chrysler, none), or a TOML file with an `[e2e]` table.
+    #[arg(long, default_value = "autosar_p1")]
+    e2e: String,
+}
+
 /// `statedrive can` subcommands.
 #[derive(Subcommand)]
 pub enum CanCmd {
+    /// Load a DBC and report it as JSON: the messages it loads (ID, length,
+    /// CAN FD, signals) and those it leaves out, with the reason.
+    Check {
+        /// The DBC file.
+        #[arg(long)]
+        dbc: PathBuf,
+    },
     /// Decode one frame: JSON of physical values.
     Decode {
         /// The DBC file.
         #[arg(long)]
         dbc: PathBuf,
+        #[command(flatten)]
+        e2e: E2eArg,
         /// CAN ID, hex (0x1F0) or decimal; IDs above 0x7FF are extended.
         #[arg(long)]
         id: String,
@@ -54,26 +77,62 @@ pub enum CanCmd {
         /// The DBC file.
         #[arg(long)]
         dbc: PathBuf,
+        #[command(flatten)]
+        e2e: E2eArg,
         /// Message name.
         #[arg(long)]
         message: String,
         /// SIGNAL=VALUE (physical units); unset signals are 0 raw.
         #[arg(long = "set", value_name = "SIGNAL=VALUE")]
         set: Vec<String>,
+        /// Print the frame as a candump log line (`ID##F…` for a CAN FD
+        /// message) instead of the payload's hex.
+        #[arg(long)]
+        candump: bool,
     },
     /// Decode a candump log: one JSON line per frame.
     Log {
         /// The DBC file.
         #[arg(long)]
         dbc: PathBuf,
+        #[command(flatten)]
+        e2e: E2eArg,
         /// The candump -l log.
         log: PathBuf,
     },
 }
 
 fn load_dbc(path: &Path) -> Result<Database> {
-    let text = files::read_to_string(path, MAX_DBC_BYTES as u64)?;
-    Database::parse(&text).with_context(|| format!("{}", path.display()))
+    let bytes = files::read(path, MAX_DBC_BYTES as u64)?;
+    let db = Database::parse_bytes(&bytes).with_context(|| format!("{}", path.display()))?;
+    crate::vehicle::warn_skipped(&path.display().to_string(), &db);
+    Ok(db)
+}
+
+/// Every message's protection under `--e2e`.
+fn load_e2e(db: &Database, arg: &E2eArg) -> Result<Vec<Protection>> {
+    if let Some(scheme) = Scheme::parse(&arg.e2e) {
+        return Ok(db
+            .messages()
+            .iter()
+            .map(|m| {
+                Protection::new(m, scheme).unwrap_or(Protection {
+                    counter: m.counter,
+                    ..Protection::NONE
+                })
+            })
+            .collect());
+    }
+    let path = Path::new(&arg.e2e);
+    if !path.exists() {
+        bail!(
+            "--e2e {:?}: neither a scheme ({}) nor a file",
+            arg.e2e,
+            Scheme::names()
+        );
+    }
+    let text = files::read_to_string(path, MAX_MAPPING_BYTES as u64)?;
+    parse_e2e(&text, db).with_context(|| format!("--e2e {}", path.display()))
 }
 
 /// The first character of `text` (1-based position) that `ok` refuses.
@@ -134,12 +193,47 @@ fn parse_hex(text: &str) -> Result<Vec<u8>> {
     hex::decode(&digits).with_context(|| format!("--data {text:?}: not hex"))
 }
 
-fn lookup(db: &Database, id: u32, extended: bool) -> Option<&MessageLayout> {
-    db.by_id(id, extended).map(|(_, m)| m)
+fn lookup(db: &Database, id: u32, extended: bool) -> Option<(usize, &MessageLayout)> {
+    db.by_id(id, extended)
+}
+
+/// The `can check` report: what loaded and what was left out.
+fn check_json(db: &Database) -> Value {
+    let messages: Vec<Value> = db
+        .messages()
+        .iter()
+        .map(|m| {
+            json!({
+                "message": m.name,
+                "id": format!("{:#x}", m.id),
+                "extended": m.extended,
+                "length": m.dlc,
+                "fd": m.fd,
+                "brs": m.brs,
+                "signals": m.signals.len(),
+                "counter": m.counter.map(|i| m.signals[i].name.clone()),
+                "checksum": m.checksum.map(|i| m.signals[i].name.clone()),
+            })
+        })
+        .collect();
+    let skipped: Vec<Value> = db
+        .skipped()
+        .iter()
+        .map(|s| {
+            json!({
+                "message": s.message,
+                "id": format!("{:#x}", s.id),
+                "signal": s.signal,
+                "reason": s.reason.name(),
+                "problem": s.to_string(),
+            })
+        })
+        .collect();
+    json!({"messages": messages, "skipped": skipped})
 }
 
 /// Signals and labels of one frame as JSON, and whether its checksum holds.
-fn decode_json(m: &MessageLayout, data: &[u8]) -> Result<Value> {
+fn decode_json(m: &MessageLayout, p: &Protection, data: &[u8]) -> Result<Value> {
     let mut values = vec![None; m.signals.len()];
     m.decode(data, &mut values)
         .map_err(|e| anyhow::anyhow!("message {} ({:#x}): {e}", m.name, m.id))?;
@@ -153,7 +247,7 @@ fn decode_json(m: &MessageLayout, data: &[u8]) -> Result<Value> {
             }
         }
     }
-    let checksum_ok = e2e::checksum_ok(m, data);
+    let checksum_ok = e2e::checksum_ok(m, p, data);
     Ok(json!({
         "message": m.name,
         "id": format!("{:#x}", m.id),
@@ -166,20 +260,45 @@ fn decode_json(m: &MessageLayout, data: &[u8]) -> Result<Value> {
 
 pub fn run(cmd: CanCmd) -> Result<()> {
     match cmd {
-        CanCmd::Decode { dbc, id, data } => {
+        CanCmd::Check { dbc } => {
             let db = load_dbc(&dbc)?;
-            let (id, extended) = parse_id(&id)?;
-            let data = parse_hex(&data)?;
-            let m = lookup(&db, id, extended)
-                .with_context(|| format!("{}: no message with ID {id:#x}", dbc.display()))?;
-            println!("{}", decode_json(m, &data)?);
+            println!("{}", check_json(&db));
             Ok(())
         }
-        CanCmd::Encode { dbc, message, set } => {
+        CanCmd::Decode { dbc, e2e, id, data } => {
             let db = load_dbc(&dbc)?;
-            let (_, m) = db
-                .by_name(&message)
-                .with_context(|| format!("{}: no message named {message:?}", dbc.display()))?;
+            let prot = load_e2e(&db, &e2e)?;
+            let (id, extended) = parse_id(&id)?;
+            let data = parse_hex(&data)?;
+            let (mi, m) = lookup(&db, id, extended).with_context(|| {
+                match db
+                    .skipped()
+                    .iter()
+                    .find(|s| s.id == id && s.extended == extended)
+                {
+                    Some(s) => format!("{}: {s}: left out", dbc.display()),
+                    None => format!("{}: no message with ID {id:#x}", dbc.display()),
+                }
+            })?;
+            println!("{}", decode_json(m, &prot[mi], &data)?);
+            Ok(())
+        }
+        CanCmd::Encode {
+            dbc,
+            e2e,
+            message,
+            set,
+            candump,
+        } => {
+            let db = load_dbc(&dbc)?;
+            let prot = load_e2e(&db, &e2e)?;
+            let (mi, m) =
+                db.by_name(&message)
+                    .with_context(|| match db.skipped_named(&message) {
+                        Some(s) => format!("{}: {s}: left out", dbc.display()),
+                        None => format!("{}: no message named {message:?}", dbc.display()),
+                    })?;
+            let p = &prot[mi];
             let mut data = vec![0u8; usize::from(m.dlc)];
             let mut counter = 0u8;
             let mut clamped = Map::new();
@@ -200,22 +319,29 @@ pub fn run(cmd: CanCmd) -> Result<()> {
                 if clamp != Clamp::None {
                     clamped.insert(name.to_string(), json!(format!("{clamp:?}").to_lowercase()));
                 }
-                if Some(i) == m.counter {
+                if Some(i) == p.counter {
                     counter = m.signals[i].raw(&data) as u8;
                 }
             }
-            e2e::protect(m, &mut data, counter);
-            let hex: String = data.iter().map(|b| format!("{b:02X}")).collect();
-            if clamped.is_empty() {
-                println!("{hex}");
+            e2e::protect(m, p, &mut data, counter);
+            if candump {
+                let frame = CanFrame::for_message(m, &data)
+                    .with_context(|| format!("message {}: not a frame", m.name))?;
+                let mut line = String::new();
+                candump::write_frame(&mut line, &frame, 0, "can0")?;
+                println!("{line}");
             } else {
+                let hex: String = data.iter().map(|b| format!("{b:02X}")).collect();
                 println!("{hex}");
+            }
+            if !clamped.is_empty() {
                 eprintln!("clamped to the signal's range: {}", Value::Object(clamped));
             }
             Ok(())
         }
-        CanCmd::Log { dbc, log } => {
+        CanCmd::Log { dbc, e2e, log } => {
             let db = load_dbc(&dbc)?;
+            let prot = load_e2e(&db, &e2e)?;
             // Opened as every file (regular, non-blocking), then read line
             // by line: a log may be large, a line never is.
             let (file, _) = files::open(&log, u64::MAX)?;
@@ -257,7 +383,7 @@ pub fn run(cmd: CanCmd) -> Result<()> {
                 if frame.kind != FrameKind::Data {
                     not_data += 1;
                 }
-                println!("{}", log_json(&db, &mut counters, n, &frame));
+                println!("{}", log_json(&db, &prot, &mut counters, n, &frame));
             }
             if not_data > 0 {
                 eprintln!(
@@ -275,6 +401,7 @@ pub fn run(cmd: CanCmd) -> Result<()> {
 
 fn log_json(
     db: &Database,
+    prot: &[Protection],
     counters: &mut HashMap<(u32, bool), CounterCheck>,
     line: usize,
     frame: &LogFrame<'_>,
@@ -303,16 +430,32 @@ fn log_json(
             );
         }
     }
-    let Some(m) = lookup(db, frame.id, frame.extended) else {
+    let Some((mi, m)) = lookup(db, frame.id, frame.extended) else {
         return merge(head, json!({"error": "unknown_id"}));
     };
-    match decode_json(m, frame.payload()) {
+    let p = &prot[mi];
+    if frame.fd != m.fd {
+        let (was, is) = if m.fd {
+            ("classic", "CAN FD")
+        } else {
+            ("CAN FD", "classic")
+        };
+        return merge(
+            head,
+            json!({"message": m.name, "error": "wrong_format", "frame": was, "expected": is}),
+        );
+    }
+    match decode_json(m, p, frame.payload()) {
         Ok(mut v) => {
-            if let (Some(i), Some(c)) = (m.counter, e2e::counter(m, frame.payload())) {
-                let bits = m.signals[i].size;
-                let check = counters
-                    .entry((m.id, m.extended))
-                    .or_insert_with(|| CounterCheck::new(bits, 1));
+            if frame.fd {
+                v["fd"] = json!(true);
+                v["flags"] = json!(frame.flags);
+            }
+            if let (Some(check), Some(c)) = (
+                e2e::counter_check(m, p),
+                e2e::counter(m, p, frame.payload()),
+            ) {
+                let check = counters.entry((m.id, m.extended)).or_insert(check);
                 v["counter"] = match check.check(c) {
                     CounterStep::Accepted { lost: 0 } => json!("ok"),
                     CounterStep::Accepted { lost } => json!(format!("lost {lost}")),

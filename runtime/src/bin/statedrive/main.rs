@@ -119,7 +119,7 @@ enum Cmd {
     /// A vehicle simulator on a CAN bus, for hardware-in-the-loop tests
     /// (built with the `sim` feature).
     #[cfg(feature = "sim")]
-    Sim(sim::SimArgs),
+    Sim(Box<sim::SimArgs>),
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
     Can(can::CanCmd),
@@ -197,7 +197,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Replay(args) => replay::run(args),
         Cmd::Run(args) => run::run(args),
         #[cfg(feature = "sim")]
-        Cmd::Sim(args) => sim::run(args),
+        Cmd::Sim(args) => sim::run(*args),
         #[cfg(feature = "world")]
         Cmd::World(cmd) => world::run(cmd),
     }

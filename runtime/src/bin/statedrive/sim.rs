@@ -68,6 +68,12 @@ pub struct SimArgs {
     /// Press the brake pedal: FROM-TO.
     #[arg(long = "override", value_name = "FROM-TO")]
     pub driver_override: Vec<String>,
+    /// Hold the engage button (the mapping's `rx.engage`): FROM-TO.
+    #[arg(long = "press-engage", value_name = "FROM-TO")]
+    pub press_engage: Vec<String>,
+    /// Hold the cancel button (the mapping's `rx.disengage`): FROM-TO.
+    #[arg(long = "press-cancel", value_name = "FROM-TO")]
+    pub press_cancel: Vec<String>,
     /// Flood bad-checksum frames: N:FROM-TO (N per ms).
     #[arg(long = "flood", value_name = "N:FROM-TO")]
     pub flood: Vec<String>,
@@ -245,6 +251,8 @@ pub fn run(a: SimArgs) -> Result<()> {
     for (flag, list, kind) in [
         ("--silence", &a.silence, FaultKind::Silence),
         ("--override", &a.driver_override, FaultKind::DriverOverride),
+        ("--press-engage", &a.press_engage, FaultKind::EngagePress),
+        ("--press-cancel", &a.press_cancel, FaultKind::CancelPress),
     ] {
         for t in list {
             let (from_us, to_us) = span(t, flag)?;
@@ -290,6 +298,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         .iter()
         .map(|&m| (db.messages()[m].id, db.messages()[m].extended))
         .collect();
+    crate::vehicle::refuse_fd_on_socketcan(&db, &map, &a.can)?;
     let mut rx = SocketCanBus::open(&a.can, &rx_ids, Duration::from_millis(5))?;
     let mut tx = SocketCanBus::open(&a.can, &[], Duration::from_millis(5))?;
 
@@ -429,6 +438,8 @@ pub fn run(a: SimArgs) -> Result<()> {
         "first_brake_after_s": sim.view.first_brake_after_us.map(|t| t as f64 / 1e6),
         "first_steer_change_after_s": sim.view.first_steer_change_after_us.map(|t| t as f64 / 1e6),
         "heartbeat_lost_at_s": heartbeat_lost_at.map(|t| t as f64 / 1e6),
+        "first_engaged_s": sim.view.first_engaged_us.map(|t| t as f64 / 1e6),
+        "first_disengaged_after_engaged_s": sim.view.first_disengaged_after_engaged_us.map(|t| t as f64 / 1e6),
         "last_status_s": sim.view.last_status_us.map(|t| t as f64 / 1e6),
         "final_speed": sim.speed,
         "tx_errors": tx_errors,

@@ -40,15 +40,15 @@ fn load_interface(
     dbc: Option<&Path>,
     mapping: Option<&Path>,
 ) -> Result<(Database, VehicleMapping)> {
-    let dbc_text = match dbc {
-        Some(p) => files::read_to_string(p, MAX_DBC_BYTES as u64)?,
-        None => statedrive_can::STATEDRIVE_DBC.to_string(),
-    };
-    let db = Database::parse(&dbc_text).with_context(|| {
-        dbc.map_or("embedded statedrive.dbc".into(), |p| {
-            p.display().to_string()
-        })
-    })?;
+    let name = dbc.map_or("embedded statedrive.dbc".into(), |p| {
+        p.display().to_string()
+    });
+    let db = match dbc {
+        Some(p) => Database::parse_bytes(&files::read(p, MAX_DBC_BYTES as u64)?),
+        None => Database::parse(statedrive_can::STATEDRIVE_DBC),
+    }
+    .with_context(|| name.clone())?;
+    warn_skipped(&name, &db);
     let map_text = match mapping {
         Some(p) => files::read_to_string(p, MAX_MAPPING_BYTES as u64)?,
         None => statedrive_can::STATEDRIVE_MAPPING.to_string(),
@@ -59,6 +59,38 @@ fn load_interface(
         })
     })?;
     Ok((db, map))
+}
+
+/// Refuse, before opening `iface`, an interface whose messages include CAN
+/// FD ones: the SocketCAN backend sends and receives classic frames only
+/// (the codec, candump logs and the file backend carry FD).
+pub fn refuse_fd_on_socketcan(db: &Database, map: &VehicleMapping, iface: &str) -> Result<()> {
+    let used = map
+        .rx_messages()
+        .into_iter()
+        .chain([map.drive_message(), map.status_message()]);
+    for mi in used {
+        let m = &db.messages()[mi];
+        if m.fd {
+            anyhow::bail!(
+                "--can {iface}: message {} ({:#x}, {} bytes) is CAN FD, and the SocketCAN backend \
+                 sends and receives classic CAN frames only (CAN FD goes through candump logs and \
+                 the file backend)",
+                m.name,
+                m.id,
+                m.dlc
+            );
+        }
+    }
+    Ok(())
+}
+
+/// One warning per message the DBC holds but the codec left out (a mapping
+/// that binds one is refused, naming it).
+pub fn warn_skipped(name: &str, db: &Database) {
+    for s in db.skipped() {
+        log::warn!("{name}: {s} ({}): left out", s.reason.name());
+    }
 }
 
 fn load_config(path: Option<&Path>) -> Result<VehicleConfig> {
