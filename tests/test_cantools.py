@@ -49,22 +49,48 @@ def close(a: float, b: float, tol: float) -> bool:
     return b is not None and abs(a - b) <= tol
 
 
+def random_pages(rng: random.Random, msg) -> tuple[dict[str, int], set[str]]:
+    """A random page of each multiplexor (one of the values its signals are
+    selected by; cascaded and independent multiplexors too), and the names of
+    the signals present on them (every multiplexor up the chain selects)."""
+    pages: dict[str, set[int]] = {}
+    for s in msg.signals:
+        if s.multiplexer_signal:
+            pages.setdefault(s.multiplexer_signal, set()).update(s.multiplexer_ids or [])
+    chosen = {s.name: rng.choice(sorted(pages.get(s.name) or {0})) for s in msg.signals if s.is_multiplexer}
+    by_name = {s.name: s for s in msg.signals}
+
+    def present(s) -> bool:
+        for _ in range(len(msg.signals) + 1):
+            if s.multiplexer_signal is None:
+                return True
+            if chosen.get(s.multiplexer_signal) not in (s.multiplexer_ids or []):
+                return False
+            s = by_name[s.multiplexer_signal]
+        return False
+
+    return chosen, {s.name for s in msg.signals if present(s)}
+
+
 def random_payload(rng: random.Random, msg) -> bytes:
-    """Random bytes; for a multiplexed message, random raw values on a random page."""
+    """Random bytes; for a multiplexed message, random raw values on a random
+    page of each multiplexor (cascaded and independent ones too: each
+    multiplexor takes one of the values its signals are selected by)."""
     if not msg.is_multiplexed():
         return bytes(rng.getrandbits(8) for _ in range(msg.length))
-    page = rng.choice(sorted({p for s in msg.signals for p in (s.multiplexer_ids or [])}))
+    chosen, present = random_pages(rng, msg)
     raw = {}
     for s in msg.signals:
+        if s.name not in present:
+            continue
         if s.is_multiplexer:
-            raw[s.name] = page
-        elif s.multiplexer_ids is None or page in s.multiplexer_ids:
-            if s.is_float:
-                raw[s.name] = rng.uniform(-1e6, 1e6)
-            elif s.is_signed:
-                raw[s.name] = rng.randint(-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1)
-            else:
-                raw[s.name] = rng.randint(0, (1 << s.length) - 1)
+            raw[s.name] = chosen[s.name]
+        elif s.is_float:
+            raw[s.name] = rng.uniform(-1e6, 1e6)
+        elif s.is_signed:
+            raw[s.name] = rng.randint(-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1)
+        else:
+            raw[s.name] = rng.randint(0, (1 << s.length) - 1)
     return msg.encode(raw, scaling=False, strict=False)
 
 
@@ -122,16 +148,17 @@ def test_encode_agrees_with_cantools(dbc: Path):
     checked = 0
     for msg in db.messages:
         pages = sorted({p for s in msg.signals for p in (s.multiplexer_ids or [])}) or [None]
-        for page in pages:
+        for _ in pages:
             for _ in range(10):
+                chosen, present = random_pages(rng, msg)
                 values = {}
                 for sig in msg.signals:
                     name = sig.name.lower()
-                    if name.endswith(("counter", "checksum", "crc")):
+                    if name.endswith(("counter", "checksum", "crc")) or sig.name not in present:
                         continue
                     if sig.is_multiplexer:
-                        values[sig.name] = float(page)
-                    elif sig.multiplexer_ids is None or page in sig.multiplexer_ids:
+                        values[sig.name] = float(chosen[sig.name])
+                    else:
                         values[sig.name] = grid_value(rng, sig)
                 args = ["can", "encode", "--dbc", str(dbc), "--message", msg.name]
                 for k, v in values.items():

@@ -4,8 +4,10 @@
 //! IDs, lengths (classic CAN up to 8 bytes, CAN FD up to 64, the DBC's
 //! `VFrameFormat` and `CANFD_BRS`), cycle times (`GenMsgCycleTime`, message
 //! value or default), signals with their byte order, sign, float type
-//! (`SIG_VALTYPE_`), range, value table and multiplexing, and the counter and
-//! checksum signals, found by name.
+//! (`SIG_VALTYPE_`), range, value table and multiplexing (simple, and
+//! extended with `SG_MUL_VAL_`: each multiplexed signal's switch and value
+//! ranges, cascaded and independent switches), and the counter and checksum
+//! signals, found by name.
 //!
 //! A real vehicle's DBC holds hundreds of messages, some of which the codec
 //! cannot honour; the runtime uses a handful. So a message the codec cannot
@@ -15,7 +17,9 @@
 //! it is refused naming it ([`crate::mapping`]). The reasons: Vector's
 //! `VECTOR__INDEPENDENT_SIG_MSG` pseudo-message, a standard ID above 11 bits,
 //! an ID or name defined twice (the second is left out), a length no frame
-//! has, an unusable cycle time, extended multiplexing, signals outside their
+//! has, an unusable cycle time, ambiguous or cyclic multiplexing (several
+//! multiplexors and no `SG_MUL_VAL_` to say which one a signal is under, a
+//! switch that is no multiplexor), signals outside their
 //! message, floats of the wrong width, two signals with one name, signals
 //! whose bits overlap (outside multiplexing: signals of different pages may
 //! share bits), a multiplexed signal without a multiplexor, two counters or
@@ -42,7 +46,8 @@ use can_dbc::{
 
 use crate::frame::is_fd_len;
 use crate::layout::{
-    ByteOrder, MAX_DLC, MAX_PAYLOAD, MessageLayout, Multiplex, Role, SignalLayout, ValueKind,
+    ByteOrder, MAX_DLC, MAX_PAYLOAD, MessageLayout, Multiplex, MuxCondition, Role, SignalLayout,
+    ValueKind,
 };
 
 /// Why a DBC cannot be used.
@@ -180,13 +185,156 @@ fn bit_set(s: &SignalLayout, dlc: usize) -> [u64; 8] {
     set
 }
 
-/// Whether two signals can be present in the same frame (plain signals and
-/// the multiplexor always; multiplexed ones on the same page).
-fn coexist(a: Multiplex, b: Multiplex) -> bool {
-    match (a, b) {
-        (Multiplex::Multiplexed(x), Multiplex::Multiplexed(y)) => x == y,
-        _ => true,
+/// The conditions up signal `i`'s chain of switches: (switch, ranges).
+fn chain(signals: &[SignalLayout], i: usize) -> Vec<(usize, &[(u64, u64)])> {
+    let mut out = Vec::new();
+    let mut at = i;
+    while let Some(c) = signals.get(at).and_then(|s| s.mux.as_ref()) {
+        if out.len() > signals.len() {
+            break;
+        }
+        out.push((c.switch, c.ranges.as_slice()));
+        at = c.switch;
     }
+    out
+}
+
+/// Whether two signals can be present in the same frame: unless, for some
+/// switch both depend on, no value satisfies both conditions.
+fn coexist(signals: &[SignalLayout], a: usize, b: usize) -> bool {
+    let (ca, cb) = (chain(signals, a), chain(signals, b));
+    let meet = |x: &[(u64, u64)], y: &[(u64, u64)]| {
+        x.iter()
+            .any(|&(lo, hi)| y.iter().any(|&(lo2, hi2)| lo <= hi2 && lo2 <= hi))
+    };
+    ca.iter().all(|(sw, ra)| {
+        cb.iter()
+            .filter(|(s2, _)| s2 == sw)
+            .all(|(_, rb)| meet(ra, rb))
+    })
+}
+
+/// Give every multiplexed signal its condition: from its `SG_MUL_VAL_` entry
+/// (switch by name, value ranges), else the message's one multiplexor and
+/// its `m<value>`; refuse what is ambiguous, unknown or cyclic.
+fn resolve_multiplexing(
+    dbc: &Dbc,
+    m: &can_dbc::Message,
+    signals: &mut [SignalLayout],
+) -> Result<(), MessageProblem> {
+    let entries: Vec<_> = dbc
+        .extended_multiplex
+        .iter()
+        .filter(|x| x.message_id == m.id)
+        .collect();
+    let mux_err = |signal: &str, problem: String| {
+        (SkipReason::Multiplexing, Some(signal.to_string()), problem)
+    };
+    for x in &entries {
+        if !signals.iter().any(|s| s.name == x.signal_name) {
+            return Err(mux_err(
+                &x.signal_name,
+                "named by SG_MUL_VAL_ but not a signal of the message".into(),
+            ));
+        }
+        if entries
+            .iter()
+            .filter(|y| y.signal_name == x.signal_name)
+            .count()
+            > 1
+        {
+            return Err(mux_err(&x.signal_name, "given twice in SG_MUL_VAL_".into()));
+        }
+    }
+    let roots: Vec<usize> = signals
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.multiplex == Multiplex::Multiplexor)
+        .map(|(i, _)| i)
+        .collect();
+    for i in 0..signals.len() {
+        let name = signals[i].name.clone();
+        let entry = entries.iter().find(|x| x.signal_name == name);
+        let value = match signals[i].multiplex {
+            Multiplex::Multiplexed(v) | Multiplex::MultiplexedMultiplexor(v) => v,
+            _ => {
+                if entry.is_some() {
+                    return Err(mux_err(
+                        &name,
+                        "given a switch by SG_MUL_VAL_ but not multiplexed (m) in its SG_ line"
+                            .into(),
+                    ));
+                }
+                continue;
+            }
+        };
+        let cond = match entry {
+            Some(x) => {
+                let switch = signals
+                    .iter()
+                    .position(|s| s.name == x.multiplexor_signal_name)
+                    .ok_or_else(|| {
+                        mux_err(
+                            &name,
+                            format!(
+                                "its switch {} is not a signal of the message",
+                                x.multiplexor_signal_name
+                            ),
+                        )
+                    })?;
+                if switch == i || !signals[switch].multiplex.is_switch() {
+                    return Err(mux_err(
+                        &name,
+                        format!(
+                            "its switch {} is not a multiplexor (M or mNM)",
+                            x.multiplexor_signal_name
+                        ),
+                    ));
+                }
+                let ranges: Vec<(u64, u64)> = x
+                    .mappings
+                    .iter()
+                    .map(|r| (r.min_value, r.max_value))
+                    .collect();
+                if ranges.is_empty() || ranges.iter().any(|(lo, hi)| lo > hi) {
+                    return Err(mux_err(
+                        &name,
+                        format!("SG_MUL_VAL_ ranges {ranges:?}: none, or one upside down"),
+                    ));
+                }
+                MuxCondition { switch, ranges }
+            }
+            None => match roots.as_slice() {
+                [r] if *r != i => MuxCondition {
+                    switch: *r,
+                    ranges: vec![(value, value)],
+                },
+                [] | [_] => {
+                    return Err(mux_err(
+                        &name,
+                        "multiplexed, but the message has no multiplexor signal".into(),
+                    ));
+                }
+                many => {
+                    let names: Vec<&str> = many.iter().map(|&r| signals[r].name.as_str()).collect();
+                    return Err(mux_err(
+                        &name,
+                        format!(
+                            "the message has several multiplexors ({}) and no SG_MUL_VAL_ says which one this signal is under",
+                            names.join(", ")
+                        ),
+                    ));
+                }
+            },
+        };
+        signals[i].mux = Some(cond);
+    }
+    for (i, s) in signals.iter().enumerate() {
+        if chain(signals, i).len() > signals.len() {
+            return Err(mux_err(&s.name, "its multiplexors form a cycle".into()));
+        }
+    }
+    Ok(())
 }
 
 fn role_of(name: &str) -> Role {
@@ -224,8 +372,9 @@ pub enum SkipReason {
     DuplicateSignal,
     /// Two signals present together share bits.
     Overlap,
-    /// Multiplexing the codec does not support (extended multiplexing,
-    /// two multiplexors, a multiplexed signal without one).
+    /// Multiplexing that cannot be read: a multiplexed signal without a
+    /// multiplexor, several multiplexors and no `SG_MUL_VAL_` to choose, an
+    /// `SG_MUL_VAL_` naming no signal or a switch that is none, a cycle.
     Multiplexing,
     /// Two counter signals, or a counter that is not unsigned ≤ 8 bits.
     Counter,
@@ -495,13 +644,6 @@ fn message_layout(
                 .or(default_cycle)
         }
     };
-    if let Some(x) = dbc.extended_multiplex.iter().find(|x| x.message_id == m.id) {
-        return Err((
-            SkipReason::Multiplexing,
-            Some(x.signal_name.clone()),
-            "extended multiplexing (SG_MUL_VAL_) is not supported".into(),
-        ));
-    }
     let mut signals: Vec<SignalLayout> = Vec::with_capacity(m.signals.len());
     for s in &m.signals {
         let layout = signal_layout(dbc, m, s, dlc)?;
@@ -514,12 +656,13 @@ fn message_layout(
         }
         signals.push(layout);
     }
+    resolve_multiplexing(dbc, m, &mut signals)?;
     let sets: Vec<[u64; 8]> = signals.iter().map(|s| bit_set(s, dlc)).collect();
     for (i, (a, sa)) in signals.iter().zip(&sets).enumerate() {
-        for (b, sb) in signals.iter().zip(&sets).take(i) {
+        for (j, (b, sb)) in signals.iter().zip(&sets).enumerate().take(i) {
             let shared = sa.iter().zip(sb).position(|(x, y)| x & y != 0);
             if let Some(w) = shared
-                && coexist(a.multiplex, b.multiplex)
+                && coexist(&signals, i, j)
             {
                 let bit = w * 64 + (sa[w] & sb[w]).trailing_zeros() as usize;
                 return Err(sig_err(
@@ -549,29 +692,9 @@ fn message_layout(
         };
     let counter = find(Role::Counter, SkipReason::Counter, "counter")?;
     let checksum = find(Role::Checksum, SkipReason::Checksum, "checksum")?;
-    let mut muxes = signals
+    let multiplexor = signals
         .iter()
-        .enumerate()
-        .filter(|(_, s)| s.multiplex == Multiplex::Multiplexor);
-    let multiplexor = muxes.next().map(|(i, _)| i);
-    if let Some((_, second)) = muxes.next() {
-        return Err(sig_err(
-            SkipReason::Multiplexing,
-            second,
-            "a second multiplexor (only simple multiplexing is supported)",
-        ));
-    }
-    if multiplexor.is_none()
-        && let Some(s) = signals
-            .iter()
-            .find(|s| matches!(s.multiplex, Multiplex::Multiplexed(_)))
-    {
-        return Err(sig_err(
-            SkipReason::Multiplexing,
-            s,
-            "multiplexed, but the message has no multiplexor signal",
-        ));
-    }
+        .position(|s| s.multiplex == Multiplex::Multiplexor);
     if let Some(i) = counter {
         let s = &signals[i];
         if s.kind != ValueKind::Unsigned || s.size > 8 {
@@ -658,12 +781,8 @@ fn signal_layout(
         MultiplexIndicator::Plain => Multiplex::Plain,
         MultiplexIndicator::Multiplexor => Multiplex::Multiplexor,
         MultiplexIndicator::MultiplexedSignal(v) => Multiplex::Multiplexed(v),
-        MultiplexIndicator::MultiplexorAndMultiplexedSignal(_) => {
-            return Err((
-                SkipReason::Multiplexing,
-                Some(s.name.clone()),
-                "extended multiplexing (a multiplexed multiplexor) is not supported".into(),
-            ));
+        MultiplexIndicator::MultiplexorAndMultiplexedSignal(v) => {
+            Multiplex::MultiplexedMultiplexor(v)
         }
     };
     if !(s.factor.is_finite() && s.factor != 0.0 && s.offset.is_finite()) {
@@ -704,6 +823,7 @@ fn signal_layout(
         max: numeric(&s.max),
         unit: s.unit.clone(),
         multiplex,
+        mux: None,
         role: role_of(&s.name),
         values,
     };

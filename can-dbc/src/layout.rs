@@ -19,8 +19,12 @@
 //!   double signal: ±`f32::MAX` / ±`f64::MAX`, never an infinity); either is
 //!   reported as [`Clamp::Low`] or [`Clamp::High`]. Nothing ever wraps. NaN
 //!   and infinities are refused ([`CodecError::NonFinite`]), never encoded.
-//! - **Multiplexing**: one multiplexor signal per message; a multiplexed
-//!   signal decodes to `None` unless the multiplexor holds its value.
+//! - **Multiplexing**, simple and extended (`SG_MUL_VAL_`, as cantools reads
+//!   it): a multiplexed signal has a condition, its switch signal and the
+//!   raw values (inclusive ranges) that switch must hold; a switch may itself
+//!   be multiplexed (cascaded multiplexors), and several may be independent.
+//!   A signal is present when every switch up its chain is present and holds
+//!   a value of its condition; otherwise it decodes to `None`.
 
 use core::fmt;
 
@@ -54,15 +58,48 @@ pub enum ValueKind {
     Float64,
 }
 
-/// A signal's place in a multiplexed message.
+/// A signal's place in a multiplexed message, as the DBC's `SG_` line
+/// marks it (`M`, `m3`, `m3M`); which switch and values decide its presence
+/// is its [`MuxCondition`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Multiplex {
     /// Always present.
     Plain,
-    /// The multiplexor (selects which multiplexed signals are present).
+    /// A multiplexor (a switch: selects which multiplexed signals are present).
     Multiplexor,
-    /// Present when the multiplexor's raw value equals this.
+    /// Multiplexed: present when its switch holds this value (or, with
+    /// `SG_MUL_VAL_`, one of its condition's ranges).
     Multiplexed(u64),
+    /// Both (`m3M`): a switch that is itself multiplexed (cascaded).
+    MultiplexedMultiplexor(u64),
+}
+
+impl Multiplex {
+    /// Whether the signal is a switch.
+    pub const fn is_switch(self) -> bool {
+        matches!(
+            self,
+            Multiplex::Multiplexor | Multiplex::MultiplexedMultiplexor(_)
+        )
+    }
+}
+
+/// When a multiplexed signal is present: its switch holds one of these raw
+/// values.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MuxCondition {
+    /// Index of the switch signal in the message.
+    pub switch: usize,
+    /// Inclusive raw-value ranges (`SG_MUL_VAL_`'s `1-1, 3-5`; a simple
+    /// `m3` is `3-3`).
+    pub ranges: Vec<(u64, u64)>,
+}
+
+impl MuxCondition {
+    /// Whether `raw` is one of the condition's values.
+    pub fn holds(&self, raw: u64) -> bool {
+        self.ranges.iter().any(|&(lo, hi)| lo <= raw && raw <= hi)
+    }
 }
 
 /// What a signal is for, beyond carrying a value.
@@ -144,6 +181,8 @@ pub struct SignalLayout {
     pub unit: String,
     /// Multiplexing.
     pub multiplex: Multiplex,
+    /// When multiplexed: the switch and values it is present for.
+    pub mux: Option<MuxCondition>,
     /// Counter, checksum or data.
     pub role: Role,
     /// Value table: raw value → label.
@@ -418,7 +457,8 @@ pub struct MessageLayout {
     pub cycle_time_ms: Option<u32>,
     /// Signals in DBC order.
     pub signals: Vec<SignalLayout>,
-    /// Index of the multiplexor signal.
+    /// Index of the multiplexor signal (the first switch that is not itself
+    /// multiplexed).
     pub multiplexor: Option<usize>,
     /// Index of the counter signal.
     pub counter: Option<usize>,
@@ -453,12 +493,45 @@ impl MessageLayout {
         Ok(())
     }
 
-    /// Whether signal `i` is present in this payload (multiplexing).
+    /// Whether signal `i` is present in this payload: every switch up its
+    /// chain holds a value of the condition below it (the loader refused
+    /// cycles; a chain longer than the message is taken as absent).
     pub fn is_present(&self, i: usize, data: &[u8]) -> bool {
-        match (self.signals[i].multiplex, self.multiplexor) {
-            (Multiplex::Multiplexed(v), Some(m)) => self.signals[m].raw(data) == v,
-            _ => true,
+        let mut at = i;
+        for _ in 0..=self.signals.len() {
+            let Some(s) = self.signals.get(at) else {
+                return false;
+            };
+            let Some(c) = &s.mux else {
+                return true;
+            };
+            let Some(switch) = self.signals.get(c.switch) else {
+                return false;
+            };
+            if !c.holds(switch.raw(data)) {
+                return false;
+            }
+            at = c.switch;
         }
+        false
+    }
+
+    /// Set every switch up signal `i`'s chain to the first value of its
+    /// condition, so that `i` is present (what an encoder of that page
+    /// does); a payload of the wrong length is an error.
+    pub fn select(&self, i: usize, data: &mut [u8]) -> Result<(), CodecError> {
+        self.check_len(data)?;
+        let mut at = i;
+        for _ in 0..=self.signals.len() {
+            let Some(c) = self.signals.get(at).and_then(|s| s.mux.as_ref()) else {
+                return Ok(());
+            };
+            if let (Some(switch), Some(&(lo, _))) = (self.signals.get(c.switch), c.ranges.first()) {
+                switch.put_raw(data, lo);
+            }
+            at = c.switch;
+        }
+        Ok(())
     }
 
     /// Physical value of signal `i`, or `None` when multiplexed out.

@@ -272,8 +272,16 @@ fn unsupported_dbcs_are_refused_naming_message_and_signal() {
             "signal F: a float signal must be 32 bits",
         ),
         (
-            "BO_ 1 M: 8 A\n SG_ MUX M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ SUB m1M : 4|4@1+ (1,0) [0|0] \"\" A\n",
-            "signal SUB: extended multiplexing (a multiplexed multiplexor) is not supported (multiplexing)",
+            "BO_ 1 M: 8 A\n SG_ A M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ B M : 4|4@1+ (1,0) [0|0] \"\" A\n SG_ C m1 : 8|4@1+ (1,0) [0|0] \"\" A\n",
+            "signal C: the message has several multiplexors (A, B) and no SG_MUL_VAL_ says which one this signal is under (multiplexing)",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ MUX M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ X : 4|4@1+ (1,0) [0|0] \"\" A\n SG_ P m1 : 8|8@1+ (1,0) [0|0] \"\" A\n\nSG_MUL_VAL_ 1 P X 1-1;\n",
+            "signal P: its switch X is not a multiplexor (M or mNM) (multiplexing)",
+        ),
+        (
+            "BO_ 1 M: 8 A\n SG_ S1 m1M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ S2 m1M : 4|4@1+ (1,0) [0|0] \"\" A\n\nSG_MUL_VAL_ 1 S1 S2 1-1;\nSG_MUL_VAL_ 1 S2 S1 1-1;\n",
+            "its multiplexors form a cycle (multiplexing)",
         ),
         (
             "BO_ 1 M: 8 A\n SG_ X : 0|8@1+ (1,0 [0|0] \"\" A\n",
@@ -383,8 +391,12 @@ fn overlapping_and_duplicate_signals_and_messages_are_refused() {
             "signal P: multiplexed, but the message has no multiplexor",
         ),
         (
-            "BO_ 1 M: 8 A\n SG_ A M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ B M : 4|4@1+ (1,0) [0|0] \"\" A\n",
-            "signal B: a second multiplexor",
+            // Independent multiplexors, each with its own signals: pages of
+            // different switches can be present together, so they may not overlap.
+            "BO_ 1 M: 8 A\n SG_ A M : 0|4@1+ (1,0) [0|0] \"\" A\n SG_ B M : 4|4@1+ (1,0) [0|0] \"\" A\n \
+             SG_ PA m1 : 8|8@1+ (1,0) [0|0] \"\" A\n SG_ PB m1 : 12|8@1+ (1,0) [0|0] \"\" A\n\n\
+             SG_MUL_VAL_ 1 PA A 1-1;\nSG_MUL_VAL_ 1 PB B 1-1;\n",
+            "signal PB: its bits overlap signal PA",
         ),
     ] {
         let e = layout_err(&format!("{head}{body}"));
@@ -491,10 +503,8 @@ proptest! {
         };
         let value = if sig.has_range() { value.clamp(sig.min, sig.max) } else { value };
         let mut data = vec![0u8; usize::from(msg.dlc)];
-        // Select the signal's page when it is multiplexed.
-        if let (statedrive_can::layout::Multiplex::Multiplexed(page), Some(mux)) = (sig.multiplex, msg.multiplexor) {
-            msg.signals[mux].put_raw(&mut data, page);
-        }
+        // Select the signal's page when it is multiplexed (every switch up its chain).
+        msg.select(s, &mut data).unwrap();
         let clamp = msg.encode_signal(&mut data, s, value).unwrap();
         prop_assert_eq!(clamp, Clamp::None);
         let got = msg.decode_signal(s, &data).unwrap().unwrap();
@@ -625,4 +635,62 @@ fn can_fd_lengths_and_the_dbcs_fd_attributes() {
         (true, 0, 64)
     );
     assert!(db.by_name("LKAS").unwrap().1.checksum.is_some());
+}
+
+#[test]
+fn extended_multiplexing_cascades_and_ranges() {
+    // ROOT selects page 1 (SUB, a switch itself) or pages 2-3 (WIDE); SUB
+    // selects LEAF for raw 0-1 or 5, and OTHER for 7; LEAF and OTHER and
+    // WIDE share bits, never present together.
+    let text = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n\
+        BO_ 100 EXT: 8 A\n \
+        SG_ ROOT M : 0|4@1+ (1,0) [0|0] \"\" A\n \
+        SG_ SUB m1M : 4|4@1+ (1,0) [0|0] \"\" A\n \
+        SG_ LEAF m0 : 8|16@1+ (1,0) [0|0] \"\" A\n \
+        SG_ OTHER m7 : 8|8@1+ (1,0) [0|0] \"\" A\n \
+        SG_ WIDE m2 : 4|20@1+ (1,0) [0|0] \"\" A\n \
+        SG_ ALWAYS : 56|8@1+ (1,0) [0|0] \"\" A\n\n\
+        SG_MUL_VAL_ 100 SUB ROOT 1-1;\n\
+        SG_MUL_VAL_ 100 LEAF SUB 0-1, 5-5;\n\
+        SG_MUL_VAL_ 100 OTHER SUB 7-7;\n\
+        SG_MUL_VAL_ 100 WIDE ROOT 2-3;\n";
+    let db = Database::parse(text).unwrap();
+    assert!(db.skipped().is_empty(), "{:?}", db.skipped());
+    let (_, m) = db.by_name("EXT").unwrap();
+    let idx = |n: &str| m.signal_index(n).unwrap();
+    let present = |root: u64, sub: u64| -> Vec<&str> {
+        let mut data = [0u8; 8];
+        m.signals[idx("ROOT")].put_raw(&mut data, root);
+        if root == 1 {
+            m.signals[idx("SUB")].put_raw(&mut data, sub);
+        }
+        let mut out = [None; 6];
+        m.decode(&data, &mut out).unwrap();
+        m.signals
+            .iter()
+            .zip(out)
+            .filter(|(_, v)| v.is_some())
+            .map(|(s, _)| s.name.as_str())
+            .collect()
+    };
+    assert_eq!(present(1, 0), ["ROOT", "SUB", "LEAF", "ALWAYS"]);
+    assert_eq!(present(1, 1), ["ROOT", "SUB", "LEAF", "ALWAYS"]);
+    assert_eq!(present(1, 5), ["ROOT", "SUB", "LEAF", "ALWAYS"]);
+    assert_eq!(present(1, 3), ["ROOT", "SUB", "ALWAYS"]);
+    assert_eq!(present(1, 7), ["ROOT", "SUB", "OTHER", "ALWAYS"]);
+    assert_eq!(present(2, 0), ["ROOT", "WIDE", "ALWAYS"]);
+    assert_eq!(present(3, 0), ["ROOT", "WIDE", "ALWAYS"]);
+    assert_eq!(present(0, 0), ["ROOT", "ALWAYS"]);
+    // LEAF is absent when SUB holds 0 but ROOT does not select SUB.
+    let mut data = [0u8; 8];
+    m.signals[idx("ROOT")].put_raw(&mut data, 2);
+    assert!(!m.is_present(idx("LEAF"), &data));
+    // Selecting a signal's page sets every switch up its chain.
+    let mut data = [0u8; 8];
+    m.select(idx("LEAF"), &mut data).unwrap();
+    m.encode_signal(&mut data, idx("LEAF"), 4242.0).unwrap();
+    assert_eq!(m.decode_signal(idx("LEAF"), &data).unwrap(), Some(4242.0));
+    assert_eq!(m.decode_signal(idx("ROOT"), &data).unwrap(), Some(1.0));
+    assert_eq!(m.decode_signal(idx("SUB"), &data).unwrap(), Some(0.0));
+    assert_eq!(m.decode_signal(idx("WIDE"), &data).unwrap(), None);
 }

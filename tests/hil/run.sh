@@ -14,6 +14,7 @@
 #
 # Scenarios (scenarios.txt): nominal, speed lost, silent start, override,
 # corrupted checksums and frozen counters, navigation change, killed, the
+# engage and cancel buttons (the runtime started without --engage), the
 # world's ego car as the vehicle (the closed loop's live mode), with
 # the scripted policy (emulation cannot run the model at camera rate; see
 # docs/hil.md). The run's end is read from HIL-RESULT lines, never from
