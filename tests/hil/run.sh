@@ -38,6 +38,7 @@ native_bus() {
   modprobe vcan 2>/dev/null || true
   ip link add dev vcan0 type vcan 2>/dev/null || return 1
   created_vcan=1
+  ip link set vcan0 mtu 72
   ip link set vcan0 up
 }
 case $mode in
@@ -80,7 +81,7 @@ if [ "$mode" = native ]; then
     fi
   fi
   echo "hil: native, on this kernel's vcan0" >&2
-  SD=$bin W=$work CFG=$cfg_file IF=vcan0 LIST=$root/tests/hil/scenarios.txt \
+  SD=$bin W=$work CFG=$cfg_file IF=vcan0 LIST=$root/tests/hil/scenarios.txt FILES=$root/can-dbc \
     timeout 300 sh "$root/tests/hil/scenarios.sh" > "$out/console.log" 2>&1 || true
   where="{\"mode\": \"native\", \"stale_periods\": $stale_periods, \"deadline_ms\": $deadline_ms}"
 else
@@ -99,14 +100,18 @@ else
   cp "$guest"/modules/*.ko "$guest/modules/order" "$r/modules/"
   cp "$cfg_file" "$r/cfg.toml"
   cp "$root/tests/hil/scenarios.sh" "$root/tests/hil/scenarios.txt" "$r/"
+  # The DBCs and mappings scenarios name (`--dbc`, `--mapping`).
+  mkdir -p "$r/files/mappings"
+  cp "$root"/can-dbc/*.dbc "$r/files/"
+  cp "$root"/can-dbc/mappings/*.toml "$r/files/mappings/"
   cat > "$r/init" <<'INIT'
 #!/bin/sh
 mount -t devtmpfs dev /dev
 exec </dev/console >/dev/console 2>&1
 mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t tmpfs tmp /tmp
 for m in $(cat /modules/order); do insmod /modules/$m.ko || echo "HIL-RESULT fail insmod $m"; done
-if ip link add dev vcan0 type vcan && ip link set vcan0 up; then
-  W=/tmp CFG=/cfg.toml LIST=/scenarios.txt sh /scenarios.sh
+if ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 && ip link set vcan0 up; then
+  W=/tmp CFG=/cfg.toml LIST=/scenarios.txt FILES=/files sh /scenarios.sh
 else
   echo "HIL-RESULT fail vcan0"
 fi

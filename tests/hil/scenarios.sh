@@ -5,7 +5,8 @@
 # Environment: SD (the statedrive binary, default `statedrive`), CANDUMP
 # (default `candump`), IF (default vcan0), W (a scratch folder), CFG (the
 # runtime's config file), LIST (the scenario list, default scenarios.txt
-# beside this script). Prints, per scenario, the simulator's report, the
+# beside this script), FILES (where a scenario's `--dbc` and `--mapping`
+# files are, default can-dbc/ of the checkout). Prints, per scenario, the simulator's report, the
 # tail of the runtime's log and the candump capture between marker lines,
 # `HIL-RESULT fail …` lines for what went wrong, and `HIL-RESULT done` last.
 # The verdicts are made by run.sh from these lines.
@@ -14,11 +15,23 @@ CANDUMP=${CANDUMP:-candump}
 IF=${IF:-vcan0}
 W=${W:-/tmp}
 LIST=${LIST:-$(dirname "$0")/scenarios.txt}
+FILES=${FILES:-$(dirname "$0")/../../can-dbc}
 
 # scenario NAME FRAMES SIM-ARGS...: the simulator and the runtime on $IF
 # with a candump capture; the runtime runs FRAMES camera frames at $FPS.
 scenario() {
   name=$1; frames=$2; shift 2
+  # `--dbc F` and `--mapping F` (under $FILES) go to both programs; the
+  # rest to the simulator.
+  iface=; sim_args=
+  while [ $# -gt 0 ]; do
+    case $1 in
+      --dbc|--mapping) iface="$iface $1 $FILES/$2"; shift 2 ;;
+      *) sim_args="$sim_args $1"; shift ;;
+    esac
+  done
+  # Unquoted on purpose below: the words of $iface and $sim_args.
+  set -- $iface $sim_args
   rm -f "$W/cam"; mkfifo "$W/cam"
   "$CANDUMP" -L "$IF" > "$W/$name.log" &
   DUMP=$!
@@ -28,7 +41,7 @@ scenario() {
   engage=--engage
   case " $* " in *" --press-engage "*) engage= ;; esac
   # $engage unquoted on purpose: no argument at all when empty.
-  "$SD" run --policy scripted:0.3 --camera "raw:$W/cam:320x240@$FPS" --can "$IF" $engage --config "$CFG" --max-frames "$frames" > "$W/$name.run" 2>&1 &
+  "$SD" run --policy scripted:0.3 --camera "raw:$W/cam:320x240@$FPS" --can "$IF" $engage $iface --config "$CFG" --max-frames "$frames" > "$W/$name.run" 2>&1 &
   RUN=$!
   if [ "$name" = killed ]; then sleep 6; kill -9 $RUN; fi
   wait $RUN

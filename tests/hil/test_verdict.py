@@ -23,7 +23,7 @@ def plan():
     return verdict.load_plan(HERE / "scenarios.txt")
 
 
-def drive_line(db, t: float, engaged: int, throttle: float, brake: float = 0.0) -> str:
+def drive_line(db, t: float, engaged: int, throttle: float, brake: float = 0.0, fd: bool = False) -> str:
     msg = db.get_message_by_name("DRIVE_COMMAND")
     data = msg.encode(
         {
@@ -38,7 +38,15 @@ def drive_line(db, t: float, engaged: int, throttle: float, brake: float = 0.0) 
             "BRAKE": brake,
         }
     )
-    return f"({t:.6f}) vcan0 {msg.frame_id:03X}#{data.hex().upper()}"
+    sep = "##1" if fd else "#"
+    return f"({t:.6f}) vcan0 {msg.frame_id:03X}{sep}{data.hex().upper()}"
+
+
+def speed_line(db, t: float, fd: bool) -> str:
+    msg = db.get_message_by_name("VEHICLE_SPEED")
+    data = msg.encode({"CHECKSUM": 0, "COUNTER": 0, "SPEED": 5.0})
+    sep = "##1" if fd else "#"
+    return f"({t:.6f}) vcan0 {msg.frame_id:03X}{sep}{data.hex().upper()}"
 
 
 def good_report(name: str) -> dict:
@@ -81,7 +89,10 @@ def write_run(out: Path, db, plan, edit=None) -> None:
     for s in plan.scenarios:
         r = good_report(s.name)
         engaged = 0 if s.name == "silent_start" else 1
-        lines = [drive_line(db, 1.0 + 0.05 * i, engaged, 0.3 * engaged) for i in range(5)]
+        fd = s.name == "fd"
+        lines = [drive_line(db, 1.0 + 0.05 * i, engaged, 0.3 * engaged, fd=fd) for i in range(5)]
+        if fd:
+            lines += [speed_line(db, 1.0 + 0.01 * i, True) for i in range(5)]
         if edit:
             edit(s.name, r, lines)
         if r is not None:
@@ -101,7 +112,7 @@ def drive_line_engaged() -> str:
 def test_the_list_is_read_once_with_its_camera_rate_and_watch_times(plan):
     assert plan.fps == 10
     names = [s.name for s in plan.scenarios]
-    assert names == ["nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed", "buttons", "world"]
+    assert names == ["nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed", "fd", "buttons", "world"]
     by = {s.name: s for s in plan.scenarios}
     assert by["speed_lost"].watch_s == 6.0
     assert by["nominal"].watch_s is None
@@ -164,6 +175,14 @@ def test_good_figures_pass_and_the_report_has_them(tmp_path, db, plan):
             "buttons: the cancel button never disengaged the runtime",
         ),
         (lambda n, r, c: n == "buttons" and r.update(guard_state=1), "buttons: final guard state 1, expected 0"),
+        (
+            lambda n, r, c: n == "fd" and c.append(drive_line(_DB, 2.0, 1, 0.3)),
+            "fd: 5 of 6 DRIVE_COMMAND frames were CAN FD, expected all",
+        ),
+        (
+            lambda n, r, c: n == "fd" and c.__setitem__(slice(5, None), []),
+            "fd: 0 of 0 VEHICLE_SPEED frames were CAN FD, expected all",
+        ),
     ],
 )
 def test_each_check_fails_naming_the_problem(tmp_path, db, plan, breaks, expect):

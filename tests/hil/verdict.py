@@ -127,16 +127,22 @@ def bounds(db: cantools.database.Database, config: dict, fps: float, mode: str) 
 
 
 def capture(db: cantools.database.Database, path: Path):
-    """Frames per message and the decoded drive commands of a `candump -L` log."""
+    """Frames per message (CAN FD ones, `ID##F…` lines, also counted as
+    `NAME (fd)`) and the decoded drive commands of a `candump -L` log."""
     counts, drives = collections.Counter(), []
     for line in path.read_text().splitlines():
         if not line.strip():
             continue
         stamp, _, frame = line.split()
-        ident, data = frame.split("#")
+        ident, _, data = frame.partition("#")
+        fd = data.startswith("#")
+        if fd:
+            data = data[2:]
         msg = db.get_message_by_frame_id(int(ident, 16))
         values = msg.decode(bytes.fromhex(data))
         counts[msg.name] += 1
+        if fd:
+            counts[f"{msg.name} (fd)"] += 1
         if msg.name == "DRIVE_COMMAND":
             drives.append((float(stamp.strip("()")), values))
     return counts, drives
@@ -241,6 +247,26 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
                 problems.append("killed: the simulator never saw the heartbeat stop")
             else:
                 lines.append(f"hil killed: heartbeat lost {1e3 * (lost - last):.0f} ms after the last one")
+        elif s.name == "fd":
+            # statedrive_fd.dbc: VEHICLE_SPEED and DRIVE_COMMAND as CAN FD
+            # frames, the rest classic, on one FD bus (MTU 72).
+            fd_names = ("VEHICLE_SPEED", "DRIVE_COMMAND")
+            for name in fd_names:
+                if counts[f"{name} (fd)"] == 0 or counts[f"{name} (fd)"] != counts[name]:
+                    problems.append(f"fd: {counts[f'{name} (fd)']} of {counts[name]} {name} frames were CAN FD, expected all")
+            for name in ("DRIVER_OVERRIDES", "NAV_COMMAND", "RUNTIME_STATUS"):
+                if counts[f"{name} (fd)"]:
+                    problems.append(f"fd: {counts[f'{name} (fd)']} {name} frames were CAN FD, expected classic")
+            if not engaged:
+                problems.append("fd: the runtime never engaged")
+            p = r["drive_period_ms"]
+            if p["median"] is None or abs(p["median"] - b.drive_ms) > PERIOD_TOLERANCE_MS:
+                problems.append(f"fd: drive period median {p['median']} ms, configured {b.drive_ms:g}")
+            lines.append(
+                f"hil fd: {counts['DRIVE_COMMAND (fd)']} CAN FD drive commands and {counts['VEHICLE_SPEED (fd)']} FD speed "
+                f"frames beside {counts['DRIVER_OVERRIDES']} classic override frames on one bus, engaged, "
+                f"period median {p['median']} ms"
+            )
         elif s.name == "buttons":
             # The runtime starts without --engage: the engage button engages
             # it, the cancel button hands control back, each within the

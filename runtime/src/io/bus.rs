@@ -2,7 +2,8 @@
 //! backend implements (the unit tests script a fake one).
 //!
 //! Owns [`RawBus`] (read with a timeout, write, reopen), its SocketCAN
-//! implementation ([`SocketCanBus`]: kernel filters for the mapped IDs,
+//! implementation ([`SocketCanBus`]: classic, or CAN FD on an interface
+//! whose MTU allows it, checked at start; kernel filters for the mapped IDs,
 //! error frames enabled, a bounded write timeout), and [`RxThread`]: a
 //! receive thread that timestamps every frame on the loop's monotonic clock
 //! and hands it to the loop through a fixed-capacity SPSC queue (heapless;
@@ -207,25 +208,51 @@ impl Drop for RxThread {
     }
 }
 
-/// SocketCAN, through the `socketcan` crate.
-pub struct SocketCanBus {
-    iface: String,
-    filters: Vec<(u32, bool)>,
-    write_timeout: Duration,
-    socket: socketcan::CanSocket,
-}
+/// The MTU a CAN FD interface has (`CANFD_MTU`, 72); a classic one has 16.
+pub const CANFD_MTU: u32 = 72;
 
-fn open_socket(
-    iface: &str,
-    filters: &[(u32, bool)],
-    write_timeout: Duration,
-) -> Result<socketcan::CanSocket, BusError> {
-    use socketcan::{CanFilter, Socket, SocketOptions};
+/// The MTU of `iface`, read from `/sys/class/net/IFACE/mtu` (start-up I/O).
+pub fn interface_mtu(iface: &str) -> Result<u32, BusError> {
     let err = |reason: String| BusError::Open {
         iface: iface.to_string(),
         reason,
     };
-    let s = socketcan::CanSocket::open(iface).map_err(|e| err(e.to_string()))?;
+    if iface.is_empty() || iface.contains('/') || iface.len() > 15 {
+        return Err(err("not an interface name".into()));
+    }
+    let path = format!("/sys/class/net/{iface}/mtu");
+    let text = std::fs::read_to_string(&path).map_err(|e| err(format!("{path}: {e}")))?;
+    text.trim()
+        .parse()
+        .map_err(|_| err(format!("{path}: {:?} is not an MTU", text.trim())))
+}
+
+/// The socket: classic CAN only, or CAN FD (classic frames too).
+enum Sock {
+    Classic(socketcan::CanSocket),
+    Fd(socketcan::CanFdSocket),
+}
+
+/// SocketCAN, through the `socketcan` crate: a classic socket, or a CAN FD
+/// one ([`SocketCanBus::open_fd`]) on an interface whose MTU allows FD.
+pub struct SocketCanBus {
+    iface: String,
+    filters: Vec<(u32, bool)>,
+    write_timeout: Duration,
+    socket: Sock,
+}
+
+fn configure<S: socketcan::Socket + socketcan::SocketOptions>(
+    s: &S,
+    iface: &str,
+    filters: &[(u32, bool)],
+    write_timeout: Duration,
+) -> Result<(), BusError> {
+    use socketcan::CanFilter;
+    let err = |reason: String| BusError::Open {
+        iface: iface.to_string(),
+        reason,
+    };
     if filters.is_empty() {
         s.set_filter_drop_all().map_err(|e| err(e.to_string()))?;
     } else {
@@ -248,80 +275,192 @@ fn open_socket(
         .map_err(|e| err(e.to_string()))?;
     s.set_write_timeout(write_timeout)
         .map_err(|e| err(e.to_string()))?;
-    Ok(s)
+    Ok(())
+}
+
+fn open_socket(
+    iface: &str,
+    filters: &[(u32, bool)],
+    write_timeout: Duration,
+    fd: bool,
+) -> Result<Sock, BusError> {
+    use socketcan::Socket;
+    let err = |reason: String| BusError::Open {
+        iface: iface.to_string(),
+        reason,
+    };
+    if fd {
+        let s = socketcan::CanFdSocket::open(iface).map_err(|e| err(e.to_string()))?;
+        configure(&s, iface, filters, write_timeout)?;
+        Ok(Sock::Fd(s))
+    } else {
+        let s = socketcan::CanSocket::open(iface).map_err(|e| err(e.to_string()))?;
+        configure(&s, iface, filters, write_timeout)?;
+        Ok(Sock::Classic(s))
+    }
 }
 
 impl SocketCanBus {
-    /// Open `iface` receiving only `filters` (ID, extended); an empty list
-    /// receives nothing (a transmit-only socket).
+    /// Open `iface` for classic CAN, receiving only `filters` (ID,
+    /// extended); an empty list receives nothing (a transmit-only socket).
     pub fn open(
         iface: &str,
         filters: &[(u32, bool)],
         write_timeout: Duration,
     ) -> Result<SocketCanBus, BusError> {
+        Self::open_with(iface, filters, write_timeout, false)
+    }
+
+    /// Open `iface` for CAN FD (and classic) frames: refused, saying so,
+    /// unless the interface's MTU is [`CANFD_MTU`].
+    pub fn open_fd(
+        iface: &str,
+        filters: &[(u32, bool)],
+        write_timeout: Duration,
+    ) -> Result<SocketCanBus, BusError> {
+        let mtu = interface_mtu(iface)?;
+        if mtu < CANFD_MTU {
+            return Err(BusError::Open {
+                iface: iface.to_string(),
+                reason: format!(
+                    "MTU {mtu}: the vehicle interface has CAN FD messages, which need an FD \
+                     interface (MTU {CANFD_MTU}: `ip link set {iface} mtu {CANFD_MTU}`, or the \
+                     controller's `fd on`)"
+                ),
+            });
+        }
+        Self::open_with(iface, filters, write_timeout, true)
+    }
+
+    fn open_with(
+        iface: &str,
+        filters: &[(u32, bool)],
+        write_timeout: Duration,
+        fd: bool,
+    ) -> Result<SocketCanBus, BusError> {
         Ok(SocketCanBus {
             iface: iface.to_string(),
             filters: filters.to_vec(),
             write_timeout,
-            socket: open_socket(iface, filters, write_timeout)?,
+            socket: open_socket(iface, filters, write_timeout, fd)?,
         })
+    }
+}
+
+/// The CAN ID of a socketcan frame, without its flag bits.
+fn plain_id(raw: u32, extended: bool) -> u32 {
+    raw & if extended {
+        libc::CAN_EFF_MASK
+    } else {
+        libc::CAN_SFF_MASK
     }
 }
 
 impl RawBus for SocketCanBus {
     fn read(&mut self, timeout: Duration) -> Result<Option<BusEvent>, BusError> {
         use socketcan::{EmbeddedFrame, Frame, Socket};
-        match self.socket.read_frame_timeout(timeout) {
-            Ok(socketcan::CanFrame::Data(f)) => {
-                let ext = f.is_extended();
-                let id = f.raw_id()
-                    & if ext {
-                        libc::CAN_EFF_MASK
-                    } else {
-                        libc::CAN_SFF_MASK
-                    };
-                Ok(CanFrame::new(id, ext, f.data()).map(BusEvent::Frame))
-            }
-            Ok(socketcan::CanFrame::Remote(_)) => Ok(None),
-            Ok(socketcan::CanFrame::Error(f)) => Ok(Some(BusEvent::Error {
-                bus_off: f.raw_id() & libc::CAN_ERR_BUSOFF != 0,
-            })),
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
+        let io = |e: std::io::Error| -> Result<Option<BusEvent>, BusError> {
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+            ) {
                 Ok(None)
+            } else {
+                Err(BusError::Io {
+                    iface: self.iface.clone(),
+                    op: "read",
+                    reason: e.to_string(),
+                })
             }
-            Err(e) => Err(BusError::Io {
-                iface: self.iface.clone(),
-                op: "read",
-                reason: e.to_string(),
-            }),
+        };
+        let error = |raw: u32| {
+            Ok(Some(BusEvent::Error {
+                bus_off: raw & libc::CAN_ERR_BUSOFF != 0,
+            }))
+        };
+        match &self.socket {
+            Sock::Classic(s) => {
+                match s.read_frame_timeout(timeout) {
+                    Ok(socketcan::CanFrame::Data(f)) => {
+                        let ext = f.is_extended();
+                        Ok(CanFrame::new(plain_id(f.raw_id(), ext), ext, f.data())
+                            .map(BusEvent::Frame))
+                    }
+                    Ok(socketcan::CanFrame::Remote(_)) => Ok(None),
+                    Ok(socketcan::CanFrame::Error(f)) => error(f.raw_id()),
+                    Err(e) => io(e),
+                }
+            }
+            Sock::Fd(s) => {
+                match s.read_frame_timeout(timeout) {
+                    Ok(socketcan::CanAnyFrame::Normal(f)) => {
+                        let ext = f.is_extended();
+                        Ok(CanFrame::new(plain_id(f.raw_id(), ext), ext, f.data())
+                            .map(BusEvent::Frame))
+                    }
+                    Ok(socketcan::CanAnyFrame::Fd(f)) => {
+                        let ext = f.is_extended();
+                        let flags = f.flags().bits();
+                        Ok(
+                            CanFrame::new_fd(plain_id(f.raw_id(), ext), ext, f.data(), flags)
+                                .map(BusEvent::Frame),
+                        )
+                    }
+                    Ok(socketcan::CanAnyFrame::Remote(_)) => Ok(None),
+                    Ok(socketcan::CanAnyFrame::Error(f)) => error(f.raw_id()),
+                    Err(e) => io(e),
+                }
+            }
         }
     }
 
     fn write(&mut self, frame: &CanFrame) -> Result<(), BusError> {
-        use socketcan::{EmbeddedFrame, ExtendedId, Socket, StandardId};
+        use socketcan::{EmbeddedFrame, ExtendedId, Id, Socket, StandardId};
         let io = |reason: String| BusError::Io {
             iface: self.iface.clone(),
             op: "write",
             reason,
         };
-        let f = if frame.extended {
-            ExtendedId::new(frame.id)
-                .and_then(|id| socketcan::CanDataFrame::new(id, frame.payload()))
+        let id: Id = if frame.extended {
+            ExtendedId::new(frame.id).map(Id::Extended)
         } else {
-            StandardId::new(frame.id as u16)
-                .and_then(|id| socketcan::CanDataFrame::new(id, frame.payload()))
+            u16::try_from(frame.id)
+                .ok()
+                .and_then(StandardId::new)
+                .map(Id::Standard)
         }
-        .ok_or_else(|| io(format!("ID {:#x} or payload not valid", frame.id)))?;
-        self.socket.write_frame(&f).map_err(|e| io(e.to_string()))
+        .ok_or_else(|| io(format!("ID {:#x} is not a valid CAN ID", frame.id)))?;
+        match &self.socket {
+            Sock::Classic(s) => {
+                if frame.fd {
+                    return Err(io(format!(
+                        "{:#x} is a CAN FD frame and the socket is classic",
+                        frame.id
+                    )));
+                }
+                let f = socketcan::CanDataFrame::new(id, frame.payload())
+                    .ok_or_else(|| io(format!("{:#x}: payload not valid", frame.id)))?;
+                s.write_frame(&f).map_err(|e| io(e.to_string()))
+            }
+            Sock::Fd(s) => {
+                let f: socketcan::CanAnyFrame = if frame.fd {
+                    let flags = socketcan::id::FdFlags::from_bits_truncate(frame.flags);
+                    socketcan::CanFdFrame::with_flags(id, frame.payload(), flags)
+                        .ok_or_else(|| io(format!("{:#x}: FD payload not valid", frame.id)))?
+                        .into()
+                } else {
+                    socketcan::CanDataFrame::new(id, frame.payload())
+                        .ok_or_else(|| io(format!("{:#x}: payload not valid", frame.id)))?
+                        .into()
+                };
+                s.write_frame(&f).map_err(|e| io(e.to_string()))
+            }
+        }
     }
 
     fn reopen(&mut self) -> Result<(), BusError> {
-        self.socket = open_socket(&self.iface, &self.filters, self.write_timeout)?;
+        let fd = matches!(self.socket, Sock::Fd(_));
+        self.socket = open_socket(&self.iface, &self.filters, self.write_timeout, fd)?;
         Ok(())
     }
 }

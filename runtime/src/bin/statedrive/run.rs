@@ -216,9 +216,10 @@ fn drive<P: Policy>(
     let filters: Vec<(u32, bool)> = rt.rx().table().iter().map(|r| (r.id, r.extended)).collect();
     let (mut rx_thread, mut tx) = match &a.can {
         Some(iface) => {
-            crate::vehicle::refuse_fd_on_socketcan(rt.rx().database(), rt.rx().mapping(), iface)?;
-            let rx_bus = SocketCanBus::open(iface, &filters, Duration::from_millis(5))?;
-            let tx_bus = SocketCanBus::open(iface, &[], Duration::from_millis(5))?;
+            let (db, map) = (rt.rx().database(), rt.rx().mapping());
+            let rx_bus =
+                crate::vehicle::open_bus(db, map, iface, &filters, Duration::from_millis(5))?;
+            let tx_bus = crate::vehicle::open_bus(db, map, iface, &[], Duration::from_millis(5))?;
             log::info!(
                 "CAN: SocketCAN on {iface}, receiving {} message(s)",
                 filters.len()

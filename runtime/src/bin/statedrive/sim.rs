@@ -29,7 +29,7 @@ use anyhow::{Context, Result, bail};
 use serde_json::json;
 
 use statedrive::control::clock::{MonotonicClock, now_us};
-use statedrive::io::bus::{BusEvent, RawBus, SocketCanBus};
+use statedrive::io::bus::{BusEvent, RawBus};
 use statedrive::sim::{Fault, FaultKind, Message, VehicleSim};
 
 use crate::vehicle::VehicleArgs;
@@ -298,9 +298,8 @@ pub fn run(a: SimArgs) -> Result<()> {
         .iter()
         .map(|&m| (db.messages()[m].id, db.messages()[m].extended))
         .collect();
-    crate::vehicle::refuse_fd_on_socketcan(&db, &map, &a.can)?;
-    let mut rx = SocketCanBus::open(&a.can, &rx_ids, Duration::from_millis(5))?;
-    let mut tx = SocketCanBus::open(&a.can, &[], Duration::from_millis(5))?;
+    let mut rx = crate::vehicle::open_bus(&db, &map, &a.can, &rx_ids, Duration::from_millis(5))?;
+    let mut tx = crate::vehicle::open_bus(&db, &map, &a.can, &[], Duration::from_millis(5))?;
 
     let mut camera = match &a.camera_out {
         Some(p) => Some(

@@ -61,28 +61,29 @@ fn load_interface(
     Ok((db, map))
 }
 
-/// Refuse, before opening `iface`, an interface whose messages include CAN
-/// FD ones: the SocketCAN backend sends and receives classic frames only
-/// (the codec, candump logs and the file backend carry FD).
-pub fn refuse_fd_on_socketcan(db: &Database, map: &VehicleMapping, iface: &str) -> Result<()> {
-    let used = map
-        .rx_messages()
+/// Whether any message the runtime reads or writes is CAN FD: then the bus
+/// is opened for FD (and its MTU checked at start).
+pub fn uses_can_fd(db: &Database, map: &VehicleMapping) -> bool {
+    map.rx_messages()
         .into_iter()
-        .chain([map.drive_message(), map.status_message()]);
-    for mi in used {
-        let m = &db.messages()[mi];
-        if m.fd {
-            anyhow::bail!(
-                "--can {iface}: message {} ({:#x}, {} bytes) is CAN FD, and the SocketCAN backend \
-                 sends and receives classic CAN frames only (CAN FD goes through candump logs and \
-                 the file backend)",
-                m.name,
-                m.id,
-                m.dlc
-            );
-        }
-    }
-    Ok(())
+        .chain([map.drive_message(), map.status_message()])
+        .any(|mi| db.messages()[mi].fd)
+}
+
+/// Open `iface`, for CAN FD when the vehicle interface needs it.
+pub fn open_bus(
+    db: &Database,
+    map: &VehicleMapping,
+    iface: &str,
+    filters: &[(u32, bool)],
+    write_timeout: std::time::Duration,
+) -> Result<statedrive::io::bus::SocketCanBus> {
+    use statedrive::io::bus::SocketCanBus;
+    Ok(if uses_can_fd(db, map) {
+        SocketCanBus::open_fd(iface, filters, write_timeout)?
+    } else {
+        SocketCanBus::open(iface, filters, write_timeout)?
+    })
 }
 
 /// One warning per message the DBC holds but the codec left out (a mapping
