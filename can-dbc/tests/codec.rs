@@ -694,3 +694,18 @@ fn extended_multiplexing_cascades_and_ranges() {
     assert_eq!(m.decode_signal(idx("SUB"), &data).unwrap(), Some(0.0));
     assert_eq!(m.decode_signal(idx("WIDE"), &data).unwrap(), None);
 }
+
+#[test]
+fn the_fd_variant_of_statedrive_dbc_is_it_with_two_messages_fd() {
+    let fd = include_str!("../statedrive_fd.dbc");
+    let base = include_str!("../statedrive.dbc");
+    assert!(fd.starts_with(base.trim_end()), "statedrive_fd.dbc must begin with statedrive.dbc unchanged");
+    let a = Database::parse(base).unwrap();
+    let b = Database::parse(fd).unwrap();
+    assert_eq!(a.messages().len(), b.messages().len());
+    for (x, y) in a.messages().iter().zip(b.messages()) {
+        let want_fd = matches!(x.name.as_str(), "VEHICLE_SPEED" | "DRIVE_COMMAND");
+        assert_eq!((y.fd, y.brs), (want_fd, want_fd), "{}", x.name);
+        assert_eq!((x.id, x.dlc, &x.signals), (y.id, y.dlc, &y.signals));
+    }
+}
