@@ -699,7 +699,10 @@ fn extended_multiplexing_cascades_and_ranges() {
 fn the_fd_variant_of_statedrive_dbc_is_it_with_two_messages_fd() {
     let fd = include_str!("../statedrive_fd.dbc");
     let base = include_str!("../statedrive.dbc");
-    assert!(fd.starts_with(base.trim_end()), "statedrive_fd.dbc must begin with statedrive.dbc unchanged");
+    assert!(
+        fd.starts_with(base.trim_end()),
+        "statedrive_fd.dbc must begin with statedrive.dbc unchanged"
+    );
     let a = Database::parse(base).unwrap();
     let b = Database::parse(fd).unwrap();
     assert_eq!(a.messages().len(), b.messages().len());

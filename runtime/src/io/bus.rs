@@ -469,6 +469,20 @@ impl RawBus for SocketCanBus {
 mod tests {
     use super::*;
 
+    #[test]
+    fn the_mtu_check_reads_the_interface_and_refuses_bad_names() {
+        // Every Linux host has `lo`; its MTU is far above CAN FD's.
+        if std::path::Path::new("/sys/class/net/lo/mtu").exists() {
+            assert!(interface_mtu("lo").unwrap() >= CANFD_MTU);
+        }
+        for bad in ["", "../etc", "a/b", "averyveryverylongname"] {
+            let e = interface_mtu(bad).unwrap_err().to_string();
+            assert!(e.contains("not an interface name"), "{bad:?}: {e}");
+        }
+        let e = interface_mtu("nosuchcan9").unwrap_err().to_string();
+        assert!(e.contains("/sys/class/net/nosuchcan9/mtu"), "{e}");
+    }
+
     /// A scripted bus for tests: events to read, frames written.
     #[derive(Debug, Default)]
     pub struct FakeBus {
