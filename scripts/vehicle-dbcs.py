@@ -85,7 +85,7 @@ def build(name: str, ids: tuple[int, int, int], cycles: dict[int, int]) -> str:
         raise SystemExit(f"{name}: already gives cycle times; merge them instead")
     head = (
         f'CM_ "{name} from opendbc {getattr(opendbc, "__version__", "")} (github.com/commaai/opendbc, MIT licence), '
-        'copied whole, then statedrive\'s gateway messages and the cycle times of the messages its mapping reads '
+        "copied whole, then statedrive's gateway messages and the cycle times of the messages its mapping reads "
         '(opendbc safety RX checks). Written by scripts/vehicle-dbcs.py: do not edit.";\n'
     )
     gateway = GATEWAY.format(nav=ids[0], drive=ids[1], status=ids[2])

@@ -25,7 +25,6 @@ from pathlib import Path
 import can
 import cantools
 import pytest
-
 from test_cantools import close, random_payload, run
 
 opendbc = pytest.importorskip("opendbc", reason="opendbc is installed by scripts/setup-python.sh")
@@ -261,7 +260,7 @@ def test_scheme_agrees_with_opendbcs_packer(dbc: str, message: str, scheme: str,
     assert len(cs_bits) == cs.length
     lines, expect = [], []
     fd = ours[message]["fd"]
-    for values, data in frames:
+    for _values, data in frames:
         lines.append(log_line(len(lines), address, msg.is_extended_frame, fd, data))
         expect.append(True)
         bit = rng.choice([b for b in range(8 * len(data)) if b not in cs_bits])
@@ -289,9 +288,7 @@ def test_hyundai_classic_crc8_agrees_with_opendbc():
     """LKAS11 on newer Hyundai cars: opendbc's own CRC-8 over bytes 0-5 and 7."""
     from opendbc.car.hyundai.hyundaican import hyundai_checksum
 
-    _hyundai_classic(
-        "hyundai_kia_generic", "LKAS11", "hyundai_crc8", lambda addr, dat: hyundai_checksum(dat[:6] + dat[7:8])
-    )
+    _hyundai_classic("hyundai_kia_generic", "LKAS11", "hyundai_crc8", lambda addr, dat: hyundai_checksum(dat[:6] + dat[7:8]))
 
 
 def _nibble_reference(addr: int, dat: bytes) -> int:

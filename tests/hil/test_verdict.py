@@ -168,7 +168,10 @@ def test_good_figures_pass_and_the_report_has_them(tmp_path, db, plan):
         (lambda n, r, c: n == "silent_start" and c.append(drive_line_engaged()), "silent_start: the runtime engaged (1 frames)"),
         (lambda n, r, c: n == "nominal" and r.update(counter_errors=3), "nominal: 0 bad checksums, 3 counter errors"),
         (lambda n, r, c: n == "buttons" and r.update(first_engaged_s=None), "buttons: the engage button never engaged the runtime"),
-        (lambda n, r, c: n == "buttons" and r.update(first_engaged_s=2.0), "buttons: engaged at 2.0 s, before the button was pressed at 3.0 s"),
+        (
+            lambda n, r, c: n == "buttons" and r.update(first_engaged_s=2.0),
+            "buttons: engaged at 2.0 s, before the button was pressed at 3.0 s",
+        ),
         (lambda n, r, c: n == "buttons" and r.update(first_engaged_s=3.9), "buttons: engaged 900 ms after the press (> 420 ms)"),
         (
             lambda n, r, c: n == "buttons" and r.update(first_disengaged_after_engaged_s=None),
