@@ -52,8 +52,25 @@ fn runs_an_episode_and_ends_with_a_safe_command() {
 #[test]
 fn sigterm_stops_cleanly_with_a_final_safe_command() {
     let log = scratch().join("run-sigterm.log");
-    let raw = scratch().join("frames.rgb");
-    std::fs::write(&raw, vec![90u8; 320 * 240 * 3 * 400]).unwrap();
+    // Frames from a FIFO that a writer keeps full until the runtime goes:
+    // a file of frames paced at 20 fps ran out under qemu-user on a loaded
+    // machine before five drive commands were out (the camera then ends
+    // the run with an error, not the signal).
+    let raw = scratch().join("frames.fifo");
+    let made = Command::new("mkfifo").arg(&raw).status().unwrap();
+    assert!(made.success());
+    let fifo = raw.clone();
+    std::thread::spawn(move || {
+        use std::io::Write;
+        let frame = vec![90u8; 320 * 240 * 3];
+        if let Ok(mut w) = std::fs::OpenOptions::new().write(true).open(&fifo) {
+            // At 20 fps until the reader closes its end (a write error:
+            // the run is over).
+            while w.write_all(&frame).is_ok() {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    });
     let mut child = statedrive()
         .args(["run", "--bundle", bundle().to_str().unwrap()])
         .arg("--camera")

@@ -42,6 +42,16 @@ fn rates_and_sizes_out_of_range_are_refused_where_parsed() {
         ("raw:-:100000x1@10", "each side must be 1 to 8192 pixels"),
         ("raw::8x6@10", "no path"),
         ("v4l:/dev/video0", "expected raw:PATH:WxH@FPS"),
+        ("v4l:/dev/video0:320x240@0", "frame rate 0.0 is outside"),
+        (
+            "v4l:/dev/video0:9000x240@10",
+            "each side must be 1 to 8192 pixels",
+        ),
+        ("v4l::320x240@10", "no device"),
+        (
+            "v4l:/dev/video0:320x240@10:nv12",
+            "\"nv12\" is not one of rgb24",
+        ),
     ] {
         match CameraSpec::parse(spec) {
             Err(e @ CameraError::Spec { .. }) => {
@@ -60,6 +70,33 @@ fn rates_and_sizes_out_of_range_are_refused_where_parsed() {
             "raw:/dev/null:8x6@1e-300",
         ],
         &["--camera", "frame rate 1e-300 is outside [0.1, 1000]"],
+    );
+}
+
+#[test]
+fn a_v4l_source_that_is_not_a_capture_device_is_refused_at_start() {
+    // A regular file and a character device that is not V4L2: refused by
+    // name at start, never a panic or a loop without frames.
+    let file = scratch().join("not-a-camera");
+    std::fs::write(&file, b"frames?").unwrap();
+    let spec = format!("v4l:{}:320x240@10", file.display());
+    refused(
+        &["run", "--policy", "scripted:0.3", "--camera", &spec],
+        &["not-a-camera", "not a V4L2 device (VIDIOC_QUERYCAP"],
+    );
+    refused(
+        &[
+            "run",
+            "--policy",
+            "scripted:0.3",
+            "--camera",
+            "v4l:/dev/null:320x240@10:yuyv",
+        ],
+        &["/dev/null", "not a V4L2 device"],
+    );
+    refused(
+        &["camera", "probe", "--camera", "v4l:/dev/video77:320x240@10"],
+        &["/dev/video77", "No such file"],
     );
 }
 

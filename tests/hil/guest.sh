@@ -23,7 +23,11 @@ if [ "${#missing[@]}" -gt 0 ]; then
     exit 1
   fi
 fi
-if [ -f "$out/.complete" ]; then echo "$out"; exit 0; fi
+# The modules the guest loads (with what they depend on): CAN, and vivid,
+# the kernel's virtual camera, for the V4L2 scenario. The cache is keyed
+# on this list.
+modules="can can-raw can-dev vcan vivid"
+if [ -f "$out/.complete" ] && [ "$(cat "$out/.complete")" = "$modules" ]; then echo "$out"; exit 0; fi
 rm -rf "$out"; mkdir -p "$out/deb"
 cd "$out/deb"
 pkg=$(apt-cache depends linux-image-amd64 | awk '/Depends: linux-image-[0-9]/ {print $2; exit}')
@@ -36,7 +40,7 @@ vmlinuz=$(ls root/boot/vmlinuz-*)
 off=$(LC_ALL=C grep -obUaP '\xfd\x37\x7a\x58\x5a\x00' "$vmlinuz" | head -1 | cut -d: -f1)
 tail -c +$((off + 1)) "$vmlinuz" | xz -dc --single-stream > "$out/vmlinux" 2>/dev/null || true
 [ -s "$out/vmlinux" ] || { echo "hil: could not extract vmlinux from $vmlinuz" >&2; exit 1; }
-# CAN modules and their dependencies, in load order.
+# The modules and their dependencies, in load order.
 mkdir -p "$out/modules"
 moddir=root/lib/modules/$kver
 order=()
@@ -49,9 +53,9 @@ add() {
   case "$path" in *.xz) xz -dc "$path" > "$out/modules/$name.ko" ;; *.zst) zstd -dcq "$path" > "$out/modules/$name.ko" ;; *) cp "$path" "$out/modules/$name.ko" ;; esac
   order+=("$name")
 }
-for m in can can-raw can-dev vcan; do add "$m"; done
+for m in $modules; do add "$m"; done
 printf '%s\n' "${order[@]}" > "$out/modules/order"
 echo "$kver" > "$out/kernel-version"
 rm -rf "$out/deb"
-touch "$out/.complete"
+echo "$modules" > "$out/.complete"
 echo "$out"

@@ -15,7 +15,9 @@
 # Scenarios (scenarios.txt): nominal, speed lost, silent start, override,
 # corrupted checksums and frozen counters, navigation change, killed, the
 # engage and cancel buttons (the runtime started without --engage), the
-# world's ego car as the vehicle (the closed loop's live mode), with
+# world's ego car as the vehicle (the closed loop's live mode), a V4L2
+# camera (the kernel's vivid test driver, in the guest) instead of the
+# simulator's frames, with
 # the scripted policy (emulation cannot run the model at camera rate; see
 # docs/hil.md). The run's end is read from HIL-RESULT lines, never from
 # qemu's exit code; the verdict is verdict.py's.
@@ -90,7 +92,7 @@ else
   r=$work/root
   mkdir -p "$r"/{bin,modules,dev,proc,sys,tmp,lib64,lib/x86_64-linux-gnu,out}
   cp "$(command -v busybox)" "$r/bin/"
-  for a in sh mount insmod ip sleep cat echo poweroff mkdir ls mkfifo kill wc tail rm; do ln -sf busybox "$r/bin/$a"; done
+  for a in sh mount insmod ip sleep cat echo poweroff mkdir ls mkfifo kill wc tail rm grep sed tr; do ln -sf busybox "$r/bin/$a"; done
   strip -o "$r/bin/statedrive" "$bin"
   cp "$(command -v candump)" "$r/bin/"
   # The dynamic libraries the two binaries need (no static rebuild of tract).
@@ -109,7 +111,12 @@ else
 mount -t devtmpfs dev /dev
 exec </dev/console >/dev/console 2>&1
 mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t tmpfs tmp /tmp
-for m in $(cat /modules/order); do insmod /modules/$m.ko || echo "HIL-RESULT fail insmod $m"; done
+# vivid: one driver instance with only a video capture node and one
+# webcam input (75 % colour bars), no injected errors.
+for m in $(cat /modules/order); do
+  case $m in vivid) args="n_devs=1 node_types=0x1 num_inputs=1 input_types=0x0 no_error_inj=1" ;; *) args= ;; esac
+  insmod /modules/$m.ko $args || echo "HIL-RESULT fail insmod $m"
+done
 if ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 && ip link set vcan0 up; then
   W=/tmp CFG=/cfg.toml LIST=/scenarios.txt FILES=/files sh /scenarios.sh
 else
@@ -130,6 +137,9 @@ if grep -q "^HIL-RESULT fail" "$out/console.log"; then grep "^HIL-RESULT fail" "
 for name in $(awk '$1 == "scenario" {print $2}' "$root/tests/hil/scenarios.txt"); do
   sed -n "/^HIL-CAPTURE-BEGIN $name/,/^HIL-CAPTURE-END $name/p" "$out/console.log" | sed '1d;$d' | tr -d '\r' > "$out/$name.log"
   grep "^HIL-REPORT $name " "$out/console.log" | sed "s/^HIL-REPORT $name //" | tr -d '\r' > "$out/$name.json"
+  # A camera scenario's probes (`FORMAT JSON` per line) and runtime lines.
+  grep "^HIL-PROBE $name " "$out/console.log" | sed "s/^HIL-PROBE $name //" | tr -d '\r' > "$out/$name.probes" || true
+  grep "^HIL-RUNLINE $name " "$out/console.log" | sed "s/^HIL-RUNLINE $name //" | tr -d '\r' > "$out/$name.run" || true
 done
 # The verdict (tests/hil/verdict.py, tested by test_verdict.py): each
 # scenario's figures against bounds from the DBC, the config and the list.

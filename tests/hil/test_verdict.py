@@ -83,9 +83,28 @@ def good_report(name: str) -> dict:
     return r
 
 
+BARS = [[191, 191, 191], [191, 191, 0], [0, 191, 191], [0, 191, 0], [191, 0, 191], [191, 0, 0], [0, 0, 191], [0, 0, 0]]
+
+
+def good_probe(fmt: str) -> dict:
+    """`statedrive camera probe` of vivid's bars at 640x360, 10 fps."""
+    shift = 0 if fmt == "rgb24" else 2
+    return {
+        "camera": f"v4l:/dev/video0:640x360@10:{fmt}",
+        "width": 640,
+        "height": 360,
+        "frames": 20,
+        "dropped": 0,
+        "interval_ms": {"median": 100.2, "max": 130.0, "n": 19},
+        "age_ms": {"median": 1.5, "max": 9.0, "n": 20},
+        "bands": [[min(255, v + shift) if v else v for v in bar] for bar in BARS],
+    }
+
+
 def write_run(out: Path, db, plan, edit=None) -> None:
     """Good figures for every scenario of the list, then `edit(name, report,
-    capture_lines)` to break some."""
+    capture_lines, probes)` to break some (probes: the v4l scenario's, by
+    format, else empty)."""
     for s in plan.scenarios:
         r = good_report(s.name)
         engaged = 0 if s.name == "silent_start" else 1
@@ -93,8 +112,11 @@ def write_run(out: Path, db, plan, edit=None) -> None:
         lines = [drive_line(db, 1.0 + 0.05 * i, engaged, 0.3 * engaged, fd=fd) for i in range(5)]
         if fd:
             lines += [speed_line(db, 1.0 + 0.01 * i, True) for i in range(5)]
+        probes = {f: good_probe(f) for f in ("rgb24", "bgr24", "yuyv", "uyvy")} if s.name == "v4l" else {}
         if edit:
-            edit(s.name, r, lines)
+            edit(s.name, r, lines, probes)
+        if probes:
+            (out / f"{s.name}.probes").write_text("".join(f"{f} {json.dumps(p)}\n" for f, p in probes.items()))
         if r is not None:
             (out / f"{s.name}.json").write_text(json.dumps(r))
         (out / f"{s.name}.log").write_text("\n".join(lines) + "\n")
@@ -112,7 +134,19 @@ def drive_line_engaged() -> str:
 def test_the_list_is_read_once_with_its_camera_rate_and_watch_times(plan):
     assert plan.fps == 10
     names = [s.name for s in plan.scenarios]
-    assert names == ["nominal", "speed_lost", "silent_start", "override", "corrupted", "nav_change", "killed", "fd", "buttons", "world"]
+    assert names == [
+        "nominal",
+        "speed_lost",
+        "silent_start",
+        "override",
+        "corrupted",
+        "nav_change",
+        "killed",
+        "fd",
+        "buttons",
+        "world",
+        "v4l",
+    ]
     by = {s.name: s for s in plan.scenarios}
     assert by["speed_lost"].watch_s == 6.0
     assert by["nominal"].watch_s is None
@@ -153,39 +187,61 @@ def test_good_figures_pass_and_the_report_has_them(tmp_path, db, plan):
 @pytest.mark.parametrize(
     "breaks, expect",
     [
-        (lambda n, r, c: n == "speed_lost" and r.update(first_brake_after_s=6.8), "last_speed_to_first_brake_ms: 800.0 ms (> 450 + 250)"),
-        (lambda n, r, c: n == "world" and r.pop("world"), "world: the simulator's report has no world score"),
-        (lambda n, r, c: n == "world" and r["world"]["score"].update(distance_m=1.0), "world: the ego car moved 1.0 m"),
-        (lambda n, r, c: n == "override" and r.update(engaged_before_watch=False), "override: not engaged before the change at 6.0 s"),
-        (lambda n, r, c: n == "nav_change" and r.update(first_steer_change_after_s=None), "never showed"),
         (
-            lambda n, r, c: n == "speed_lost" and r.update(throttle_after_brake=2),
+            lambda n, r, c, p: n == "speed_lost" and r.update(first_brake_after_s=6.8),
+            "last_speed_to_first_brake_ms: 800.0 ms (> 450 + 250)",
+        ),
+        (lambda n, r, c, p: n == "world" and r.pop("world"), "world: the simulator's report has no world score"),
+        (lambda n, r, c, p: n == "world" and r["world"]["score"].update(distance_m=1.0), "world: the ego car moved 1.0 m"),
+        (lambda n, r, c, p: n == "override" and r.update(engaged_before_watch=False), "override: not engaged before the change at 6.0 s"),
+        (lambda n, r, c, p: n == "nav_change" and r.update(first_steer_change_after_s=None), "never showed"),
+        (
+            lambda n, r, c, p: n == "speed_lost" and r.update(throttle_after_brake=2),
             "throttle sent after the first braking command (2 frames)",
         ),
-        (lambda n, r, c: n == "corrupted" and r.update(guard_state=1), "did not move the guard"),
-        (lambda n, r, c: n == "nominal" and r["drive_period_ms"].update(median=60.0), "drive period median 60.0 ms, configured 50"),
-        (lambda n, r, c: n == "killed" and r.update(heartbeat_lost_at_s=None), "never saw the heartbeat stop"),
-        (lambda n, r, c: n == "silent_start" and c.append(drive_line_engaged()), "silent_start: the runtime engaged (1 frames)"),
-        (lambda n, r, c: n == "nominal" and r.update(counter_errors=3), "nominal: 0 bad checksums, 3 counter errors"),
-        (lambda n, r, c: n == "buttons" and r.update(first_engaged_s=None), "buttons: the engage button never engaged the runtime"),
+        (lambda n, r, c, p: n == "corrupted" and r.update(guard_state=1), "did not move the guard"),
+        (lambda n, r, c, p: n == "nominal" and r["drive_period_ms"].update(median=60.0), "drive period median 60.0 ms, configured 50"),
+        (lambda n, r, c, p: n == "killed" and r.update(heartbeat_lost_at_s=None), "never saw the heartbeat stop"),
+        (lambda n, r, c, p: n == "silent_start" and c.append(drive_line_engaged()), "silent_start: the runtime engaged (1 frames)"),
+        (lambda n, r, c, p: n == "nominal" and r.update(counter_errors=3), "nominal: 0 bad checksums, 3 counter errors"),
+        (lambda n, r, c, p: n == "buttons" and r.update(first_engaged_s=None), "buttons: the engage button never engaged the runtime"),
         (
-            lambda n, r, c: n == "buttons" and r.update(first_engaged_s=2.0),
+            lambda n, r, c, p: n == "buttons" and r.update(first_engaged_s=2.0),
             "buttons: engaged at 2.0 s, before the button was pressed at 3.0 s",
         ),
-        (lambda n, r, c: n == "buttons" and r.update(first_engaged_s=3.9), "buttons: engaged 900 ms after the press (> 420 ms)"),
+        (lambda n, r, c, p: n == "buttons" and r.update(first_engaged_s=3.9), "buttons: engaged 900 ms after the press (> 420 ms)"),
         (
-            lambda n, r, c: n == "buttons" and r.update(first_disengaged_after_engaged_s=None),
+            lambda n, r, c, p: n == "buttons" and r.update(first_disengaged_after_engaged_s=None),
             "buttons: the cancel button never disengaged the runtime",
         ),
-        (lambda n, r, c: n == "buttons" and r.update(guard_state=1), "buttons: final guard state 1, expected 0"),
+        (lambda n, r, c, p: n == "buttons" and r.update(guard_state=1), "buttons: final guard state 1, expected 0"),
         (
-            lambda n, r, c: n == "fd" and c.append(drive_line(_DB, 2.0, 1, 0.3)),
+            lambda n, r, c, p: n == "fd" and c.append(drive_line(_DB, 2.0, 1, 0.3)),
             "fd: 5 of 6 DRIVE_COMMAND frames were CAN FD, expected all",
         ),
         (
-            lambda n, r, c: n == "fd" and c.__setitem__(slice(5, None), []),
+            lambda n, r, c, p: n == "fd" and c.__setitem__(slice(5, None), []),
             "fd: 0 of 0 VEHICLE_SPEED frames were CAN FD, expected all",
         ),
+        (lambda n, r, c, p: n == "v4l" and p.pop("uyvy"), "v4l: no probe of uyvy"),
+        (lambda n, r, c, p: n == "v4l" and p["yuyv"].update(age_ms=None), "v4l yuyv: no driver timestamps"),
+        (lambda n, r, c, p: n == "v4l" and p["yuyv"]["age_ms"].update(median=900.0), "v4l yuyv: frames 900.0 ms old on arrival (> 350 ms)"),
+        (lambda n, r, c, p: n == "v4l" and p["bgr24"].update(width=320), "v4l bgr24: 320x360 frames, asked for 640x360"),
+        (
+            lambda n, r, c, p: n == "v4l" and p["rgb24"]["interval_ms"].update(median=200.0),
+            "v4l rgb24: median interval 200.0 ms, the camera's period is 100 ms",
+        ),
+        # Red and blue swapped (a BGR frame read as RGB): the magenta bar
+        # still reads right, the red one does not.
+        (
+            lambda n, r, c, p: n == "v4l" and p["bgr24"]["bands"].__setitem__(5, [0, 0, 193]),
+            "v4l bgr24: bar 5 reads [0, 0, 193], expected channels lit as (1, 0, 0)",
+        ),
+        (
+            lambda n, r, c, p: n == "v4l" and p["uyvy"]["bands"].__setitem__(0, [180, 180, 180]),
+            "v4l uyvy: bars differ from rgb24's by 11 (> 6)",
+        ),
+        (lambda n, r, c, p: n == "v4l" and c.clear(), "v4l: the runtime never engaged on the V4L2 camera"),
     ],
 )
 def test_each_check_fails_naming_the_problem(tmp_path, db, plan, breaks, expect):
@@ -196,7 +252,7 @@ def test_each_check_fails_naming_the_problem(tmp_path, db, plan, breaks, expect)
 
 
 def test_throttle_while_disengaged_and_missing_reports_are_problems(tmp_path, db, plan):
-    def edit(name, r, lines):
+    def edit(name, r, lines, probes):
         if name == "override":
             lines.append(drive_line(db, 3.0, 0, 0.2))
         if name == "corrupted":
@@ -211,7 +267,7 @@ def test_throttle_while_disengaged_and_missing_reports_are_problems(tmp_path, db
 
 
 def test_main_writes_the_report_and_fails_on_a_problem(tmp_path, db, plan):
-    write_run(tmp_path, db, plan, lambda n, r, c: n == "override" and r.update(guard_state=2))
+    write_run(tmp_path, db, plan, lambda n, r, c, p: n == "override" and r.update(guard_state=2))
     cfg = tmp_path / "cfg.toml"
     cfg.write_text("[timeouts]\nstale_periods = 10\n")
     args = ["verdict.py", str(tmp_path), str(DBC), str(cfg), str(HERE / "scenarios.txt"), json.dumps({"mode": "native"})]
@@ -221,3 +277,18 @@ def test_main_writes_the_report_and_fails_on_a_problem(tmp_path, db, plan):
     assert report["scheduling_allowance_ms"] == 50
     write_run(tmp_path, db, plan)
     assert verdict.main(args) == 0
+
+
+def test_a_camera_scenario_may_be_skipped_natively_but_not_in_the_guest(tmp_path, db, plan):
+    def skip(name, r, lines, probes):
+        if name == "v4l":
+            r.clear()
+            r["skipped"] = "no vivid capture device"
+            probes.clear()
+
+    write_run(tmp_path, db, plan, skip)
+    _, problems, lines = verdict.judge(tmp_path, db, {}, plan, {"mode": "native"})
+    assert problems == []
+    assert "hil v4l: skipped (no vivid capture device)" in lines
+    _, problems, _ = verdict.judge(tmp_path, db, {"timeouts": {"stale_periods": 30}}, plan, GUEST)
+    assert problems == ["v4l: skipped in the guest (no vivid capture device)"]

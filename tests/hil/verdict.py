@@ -34,6 +34,19 @@ ALLOWANCE_MS = {"guest": 250, "native": 50}
 # The nominal drive-command period may differ from the DBC's cycle by this
 # much (median over the run), ms.
 PERIOD_TOLERANCE_MS = 5
+# vivid's default test pattern, 75 % colour bars left to right: which of
+# R, G, B is lit in each of the eight bars (white, yellow, cyan, green,
+# magenta, red, blue, black). A lit channel reads above LIT, an unlit one
+# below DARK, in every pixel format.
+COLOUR_BARS = [(1, 1, 1), (1, 1, 0), (0, 1, 1), (0, 1, 0), (1, 0, 1), (1, 0, 0), (0, 0, 1), (0, 0, 0)]
+LIT, DARK = 128, 64
+# The same bar read in two formats (RGB24 and a converted one) may differ by
+# this much per channel (rounding and chroma subsampling at the bar edges,
+# which the probe's bands stay away from).
+FORMAT_TOLERANCE = 6
+# The median interval between a camera's frames may differ from its period
+# by this fraction.
+CAMERA_PERIOD_TOLERANCE = 0.2
 # The runtime's defaults where the config file leaves a field out
 # (runtime/vehicle.toml documents them).
 DEFAULT_STALE_PERIODS = 10
@@ -179,6 +192,14 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
         except (OSError, json.JSONDecodeError):
             problems.append(f"{s.name}: no report")
             continue
+        if "skipped" in r:
+            # Only natively, where the host may not have the vivid driver.
+            if where["mode"] == "guest":
+                problems.append(f"{s.name}: skipped in the guest ({r['skipped']})")
+            else:
+                lines.append(f"hil {s.name}: skipped ({r['skipped']})")
+            report[s.name] = r
+            continue
         counts, drives = capture(db, out / f"{s.name}.log")
         for t, v in drives:
             if not (-1 <= v["STEER"] <= 1 and 0 <= v["THROTTLE"] <= 1 and 0 <= v["BRAKE"] <= 1):
@@ -309,6 +330,17 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
                     f"hil world: {w['episode']} live on the bus with the scripted policy: {sc['distance_m']:.0f} m "
                     f"in {sc['time_s']:.1f} s of world time, {how}, {sc['sidewalk_invasions']} sidewalk invasion(s)"
                 )
+        elif s.name == "v4l":
+            if not engaged:
+                problems.append("v4l: the runtime never engaged on the V4L2 camera")
+            p = r["drive_period_ms"]
+            if p["median"] is None or abs(p["median"] - b.drive_ms) > PERIOD_TOLERANCE_MS:
+                problems.append(f"v4l: drive period median {p['median']} ms, configured {b.drive_ms:g}")
+            r["probes"] = judge_probes(out / f"{s.name}.probes", s, plan.fps, b.allowance_ms, problems, lines)
+            run_lines = out / f"{s.name}.run"
+            r["runtime_lines"] = run_lines.read_text().splitlines() if run_lines.exists() else []
+            lines.append(f"hil v4l: engaged on the V4L2 camera, {r['drive_frames']} drive commands, period median {p['median']} ms")
+            lines += [f"hil v4l runtime: {line}" for line in r["runtime_lines"]]
         else:
             problems.append(f"{s.name}: no verdict is defined for this scenario")
     full = {
@@ -320,6 +352,62 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
         "scenarios": report,
     }
     return full, problems, lines
+
+
+def ms(v: float | None, digits: int = 1) -> str:
+    """A figure in ms, or `none`."""
+    return "none" if v is None else f"{v:.{digits}f} ms"
+
+
+def judge_probes(path: Path, s: Scenario, fps: float, allowance_ms: float, problems: list[str], lines: list[str]) -> dict:
+    """A camera scenario's probes (`FORMAT JSON` lines from `statedrive
+    camera probe`): each format asked for (`--probe`) was read at the
+    camera's size and rate, with driver timestamps, and shows the test
+    pattern's colour bars, the same in every format."""
+    want = s.args[s.args.index("--probe") + 1].split(",")
+    size = s.args[s.args.index("--camera") + 1].split(":")[2].split("@")[0]
+    width, height = (int(v) for v in size.split("x"))
+    probes = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                fmt, _, text = line.partition(" ")
+                probes[fmt] = json.loads(text)
+    period = 1000.0 / fps
+    for fmt in want:
+        p = probes.get(fmt)
+        if p is None:
+            problems.append(f"{s.name}: no probe of {fmt}")
+            continue
+        if (p["width"], p["height"]) != (width, height):
+            problems.append(f"{s.name} {fmt}: {p['width']}x{p['height']} frames, asked for {size}")
+        interval = (p["interval_ms"] or {}).get("median")
+        if interval is None or abs(interval - period) > CAMERA_PERIOD_TOLERANCE * period:
+            problems.append(f"{s.name} {fmt}: median interval {interval} ms, the camera's period is {period:g} ms")
+        age = (p["age_ms"] or {}).get("median")
+        if age is None:
+            problems.append(f"{s.name} {fmt}: no driver timestamps")
+        elif not 0 <= age <= period + allowance_ms:
+            problems.append(f"{s.name} {fmt}: frames {age:.1f} ms old on arrival (> {period + allowance_ms:g} ms)")
+        bars_ok = True
+        for i, (bar, lit) in enumerate(zip(p["bands"], COLOUR_BARS, strict=True)):
+            if any((v <= LIT) if on else (v >= DARK) for v, on in zip(bar, lit, strict=True)):
+                problems.append(f"{s.name} {fmt}: bar {i} reads {bar}, expected channels lit as {lit}")
+                bars_ok = False
+                break
+        # Bars that read right, compared with RGB24's (which needs no conversion).
+        ref = probes.get("rgb24")
+        if bars_ok and ref is not None and fmt != "rgb24":
+            worst = max(abs(a - c) for x, y in zip(p["bands"], ref["bands"], strict=True) for a, c in zip(x, y, strict=True))
+            p["worst_vs_rgb24"] = worst
+            if worst > FORMAT_TOLERANCE:
+                problems.append(f"{s.name} {fmt}: bars differ from rgb24's by {worst} (> {FORMAT_TOLERANCE})")
+        lines.append(
+            f"hil {s.name} probe {fmt}: {p['frames']} frames {p['width']}x{p['height']}, {p['dropped']} dropped, "
+            f"interval median {ms(interval)}, age on arrival median {ms(age, 2)}"
+            + (f", bars within {p['worst_vs_rgb24']} of rgb24's" if "worst_vs_rgb24" in p else f", bars {p['bands']}")
+        )
+    return probes
 
 
 def main(argv: list[str]) -> int:

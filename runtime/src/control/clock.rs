@@ -30,6 +30,12 @@ impl MonotonicClock {
             start: std::time::Instant::now(),
         }
     }
+
+    /// The clock's reading, µs, at `t` (a time a source stamped, such as a
+    /// camera driver's capture time); 0 for a time before the epoch.
+    pub fn us_at(&self, t: std::time::Instant) -> u64 {
+        t.saturating_duration_since(self.start).as_micros() as u64
+    }
 }
 
 impl Clock for MonotonicClock {

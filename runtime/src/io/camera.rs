@@ -1,30 +1,49 @@
 //! Camera frame sources for the live loop, behind one trait.
 //!
 //! Owns [`FrameSource`] and its implementations:
-//! - [`RawStream`]: RGB24 frames of a given width and height from stdin, a
-//!   FIFO or a file (`ffmpeg -f rawvideo -pix_fmt rgb24 -` or a GStreamer
-//!   pipeline can feed it). A reader thread fills three buffers allocated at
-//!   start; the newest complete frame wins (the loop takes it by swapping
-//!   buffers, no pixel copied), frames overwritten before the loop took them
-//!   are dropped and counted. A regular file is paced at the
-//!   given frame rate; a pipe is paced by its writer. A stream that closes or
-//!   ends inside a frame is an error the loop reports (a guard fault).
+//! - [`Stream`]: frames a reader thread fills into three buffers allocated
+//!   at start; the newest complete frame wins (the loop takes it by
+//!   swapping buffers, no pixel copied), frames overwritten before the loop
+//!   took them are dropped and counted. Two producers feed it:
+//!   - a byte stream of RGB24 frames of a given width and height from
+//!     stdin, a FIFO or a file (`ffmpeg -f rawvideo -pix_fmt rgb24 -` or a
+//!     GStreamer pipeline can feed it). A regular file is paced at the
+//!     given frame rate; a pipe is paced by its writer. A stream that
+//!     closes or ends inside a frame is an error the loop reports (a guard
+//!     fault);
+//!   - a V4L2 capture device ([`crate::io::v4l2`]), streaming through
+//!     mapped buffers, each frame converted to RGB24 ([`crate::io::pixels`]:
+//!     RGB24, BGR24, YUYV, UYVY, MJPEG) straight into the stream's buffer.
+//!     Frames carry the driver's sequence number (its gaps are counted as
+//!     drops, beside the overwritten ones) and its timestamp (when it is
+//!     `CLOCK_MONOTONIC`, as [`CameraFrame::captured`]: the guard then ages
+//!     the frame from its capture, not its arrival). A frame the driver
+//!     flags as corrupted, or that does not convert, is skipped with a
+//!     warning; 30 in a row fail the camera.
 //! - [`PngSequence`]: a folder of PNGs or a CARLA100 episode's
 //!   `CentralRGB_*.png`, at a given rate (PNG decoding allocates per frame:
 //!   for tests and demos, not for the vehicle), decoded by [`RgbImage::load`],
 //!   the runtime's one image reader.
 //!
 //! The source string (`--camera`, [`CameraSpec::parse`]): `raw:PATH:WxH@FPS`
-//! (PATH `-` is stdin), `png:DIR@FPS`, `episode:DIR` (the episode's own
-//! rate); rates lie in [`FPS_RANGE`], sides in 1..=[`MAX_SIDE`]. A FIFO is
-//! opened non-blocking and waited on by the reader thread, never by the
-//! loop: one without a writer cannot block start-up or shutdown.
+//! (PATH `-` is stdin), `v4l:DEVICE:WxH@FPS` or `v4l:DEVICE:WxH@FPS:FORMAT`
+//! (FORMAT one of `rgb24`, `bgr24`, `yuyv`, `uyvy`, `mjpeg`; without it the
+//! first of those the device offers), `png:DIR@FPS`, `episode:DIR` (the
+//! episode's own rate); rates lie in [`FPS_RANGE`], sides in
+//! 1..=[`MAX_SIDE`]. A FIFO is opened non-blocking and waited on by the
+//! reader thread, never by the loop: one without a writer cannot block
+//! start-up or shutdown. Nothing here runs on the tick but
+//! [`FrameSource::next_frame`], which allocates nothing and waits at most
+//! its timeout.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+use crate::io::pixels::{self, PixelFormat};
+use crate::io::v4l2;
 use crate::model::preprocess::Frame;
 
 /// A camera source that cannot be opened or that failed.
@@ -59,6 +78,9 @@ pub struct CameraFrame<'a> {
     pub rgb: &'a [u8],
     /// Sequence number of the frame in the source (gaps are drops).
     pub seq: u64,
+    /// When the source captured it, where the source knows (a V4L2
+    /// driver's timestamp); `None`: when it arrived is all there is.
+    pub captured: Option<Instant>,
 }
 
 /// Where frames come from.
@@ -73,8 +95,8 @@ pub trait FrameSource {
 
 #[derive(Debug)]
 struct Shared {
-    /// Buffer index of the newest complete frame not yet taken, and its seq.
-    ready: Option<(usize, u64)>,
+    /// The newest complete frame not yet taken: buffer index and metadata.
+    ready: Option<(usize, Meta)>,
     /// Buffer index the loop holds.
     held: usize,
     /// The reader's error or end, once.
@@ -82,89 +104,140 @@ struct Shared {
     dropped: u64,
 }
 
-/// RGB24 frames from a byte stream, newest wins.
-pub struct RawStream {
+/// What a producer says about a frame it filled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Meta {
+    seq: u64,
+    captured: Option<Instant>,
+    /// Frames the source lost before this one (a driver's sequence gap).
+    lost: u64,
+}
+
+/// One step of a producer.
+enum Fill {
+    /// The buffer holds a whole new frame.
+    Frame(Meta),
+    /// Nothing yet (a bounded wait ran out); asked again.
+    Idle,
+    /// The stream closed cleanly, between frames.
+    End,
+    /// The stream failed.
+    Failed(String),
+}
+
+/// What fills frame buffers on the reader thread: a byte stream or a
+/// V4L2 device.
+trait Producer: Send {
+    fn fill(&mut self, buf: &mut [u8]) -> Fill;
+}
+
+/// Makes the producer ready in the reader thread: a FIFO waits there for
+/// its writer, never in the loop (or its signal handling).
+type Opener = Box<dyn FnOnce() -> Result<Box<dyn Producer>, String> + Send>;
+
+/// Frames filled by a reader thread into three buffers allocated at start,
+/// newest wins: the raw-stream and the V4L2 sources.
+pub struct Stream {
     width: usize,
     height: usize,
     buffers: Arc<[Mutex<Vec<u8>>; 3]>,
     shared: Arc<(Mutex<Shared>, Condvar)>,
     current: Vec<u8>,
     name: String,
+    stop: Arc<AtomicBool>,
+    /// Joined on drop where the producer returns to check `stop` (V4L2:
+    /// the device stops streaming before the source is gone). A byte
+    /// stream's reader may block in `read` for ever and is left detached.
+    join: Option<std::thread::JoinHandle<()>>,
 }
-
-/// Makes the stream ready in the reader thread: a FIFO waits there for its
-/// writer, never in the loop (or its signal handling).
-type Opener = Box<dyn FnOnce() -> Result<Box<dyn Read + Send>, String> + Send>;
 
 fn reader_loop(
     open: Opener,
     len: usize,
-    pace: Option<Duration>,
     buffers: Arc<[Mutex<Vec<u8>>; 3]>,
     shared: Arc<(Mutex<Shared>, Condvar)>,
+    stop: Arc<AtomicBool>,
     name: String,
 ) {
     let (lock, cv) = &*shared;
-    let mut input = match open() {
-        Ok(input) => input,
-        Err(problem) => {
-            if let Ok(mut s) = lock.lock() {
-                s.ended = Some(CameraError::Source {
-                    source_name: name,
-                    problem,
-                });
-                cv.notify_all();
-            }
-            return;
+    let fail = |e: CameraError| {
+        if let Ok(mut s) = lock.lock() {
+            s.ended = Some(e);
+            cv.notify_all();
         }
     };
-    let mut seq = 0u64;
-    let started = Instant::now();
-    loop {
+    let mut producer = match open() {
+        Ok(p) => p,
+        Err(problem) => {
+            return fail(CameraError::Source {
+                source_name: name,
+                problem,
+            });
+        }
+    };
+    while !stop.load(Ordering::Relaxed) {
         // A buffer neither ready nor held by the loop.
         let target = {
-            let s = match lock.lock() {
-                Ok(s) => s,
-                Err(_) => return,
-            };
+            let Ok(s) = lock.lock() else { return };
             (0..3)
                 .find(|&i| Some(i) != s.ready.map(|r| r.0) && i != s.held)
                 .unwrap_or(0)
         };
         let result = match buffers[target].lock() {
-            Ok(mut buf) => read_frame(&mut input, &mut buf[..len]),
+            Ok(mut buf) => producer.fill(&mut buf[..len]),
             Err(_) => return,
         };
-        let Ok(mut s) = lock.lock() else { return };
         match result {
-            Ok(true) => {
+            Fill::Frame(meta) => {
+                let Ok(mut s) = lock.lock() else { return };
                 if s.ready.is_some() {
                     s.dropped += 1;
                 }
-                s.ready = Some((target, seq));
-                seq += 1;
+                s.dropped += meta.lost;
+                s.ready = Some((target, meta));
                 cv.notify_all();
             }
-            Ok(false) => {
-                s.ended = Some(CameraError::Closed(name.clone()));
-                cv.notify_all();
-                return;
-            }
-            Err(problem) => {
-                s.ended = Some(CameraError::Source {
-                    source_name: name.clone(),
+            Fill::Idle => {}
+            Fill::End => return fail(CameraError::Closed(name)),
+            Fill::Failed(problem) => {
+                return fail(CameraError::Source {
+                    source_name: name,
                     problem,
                 });
-                cv.notify_all();
-                return;
             }
         }
-        drop(s);
-        if let Some(p) = pace {
-            let due = started + p * (seq as u32);
+    }
+}
+
+/// RGB24 frames from a byte stream, counted, a regular file paced.
+struct ByteProducer {
+    input: Box<dyn Read + Send>,
+    pace: Option<Duration>,
+    seq: u64,
+    started: Option<Instant>,
+}
+
+impl Producer for ByteProducer {
+    fn fill(&mut self, buf: &mut [u8]) -> Fill {
+        if let Some(p) = self.pace {
+            let started = *self.started.get_or_insert_with(Instant::now);
+            let due = started + p * (self.seq as u32);
             if let Some(wait) = due.checked_duration_since(Instant::now()) {
                 std::thread::sleep(wait);
             }
+        }
+        match read_frame(&mut self.input, buf) {
+            Ok(true) => {
+                let meta = Meta {
+                    seq: self.seq,
+                    captured: None,
+                    lost: 0,
+                };
+                self.seq += 1;
+                Fill::Frame(meta)
+            }
+            Ok(false) => Fill::End,
+            Err(problem) => Fill::Failed(problem),
         }
     }
 }
@@ -190,7 +263,81 @@ fn read_frame(input: &mut dyn Read, buf: &mut [u8]) -> Result<bool, String> {
     Ok(true)
 }
 
-impl RawStream {
+/// A V4L2 device's frames, converted to RGB24, with the driver's sequence
+/// numbers (gaps counted as drops) and timestamps.
+struct V4lProducer {
+    device: v4l2::Device,
+    converter: pixels::Converter,
+    /// The last sequence number, for the gaps.
+    last: Option<u32>,
+    /// Frames the driver marked as errors, skipped.
+    errors: u64,
+}
+
+/// Frames the driver skipped between sequence numbers `last` and `seq`
+/// (the 32-bit counter wraps; a step back, a restart, skipped nothing).
+fn sequence_gap(last: Option<u32>, seq: u32) -> u64 {
+    match last.map(|last| seq.wrapping_sub(last)) {
+        Some(step) if step > 0 && step <= u32::MAX / 2 => u64::from(step - 1),
+        _ => 0,
+    }
+}
+
+/// How long the V4L2 reader waits per `poll`, so that it sees `stop`.
+const V4L_POLL: Duration = Duration::from_millis(100);
+
+/// Frames the driver may flag as corrupted in a row before the camera is
+/// called failed.
+const V4L_ERRORS_IN_A_ROW: u64 = 30;
+
+impl Producer for V4lProducer {
+    fn fill(&mut self, buf: &mut [u8]) -> Fill {
+        let filled = match self.device.dequeue(V4L_POLL) {
+            Ok(Some(f)) => f,
+            Ok(None) => return Fill::Idle,
+            Err(e) => return Fill::Failed(e),
+        };
+        let converted = if filled.error {
+            Err("flagged as corrupted by the driver".to_string())
+        } else {
+            self.converter.convert(self.device.data(&filled), buf)
+        };
+        if let Err(e) = self.device.requeue(filled.index) {
+            return Fill::Failed(e);
+        }
+        let lost = sequence_gap(self.last, filled.sequence);
+        self.last = Some(filled.sequence);
+        if let Err(problem) = converted {
+            // A frame lost, not the camera: unless it keeps happening.
+            self.errors += 1;
+            if self.errors >= V4L_ERRORS_IN_A_ROW {
+                return Fill::Failed(format!(
+                    "{} frames in a row unreadable, the last: {problem}",
+                    self.errors
+                ));
+            }
+            log::warn!(
+                "camera {}: frame {} skipped: {problem}",
+                self.device.path(),
+                filled.sequence
+            );
+            return Fill::Idle;
+        }
+        self.errors = 0;
+        // The driver's time as an Instant: its age now, taken from now.
+        let captured = self.device.monotonic().then(|| {
+            let age = v4l2::monotonic_now().saturating_sub(filled.timestamp);
+            Instant::now().checked_sub(age).unwrap_or_else(Instant::now)
+        });
+        Fill::Frame(Meta {
+            seq: u64::from(filled.sequence),
+            captured,
+            lost,
+        })
+    }
+}
+
+impl Stream {
     /// Frames of `width × height` from `input`; `pace` paces a file.
     pub fn new(
         input: Box<dyn Read + Send>,
@@ -198,17 +345,36 @@ impl RawStream {
         height: usize,
         pace: Option<Duration>,
         name: &str,
-    ) -> Result<RawStream, CameraError> {
-        RawStream::spawn(Box::new(move || Ok(input)), width, height, pace, name)
+    ) -> Result<Stream, CameraError> {
+        Stream::raw(Box::new(move || Ok(input)), width, height, pace, name)
+    }
+
+    fn raw(
+        open: Box<dyn FnOnce() -> Result<Box<dyn Read + Send>, String> + Send>,
+        width: usize,
+        height: usize,
+        pace: Option<Duration>,
+        name: &str,
+    ) -> Result<Stream, CameraError> {
+        let opener: Opener = Box::new(move || {
+            let input = open()?;
+            Ok(Box::new(ByteProducer {
+                input,
+                pace,
+                seq: 0,
+                started: None,
+            }) as Box<dyn Producer>)
+        });
+        Stream::spawn(opener, width, height, name, false)
     }
 
     fn spawn(
         open: Opener,
         width: usize,
         height: usize,
-        pace: Option<Duration>,
         name: &str,
-    ) -> Result<RawStream, CameraError> {
+        joined: bool,
+    ) -> Result<Stream, CameraError> {
         let len = width
             .checked_mul(height)
             .and_then(|n| n.checked_mul(3))
@@ -231,23 +397,31 @@ impl RawStream {
             }),
             Condvar::new(),
         ));
-        {
-            let (b, s, n) = (Arc::clone(&buffers), Arc::clone(&shared), name.to_string());
+        let stop = Arc::new(AtomicBool::new(false));
+        let handle = {
+            let (b, s, n, st) = (
+                Arc::clone(&buffers),
+                Arc::clone(&shared),
+                name.to_string(),
+                Arc::clone(&stop),
+            );
             std::thread::Builder::new()
                 .name("camera".into())
-                .spawn(move || reader_loop(open, len, pace, b, s, n))
+                .spawn(move || reader_loop(open, len, b, s, st, n))
                 .map_err(|e| CameraError::Source {
                     source_name: name.into(),
                     problem: e.to_string(),
-                })?;
-        }
-        Ok(RawStream {
+                })?
+        };
+        Ok(Stream {
             width,
             height,
             buffers,
             shared,
             current: vec![0u8; len],
             name: name.to_string(),
+            stop,
+            join: joined.then_some(handle),
         })
     }
 
@@ -257,18 +431,13 @@ impl RawStream {
     /// until a writer sends, so a FIFO that has no writer yet leaves the
     /// loop running (the guard sees no frame: `camera_stale`) and answering
     /// signals.
-    pub fn open(
-        path: &str,
-        width: usize,
-        height: usize,
-        fps: f64,
-    ) -> Result<RawStream, CameraError> {
+    pub fn open(path: &str, width: usize, height: usize, fps: f64) -> Result<Stream, CameraError> {
         let err = |problem: String| CameraError::Source {
             source_name: path.into(),
             problem,
         };
         if path == "-" {
-            return RawStream::new(Box::new(std::io::stdin()), width, height, None, "stdin");
+            return Stream::new(Box::new(std::io::stdin()), width, height, None, "stdin");
         }
         // Opened non-blocking, so a FIFO cannot block here; the type comes
         // from the open handle (no window between a stat and the open).
@@ -288,21 +457,117 @@ impl RawStream {
             // O_NONBLOCK does nothing to a regular file's reads.
             let fps = check_fps(fps).map_err(err)?;
             let pace = Some(Duration::from_secs_f64(1.0 / fps));
-            return RawStream::new(Box::new(file), width, height, pace, path);
+            return Stream::new(Box::new(file), width, height, pace, path);
         }
         // A FIFO or device: this handle is the reader from now on (a writer's
         // open succeeds at once). Until a writer comes it would read
         // end-of-file, so the reader thread first waits for data, then
         // reads blocking; the loop never waits on it.
-        let open: Opener = Box::new(move || {
-            crate::io::rt::wait_then_block(&file).map_err(|e| e.to_string())?;
-            Ok(Box::new(file) as Box<dyn Read + Send>)
-        });
-        RawStream::spawn(open, width, height, None, path)
+        Stream::raw(
+            Box::new(move || {
+                crate::io::rt::wait_then_block(&file).map_err(|e| e.to_string())?;
+                Ok(Box::new(file) as Box<dyn Read + Send>)
+            }),
+            width,
+            height,
+            None,
+            path,
+        )
+    }
+
+    /// Open a V4L2 capture device at `path`: `width × height` at `fps`, in
+    /// `format` or else the first of [`PixelFormat::ALL`] it offers. What
+    /// the device agreed to is logged; a size, format or rate it cannot
+    /// give is refused here, at start, naming what it offers.
+    pub fn v4l(
+        path: &str,
+        width: usize,
+        height: usize,
+        fps: f64,
+        format: Option<PixelFormat>,
+    ) -> Result<Stream, CameraError> {
+        let err = |problem: String| CameraError::Source {
+            source_name: path.into(),
+            problem,
+        };
+        let formats: Vec<u32> = match format {
+            Some(f) => f.fourccs().to_vec(),
+            None => PixelFormat::ALL
+                .iter()
+                .flat_map(|f| f.fourccs().iter().copied())
+                .collect(),
+        };
+        let side = |v: usize| u32::try_from(v).map_err(|_| err(format!("{v} pixels")));
+        let req = v4l2::Request {
+            width: side(width)?,
+            height: side(height)?,
+            fps: check_fps(fps).map_err(err)?,
+            formats,
+            buffers: 4,
+        };
+        let (device, got) = v4l2::Device::open(path, &req).map_err(err)?;
+        let converter = pixels::Converter::new(&got.format).map_err(err)?;
+        let encoding = match converter.format() {
+            PixelFormat::Yuyv | PixelFormat::Uyvy => format!(
+                ", {} {} range",
+                converter.matrix().name,
+                if converter.matrix().full_range() {
+                    "full"
+                } else {
+                    "limited"
+                }
+            ),
+            _ => String::new(),
+        };
+        match got.fps {
+            Some(rate) if (rate - fps).abs() > 0.01 * fps => {
+                log::warn!("camera {path}: asked for {fps} fps, the driver runs at {rate:.3}")
+            }
+            None => log::warn!("camera {path}: the driver does not set a frame rate"),
+            _ => {}
+        }
+        log::info!(
+            "camera {path}: {} {:?}, {}x{} {}{encoding}, stride {} bytes, {} buffers, {} fps, {} timestamps",
+            got.driver,
+            got.card,
+            got.format.width,
+            got.format.height,
+            converter.format().name(),
+            got.format.bytesperline,
+            got.buffers,
+            got.fps.map_or("?".to_string(), |r| format!("{r:.3}")),
+            if got.monotonic {
+                "driver (monotonic)"
+            } else {
+                "arrival"
+            }
+        );
+        let producer = V4lProducer {
+            device,
+            converter,
+            last: None,
+            errors: 0,
+        };
+        Stream::spawn(
+            Box::new(move || Ok(Box::new(producer) as Box<dyn Producer>)),
+            width,
+            height,
+            path,
+            true,
+        )
     }
 }
 
-impl FrameSource for RawStream {
+impl Drop for Stream {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.join.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+impl FrameSource for Stream {
     fn size(&self) -> (usize, usize) {
         (self.width, self.height)
     }
@@ -317,7 +582,7 @@ impl FrameSource for RawStream {
         if s.ready.is_none() && s.ended.is_none() {
             s = cv.wait_timeout(s, timeout).map_err(|_| poisoned())?.0;
         }
-        let Some((index, seq)) = s.ready.take() else {
+        let Some((index, meta)) = s.ready.take() else {
             return match &s.ended {
                 Some(e) => Err(e.clone()),
                 None => Ok(None),
@@ -332,7 +597,8 @@ impl FrameSource for RawStream {
         drop(buf);
         Ok(Some(CameraFrame {
             rgb: &self.current,
-            seq,
+            seq: meta.seq,
+            captured: meta.captured,
         }))
     }
 
@@ -506,6 +772,7 @@ impl FrameSource for PngSequence {
         Ok(Some(CameraFrame {
             rgb: &self.current,
             seq,
+            captured: None,
         }))
     }
 
@@ -556,6 +823,19 @@ pub enum CameraSpec {
         /// The rate a regular file is paced at.
         fps: f64,
     },
+    /// `v4l:DEVICE:WxH@FPS[:FORMAT]`: a V4L2 capture device.
+    V4l {
+        /// The device node (`/dev/video0`).
+        path: String,
+        /// Frame width.
+        width: usize,
+        /// Frame height.
+        height: usize,
+        /// The rate asked of the driver.
+        fps: f64,
+        /// The pixel format to ask for; `None`: the first it offers.
+        format: Option<PixelFormat>,
+    },
     /// `png:DIR@FPS`: a folder of PNGs.
     Png {
         /// The folder.
@@ -578,16 +858,17 @@ impl CameraSpec {
             spec: spec.to_string(),
             problem,
         };
-        let form = || bad("expected raw:PATH:WxH@FPS, png:DIR@FPS or episode:DIR".into());
+        let form = || {
+            bad("expected raw:PATH:WxH@FPS, v4l:DEVICE:WxH@FPS[:FORMAT], png:DIR@FPS or episode:DIR"
+                .into())
+        };
         let fps = |text: &str| {
             let v: f64 = text
                 .parse()
                 .map_err(|_| bad(format!("frame rate {text:?} is not a number")))?;
             check_fps(v).map_err(bad)
         };
-        if let Some(rest) = spec.strip_prefix("raw:") {
-            let (path, geom) = rest.rsplit_once(':').ok_or_else(form)?;
-            let (size, rate) = geom.split_once('@').ok_or_else(form)?;
+        let geometry = |size: &str| {
             let (width, height) =
                 parse_size(size).ok_or_else(|| bad(format!("frame size {size:?} is not WxH")))?;
             let sides = 1..=MAX_SIDE;
@@ -596,6 +877,12 @@ impl CameraSpec {
                     "frame size {width}x{height}: each side must be 1 to {MAX_SIDE} pixels"
                 )));
             }
+            Ok((width, height))
+        };
+        if let Some(rest) = spec.strip_prefix("raw:") {
+            let (path, geom) = rest.rsplit_once(':').ok_or_else(form)?;
+            let (size, rate) = geom.split_once('@').ok_or_else(form)?;
+            let (width, height) = geometry(size)?;
             if path.is_empty() {
                 return Err(bad("no path (use - for stdin)".into()));
             }
@@ -604,6 +891,34 @@ impl CameraSpec {
                 width,
                 height,
                 fps: fps(rate)?,
+            });
+        }
+        if let Some(rest) = spec.strip_prefix("v4l:") {
+            let (head, last) = rest.rsplit_once(':').ok_or_else(form)?;
+            let (path, geom, format) = if last.contains('@') {
+                (head, last, None)
+            } else {
+                let format = PixelFormat::parse(last).ok_or_else(|| {
+                    let names: Vec<&str> = PixelFormat::ALL.iter().map(|f| f.name()).collect();
+                    bad(format!(
+                        "pixel format {last:?} is not one of {}",
+                        names.join(", ")
+                    ))
+                })?;
+                let (path, geom) = head.rsplit_once(':').ok_or_else(form)?;
+                (path, geom, Some(format))
+            };
+            let (size, rate) = geom.split_once('@').ok_or_else(form)?;
+            let (width, height) = geometry(size)?;
+            if path.is_empty() {
+                return Err(bad("no device (e.g. /dev/video0)".into()));
+            }
+            return Ok(CameraSpec::V4l {
+                path: path.to_string(),
+                width,
+                height,
+                fps: fps(rate)?,
+                format,
             });
         }
         if let Some(rest) = spec.strip_prefix("png:") {
@@ -629,7 +944,14 @@ impl CameraSpec {
                 width,
                 height,
                 fps,
-            } => Box::new(RawStream::open(path, *width, *height, *fps)?),
+            } => Box::new(Stream::open(path, *width, *height, *fps)?),
+            CameraSpec::V4l {
+                path,
+                width,
+                height,
+                fps,
+                format,
+            } => Box::new(Stream::v4l(path, *width, *height, *fps, *format)?),
             CameraSpec::Png { dir, fps } => Box::new(PngSequence::folder(dir, *fps)?),
             CameraSpec::Episode { dir } => Box::new(PngSequence::episode(dir)?),
         })
@@ -652,7 +974,7 @@ mod tests {
     #[test]
     fn raw_frames_arrive_whole_and_in_order() {
         let data = frames(4, 3, 5);
-        let mut s = RawStream::new(
+        let mut s = Stream::new(
             Box::new(std::io::Cursor::new(data)),
             4,
             3,
@@ -682,7 +1004,7 @@ mod tests {
         let fifo = dir.path().join("cam");
         let made = std::process::Command::new("mkfifo").arg(&fifo).status();
         assert!(made.unwrap().success());
-        let mut s = RawStream::open(fifo.to_str().unwrap(), 4, 3, 10.0).unwrap();
+        let mut s = Stream::open(fifo.to_str().unwrap(), 4, 3, 10.0).unwrap();
         // The writer opens at once (the simulator in HIL does): it must find
         // a reader and its frames must arrive, however the reader thread's
         // own open interleaves with it.
@@ -706,8 +1028,7 @@ mod tests {
     fn the_newest_frame_wins_and_drops_are_counted() {
         let data = frames(4, 3, 20);
         // Unpaced: the reader runs ahead of a loop that sleeps.
-        let mut s =
-            RawStream::new(Box::new(std::io::Cursor::new(data)), 4, 3, None, "test").unwrap();
+        let mut s = Stream::new(Box::new(std::io::Cursor::new(data)), 4, 3, None, "test").unwrap();
         std::thread::sleep(Duration::from_millis(50));
         let f = s.next_frame(Duration::from_millis(100)).unwrap().unwrap();
         assert_eq!(f.seq, 19, "the newest");
@@ -719,8 +1040,7 @@ mod tests {
     fn a_stream_cut_inside_a_frame_is_an_error() {
         let mut data = frames(4, 3, 2);
         data.truncate(4 * 3 * 3 + 10);
-        let mut s =
-            RawStream::new(Box::new(std::io::Cursor::new(data)), 4, 3, None, "test").unwrap();
+        let mut s = Stream::new(Box::new(std::io::Cursor::new(data)), 4, 3, None, "test").unwrap();
         let mut err = None;
         for _ in 0..50 {
             if let Err(e) = s.next_frame(Duration::from_millis(20)) {
@@ -733,6 +1053,17 @@ mod tests {
     }
 
     #[test]
+    fn driver_sequence_gaps_count_the_frames_it_skipped() {
+        assert_eq!(sequence_gap(None, 7), 0);
+        assert_eq!(sequence_gap(Some(7), 8), 0);
+        assert_eq!(sequence_gap(Some(7), 10), 2);
+        assert_eq!(sequence_gap(Some(u32::MAX), 1), 1);
+        // A driver that repeats a number or restarts its count lost nothing.
+        assert_eq!(sequence_gap(Some(7), 7), 0);
+        assert_eq!(sequence_gap(Some(100), 0), 0);
+    }
+
+    #[test]
     fn bad_specs_are_named() {
         for spec in [
             "",
@@ -740,10 +1071,47 @@ mod tests {
             "raw:-:800@10",
             "png:dir",
             "v4l:/dev/video0",
+            "v4l:/dev/video0:320x240",
+            "v4l:/dev/video0:320x240@10:nv12",
+            "v4l::320x240@10",
             "raw:-:0x0@10",
         ] {
             assert!(open(spec).is_err(), "{spec}");
         }
+        let e = open("v4l:/dev/video0:320x240@10:nv12")
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("\"nv12\" is not one of rgb24, bgr24, yuyv, uyvy, mjpeg"),
+            "{e}"
+        );
+        assert_eq!(
+            CameraSpec::parse("v4l:/dev/video2:640x360@30").unwrap(),
+            CameraSpec::V4l {
+                path: "/dev/video2".into(),
+                width: 640,
+                height: 360,
+                fps: 30.0,
+                format: None
+            }
+        );
+        assert_eq!(
+            CameraSpec::parse("v4l:/dev/video0:320x180@10:YUYV").unwrap(),
+            CameraSpec::V4l {
+                path: "/dev/video0".into(),
+                width: 320,
+                height: 180,
+                fps: 10.0,
+                format: Some(PixelFormat::Yuyv)
+            }
+        );
+        // A missing device is refused at open, naming it.
+        let e = open("v4l:/dev/video99:320x240@10")
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("/dev/video99"), "{e}");
         let e = open("png:/nonexistent@10").err().unwrap().to_string();
         assert!(e.contains("/nonexistent"), "{e}");
         assert_eq!(parse_size("320x240"), Some((320, 240)));

@@ -8,6 +8,7 @@
 //! statedrive check-bundle DIR [--kernels]
 //! statedrive infer --bundle DIR --image PNG --command NAME --speed V --steer S --throttle T --brake B
 //! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N]
+//! statedrive camera probe --camera SOURCE [--frames N] [--timeout S]
 //! statedrive can decode --dbc FILE --id ID --data HEX
 //! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
 //! statedrive can log --dbc FILE LOG
@@ -23,6 +24,7 @@
 #[global_allocator]
 static HEAP: statedrive::io::heap::FixedHeap = statedrive::io::heap::FixedHeap::new();
 
+mod camera;
 mod can;
 #[cfg(feature = "world")]
 mod closed_loop;
@@ -120,6 +122,9 @@ enum Cmd {
     /// (built with the `sim` feature).
     #[cfg(feature = "sim")]
     Sim(Box<sim::SimArgs>),
+    /// Camera sources: take frames from one and report them.
+    #[command(subcommand)]
+    Camera(camera::CameraCmd),
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
     Can(can::CanCmd),
@@ -193,6 +198,7 @@ fn run(cli: Cli) -> Result<()> {
             frames as usize,
             warmup as usize,
         ),
+        Cmd::Camera(cmd) => camera::run(cmd),
         Cmd::Can(cmd) => can::run(cmd),
         Cmd::Replay(args) => replay::run(args),
         Cmd::Run(args) => run::run(args),

@@ -52,7 +52,8 @@ pub struct RunArgs {
     /// cannot run the model at camera rate.
     #[arg(long)]
     pub policy: Option<String>,
-    /// Camera source: raw:PATH:WxH@FPS (PATH - is stdin), png:DIR@FPS, episode:DIR.
+    /// Camera source: raw:PATH:WxH@FPS (RGB24; PATH - is stdin), v4l:DEVICE:WxH@FPS[:FORMAT]
+    /// (FORMAT rgb24, bgr24, yuyv, uyvy or mjpeg), png:DIR@FPS, episode:DIR.
     #[arg(long)]
     pub camera: String,
     /// SocketCAN interface (can0, vcan0); without it, the file backend.
@@ -281,6 +282,13 @@ fn drive<P: Policy>(
     result.and(sent)
 }
 
+/// The clock's time of a frame: its capture where the source stamped it
+/// (never later than now), else now.
+fn frame_time(captured: Option<std::time::Instant>, clock: &MonotonicClock) -> u64 {
+    let now = now_us(clock);
+    captured.map_or(now, |t| clock.us_at(t).min(now))
+}
+
 /// The loop proper, until a signal, `--max-frames`, a failed camera once
 /// the guard has left control, or an error; counts camera frames in
 /// `frames`.
@@ -320,7 +328,9 @@ fn drive_loop<P: Policy>(
             Duration::from_micros(rt.poll_at().saturating_sub(now_us(clock))).min(camera_timeout);
         if camera_failure.is_none() {
             match cam.next_frame(wait) {
-                Ok(Some(f)) => match rt.camera_frame(f.rgb, f.seq, now_us(clock)) {
+                // A frame is as old as its capture where the source knows
+                // it (a V4L2 driver's timestamp), else its arrival.
+                Ok(Some(f)) => match rt.camera_frame(f.rgb, f.seq, frame_time(f.captured, clock)) {
                     Ok(()) => *frames += 1,
                     // Sources check their frame size; should one not, it is a
                     // failed camera, and the guard leaves control.
