@@ -4,7 +4,13 @@
 #   1. the same bundle timed under onnxruntime (1 thread, all graph
 #      optimisations) and under the runtime (tract), alternating in rounds,
 #      with p50, p99 and the ratio per part;
-#   2. the criterion benches per stage of the tick (skip with NO_CRITERION=1).
+#   2. the profile: every part's slowest nodes of tract's optimised plan,
+#      with the shares of matmul, packing and the rest (`statedrive bench
+#      --profile`);
+#   3. the criterion benches per stage of the tick (skip with NO_CRITERION=1).
+#
+# Both engines' runs are one process each; tract's runs on the fixed heap
+# `statedrive run` uses (256 MiB, `--heap-mb`).
 #
 # FRAMES (default 300) frames per engine per round, ROUNDS (default 3).
 set -euo pipefail
@@ -36,6 +42,9 @@ done
 
 echo "== one command's pipeline, batch 1, one thread; $rounds rounds x $frames frames per engine, alternating"
 "$venv/bin/python" -m statedrive_export.benchtable "$work" "$rounds"
+
+echo "== where tract's time goes: statedrive bench --profile (median per node over $frames frames, the 8 slowest of each part)"
+"$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --profile --top 8
 
 if [ -z "${NO_CRITERION:-}" ]; then
   echo "== criterion benches (benches/policy.rs)"

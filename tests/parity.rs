@@ -265,3 +265,86 @@ fn the_kernel_report_names_the_isa_and_a_matmul_kernel_for_every_part() {
     assert!(text.contains(&format!("ISA {}", k.isa)), "{text}");
     assert!(text.contains("matmul backbone.onnx: "), "{text}");
 }
+
+#[test]
+fn profiling_times_every_node_and_changes_no_output() {
+    let b = Bundle::open(bundle()).unwrap();
+    let plans = b.plan().unwrap();
+    let rgb = support::noise(800, 600, 9);
+    let frame = rgb.frame();
+    let new = || TractPolicy::new(&plans, &b.manifest().preprocessing, 800, 600).unwrap();
+    let (mut plain, mut profiled) = (new(), new());
+    profiled.enable_profiling();
+    let input = PolicyInput {
+        frame,
+        state: STATES[1],
+        command: Command::Left,
+    };
+    let (mut a, mut p) = (PolicyOutput::default(), PolicyOutput::default());
+    for _ in 0..3 {
+        plain.step(&input, &mut a).unwrap();
+        profiled.step(&input, &mut p).unwrap();
+    }
+    // Bit for bit: the profile only wraps each node's evaluation.
+    assert_eq!(
+        (a.steer, a.throttle, a.brake),
+        (p.steer, p.throttle, p.brake)
+    );
+    assert_eq!(a.attention2, p.attention2);
+    let profiles = profiled.profiles();
+    let paths: Vec<&str> = profiles.iter().map(|p| p.path.as_str()).collect();
+    assert_eq!(
+        paths,
+        ["backbone.onnx", "left/stage1.onnx", "left/stage2.onnx"]
+    );
+    for part in profiles {
+        assert_eq!(part.runs(), 3, "{}", part.path);
+        let medians = part.medians();
+        assert_eq!(medians.len(), part.nodes.len());
+        assert!(medians.iter().all(|(_, t)| *t >= 0.0));
+        assert!(
+            medians.windows(2).all(|w| w[0].1 >= w[1].1),
+            "slowest first"
+        );
+        // Every part's products run in tract's optimised matmul.
+        assert!(
+            medians.iter().any(|(n, t)| n.op == "OptMatMul" && *t > 0.0),
+            "{}",
+            part.path
+        );
+    }
+    // The command line: each part's header with the shares, then its nodes.
+    let out = support::statedrive()
+        .args([
+            "bench",
+            "--profile",
+            "--top",
+            "3",
+            "--frames",
+            "2",
+            "--warmup",
+            "1",
+        ])
+        .arg("--bundle")
+        .arg(bundle())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for part in [
+        "backbone.onnx",
+        "follow_lane/stage1.onnx",
+        "follow_lane/stage2.onnx",
+    ] {
+        assert!(text.contains(&format!("== {part}: ")), "{text}");
+    }
+    assert!(
+        text.contains("matmul ") && text.contains("OptMatMul"),
+        "{text}"
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("fixed heap of 256 MiB"));
+}

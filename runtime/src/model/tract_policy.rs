@@ -38,6 +38,126 @@ struct Part {
     state: TypedSimpleState,
     /// Outputs the contract gives this part's role.
     outputs: usize,
+    /// Per-node times, when profiling ([`TractPolicy::enable_profiling`]).
+    profile: Option<PartProfile>,
+}
+
+/// One node of a part's optimised plan, as the profile names it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NodeInfo {
+    /// The node's id in the plan.
+    pub id: usize,
+    /// The node's name (from the ONNX graph, with tract's suffixes).
+    pub name: String,
+    /// The op (`OptMatMul`, `Softmax`, …).
+    pub op: String,
+    /// Its first output's shape and type.
+    pub shape: String,
+}
+
+/// Whether a profiled op is matrix-multiply work, the packing that feeds
+/// it, or everything else.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum OpKind {
+    /// Matrix products: tract's `OptMatMul` (convolutions and linear layers
+    /// end up there), and any `MatMul`, `EinSum`, `Conv` or `Gemm` left.
+    MatMul,
+    /// Packing and im2col, which lay out a product's inputs.
+    Packing,
+    /// The rest: element-wise, normalisation, softmax, shape ops.
+    Other,
+}
+
+impl OpKind {
+    /// The kind of an op, by its name.
+    pub fn of(op: &str) -> OpKind {
+        if op.contains("Pack") || op.contains("Im2col") {
+            OpKind::Packing
+        } else if ["MatMul", "EinSum", "Conv", "Gemm"]
+            .iter()
+            .any(|k| op.contains(k))
+        {
+            OpKind::MatMul
+        } else {
+            OpKind::Other
+        }
+    }
+
+    /// Its name in the profile.
+    pub fn name(self) -> &'static str {
+        match self {
+            OpKind::MatMul => "matmul",
+            OpKind::Packing => "packing",
+            OpKind::Other => "other",
+        }
+    }
+}
+
+/// Every node's time in every profiled run of one part. Profiling
+/// allocates (a sample per node per run): for `statedrive bench
+/// --profile`, never on the vehicle's path.
+#[derive(Debug, Clone)]
+pub struct PartProfile {
+    /// The part's file in the bundle.
+    pub path: String,
+    /// The nodes the plan runs, in its order.
+    pub nodes: Vec<NodeInfo>,
+    /// Times per node id (µs), one per run.
+    samples: Vec<Vec<f64>>,
+    /// This run's times per node id.
+    current: Vec<std::time::Duration>,
+    runs: usize,
+}
+
+impl PartProfile {
+    fn new(path: &str, state: &TypedSimpleState) -> PartProfile {
+        let plan = state.plan();
+        let model = plan.model();
+        let nodes: Vec<NodeInfo> = plan
+            .order_without_consts()
+            .iter()
+            .map(|&id| {
+                let node = model.node(id);
+                let shape = node.outputs.first().map_or(String::new(), |o| {
+                    format!("{:?} {:?}", o.fact.shape, o.fact.datum_type)
+                });
+                NodeInfo {
+                    id,
+                    name: node.name.clone(),
+                    op: node.op().name().to_string(),
+                    shape,
+                }
+            })
+            .collect();
+        let n = model.nodes().len();
+        PartProfile {
+            path: path.to_string(),
+            nodes,
+            samples: vec![Vec::new(); n],
+            current: vec![std::time::Duration::ZERO; n],
+            runs: 0,
+        }
+    }
+
+    /// Runs profiled.
+    pub fn runs(&self) -> usize {
+        self.runs
+    }
+
+    /// Each node with its median time over the runs (µs), slowest first.
+    pub fn medians(&self) -> Vec<(&NodeInfo, f64)> {
+        let mut out: Vec<(&NodeInfo, f64)> = self
+            .nodes
+            .iter()
+            .map(|n| {
+                let mut v = self.samples.get(n.id).cloned().unwrap_or_default();
+                v.sort_by(f64::total_cmp);
+                (n, v.get(v.len() / 2).copied().unwrap_or(0.0))
+            })
+            .collect();
+        out.sort_by(|a, b| b.1.total_cmp(&a.1));
+        out
+    }
 }
 
 impl Part {
@@ -50,13 +170,35 @@ impl Part {
             path: part.path.clone(),
             state,
             outputs: part_io(role).1.len(),
+            profile: None,
         })
     }
 
     /// Run the part; its outputs, checked to be as many as the contract says.
     fn run(&mut self, inputs: TVec<TValue>, hook: EngineHook) -> Result<TVec<TValue>, PolicyError> {
         hook(true);
-        let result = self.state.run(inputs);
+        let result = match &mut self.profile {
+            None => self.state.run(inputs),
+            Some(p) => {
+                let times = &mut p.current;
+                let r = self
+                    .state
+                    .run_plan_with_eval(inputs, |ctx, st, node, input| {
+                        let t = Instant::now();
+                        let out = tract_onnx::tract_core::plan::eval(ctx, st, node, input);
+                        if let Some(slot) = times.get_mut(node.id) {
+                            *slot += t.elapsed();
+                        }
+                        out
+                    });
+                for (s, d) in p.samples.iter_mut().zip(p.current.iter_mut()) {
+                    s.push(d.as_secs_f64() * 1e6);
+                    *d = std::time::Duration::ZERO;
+                }
+                p.runs += 1;
+                r
+            }
+        };
         hook(false);
         let out = result.map_err(|e| self.error(e))?;
         if out.len() != self.outputs {
@@ -242,6 +384,35 @@ impl TractPolicy {
     pub fn with_engine_hook(mut self, hook: EngineHook) -> TractPolicy {
         self.hook = hook;
         self
+    }
+
+    /// Time every node of every part from now on (allocates per run: for
+    /// the bench's profile, never the vehicle's loop).
+    pub fn enable_profiling(&mut self) {
+        let mut parts: Vec<&mut Part> = vec![&mut self.backbone, &mut self.ccm];
+        for b in self.branches.iter_mut().flatten() {
+            parts.push(&mut b.stage1);
+            parts.push(&mut b.stage2);
+        }
+        for p in parts {
+            p.profile = Some(PartProfile::new(&p.path, &p.state));
+        }
+    }
+
+    /// The profiles of the parts that ran since [`TractPolicy::enable_profiling`]:
+    /// the backbone, then each branch's stages, then the CCM.
+    pub fn profiles(&self) -> Vec<&PartProfile> {
+        let mut parts: Vec<&Part> = vec![&self.backbone];
+        for b in self.branches.iter().flatten() {
+            parts.push(&b.stage1);
+            parts.push(&b.stage2);
+        }
+        parts.push(&self.ccm);
+        parts
+            .into_iter()
+            .filter_map(|p| p.profile.as_ref())
+            .filter(|p| p.runs > 0)
+            .collect()
     }
 
     /// The camera size this policy was built for.

@@ -7,7 +7,7 @@
 //! ```text
 //! statedrive check-bundle DIR [--kernels]
 //! statedrive infer --bundle DIR --image PNG --command NAME --speed V --steer S --throttle T --brake B
-//! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N]
+//! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N] [--heap-mb N] [--profile [--top N]]
 //! statedrive camera probe --camera SOURCE [--frames N] [--timeout S]
 //! statedrive can decode --dbc FILE --id ID --data HEX
 //! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
@@ -113,6 +113,19 @@ enum Cmd {
         /// Untimed frames first (0 to 100000).
         #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(0..=100_000))]
         warmup: u64,
+        /// Instead of the samples, print every node of each part's
+        /// optimised plan with its op, shape and median time, slowest
+        /// first, and the shares of matmul, packing and the rest.
+        #[arg(long)]
+        profile: bool,
+        /// With --profile: only the N slowest nodes of each part.
+        #[arg(long, requires = "profile")]
+        top: Option<usize>,
+        /// The fixed heap to run on, MiB, as `statedrive run` does (its
+        /// `[memory] heap_mb` default); 0: the system allocator.
+        #[arg(long, default_value_t = statedrive::control::config::Memory::default().heap_mb as u64,
+              value_parser = clap::value_parser!(u64).range(0..=65536))]
+        heap_mb: u64,
     },
     /// Drive a recorded CARLA100 episode through the control loop; CAN out to OUT/can.log.
     Replay(replay::ReplayArgs),
@@ -191,13 +204,19 @@ fn run(cli: Cli) -> Result<()> {
             command,
             frames,
             warmup,
-        } => bench(
-            &bundle,
-            image.as_deref(),
-            &command,
-            frames as usize,
-            warmup as usize,
-        ),
+            profile,
+            top,
+            heap_mb,
+        } => {
+            reserve_heap(heap_mb as usize)?;
+            let frames = frames as usize;
+            let warmup = warmup as usize;
+            if profile {
+                bench_profile(&bundle, image.as_deref(), &command, frames, warmup, top)
+            } else {
+                bench(&bundle, image.as_deref(), &command, frames, warmup)
+            }
+        }
         Cmd::Camera(cmd) => camera::run(cmd),
         Cmd::Can(cmd) => can::run(cmd),
         Cmd::Replay(args) => replay::run(args),
@@ -398,13 +417,26 @@ fn infer(dir: &Path, image: &Path, command: &str, state: VehicleState) -> Result
     Ok(())
 }
 
-fn bench(
+/// Run on the fixed heap of `mib` MiB, as `statedrive run` does (0: the
+/// system allocator), so that the bench measures what the vehicle runs.
+fn reserve_heap(mib: usize) -> Result<()> {
+    if mib > 0 {
+        HEAP.reserve(mib)?;
+        log::info!(
+            "memory: fixed heap of {mib} MiB reserved and pre-faulted (TLSF), as statedrive run"
+        );
+    } else {
+        log::info!("memory: system allocator (--heap-mb 0)");
+    }
+    Ok(())
+}
+
+/// The bench's frame and policy: `image` or a mid-grey 800 × 600 frame.
+fn bench_setup(
     dir: &Path,
     image: Option<&Path>,
     command: &str,
-    frames: usize,
-    warmup: usize,
-) -> Result<()> {
+) -> Result<(RgbImage, TractPolicy, Command)> {
     let command = parse_command(command)?;
     let img = match image {
         Some(p) => RgbImage::load(p)?,
@@ -414,7 +446,97 @@ fn bench(
             rgb: vec![128; 800 * 600 * 3],
         },
     };
-    let (_bundle, mut policy) = TractPolicy::load(dir, img.width, img.height)?;
+    let (_bundle, policy) = TractPolicy::load(dir, img.width, img.height)?;
+    Ok((img, policy, command))
+}
+
+/// `bench --profile`: every node of each part that ran, its median time
+/// over `frames` frames (after `warmup`), slowest first, and the shares.
+fn bench_profile(
+    dir: &Path,
+    image: Option<&Path>,
+    command: &str,
+    frames: usize,
+    warmup: usize,
+    top: Option<usize>,
+) -> Result<()> {
+    use statedrive::model::tract_policy::OpKind;
+    let (img, mut policy, command) = bench_setup(dir, image, command)?;
+    let input = PolicyInput {
+        frame: img.frame(),
+        state: VehicleState {
+            speed: 5.0,
+            steer: 0.0,
+            throttle: 0.3,
+            brake: 0.0,
+        },
+        command,
+    };
+    let mut out = PolicyOutput::default();
+    for _ in 0..warmup {
+        policy.step(&input, &mut out)?;
+    }
+    policy.enable_profiling();
+    for _ in 0..frames {
+        policy.step(&input, &mut out)?;
+    }
+    println!(
+        "profile: {} branch, {frames} frames after {warmup} warm-up, median per node (µs); \
+         node times exclude tract's scheduling between nodes",
+        command.name()
+    );
+    for part in policy.profiles() {
+        let nodes = part.medians();
+        let total: f64 = nodes.iter().map(|(_, t)| t).sum();
+        let mut by_kind = std::collections::BTreeMap::new();
+        for (n, t) in &nodes {
+            *by_kind.entry(OpKind::of(&n.op)).or_insert(0.0) += t;
+        }
+        let shares: Vec<String> = by_kind
+            .iter()
+            .map(|(k, t)| {
+                format!(
+                    "{} {:.0} µs ({:.0} %)",
+                    k.name(),
+                    t,
+                    100.0 * t / total.max(1e-9)
+                )
+            })
+            .collect();
+        println!();
+        println!(
+            "== {}: {} nodes, {:.0} µs summed over nodes; {}",
+            part.path,
+            nodes.len(),
+            total,
+            shares.join(", ")
+        );
+        println!(
+            "{:>9} {:>6}  {:<22} {:<28} node",
+            "µs", "share", "op", "output"
+        );
+        for (n, t) in nodes.iter().take(top.unwrap_or(usize::MAX)) {
+            println!(
+                "{:>9.1} {:>5.1}%  {:<22} {:<28} {}",
+                t,
+                100.0 * t / total.max(1e-9),
+                n.op,
+                n.shape,
+                n.name
+            );
+        }
+    }
+    Ok(())
+}
+
+fn bench(
+    dir: &Path,
+    image: Option<&Path>,
+    command: &str,
+    frames: usize,
+    warmup: usize,
+) -> Result<()> {
+    let (img, mut policy, command) = bench_setup(dir, image, command)?;
     let input = PolicyInput {
         frame: img.frame(),
         state: VehicleState {
