@@ -450,6 +450,20 @@ fn bench_setup(
     Ok((img, policy, command))
 }
 
+/// The bench's policy input: `img` at a steady 5 m/s with some throttle.
+fn bench_input(img: &RgbImage, command: Command) -> PolicyInput<'_> {
+    PolicyInput {
+        frame: img.frame(),
+        state: VehicleState {
+            speed: 5.0,
+            steer: 0.0,
+            throttle: 0.3,
+            brake: 0.0,
+        },
+        command,
+    }
+}
+
 /// `bench --profile`: every node of each part that ran, its median time
 /// over `frames` frames (after `warmup`), slowest first, and the shares.
 fn bench_profile(
@@ -462,16 +476,7 @@ fn bench_profile(
 ) -> Result<()> {
     use statedrive::model::tract_policy::OpKind;
     let (img, mut policy, command) = bench_setup(dir, image, command)?;
-    let input = PolicyInput {
-        frame: img.frame(),
-        state: VehicleState {
-            speed: 5.0,
-            steer: 0.0,
-            throttle: 0.3,
-            brake: 0.0,
-        },
-        command,
-    };
+    let input = bench_input(&img, command);
     let mut out = PolicyOutput::default();
     for _ in 0..warmup {
         policy.step(&input, &mut out)?;
@@ -537,16 +542,7 @@ fn bench(
     warmup: usize,
 ) -> Result<()> {
     let (img, mut policy, command) = bench_setup(dir, image, command)?;
-    let input = PolicyInput {
-        frame: img.frame(),
-        state: VehicleState {
-            speed: 5.0,
-            steer: 0.0,
-            throttle: 0.3,
-            brake: 0.0,
-        },
-        command,
-    };
+    let input = bench_input(&img, command);
     let mut out = PolicyOutput::default();
     let names = [
         "preprocess",
