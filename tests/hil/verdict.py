@@ -161,6 +161,16 @@ def capture(db: cantools.database.Database, path: Path):
     return counts, drives
 
 
+def off_period(name: str, period: dict, drive_ms: float) -> str | None:
+    """The problem with a run's drive-command period (the simulator's
+    `drive_period_ms`), if its median is missing or off the DBC's cycle by
+    more than the tolerance."""
+    median = period["median"]
+    if median is None or abs(median - drive_ms) > PERIOD_TOLERANCE_MS:
+        return f"{name}: drive period median {median} ms, configured {drive_ms:g}"
+    return None
+
+
 def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, where: dict):
     """Every scenario's figures and problems: (report, problems, lines)."""
     b = bounds(db, config, plan.fps, where["mode"])
@@ -214,8 +224,8 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
         design = b.design(s.name)
         if s.name == "nominal":
             p = r["drive_period_ms"]
-            if p["median"] is None or abs(p["median"] - b.drive_ms) > PERIOD_TOLERANCE_MS:
-                problems.append(f"nominal: drive period median {p['median']} ms, configured {b.drive_ms:g}")
+            if period := off_period(s.name, p, b.drive_ms):
+                problems.append(period)
             else:
                 lines.append(
                     f"hil nominal: {r['drive_frames']} drive commands, period median {p['median']:.1f} ms, "
@@ -281,8 +291,8 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
             if not engaged:
                 problems.append("fd: the runtime never engaged")
             p = r["drive_period_ms"]
-            if p["median"] is None or abs(p["median"] - b.drive_ms) > PERIOD_TOLERANCE_MS:
-                problems.append(f"fd: drive period median {p['median']} ms, configured {b.drive_ms:g}")
+            if period := off_period(s.name, p, b.drive_ms):
+                problems.append(period)
             lines.append(
                 f"hil fd: {counts['DRIVE_COMMAND (fd)']} CAN FD drive commands and {counts['VEHICLE_SPEED (fd)']} FD speed "
                 f"frames beside {counts['DRIVER_OVERRIDES']} classic override frames on one bus, engaged, "
@@ -334,8 +344,8 @@ def judge(out: Path, db: cantools.database.Database, config: dict, plan: Plan, w
             if not engaged:
                 problems.append("v4l: the runtime never engaged on the V4L2 camera")
             p = r["drive_period_ms"]
-            if p["median"] is None or abs(p["median"] - b.drive_ms) > PERIOD_TOLERANCE_MS:
-                problems.append(f"v4l: drive period median {p['median']} ms, configured {b.drive_ms:g}")
+            if period := off_period(s.name, p, b.drive_ms):
+                problems.append(period)
             r["probes"] = judge_probes(out / f"{s.name}.probes", s, plan.fps, b.allowance_ms, problems, lines)
             run_lines = out / f"{s.name}.run"
             r["runtime_lines"] = run_lines.read_text().splitlines() if run_lines.exists() else []

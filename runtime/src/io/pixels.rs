@@ -195,6 +195,7 @@ impl YuvMatrix {
 }
 
 /// Writes one camera frame as RGB24 into the caller's buffer.
+#[derive(Debug)]
 pub struct Converter {
     format: PixelFormat,
     width: usize,
@@ -202,17 +203,6 @@ pub struct Converter {
     /// Bytes from one source row to the next.
     stride: usize,
     matrix: YuvMatrix,
-}
-
-impl std::fmt::Debug for Converter {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Converter")
-            .field("format", &self.format)
-            .field("width", &self.width)
-            .field("height", &self.height)
-            .field("stride", &self.stride)
-            .finish()
-    }
 }
 
 impl Converter {
