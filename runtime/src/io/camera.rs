@@ -19,7 +19,7 @@
 //!     `CLOCK_MONOTONIC`, as [`CameraFrame::captured`]: the guard then ages
 //!     the frame from its capture, not its arrival). A frame the driver
 //!     flags as corrupted, or that does not convert, is skipped with a
-//!     warning; 30 in a row fail the camera.
+//!     warning and counted as dropped; 30 in a row fail the camera.
 //! - [`PngSequence`]: a folder of PNGs or a CARLA100 episode's
 //!   `CentralRGB_*.png`, at a given rate (PNG decoding allocates per frame:
 //!   for tests and demos, not for the vehicle), decoded by [`RgbImage::load`],
@@ -89,7 +89,8 @@ pub trait FrameSource {
     fn size(&self) -> (usize, usize);
     /// The newest frame, waiting up to `timeout` for one; `Ok(None)` on timeout.
     fn next_frame(&mut self, timeout: Duration) -> Result<Option<CameraFrame<'_>>, CameraError>;
-    /// Frames dropped because a newer one arrived first.
+    /// Frames lost: overwritten by a newer one before the loop took them,
+    /// and (V4L2) those the driver skipped or that could not be read.
     fn dropped(&self) -> u64;
 }
 
@@ -268,7 +269,8 @@ fn read_frame(input: &mut dyn Read, buf: &mut [u8]) -> Result<bool, String> {
 struct V4lProducer {
     device: v4l2::Device,
     converter: pixels::Converter,
-    /// The last sequence number, for the gaps.
+    /// The sequence number of the last frame delivered, for the gaps: a
+    /// frame skipped since (corrupted, unconvertible) is in the next gap.
     last: Option<u32>,
     /// Frames the driver marked as errors, skipped.
     errors: u64,
@@ -305,8 +307,6 @@ impl Producer for V4lProducer {
         if let Err(e) = self.device.requeue(filled.index) {
             return Fill::Failed(e);
         }
-        let lost = sequence_gap(self.last, filled.sequence);
-        self.last = Some(filled.sequence);
         if let Err(problem) = converted {
             // A frame lost, not the camera: unless it keeps happening.
             self.errors += 1;
@@ -324,6 +324,8 @@ impl Producer for V4lProducer {
             return Fill::Idle;
         }
         self.errors = 0;
+        let lost = sequence_gap(self.last, filled.sequence);
+        self.last = Some(filled.sequence);
         // The driver's time as an Instant: its age now, taken from now.
         let captured = self.device.monotonic().then(|| {
             let age = v4l2::monotonic_now().saturating_sub(filled.timestamp);
