@@ -864,7 +864,20 @@ mod tests {
                 protect(m, &p, &mut data, counter_value);
                 prop_assert_eq!(checksum_ok(m, &p, &data), Some(true));
                 let cs: Vec<usize> = m.signals[p.checksum.unwrap()].bit_positions(data.len()).unwrap().collect();
-                let others: Vec<usize> = (0..8 * data.len()).filter(|b| !cs.contains(b)).collect();
+                // Under vw_mqb the counter also picks the magic byte that
+                // ends the CRC, so a flipped counter bit changes two inputs
+                // and collides with probability 1/256 for random magic
+                // values (a CI run found one: counter 7 -> 15 with magic
+                // 183 -> 218). That is the scheme, not a codec fault; the
+                // counter check refuses such a frame as a jump. Only the
+                // other bits are claimed to fail the checksum.
+                let counter_bits: Vec<usize> = match (*scheme, p.counter) {
+                    (Scheme::VwMqb, Some(c)) => m.signals[c].bit_positions(data.len()).unwrap().collect(),
+                    _ => Vec::new(),
+                };
+                let others: Vec<usize> = (0..8 * data.len())
+                    .filter(|b| !cs.contains(b) && !counter_bits.contains(b))
+                    .collect();
                 let bit = others[flip.index(others.len())];
                 data[bit / 8] ^= 1 << (bit % 8);
                 prop_assert_eq!(checksum_ok(m, &p, &data), Some(false), "bit {}", bit);
@@ -872,6 +885,29 @@ mod tests {
                 prop_assert_eq!(checksum_ok(m, &p, &data[1..]), Some(false));
             }
         }
+    }
+
+    /// The case a CI run found: under vw_mqb a flipped counter bit can
+    /// leave the CRC valid, because the counter picks the magic byte too.
+    /// The checksum cannot see it; the counter check refuses the jump.
+    #[test]
+    fn vw_mqb_counter_flip_can_collide_and_the_counter_refuses_it() {
+        let m = message(0x126, 8, "0|8@1+", "8|4@1+");
+        let mut magic = [0u8; 16];
+        magic[7] = 183;
+        magic[15] = 218;
+        let p = Protection {
+            magic: Some(magic),
+            ..Protection::new(&m, Scheme::VwMqb).unwrap()
+        };
+        let mut data = vec![0u8; 8];
+        protect(&m, &p, &mut data, 7);
+        assert_eq!(checksum_ok(&m, &p, &data), Some(true));
+        data[1] ^= 1 << 3; // counter 7 -> 15
+        assert_eq!(checksum_ok(&m, &p, &data), Some(true));
+        let mut c = CounterCheck::new(4, 1);
+        assert_eq!(c.check(7), CounterStep::Accepted { lost: 0 });
+        assert_eq!(c.check(15), CounterStep::Rejected(Reject::CounterJump));
     }
 
     #[test]
