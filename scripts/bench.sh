@@ -3,7 +3,9 @@
 #
 #   1. the same bundle timed under onnxruntime (1 thread, all graph
 #      optimisations) and under the runtime (tract), alternating in rounds,
-#      with p50, p99 and the ratio per part;
+#      with p50, p99 and the ratio per part; then the runtime again with
+#      each of statedrive's own ops alone (`statedrive bench --ops`: none,
+#      elu, softmax; the default plan has all), in the same rounds;
 #   2. the profile: every part's slowest nodes of tract's optimised plan,
 #      with the shares of matmul, packing and the rest (`statedrive bench
 #      --profile`);
@@ -12,7 +14,8 @@
 # Both engines' runs are one process each; tract's runs on the fixed heap
 # `statedrive run` uses (256 MiB, `--heap-mb`).
 #
-# FRAMES (default 300) frames per engine per round, ROUNDS (default 3).
+# FRAMES (default 300) frames per engine per round, ROUNDS (default 3);
+# OPS (default "none elu softmax") the op variants, "" for none.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -20,6 +23,7 @@ cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
 frames=${FRAMES:-300}
 rounds=${ROUNDS:-3}
+ops=${OPS-none elu softmax}
 
 venv=$(scripts/setup-python.sh)
 export STATEDRIVE_EXPORT=$venv/bin/statedrive-export
@@ -38,10 +42,15 @@ image=$work/episode/CentralRGB_00001.png
 for r in $(seq 1 "$rounds"); do
   "$STATEDRIVE_EXPORT" bench --bundle "$work/bundle" --image "$image" --frames "$frames" > "$work/ort-$r.json"
   "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" > "$work/tract-$r.json"
+  for o in $ops; do
+    "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --ops "$o" > "$work/tract-ops-$o-$r.json"
+  done
+  [ -z "$ops" ] || cp "$work/tract-$r.json" "$work/tract-ops-all-$r.json"
 done
 
 echo "== one command's pipeline, batch 1, one thread; $rounds rounds x $frames frames per engine, alternating"
-"$venv/bin/python" -m statedrive_export.benchtable "$work" "$rounds"
+# shellcheck disable=SC2086 # one argument per variant
+"$venv/bin/python" -m statedrive_export.benchtable "$work" "$rounds" $ops ${ops:+all}
 
 echo "== where tract's time goes: statedrive bench --profile (median per node over $frames frames, the 8 slowest of each part)"
 "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --profile --top 8

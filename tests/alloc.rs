@@ -11,6 +11,7 @@
 mod support;
 
 use statedrive::model::contract::Command;
+use statedrive::model::fast_ops::FastOps;
 use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
 use statedrive::model::tract_policy::TractPolicy;
 use support::counting::{self, Counting, assert_installed, counts};
@@ -19,11 +20,28 @@ use support::{Rgb, bundle, episode};
 #[global_allocator]
 static ALLOC: Counting = Counting;
 
+/// With statedrive's ops and with tract's own: ours allocate nothing on
+/// the tick (in place), so the plan with them allocates no more.
 #[test]
 fn steady_state_allocations() {
     assert_installed();
+    let stock = per_frame(FastOps::NONE);
+    let ours = per_frame(FastOps::ALL);
+    assert!(
+        ours.0 <= stock.0 && ours.1 <= stock.1,
+        "statedrive's ops added allocations: {ours:?} against tract's ops {stock:?}"
+    );
+    println!(
+        "tract's allocations per frame (count, bytes): {ours:?} with statedrive's ops, \
+         {stock:?} with tract's own"
+    );
+}
+
+/// Tract's allocations per frame, checked constant, with `ops`; asserts
+/// our code allocates nothing.
+fn per_frame(ops: FastOps) -> (u64, u64) {
     let rgb = Rgb::load(&episode().join("CentralRGB_00020.png")).unwrap();
-    let (_, policy) = TractPolicy::load(bundle(), rgb.width, rgb.height).unwrap();
+    let (_, policy) = TractPolicy::load_with(bundle(), rgb.width, rgb.height, ops).unwrap();
     let mut policy = policy.with_engine_hook(counting::engine);
     let mut out = PolicyOutput::default();
     let mut state = VehicleState {
@@ -92,8 +110,11 @@ fn steady_state_allocations() {
         "the engine hook saw no tract allocation: is it wired?"
     );
     println!(
-        "per frame over {frames} frames (4 commands, CCM included): our code 0 allocations; \
+        "ops {}: per frame over {frames} frames (4 commands, CCM included): our code 0 allocations; \
          tract {} allocations, {} bytes",
-        first.0, first.1
+        ops.name(),
+        first.0,
+        first.1
     );
+    first
 }

@@ -348,3 +348,21 @@ fn profiling_times_every_node_and_changes_no_output() {
     );
     assert!(String::from_utf8_lossy(&out.stderr).contains("fixed heap of 256 MiB"));
 }
+
+/// Loading reports every part's planning and first run, and the first run
+/// happened at load: each part's warm-up time is recorded.
+#[test]
+fn load_times_every_part_and_warms_it_up() {
+    let (bundle, policy) = TractPolicy::load(bundle(), 800, 600).unwrap();
+    let s = policy.startup();
+    assert_eq!(s.parts.len(), bundle.parts().count());
+    for p in &s.parts {
+        assert!(p.plan.total() > std::time::Duration::ZERO, "{}", p.path);
+        assert!(
+            p.warm_up > std::time::Duration::ZERO,
+            "{} not warmed up",
+            p.path
+        );
+    }
+    assert!(s.total() >= s.plan().total() + s.warm_up());
+}

@@ -42,6 +42,19 @@ fn runs_an_episode_and_ends_with_a_safe_command() {
         err.contains("file backend") && err.contains("stopped after 15 frame(s)"),
         "{err}"
     );
+    // The start-up, part by part and in all.
+    for part in [
+        "backbone.onnx",
+        "ccm.onnx",
+        "follow_lane/stage1.onnx",
+        "straight/stage2.onnx",
+    ] {
+        assert!(
+            err.contains(&format!("start-up: {part}: load ")),
+            "no start-up line for {part}: {err}"
+        );
+    }
+    assert!(err.contains("start-up: policy ready "), "{err}");
     let drives = drive_frames(&std::fs::read_to_string(&log).unwrap());
     assert!(drives.len() >= 15, "{} drive frames", drives.len());
     // Nothing is received on the file backend: the guard never engages.

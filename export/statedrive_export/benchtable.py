@@ -8,7 +8,13 @@ p99 and the tract / onnxruntime ratio of the p50s per part. Each file is
 read as strict JSON of at most `LIMIT` bytes (`files`); a malformed one is an
 ``error:`` line naming it.
 
-    python -m statedrive_export.benchtable WORK ROUNDS
+With OPS names after ROUNDS, it also reads ``WORK/tract-ops-NAME-R.json``
+(``statedrive bench --ops NAME``: the plan with only some of statedrive's
+own ops) and prints a second table: per variant the p50 of each part, the
+pipeline's p99, and the pipeline's p50 against onnxruntime's and against
+the first variant's (``none``, tract's ops only, in ``scripts/bench.sh``).
+
+    python -m statedrive_export.benchtable WORK ROUNDS [OPS...]
 """
 
 from __future__ import annotations
@@ -66,9 +72,23 @@ def table(ort: dict[str, np.ndarray], tract: dict[str, np.ndarray]) -> list[str]
     return lines
 
 
+def ops_table(ort: dict[str, np.ndarray], variants: list[tuple[str, dict[str, np.ndarray]]]) -> list[str]:
+    """Per plan variant: each part's p50, the pipeline's p99, the pipeline
+    p50 over onnxruntime's and over the first variant's (microseconds)."""
+    head = "".join(f" {p + ' p50':>13}" for p in COMPARED)
+    lines = [f"{'ops':<10}{head} {'pipeline p99':>13} {'/ ort':>7} {'/ ' + variants[0][0]:>8}"]
+    base = np.percentile(variants[0][1]["pipeline"], 50)
+    ort_p50 = np.percentile(ort["pipeline"], 50)
+    for name, t in variants:
+        cells = "".join(f" {np.percentile(t[p], 50):13.0f}" for p in COMPARED)
+        p50 = np.percentile(t["pipeline"], 50)
+        lines.append(f"{name:<10}{cells} {np.percentile(t['pipeline'], 99):13.0f} {p50 / ort_p50:7.2f} {p50 / base:8.2f}")
+    return lines
+
+
 def main(argv: list[str]) -> int:
-    if len(argv) != 3:
-        print("usage: python -m statedrive_export.benchtable WORK ROUNDS", file=sys.stderr)
+    if len(argv) < 3:
+        print("usage: python -m statedrive_export.benchtable WORK ROUNDS [OPS...]", file=sys.stderr)
         return 2
     work = Path(argv[1])
     try:
@@ -81,6 +101,11 @@ def main(argv: list[str]) -> int:
     try:
         ort, tract = load(work, "ort", rounds), load(work, "tract", rounds)
         print("\n".join(table(ort, tract)))
+        if argv[3:]:
+            variants = [(name, load(work, f"tract-ops-{name}", rounds)) for name in argv[3:]]
+            print()
+            print("statedrive's own ops in tract's plan, each alone (same rounds, alternating):")
+            print("\n".join(ops_table(ort, variants)))
     except (ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

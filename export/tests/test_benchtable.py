@@ -37,3 +37,20 @@ def test_a_missing_or_broken_round_names_its_file(tmp_path, capsys):
     assert benchtable.main(["benchtable", str(tmp_path), "1"]) == 1
     assert "tract-1.json" in capsys.readouterr().err
     assert benchtable.main(["benchtable"]) == 2
+
+
+def test_the_ops_table_compares_each_variant_with_ort_and_the_first(tmp_path, capsys):
+    write(tmp_path, "ort", 1, 10.0)
+    write(tmp_path, "tract", 1, 15.0)
+    write(tmp_path, "tract-ops-none", 1, 20.0)
+    write(tmp_path, "tract-ops-all", 1, 15.0)
+    variants = [(n, benchtable.load(tmp_path, f"tract-ops-{n}", 1)) for n in ("none", "all")]
+    lines = benchtable.ops_table(benchtable.load(tmp_path, "ort", 1), variants)
+    assert lines[0].split()[0] == "ops" and lines[0].split()[-2:] == ["/", "none"]
+    # pipeline p50: ort 505, none 1010, all 757.5.
+    assert lines[1].split()[0] == "none" and lines[1].split()[-2:] == ["2.00", "1.00"]
+    assert lines[2].split()[0] == "all" and lines[2].split()[-2:] == ["1.50", "0.75"]
+    assert benchtable.main(["benchtable", str(tmp_path), "1", "none", "all"]) == 0
+    assert "each alone" in capsys.readouterr().out
+    assert benchtable.main(["benchtable", str(tmp_path), "1", "elu"]) == 1
+    assert "tract-ops-elu-1.json" in capsys.readouterr().err

@@ -16,6 +16,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use sha2::{Digest, Sha256};
 use tract_onnx::pb;
@@ -23,6 +24,7 @@ use tract_onnx::prelude::*;
 
 use crate::files::{self, FileError, MIB};
 use crate::model::contract::{Command, Role, TensorSpec, part_io};
+use crate::model::fast_ops::FastOps;
 use crate::model::manifest::{Manifest, ManifestError, PartRef};
 
 /// The largest `manifest.json` read (a real one is about 20 KiB).
@@ -155,6 +157,31 @@ pub struct PlannedPart {
     pub path: String,
     /// The runnable plan.
     pub plan: Plan,
+    /// How long each step of planning took (start-up telemetry).
+    pub times: PlanTimes,
+}
+
+/// How long planning one part took, step by step: what `statedrive run`
+/// reports at start. Telemetry only; never feeds a decision.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlanTimes {
+    /// ONNX graph to a typed model (parsing the proto was part of
+    /// [`Bundle::open`]), with the output-shape check.
+    pub load: Duration,
+    /// tract's declutter: the typed model simplified, target-independent
+    /// (what tract's NNEF form could store instead of the ONNX file).
+    pub declutter: Duration,
+    /// tract's optimisation for this machine, and statedrive's op swaps.
+    pub optimise: Duration,
+    /// The optimised model into a runnable plan.
+    pub plan: Duration,
+}
+
+impl PlanTimes {
+    /// All four steps.
+    pub fn total(&self) -> Duration {
+        self.load + self.declutter + self.optimise + self.plan
+    }
 }
 
 /// Every part planned: the backbone, the CCM and each branch's two stages.
@@ -204,21 +231,31 @@ impl Bundle {
         self.parts.iter().map(|(info, _)| info)
     }
 
-    /// Type every part with its fixed shapes, optimise it and plan it.
+    /// Type every part with its fixed shapes, optimise it and plan it, with
+    /// statedrive's own ops ([`FastOps::ALL`]).
     pub fn plan(&self) -> Result<Plans, BundleError> {
+        self.plan_with(FastOps::ALL)
+    }
+
+    /// [`Bundle::plan`] with a choice of statedrive's ops (`statedrive
+    /// bench --ops` measures each against tract's own).
+    pub fn plan_with(&self, ops: FastOps) -> Result<Plans, BundleError> {
         let mut backbone = None;
         let mut ccm = None;
         let mut stage1 = Vec::new();
         let mut branches = Vec::new();
         for (info, proto) in &self.parts {
+            let (plan, times) = plan_part(
+                &self.root.join(&info.path),
+                info.inputs,
+                info.outputs,
+                proto,
+                ops,
+            )?;
             let planned = PlannedPart {
                 path: info.path.clone(),
-                plan: plan_part(
-                    &self.root.join(&info.path),
-                    info.inputs,
-                    info.outputs,
-                    proto,
-                )?,
+                plan,
+                times,
             };
             match (info.role, info.command) {
                 (Role::Backbone, _) => backbone = Some(planned),
@@ -400,7 +437,9 @@ fn plan_part(
     inputs: &[TensorSpec],
     outputs: &[TensorSpec],
     proto: &pb::ModelProto,
-) -> Result<Plan, BundleError> {
+    ops: FastOps,
+) -> Result<(Plan, PlanTimes), BundleError> {
+    let t0 = Instant::now();
     let engine = |stage: &'static str| {
         move |e: TractError| BundleError::Engine {
             path: path.to_path_buf(),
@@ -408,7 +447,8 @@ fn plan_part(
             message: format!("{e:#}"),
         }
     };
-    let mut model = tract_onnx::onnx()
+    let mut model = ops
+        .framework()
         .model_for_proto_model(proto)
         .map_err(engine("loading"))?;
     for (i, spec) in inputs.iter().enumerate() {
@@ -442,8 +482,22 @@ fn plan_part(
             ),
         });
     }
-    let optimized = typed.into_optimized().map_err(engine("optimising"))?;
-    optimized.into_runnable().map_err(engine("planning"))
+    let t1 = Instant::now();
+    // `into_optimized`, in its two steps, timed apart.
+    let mut optimized = typed.into_decluttered().map_err(engine("decluttering"))?;
+    let t2 = Instant::now();
+    optimized.optimize().map_err(engine("optimising"))?;
+    ops.rewrite(&mut optimized).map_err(engine("optimising"))?;
+    let t3 = Instant::now();
+    let plan = optimized.into_runnable().map_err(engine("planning"))?;
+    let t4 = Instant::now();
+    let times = PlanTimes {
+        load: t1 - t0,
+        declutter: t2 - t1,
+        optimise: t3 - t2,
+        plan: t4 - t3,
+    };
+    Ok((plan, times))
 }
 
 /// The tract kernels a build selects on the machine it runs on: what the

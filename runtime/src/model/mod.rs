@@ -17,6 +17,9 @@
 #[cfg(feature = "tract")]
 pub mod bundle;
 pub mod contract;
+#[cfg(feature = "tract")]
+pub mod fast_ops;
+pub mod kernels;
 pub mod manifest;
 pub mod policy;
 pub mod preprocess;

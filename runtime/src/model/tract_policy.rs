@@ -15,14 +15,15 @@
 
 use std::path::Path;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tract_onnx::prelude::*;
 
-use crate::model::bundle::{Bundle, BundleError, PlannedPart, Plans};
+use crate::model::bundle::{Bundle, BundleError, PlanTimes, PlannedPart, Plans};
 use crate::model::contract::{
     CONTROL_LEN, Command, IMAGE_HEIGHT, IMAGE_WIDTH, Role, STOP_LEN, TOKENS, part_io,
 };
+use crate::model::fast_ops::FastOps;
 use crate::model::manifest::PreprocessingSpec;
 use crate::model::policy::{Policy, PolicyError, PolicyInput, PolicyOutput, VehicleState};
 use crate::model::preprocess::{Frame, Preprocessor};
@@ -302,6 +303,54 @@ pub struct TractPolicy {
     features: Option<TValue>,
     seq: Option<TValue>,
     hook: EngineHook,
+    startup: Startup,
+}
+
+/// What starting the policy took, part by part: `statedrive run` prints it
+/// at start. Telemetry only; never feeds a decision.
+#[derive(Debug, Clone, Default)]
+pub struct Startup {
+    /// [`Bundle::open`]: every file read, hashed and its graph checked.
+    pub open: Duration,
+    /// Each part: its planning steps and its first run.
+    pub parts: Vec<PartStartup>,
+    /// Every part's state spawned and the input buffers allocated.
+    pub spawn: Duration,
+}
+
+/// One part's start-up.
+#[derive(Debug, Clone)]
+pub struct PartStartup {
+    /// The part's file in the bundle.
+    pub path: String,
+    /// Load, declutter, optimise, plan.
+    pub plan: PlanTimes,
+    /// Its first run ([`TractPolicy::warm_up`]); zero until then.
+    pub warm_up: Duration,
+}
+
+impl Startup {
+    /// Every part's planning, summed.
+    pub fn plan(&self) -> PlanTimes {
+        self.parts
+            .iter()
+            .fold(PlanTimes::default(), |a, p| PlanTimes {
+                load: a.load + p.plan.load,
+                declutter: a.declutter + p.plan.declutter,
+                optimise: a.optimise + p.plan.optimise,
+                plan: a.plan + p.plan.plan,
+            })
+    }
+
+    /// Every part's first run, summed.
+    pub fn warm_up(&self) -> Duration {
+        self.parts.iter().map(|p| p.warm_up).sum()
+    }
+
+    /// Open, plan, spawn and warm-up together.
+    pub fn total(&self) -> Duration {
+        self.open + self.plan().total() + self.spawn + self.warm_up()
+    }
 }
 
 /// A bundle that did not load into a policy.
@@ -325,14 +374,29 @@ impl TractPolicy {
         camera_width: usize,
         camera_height: usize,
     ) -> Result<(Bundle, TractPolicy), LoadError> {
+        TractPolicy::load_with(dir, camera_width, camera_height, FastOps::ALL)
+    }
+
+    /// [`TractPolicy::load`] with a choice of statedrive's own ops
+    /// (`statedrive bench --ops` measures them against tract's).
+    pub fn load_with(
+        dir: impl AsRef<Path>,
+        camera_width: usize,
+        camera_height: usize,
+        ops: FastOps,
+    ) -> Result<(Bundle, TractPolicy), LoadError> {
+        let t = Instant::now();
         let bundle = Bundle::open(dir)?;
-        let plans = bundle.plan()?;
-        let policy = TractPolicy::new(
+        let open = t.elapsed();
+        let plans = bundle.plan_with(ops)?;
+        let mut policy = TractPolicy::new(
             &plans,
             &bundle.manifest().preprocessing,
             camera_width,
             camera_height,
         )?;
+        policy.startup.open = open;
+        policy.warm_up()?;
         Ok((bundle, policy))
     }
 
@@ -340,14 +404,18 @@ impl TractPolicy {
     /// already been applied to (the compact form of an episode: the
     /// model's 200 × 88, only the scale left to apply).
     pub fn load_applied(dir: impl AsRef<Path>) -> Result<(Bundle, TractPolicy), LoadError> {
+        let t = Instant::now();
         let bundle = Bundle::open(dir)?;
+        let open = t.elapsed();
         let plans = bundle.plan()?;
-        let policy = TractPolicy::new(
+        let mut policy = TractPolicy::new(
             &plans,
             &bundle.manifest().preprocessing.applied(),
             IMAGE_WIDTH,
             IMAGE_HEIGHT,
         )?;
+        policy.startup.open = open;
+        policy.warm_up()?;
         Ok((bundle, policy))
     }
 
@@ -359,6 +427,7 @@ impl TractPolicy {
         camera_width: usize,
         camera_height: usize,
     ) -> Result<TractPolicy, PolicyError> {
+        let t = Instant::now();
         let mut branches: [Option<Branch>; 4] = [None, None, None, None];
         for (command, s1, s2) in &plans.branches {
             branches[command.index()] = Some(Branch {
@@ -366,7 +435,7 @@ impl TractPolicy {
                 stage2: Part::spawn(s2, Role::Stage2)?,
             });
         }
-        Ok(TractPolicy {
+        let mut policy = TractPolicy {
             backbone: Part::spawn(&plans.backbone, Role::Backbone)?,
             ccm: Part::spawn(&plans.ccm, Role::Ccm)?,
             branches,
@@ -377,7 +446,59 @@ impl TractPolicy {
             features: None,
             seq: None,
             hook: no_hook,
-        })
+            startup: Startup::default(),
+        };
+        policy.startup.spawn = t.elapsed();
+        policy.startup.parts = plans
+            .all()
+            .into_iter()
+            .map(|p| PartStartup {
+                path: p.path.clone(),
+                plan: p.times,
+                warm_up: Duration::ZERO,
+            })
+            .collect();
+        Ok(policy)
+    }
+
+    /// Run every part once, each branch included, on the zero image and
+    /// state, so that no tick pays a part's first run (tract sizes its
+    /// scratch space then); the outputs are dropped. [`TractPolicy::load`]
+    /// does it; the times land in [`TractPolicy::startup`].
+    pub fn warm_up(&mut self) -> Result<(), PolicyError> {
+        let mut times: Vec<(String, Duration)> = Vec::new();
+        let mut out = PolicyOutput::default();
+        let t = Instant::now();
+        self.run_backbone()?;
+        times.push((self.backbone.path.clone(), t.elapsed()));
+        for command in Command::ALL {
+            let Some(b) = &self.branches[command.index()] else {
+                continue;
+            };
+            let (p1, p2) = (b.stage1.path.clone(), b.stage2.path.clone());
+            let t = Instant::now();
+            self.run_stage1(command, VehicleState::default(), &mut out)?;
+            times.push((p1, t.elapsed()));
+            let t = Instant::now();
+            self.run_stage2(command, &mut out)?;
+            times.push((p2, t.elapsed()));
+        }
+        let t = Instant::now();
+        self.next_speed(0.0, 0.0, 0.0, 0.0)?;
+        times.push((self.ccm.path.clone(), t.elapsed()));
+        self.features = None;
+        self.seq = None;
+        for (path, d) in times {
+            if let Some(p) = self.startup.parts.iter_mut().find(|p| p.path == path) {
+                p.warm_up = d;
+            }
+        }
+        Ok(())
+    }
+
+    /// What starting this policy took, part by part.
+    pub fn startup(&self) -> &Startup {
+        &self.startup
     }
 
     /// Install an [`EngineHook`] (tests use it to attribute allocations).

@@ -7,7 +7,7 @@
 //! ```text
 //! statedrive check-bundle DIR [--kernels]
 //! statedrive infer --bundle DIR --image PNG --command NAME --speed V --steer S --throttle T --brake B
-//! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N] [--heap-mb N] [--profile [--top N]]
+//! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N] [--heap-mb N] [--ops LIST] [--profile [--top N]]
 //! statedrive camera probe --camera SOURCE [--frames N] [--timeout S]
 //! statedrive can decode --dbc FILE --id ID --data HEX
 //! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
@@ -48,6 +48,7 @@ use serde_json::json;
 use statedrive::io::camera::RgbImage;
 use statedrive::model::bundle::Bundle;
 use statedrive::model::contract::Command;
+use statedrive::model::fast_ops::FastOps;
 use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, VehicleState};
 use statedrive::model::tract_policy::TractPolicy;
 
@@ -126,6 +127,11 @@ enum Cmd {
         #[arg(long, default_value_t = statedrive::control::config::Memory::default().heap_mb as u64,
               value_parser = clap::value_parser!(u64).range(0..=65536))]
         heap_mb: u64,
+        /// statedrive's own ops in the plan, to measure each against
+        /// tract's: `all`, `none` (tract's ops only), or a list of `elu`,
+        /// `softmax`.
+        #[arg(long, default_value = "all", value_parser = FastOps::parse)]
+        ops: FastOps,
     },
     /// Drive a recorded CARLA100 episode through the control loop; CAN out to OUT/can.log.
     Replay(replay::ReplayArgs),
@@ -148,7 +154,12 @@ enum Cmd {
     World(world::WorldCmd),
 }
 
+/// When `main` began: `statedrive run` reports its start-up from here
+/// (the loader's and Rust's runtime set-up before it are not counted).
+static STARTED: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+
 fn main() -> ExitCode {
+    STARTED.get_or_init(Instant::now);
     let cli = Cli::parse();
     logger::init(cli.log_json);
     match run(cli) {
@@ -207,14 +218,21 @@ fn run(cli: Cli) -> Result<()> {
             profile,
             top,
             heap_mb,
+            ops,
         } => {
             reserve_heap(heap_mb as usize)?;
             let frames = frames as usize;
             let warmup = warmup as usize;
+            let setup = BenchSetup {
+                dir: &bundle,
+                image: image.as_deref(),
+                command: &command,
+                ops,
+            };
             if profile {
-                bench_profile(&bundle, image.as_deref(), &command, frames, warmup, top)
+                bench_profile(&setup, frames, warmup, top)
             } else {
-                bench(&bundle, image.as_deref(), &command, frames, warmup)
+                bench(&setup, frames, warmup)
             }
         }
         Cmd::Camera(cmd) => camera::run(cmd),
@@ -431,23 +449,29 @@ fn reserve_heap(mib: usize) -> Result<()> {
     Ok(())
 }
 
-/// The bench's frame and policy: `image` or a mid-grey 800 × 600 frame.
-fn bench_setup(
-    dir: &Path,
-    image: Option<&Path>,
-    command: &str,
-) -> Result<(RgbImage, TractPolicy, Command)> {
-    let command = parse_command(command)?;
-    let img = match image {
-        Some(p) => RgbImage::load(p)?,
-        None => RgbImage {
-            width: 800,
-            height: 600,
-            rgb: vec![128; 800 * 600 * 3],
-        },
-    };
-    let (_bundle, policy) = TractPolicy::load(dir, img.width, img.height)?;
-    Ok((img, policy, command))
+/// What a bench runs: the bundle, the frame (`image` or a mid-grey
+/// 800 × 600 one), the branch and statedrive's ops.
+struct BenchSetup<'a> {
+    dir: &'a Path,
+    image: Option<&'a Path>,
+    command: &'a str,
+    ops: FastOps,
+}
+
+impl BenchSetup<'_> {
+    fn load(&self) -> Result<(RgbImage, TractPolicy, Command)> {
+        let command = parse_command(self.command)?;
+        let img = match self.image {
+            Some(p) => RgbImage::load(p)?,
+            None => RgbImage {
+                width: 800,
+                height: 600,
+                rgb: vec![128; 800 * 600 * 3],
+            },
+        };
+        let (_bundle, policy) = TractPolicy::load_with(self.dir, img.width, img.height, self.ops)?;
+        Ok((img, policy, command))
+    }
 }
 
 /// The bench's policy input: `img` at a steady 5 m/s with some throttle.
@@ -467,15 +491,13 @@ fn bench_input(img: &RgbImage, command: Command) -> PolicyInput<'_> {
 /// `bench --profile`: every node of each part that ran, its median time
 /// over `frames` frames (after `warmup`), slowest first, and the shares.
 fn bench_profile(
-    dir: &Path,
-    image: Option<&Path>,
-    command: &str,
+    setup: &BenchSetup,
     frames: usize,
     warmup: usize,
     top: Option<usize>,
 ) -> Result<()> {
     use statedrive::model::tract_policy::OpKind;
-    let (img, mut policy, command) = bench_setup(dir, image, command)?;
+    let (img, mut policy, command) = setup.load()?;
     let input = bench_input(&img, command);
     let mut out = PolicyOutput::default();
     for _ in 0..warmup {
@@ -486,9 +508,10 @@ fn bench_profile(
         policy.step(&input, &mut out)?;
     }
     println!(
-        "profile: {} branch, {frames} frames after {warmup} warm-up, median per node (µs); \
-         node times exclude tract's scheduling between nodes",
-        command.name()
+        "profile: {} branch, statedrive ops: {}, {frames} frames after {warmup} warm-up, \
+         median per node (µs); node times exclude tract's scheduling between nodes",
+        command.name(),
+        setup.ops.name()
     );
     for part in policy.profiles() {
         let nodes = part.medians();
@@ -534,14 +557,8 @@ fn bench_profile(
     Ok(())
 }
 
-fn bench(
-    dir: &Path,
-    image: Option<&Path>,
-    command: &str,
-    frames: usize,
-    warmup: usize,
-) -> Result<()> {
-    let (img, mut policy, command) = bench_setup(dir, image, command)?;
+fn bench(setup: &BenchSetup, frames: usize, warmup: usize) -> Result<()> {
+    let (img, mut policy, command) = setup.load()?;
     let input = bench_input(&img, command);
     let mut out = PolicyOutput::default();
     let names = [
@@ -573,7 +590,8 @@ fn bench(
         .collect();
     println!(
         "{}",
-        json!({"engine": "tract", "unit": "us", "command": command.name(), "samples": map})
+        json!({"engine": "tract", "unit": "us", "command": command.name(),
+               "ops": setup.ops.name(), "samples": map})
     );
     Ok(())
 }

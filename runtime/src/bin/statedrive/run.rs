@@ -32,7 +32,7 @@ use statedrive::io::camera::{self, CameraError};
 use statedrive::io::rt;
 use statedrive::model::contract::Command;
 use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, ScriptedPolicy};
-use statedrive::model::tract_policy::TractPolicy;
+use statedrive::model::tract_policy::{Startup, TractPolicy};
 use statedrive_can::candump;
 use statedrive_can::database::Database;
 use statedrive_can::frame::CanFrame;
@@ -154,10 +154,12 @@ pub fn run(a: RunArgs) -> Result<()> {
     }
     let (cfg, db, map) = a.vehicle.load()?;
     if cfg.memory.heap_mb > 0 {
+        let t = std::time::Instant::now();
         crate::HEAP.reserve(cfg.memory.heap_mb)?;
         log::info!(
-            "memory: fixed heap of {} MiB reserved and pre-faulted (TLSF)",
-            cfg.memory.heap_mb
+            "memory: fixed heap of {} MiB reserved and pre-faulted (TLSF) in {:.0} ms",
+            cfg.memory.heap_mb,
+            t.elapsed().as_secs_f64() * 1e3
         );
     } else {
         log::info!("memory: system allocator ([memory] heap_mb = 0)");
@@ -171,6 +173,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                 .as_deref()
                 .context("--bundle is needed to run the model")?;
             let (_bundle, policy) = TractPolicy::load(dir, w, h)?;
+            log_startup(policy.startup());
             drive(&a, cfg, db, map, cam, policy)
         }
         Some(spec) => {
@@ -198,6 +201,43 @@ pub fn run(a: RunArgs) -> Result<()> {
             drive(&a, cfg, db, map, cam, policy)
         }
     }
+}
+
+/// The policy's start-up, part by part, and since the process began.
+fn log_startup(s: &Startup) {
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    for p in &s.parts {
+        log::info!(
+            "start-up: {}: load {:.1} ms, declutter {:.1} ms, optimise {:.1} ms, plan {:.1} ms, warm-up {:.1} ms",
+            p.path,
+            ms(p.plan.load),
+            ms(p.plan.declutter),
+            ms(p.plan.optimise),
+            ms(p.plan.plan),
+            ms(p.warm_up)
+        );
+    }
+    let plan = s.plan();
+    log::info!(
+        "start-up: policy ready {:.0} ms after process start: bundle checked {:.0} ms, \
+         planned {:.0} ms (load {:.0}, declutter {:.0}, optimise {:.0}, plan {:.0}), spawned {:.1} ms, warm-up {:.0} ms",
+        since_start_ms(),
+        ms(s.open),
+        ms(plan.total()),
+        ms(plan.load),
+        ms(plan.declutter),
+        ms(plan.optimise),
+        ms(plan.plan),
+        ms(s.spawn),
+        ms(s.warm_up())
+    );
+}
+
+/// Milliseconds since `main` began.
+fn since_start_ms() -> f64 {
+    crate::STARTED
+        .get()
+        .map_or(0.0, |t| t.elapsed().as_secs_f64() * 1e3)
 }
 
 /// The live loop: the camera, the receive thread and the transmit socket
@@ -413,7 +453,13 @@ fn drive_loop<P: Policy>(
             }
             faults_logged = rt.faults();
         }
-        ever_engaged |= rt.mode() == Mode::Engaged;
+        if !ever_engaged && rt.mode() == Mode::Engaged {
+            log::info!(
+                "start-up: first engaged tick {:.0} ms after process start (the guard's warm-up and the engage request included)",
+                since_start_ms()
+            );
+            ever_engaged = true;
+        }
         if camera_failure.is_some() && matches!(rt.mode(), Mode::Disengaged | Mode::Fault) {
             break;
         }
