@@ -5,7 +5,9 @@
 #      optimisations) and under the runtime (tract), alternating in rounds,
 #      with p50, p99 and the ratio per part; then the runtime again with
 #      each of statedrive's own ops alone (`statedrive bench --ops`: none,
-#      elu, softmax; the default plan has all), in the same rounds;
+#      elu, softmax; the default plan has all), in the same rounds; then
+#      both engines at THREADS intra-op threads (tract's `--threads`, not
+#      pinned; onnxruntime's intra_op_num_threads), in the same rounds;
 #   2. the profile: every part's slowest nodes of tract's optimised plan,
 #      with the shares of matmul, packing and the rest (`statedrive bench
 #      --profile`);
@@ -15,7 +17,8 @@
 # `statedrive run` uses (256 MiB, `--heap-mb`).
 #
 # FRAMES (default 300) frames per engine per round, ROUNDS (default 3);
-# OPS (default "none elu softmax") the op variants, "" for none.
+# OPS (default "none elu softmax") the op variants, "" for none; THREADS
+# (default 2) the thread count compared with one, "" to skip.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -24,6 +27,7 @@ export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
 frames=${FRAMES:-300}
 rounds=${ROUNDS:-3}
 ops=${OPS-none elu softmax}
+threads=${THREADS-2}
 
 venv=$(scripts/setup-python.sh)
 export STATEDRIVE_EXPORT=$venv/bin/statedrive-export
@@ -46,11 +50,15 @@ for r in $(seq 1 "$rounds"); do
     "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --ops "$o" > "$work/tract-ops-$o-$r.json"
   done
   [ -z "$ops" ] || cp "$work/tract-$r.json" "$work/tract-ops-all-$r.json"
+  if [ -n "$threads" ]; then
+    "$STATEDRIVE_EXPORT" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --threads "$threads" > "$work/ort-t$threads-$r.json"
+    "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --threads "$threads" > "$work/tract-t$threads-$r.json"
+  fi
 done
 
 echo "== one command's pipeline, batch 1, one thread; $rounds rounds x $frames frames per engine, alternating"
 # shellcheck disable=SC2086 # one argument per variant
-"$venv/bin/python" -m statedrive_export.benchtable "$work" "$rounds" $ops ${ops:+all}
+"$venv/bin/python" -m statedrive_export.benchtable "$work" "$rounds" $ops ${ops:+all} ${threads:+--threads "$threads"}
 
 echo "== where tract's time goes: statedrive bench --profile (median per node over $frames frames, the 8 slowest of each part)"
 "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --profile --top 8

@@ -366,3 +366,33 @@ fn load_times_every_part_and_warms_it_up() {
     }
     assert!(s.total() >= s.plan().total() + s.warm_up());
 }
+
+/// tract's products on a pool of two threads give the outputs one thread
+/// gives (a thread-local executor: the other tests keep one thread).
+#[test]
+fn two_threads_give_the_outputs_of_one() {
+    use tract_linalg::multithread::{Executor, multithread_tract_scope};
+    let rgb = Rgb::load(&episode().join("CentralRGB_00020.png")).unwrap();
+    let (_, mut policy) = TractPolicy::load(bundle(), rgb.width, rgb.height).unwrap();
+    let input = PolicyInput {
+        frame: rgb.frame(),
+        state: VehicleState {
+            speed: 4.0,
+            steer: 0.1,
+            throttle: 0.2,
+            brake: 0.0,
+        },
+        command: Command::Left,
+    };
+    let mut one = PolicyOutput::default();
+    policy.step(&input, &mut one).unwrap();
+    let mut two = PolicyOutput::default();
+    multithread_tract_scope(Executor::multithread(2), || policy.step(&input, &mut two)).unwrap();
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-6);
+    assert!(close(
+        &[one.steer, one.throttle, one.brake],
+        &[two.steer, two.throttle, two.brake]
+    ));
+    assert!(close(&one.stop, &two.stop));
+    assert!(close(&one.attention1, &two.attention1) && close(&one.attention2, &two.attention2));
+}

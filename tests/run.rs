@@ -26,6 +26,48 @@ fn drive_frames(log: &str) -> Vec<[f64; 4]> {
     .collect()
 }
 
+/// `[policy] threads = 2` starts tract's pool of two and drives; 0 threads
+/// is refused naming the field.
+#[test]
+fn two_policy_threads_start_a_pool_and_zero_is_refused() {
+    let cfg = scratch().join("two-threads.toml");
+    std::fs::write(&cfg, "[policy]\nthreads = 2\n").unwrap();
+    let mut logs = Vec::new();
+    for (name, config) in [("one", None), ("two", Some(&cfg))] {
+        let log = scratch().join(format!("run-threads-{name}.log"));
+        let mut cmd = statedrive();
+        cmd.args(["run", "--bundle", bundle().to_str().unwrap()])
+            .arg("--camera")
+            .arg(format!("episode:{}", episode().display()))
+            .args(["--max-frames", "6", "--can-log", log.to_str().unwrap()]);
+        if let Some(c) = config {
+            cmd.arg("--config").arg(c);
+        }
+        let out = cmd.output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{err}");
+        assert_eq!(
+            err.contains("tract's matrix products on 2 threads"),
+            config.is_some(),
+            "{err}"
+        );
+        logs.push(std::fs::read_to_string(&log).unwrap());
+    }
+    std::fs::write(&cfg, "[policy]\nthreads = 0\n").unwrap();
+    let out = statedrive()
+        .args(["run", "--bundle", bundle().to_str().unwrap()])
+        .args(["--camera", "episode:/nonexistent", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("policy.threads"),
+        "{err}"
+    );
+    assert!(!logs[0].is_empty());
+}
+
 #[test]
 fn runs_an_episode_and_ends_with_a_safe_command() {
     let log = scratch().join("run-episode.log");

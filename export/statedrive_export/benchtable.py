@@ -14,7 +14,12 @@ own ops) and prints a second table: per variant the p50 of each part, the
 pipeline's p99, and the pipeline's p50 against onnxruntime's and against
 the first variant's (``none``, tract's ops only, in ``scripts/bench.sh``).
 
-    python -m statedrive_export.benchtable WORK ROUNDS [OPS...]
+With ``--threads N`` it also reads ``WORK/ort-tN-R.json`` and
+``WORK/tract-tN-R.json`` (both engines with N intra-op threads) and prints
+a third table: each engine at one thread and at N, p50 per part and the
+pipeline's p99.
+
+    python -m statedrive_export.benchtable WORK ROUNDS [OPS...] [--threads N]
 """
 
 from __future__ import annotations
@@ -86,9 +91,35 @@ def ops_table(ort: dict[str, np.ndarray], variants: list[tuple[str, dict[str, np
     return lines
 
 
+def threads_table(rows: list[tuple[str, dict[str, np.ndarray]]]) -> list[str]:
+    """Per engine and thread count: each part's p50, the pipeline's p99 and
+    its p99 / p50 (microseconds)."""
+    head = "".join(f" {p + ' p50':>13}" for p in COMPARED)
+    lines = [f"{'engine':<12}{head} {'pipeline p99':>13} {'p99/p50':>8}"]
+    for name, t in rows:
+        cells = "".join(f" {np.percentile(t[p], 50):13.0f}" for p in COMPARED)
+        p50, p99 = np.percentile(t["pipeline"], 50), np.percentile(t["pipeline"], 99)
+        lines.append(f"{name:<12}{cells} {p99:13.0f} {p99 / p50:8.2f}")
+    return lines
+
+
 def main(argv: list[str]) -> int:
+    usage = "usage: python -m statedrive_export.benchtable WORK ROUNDS [OPS...] [--threads N]"
+    args = list(argv)
+    threads = None
+    if "--threads" in args:
+        i = args.index("--threads")
+        try:
+            threads = int(args[i + 1])
+        except (IndexError, ValueError):
+            threads = 0
+        if not 2 <= threads <= 64:
+            print(f"error: --threads wants a whole number in 2..64\n{usage}", file=sys.stderr)
+            return 2
+        del args[i : i + 2]
+    argv = args
     if len(argv) < 3:
-        print("usage: python -m statedrive_export.benchtable WORK ROUNDS [OPS...]", file=sys.stderr)
+        print(usage, file=sys.stderr)
         return 2
     work = Path(argv[1])
     try:
@@ -106,6 +137,16 @@ def main(argv: list[str]) -> int:
             print()
             print("statedrive's own ops in tract's plan, each alone (same rounds, alternating):")
             print("\n".join(ops_table(ort, variants)))
+        if threads:
+            rows = [
+                ("ort 1", ort),
+                (f"ort {threads}", load(work, f"ort-t{threads}", rounds)),
+                ("tract 1", tract),
+                (f"tract {threads}", load(work, f"tract-t{threads}", rounds)),
+            ]
+            print()
+            print(f"threads: each engine at 1 and {threads} intra-op threads (same rounds, alternating; tract's not pinned):")
+            print("\n".join(threads_table(rows)))
     except (ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -290,8 +290,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     bundle = load_manifest(args.bundle)
     check_files(bundle)
     image = _model_input(bundle, args.image) if args.image else np.full((3, 88, 200), 0.5, np.float32)
-    samples = time_pipeline(Oracle(bundle), image, args.state, args.command, args.frames, args.warmup)
-    sys.stdout.write(json.dumps({"engine": "onnxruntime", "unit": "us", "samples": samples}, allow_nan=False) + "\n")
+    samples = time_pipeline(Oracle(bundle, args.threads), image, args.state, args.command, args.frames, args.warmup)
+    result = {"engine": "onnxruntime", "unit": "us", "threads": args.threads, "samples": samples}
+    sys.stdout.write(json.dumps(result, allow_nan=False) + "\n")
     return 0
 
 
@@ -415,13 +416,14 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--with-input", action="store_true", help="include the preprocessed input tensor")
     s.set_defaults(func=cmd_reference)
 
-    s = command("bench", "time backbone + stage 1 + stage 2 under onnxruntime (1 thread), JSON samples")
+    s = command("bench", "time backbone + stage 1 + stage 2 under onnxruntime (1 thread by default), JSON samples")
     s.add_argument("--bundle", type=Path, required=True)
     s.add_argument("--image", type=Path)
     s.add_argument("--command", default="follow_lane")
     s.add_argument("--state", type=_state, default=[5.0, 0.0, 0.3, 0.0])
     s.add_argument("--frames", type=_int_in(*BENCH_FRAMES), default=500, help=f"{BENCH_FRAMES[0]}..{BENCH_FRAMES[1]}")
     s.add_argument("--warmup", type=_int_in(*WARMUP), default=50, help=f"{WARMUP[0]}..{WARMUP[1]}")
+    s.add_argument("--threads", type=_int_in(1, 64), default=1, help="onnxruntime's intra-op threads, 1..64")
     s.set_defaults(func=cmd_bench)
 
     s = command("synth", "write one generated CARLA100 episode: the world's Town01, ClearNoon, regular traffic, the expert")

@@ -20,10 +20,11 @@ from .bundle import Bundle
 from .errors import BundleError, CommandError, describe, one_line
 
 
-def session(path: Path) -> ort.InferenceSession:
-    """One single-threaded CPU session with every graph optimisation on."""
+def session(path: Path, threads: int = 1) -> ort.InferenceSession:
+    """One CPU session with every graph optimisation on, ``threads``
+    intra-op threads (1: the caller's only) and one inter-op thread."""
     opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
+    opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     try:
@@ -44,13 +45,13 @@ def _run(sess: ort.InferenceSession, names: list[str], inputs: dict[str, np.ndar
 class Oracle:
     """onnxruntime sessions for every part of a bundle."""
 
-    def __init__(self, bundle: Bundle) -> None:
+    def __init__(self, bundle: Bundle, threads: int = 1) -> None:
         self.bundle = bundle
         m = bundle.manifest
-        self.backbone = session(bundle.path(m["backbone"]))
-        self.ccm = session(bundle.path(m["ccm"]["file"]))
-        self.stage1 = {c["name"]: session(bundle.path(c["stage1"])) for c in m["commands"]}
-        self.stage2 = {c["name"]: session(bundle.path(c["stage2"])) for c in m["commands"]}
+        self.backbone = session(bundle.path(m["backbone"]), threads)
+        self.ccm = session(bundle.path(m["ccm"]["file"]), threads)
+        self.stage1 = {c["name"]: session(bundle.path(c["stage1"]), threads) for c in m["commands"]}
+        self.stage2 = {c["name"]: session(bundle.path(c["stage2"]), threads) for c in m["commands"]}
 
     def run_part(self, rel: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Run one file of the bundle by its relative path."""

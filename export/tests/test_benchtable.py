@@ -54,3 +54,17 @@ def test_the_ops_table_compares_each_variant_with_ort_and_the_first(tmp_path, ca
     assert "each alone" in capsys.readouterr().out
     assert benchtable.main(["benchtable", str(tmp_path), "1", "elu"]) == 1
     assert "tract-ops-elu-1.json" in capsys.readouterr().err
+
+
+def test_the_threads_table_reads_both_engines_at_n_threads(tmp_path, capsys):
+    for engine, scale in (("ort", 10.0), ("tract", 15.0), ("ort-t2", 8.0), ("tract-t2", 12.0)):
+        write(tmp_path, engine, 1, scale)
+    assert benchtable.main(["benchtable", str(tmp_path), "1", "--threads", "2"]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[0] + " " + line.split()[1]: line.split() for line in out.splitlines() if line.startswith(("ort ", "tract "))}
+    # pipeline p50 of 1..100 x 8 = 404; p99 792.08.
+    assert rows["ort 2"][5:] == ["404", "792", "1.96"]
+    assert set(rows) == {"ort 1", "ort 2", "tract 1", "tract 2"}
+    assert benchtable.main(["benchtable", str(tmp_path), "1", "--threads"]) == 2
+    assert benchtable.main(["benchtable", str(tmp_path), "1", "--threads", "3"]) == 1
+    assert "ort-t3-1.json" in capsys.readouterr().err

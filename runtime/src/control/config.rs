@@ -188,12 +188,30 @@ impl Default for Memory {
     }
 }
 
+/// How the policy runs.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicySettings {
+    /// Threads for tract's matrix products, 1..=16: 1 runs everything on
+    /// the loop's thread; more start a pool of that many workers at start
+    /// (pinned to the CPUs after `--cpu`, when it is given).
+    pub threads: usize,
+}
+
+impl Default for PolicySettings {
+    fn default() -> Self {
+        PolicySettings { threads: 1 }
+    }
+}
+
 /// The whole config.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct VehicleConfig {
     /// Process memory.
     pub memory: Memory,
+    /// How the policy runs.
+    pub policy: PolicySettings,
     /// Output and rate limits.
     pub limits: Limits,
     /// Freshness and deadline.
@@ -377,6 +395,7 @@ impl VehicleConfig {
             (1, 65536),
             Some("the system allocator"),
         )?;
+        whole("policy.threads", self.policy.threads as u64, (1, 16), None)?;
         let t = &self.timeouts;
         whole(
             "timeouts.stale_periods",
@@ -579,6 +598,16 @@ mod tests {
                 "[memory]\nheap_mb = 18446744073709551615",
                 "memory.heap_mb",
                 "1..=65536",
+            ),
+            (
+                "[policy]\nthreads = 0",
+                "policy.threads",
+                "0 is outside 1..=16",
+            ),
+            (
+                "[policy]\nthreads = 17",
+                "policy.threads",
+                "17 is outside 1..=16",
             ),
         ] {
             match VehicleConfig::parse(text) {

@@ -7,7 +7,7 @@
 //! ```text
 //! statedrive check-bundle DIR [--kernels]
 //! statedrive infer --bundle DIR --image PNG --command NAME --speed V --steer S --throttle T --brake B
-//! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N] [--heap-mb N] [--ops LIST] [--profile [--top N]]
+//! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N] [--heap-mb N] [--ops LIST] [--threads N] [--profile [--top N]]
 //! statedrive camera probe --camera SOURCE [--frames N] [--timeout S]
 //! statedrive can decode --dbc FILE --id ID --data HEX
 //! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
@@ -33,6 +33,7 @@ mod replay;
 mod run;
 #[cfg(feature = "sim")]
 mod sim;
+mod threads;
 mod vehicle;
 #[cfg(feature = "world")]
 mod world;
@@ -132,6 +133,10 @@ enum Cmd {
         /// `softmax`.
         #[arg(long, default_value = "all", value_parser = FastOps::parse)]
         ops: FastOps,
+        /// Threads for tract's matrix products (1 to 16), as `[policy]
+        /// threads` in `statedrive run`; not pinned.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=16))]
+        threads: u64,
     },
     /// Drive a recorded CARLA100 episode through the control loop; CAN out to OUT/can.log.
     Replay(replay::ReplayArgs),
@@ -219,8 +224,10 @@ fn run(cli: Cli) -> Result<()> {
             top,
             heap_mb,
             ops,
+            threads,
         } => {
             reserve_heap(heap_mb as usize)?;
+            threads::configure(threads as usize, None)?;
             let frames = frames as usize;
             let warmup = warmup as usize;
             let setup = BenchSetup {
@@ -228,6 +235,7 @@ fn run(cli: Cli) -> Result<()> {
                 image: image.as_deref(),
                 command: &command,
                 ops,
+                threads,
             };
             if profile {
                 bench_profile(&setup, frames, warmup, top)
@@ -456,6 +464,7 @@ struct BenchSetup<'a> {
     image: Option<&'a Path>,
     command: &'a str,
     ops: FastOps,
+    threads: u64,
 }
 
 impl BenchSetup<'_> {
@@ -591,7 +600,7 @@ fn bench(setup: &BenchSetup, frames: usize, warmup: usize) -> Result<()> {
     println!(
         "{}",
         json!({"engine": "tract", "unit": "us", "command": command.name(),
-               "ops": setup.ops.name(), "samples": map})
+               "ops": setup.ops.name(), "threads": setup.threads, "samples": map})
     );
     Ok(())
 }

@@ -168,6 +168,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let (w, h) = cam.size();
     match a.policy.as_deref() {
         None | Some("model") => {
+            crate::threads::configure(cfg.policy.threads, a.cpu)?;
             let dir = a
                 .bundle
                 .as_deref()
