@@ -10,7 +10,7 @@
 #      pinned; onnxruntime's intra_op_num_threads), in the same rounds;
 #   2. the profile: every part's slowest nodes of tract's optimised plan,
 #      with the shares of matmul, packing and the rest (`statedrive bench
-#      --profile`);
+#      --profile`), then onnxruntime's (`statedrive-export bench --profile`);
 #   3. the criterion benches per stage of the tick (skip with NO_CRITERION=1).
 #
 # Both engines' runs are one process each; tract's runs on the fixed heap
@@ -62,6 +62,9 @@ echo "== one command's pipeline, batch 1, one thread; $rounds rounds x $frames f
 
 echo "== where tract's time goes: statedrive bench --profile (median per node over $frames frames, the 8 slowest of each part)"
 "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --profile --top 8
+
+echo "== and onnxruntime's: statedrive-export bench --profile (its own per-node profiler, which adds a few µs per node)"
+"$STATEDRIVE_EXPORT" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --profile --top 8
 
 if [ -z "${NO_CRITERION:-}" ]; then
   echo "== criterion benches (benches/policy.rs)"

@@ -290,6 +290,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
     bundle = load_manifest(args.bundle)
     check_files(bundle)
     image = _model_input(bundle, args.image) if args.image else np.full((3, 88, 200), 0.5, np.float32)
+    if args.profile:
+        from .oracle import profile_pipeline
+
+        print(
+            f"onnxruntime profile: {args.command} branch, 1 thread, {args.frames} frames after {args.warmup} warm-up, median kernel time per node (µs)"
+        )
+        for rel, nodes in profile_pipeline(bundle, image, args.state, args.command, args.frames, args.warmup):
+            total = sum(t for _, _, t in nodes)
+            print(f"\n== {rel}: {len(nodes)} nodes, {total:.0f} µs summed over nodes")
+            print(f"{'µs':>9} {'share':>6}  {'op':<22} node")
+            for node, op, t in nodes[: args.top or None]:
+                print(f"{t:9.1f} {100 * t / max(total, 1e-9):5.1f}%  {op:<22} {node}")
+        return 0
     samples = time_pipeline(Oracle(bundle, args.threads), image, args.state, args.command, args.frames, args.warmup)
     result = {"engine": "onnxruntime", "unit": "us", "threads": args.threads, "samples": samples}
     sys.stdout.write(json.dumps(result, allow_nan=False) + "\n")
@@ -424,6 +437,10 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=_int_in(*BENCH_FRAMES), default=500, help=f"{BENCH_FRAMES[0]}..{BENCH_FRAMES[1]}")
     s.add_argument("--warmup", type=_int_in(*WARMUP), default=50, help=f"{WARMUP[0]}..{WARMUP[1]}")
     s.add_argument("--threads", type=_int_in(1, 64), default=1, help="onnxruntime's intra-op threads, 1..64")
+    s.add_argument(
+        "--profile", action="store_true", help="instead of the samples, onnxruntime's per-node profile (1 thread), slowest first"
+    )
+    s.add_argument("--top", type=_int_in(1, 10000), help="with --profile: only the N slowest nodes of each part")
     s.set_defaults(func=cmd_bench)
 
     s = command("synth", "write one generated CARLA100 episode: the world's Town01, ClearNoon, regular traffic, the expert")

@@ -123,3 +123,58 @@ def time_pipeline(oracle: Oracle, image: np.ndarray, state: np.ndarray, command:
             out["stage2"].append((t3 - t2) / 1e3)
             out["pipeline"].append((t3 - t0) / 1e3)
     return out
+
+
+def profile_pipeline(
+    bundle: Bundle, image: np.ndarray, state: np.ndarray, command: str, frames: int, warmup: int
+) -> list[tuple[str, list[tuple[str, str, float]]]]:
+    """onnxruntime's own per-node profile of backbone, stage 1 and stage 2
+    (one thread, every graph optimisation): per part, each node of the
+    optimised graph with its op and its median kernel time (µs) over the
+    last ``frames`` runs, slowest first. Sessions are built with
+    ``enable_profiling``; the profile files go to a temporary folder.
+    """
+    import json
+    import tempfile
+
+    m = bundle.manifest
+    names = [c["name"] for c in m["commands"]]
+    if command not in names:
+        raise CommandError(f"unknown command {describe(command)}; this bundle has {sorted(names)}")
+    branch = next(c for c in m["commands"] if c["name"] == command)
+    parts = [("backbone", m["backbone"]), ("stage1", branch["stage1"]), ("stage2", branch["stage2"])]
+    image = np.ascontiguousarray(image, dtype=np.float32)[None]
+    state = np.asarray(state, dtype=np.float32).reshape(1, 4)
+    with tempfile.TemporaryDirectory() as tmp:
+        sessions = {}
+        for name, rel in parts:
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = 1
+            opts.inter_op_num_threads = 1
+            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            opts.enable_profiling = True
+            opts.profile_file_prefix = str(Path(tmp) / name)
+            path = bundle.path(rel)
+            try:
+                sessions[name] = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+            except Exception as e:  # onnxruntime's own exception types
+                raise BundleError(f"{path}: onnxruntime cannot load it ({one_line(e, 300)})") from None
+            sessions[name].path = path
+        for _ in range(warmup + frames):
+            (features,) = _run(sessions["backbone"], ["features"], {"image": image})
+            seq, _stop, _a1 = _run(sessions["stage1"], ["seq", "stop", "attention"], {"features": features, "state": state})
+            _run(sessions["stage2"], ["controls", "attention"], {"seq": seq})
+        out = []
+        for name, rel in parts:
+            events = json.loads(Path(sessions[name].end_profiling()).read_text())
+            times: dict[str, list[float]] = {}
+            ops: dict[str, str] = {}
+            for e in events:
+                if e.get("cat") == "Node" and str(e.get("name", "")).endswith("_kernel_time"):
+                    node = e["name"][: -len("_kernel_time")]
+                    times.setdefault(node, []).append(float(e["dur"]))
+                    ops[node] = e.get("args", {}).get("op_name", "?")
+            nodes = [(node, ops[node], float(np.median(v[-frames:]))) for node, v in times.items()]
+            nodes.sort(key=lambda n: -n[2])
+            out.append((rel, nodes))
+    return out

@@ -70,3 +70,19 @@ def test_synth_writes_a_readable_episode(tmp_path):
     from statedrive_export.episode import Episode
 
     assert len(Episode(tmp_path / "ep")) == 12
+
+
+def test_bench_samples_threads_and_the_onnxruntime_profile(bundle_dir):
+    r = run_cli("bench", "--bundle", str(bundle_dir), "--frames", "3", "--warmup", "1", "--threads", "2")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["threads"] == 2 and len(out["samples"]["pipeline"]) == 3
+    r = run_cli("bench", "--bundle", str(bundle_dir), "--frames", "3", "--warmup", "1", "--profile", "--top", "4")
+    assert r.returncode == 0, r.stderr
+    parts = [line for line in r.stdout.splitlines() if line.startswith("== ")]
+    assert [p.split(":")[0] for p in parts] == ["== backbone.onnx", "== follow_lane/stage1.onnx", "== follow_lane/stage2.onnx"]
+    rows = [line.split() for line in r.stdout.splitlines() if line.strip() and line.strip()[0].isdigit()]
+    assert len(rows) == 12 and all(float(row[0]) >= 0 for row in rows)
+    assert "Conv" in {row[2] for row in rows}
+    r = run_cli("bench", "--bundle", str(bundle_dir), "--profile", "--command", "reverse")
+    assert r.returncode != 0 and "reverse" in r.stderr
