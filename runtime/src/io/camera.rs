@@ -1014,7 +1014,16 @@ mod tests {
         w.write_all(&frames(4, 3, 3)).unwrap();
         drop(w);
         let mut seen = Vec::new();
+        // Bounded: a stream that never reports its end fails here, naming
+        // what arrived, instead of hanging the suite (it hung once under
+        // qemu-user in CI, reader thread blocked; not reproduced since).
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
         loop {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "no end of stream after 30 s: frames {seen:?}, {} dropped",
+                s.dropped()
+            );
             match s.next_frame(Duration::from_millis(500)) {
                 Ok(Some(f)) => seen.push(f.seq),
                 Ok(None) => continue,
