@@ -32,7 +32,6 @@ fn drive_frames(log: &str) -> Vec<[f64; 4]> {
 fn two_policy_threads_start_a_pool_and_zero_is_refused() {
     let cfg = scratch().join("two-threads.toml");
     std::fs::write(&cfg, "[policy]\nthreads = 2\n").unwrap();
-    let mut logs = Vec::new();
     for (name, config) in [("one", None), ("two", Some(&cfg))] {
         let log = scratch().join(format!("run-threads-{name}.log"));
         let mut cmd = statedrive();
@@ -51,7 +50,8 @@ fn two_policy_threads_start_a_pool_and_zero_is_refused() {
             config.is_some(),
             "{err}"
         );
-        logs.push(std::fs::read_to_string(&log).unwrap());
+        let drives = drive_frames(&std::fs::read_to_string(&log).unwrap());
+        assert!(!drives.is_empty(), "{name} thread(s): no drive command");
     }
     std::fs::write(&cfg, "[policy]\nthreads = 0\n").unwrap();
     let out = statedrive()
@@ -65,7 +65,6 @@ fn two_policy_threads_start_a_pool_and_zero_is_refused() {
         !out.status.success() && err.contains("policy.threads"),
         "{err}"
     );
-    assert!(!logs[0].is_empty());
 }
 
 #[test]

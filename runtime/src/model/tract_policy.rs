@@ -385,35 +385,37 @@ impl TractPolicy {
         camera_height: usize,
         ops: FastOps,
     ) -> Result<(Bundle, TractPolicy), LoadError> {
-        let t = Instant::now();
-        let bundle = Bundle::open(dir)?;
-        let open = t.elapsed();
-        let plans = bundle.plan_with(ops)?;
-        let mut policy = TractPolicy::new(
-            &plans,
-            &bundle.manifest().preprocessing,
-            camera_width,
-            camera_height,
-        )?;
-        policy.startup.open = open;
-        policy.warm_up()?;
-        Ok((bundle, policy))
+        TractPolicy::open_warm(dir, ops, |spec| spec.clone(), camera_width, camera_height)
     }
 
     /// [`TractPolicy::load`] for frames the bundle's preprocessing has
     /// already been applied to (the compact form of an episode: the
     /// model's 200 × 88, only the scale left to apply).
     pub fn load_applied(dir: impl AsRef<Path>) -> Result<(Bundle, TractPolicy), LoadError> {
+        TractPolicy::open_warm(
+            dir,
+            FastOps::ALL,
+            PreprocessingSpec::applied,
+            IMAGE_WIDTH,
+            IMAGE_HEIGHT,
+        )
+    }
+
+    /// Open (timed), plan with `ops`, spawn with the preprocessing
+    /// `preprocessing` derives from the manifest's, and warm every part up.
+    fn open_warm(
+        dir: impl AsRef<Path>,
+        ops: FastOps,
+        preprocessing: impl FnOnce(&PreprocessingSpec) -> PreprocessingSpec,
+        camera_width: usize,
+        camera_height: usize,
+    ) -> Result<(Bundle, TractPolicy), LoadError> {
         let t = Instant::now();
         let bundle = Bundle::open(dir)?;
         let open = t.elapsed();
-        let plans = bundle.plan()?;
-        let mut policy = TractPolicy::new(
-            &plans,
-            &bundle.manifest().preprocessing.applied(),
-            IMAGE_WIDTH,
-            IMAGE_HEIGHT,
-        )?;
+        let plans = bundle.plan_with(ops)?;
+        let spec = preprocessing(&bundle.manifest().preprocessing);
+        let mut policy = TractPolicy::new(&plans, &spec, camera_width, camera_height)?;
         policy.startup.open = open;
         policy.warm_up()?;
         Ok((bundle, policy))
