@@ -4,9 +4,12 @@
 # from this script.
 #
 # Data: Town01 (the training town), the four training weathers (1, 3, 6, 8),
-# the three NoCrash densities, the data collector's noise injection on;
-# $EPISODES episodes (default 2) of at most $FRAMES frames (default 800) per
-# weather and density, compact (200 x 88). Then `statedrive-export train`
+# the three NoCrash densities, the data collector's noise injection on, the
+# expert's controls reaching the car as the runtime's guard shapes a
+# policy's ($ACTUATION, default runtime); $EPISODES episodes (default 20) of
+# at most $FRAMES frames (default 600: a minute, so that starts from rest are
+# many) per weather and density, compact (200 x 88). Each (weather, density)
+# has its own seed, 101 to 112. Then `statedrive-export train`
 # with export/configs/reference.toml ($PROCS processes, default 1) and
 # `export` of the best checkpoint. Outputs under $OUT (default
 # ./out/reference): data/, run/, bundle/. COLLECT_ONLY=1 stops after the data;
@@ -17,8 +20,9 @@ cd "$root"
 cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
 out=${OUT:-$root/out/reference}
-episodes=${EPISODES:-2}
-frames=${FRAMES:-800}
+episodes=${EPISODES:-20}
+frames=${FRAMES:-600}
+actuation=${ACTUATION:-runtime}
 procs=${PROCS:-1}
 config=${CONFIG:-export/configs/reference.toml}
 venv=$(scripts/setup-python.sh)
@@ -33,12 +37,13 @@ for weather in 1 3 6 8; do
   for density in empty regular dense; do
     dir=$out/data/w$weather-$density
     seed=$((seed + 1))
-    if [ ! -f "$dir/.complete" ]; then
+    want="episodes=$episodes frames=$frames seed=$seed actuation=$actuation"
+    if [ ! -f "$dir/.complete" ] || [ "$(cat "$dir/.complete")" != "$want" ]; then
       rm -rf "$dir"
       statedrive-export world collect --town Town01 --weather "$weather" --density "$density" \
         --episodes "$episodes" --frames "$frames" --seed "$seed" --format carla100 --compact --noise \
-        --jobs "$(nproc)" --out "$dir"
-      touch "$dir/.complete"
+        --actuation "$actuation" --jobs "$(nproc)" --out "$dir"
+      echo "$want" > "$dir/.complete"
     fi
   done
 done

@@ -14,13 +14,16 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export export --checkpoint PATH --out DIR
     statedrive-export train-ccm [--config FILE] --data PATH... --out FILE.pt
     statedrive-export train [--config FILE] --data PATH... --out RUN [--resume] [--ccm FILE.pt] [--device auto|cpu|cuda]
+    statedrive-export train-bench [--config FILE] --data PATH... [--variants NAME...] [--steps N] [--rounds R] [--quality-steps N]
+    statedrive-export diagnose [EPISODE|AGENT_DIR...] [--data PATH...] [--ticks N]
     statedrive-export verify DIR
     statedrive-export reference --bundle DIR --image PNG --command NAME --state SPEED,STEER,THROTTLE,BRAKE
     statedrive-export reference --bundle DIR --requests FILE.jsonl
     statedrive-export bench --bundle DIR [--image PNG] [--frames N]
     statedrive-export synth --out DIR --frames N --seed S
     statedrive-export world collect --town T --weather W --density D --episodes N --seed S
-        --format carla100|corl2017 --out DIR [--frames N] [--compact] [--noise] [--lateral] [--jobs N] [--shard I/N]
+        --format carla100|corl2017 --out DIR [--frames N] [--compact] [--noise] [--lateral] [--actuation direct|runtime]
+        [--jobs N] [--shard I/N]
     statedrive-export world show --town T --weather W --density D --seed S --seconds T --out PNG
     statedrive-export world plot EPISODE_DIR [--out PNG]
 
@@ -174,6 +177,45 @@ def cmd_train(args: argparse.Namespace) -> int:
     metrics = train(cfg, args.data, args.out, resume=args.resume, ccm_path=args.ccm, device=args.device)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(metrics, allow_nan=False))
+    return 0
+
+
+def cmd_train_bench(args: argparse.Namespace) -> int:
+    from .train import load_config
+    from .train_bench import VARIANTS, bench, table
+
+    unknown = [v for v in args.variants if v not in VARIANTS]
+    if unknown:
+        raise CommandError(f"--variants: unknown {unknown[0]!r}; known: {', '.join(VARIANTS)}")
+    cfg = load_config(args.config)
+    results, info = bench(
+        cfg,
+        args.data,
+        args.variants,
+        steps=args.steps,
+        warmup=args.warmup,
+        rounds=args.rounds,
+        quality_steps=args.quality_steps,
+        log=lambda m: print(m, file=sys.stderr, flush=True),
+    )
+    print(table(results, info))
+    return 0
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from .diagnose import report, scores
+
+    episodes: list[Path] = []
+    for p in args.episodes:
+        episodes += [p] if (p / "score.json").is_file() else scores(p)
+    samples = None
+    if args.data:
+        from .train import load_config, load_data
+
+        samples = load_data(load_config(args.config), args.data).samples
+    if not episodes and samples is None:
+        raise CommandError("give closed-loop episodes (EPISODE or AGENT folders) or --data")
+    print(report(episodes, samples, args.ticks))
     return 0
 
 
@@ -339,7 +381,7 @@ def cmd_world_collect(args: argparse.Namespace) -> int:
     from .world import pack_corl2017, run_world
 
     forward = [*_world_scene(args), "--episodes", str(args.episodes), "--frames", str(args.frames), "--jobs", str(args.jobs)]
-    forward += ["--noise"] * args.noise + ["--lateral"] * args.lateral
+    forward += ["--noise"] * args.noise + ["--lateral"] * args.lateral + ["--actuation", args.actuation]
     if args.shard:
         forward += ["--shard", f"{args.shard[0]}/{args.shard[1]}"]
     if args.format == "carla100":
@@ -415,6 +457,29 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     s.set_defaults(func=cmd_train)
 
+    s = command("train-bench", "training samples/s of today's step against its [compute] variants, side by side")
+    data_args(s)
+    s.add_argument(
+        "--variants", nargs="+", default=["base", "bf16", "channels_last", "compile", "threads1"], help="names from train_bench.VARIANTS"
+    )
+    s.add_argument("--steps", type=_int_in(1, 100000), default=20, help="timed steps per variant and round")
+    s.add_argument("--warmup", type=_int_in(0, 100000), default=3, help="untimed steps first (compilation)")
+    s.add_argument("--rounds", type=_int_in(1, 1000), default=3)
+    s.add_argument(
+        "--quality-steps",
+        type=_int_in(0, 1000000),
+        default=0,
+        help="also train each variant this many steps and compare its validation L_c",
+    )
+    s.set_defaults(func=cmd_train_bench)
+
+    s = command("diagnose", "what the state token holds in closed-loop episodes and in training data; the policy against the shadow expert")
+    s.add_argument("episodes", type=Path, nargs="*", help="closed-loop episode folders, or agent folders of them (OUT/AGENT)")
+    s.add_argument("--data", type=Path, nargs="+", help="training data (as train takes it)")
+    s.add_argument("--config", type=Path, help="the training config the data is read with")
+    s.add_argument("--ticks", type=_int_in(1, 1000), default=12, help="ticks and frames per table")
+    s.set_defaults(func=cmd_diagnose)
+
     s = command("verify", "check hashes, names, shapes, and onnxruntime against torch")
     s.add_argument("bundle", type=Path)
     s.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -468,6 +533,12 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--compact", action="store_true", help="carla100: frames preprocessed to 200 x 88")
     w.add_argument("--noise", action="store_true", help="the data collector's noise on its share of episodes")
     w.add_argument("--lateral", action="store_true", help="carla100: also the +-30 degree cameras")
+    w.add_argument(
+        "--actuation",
+        choices=("direct", "runtime"),
+        default="direct",
+        help="the expert's controls reach the car as they are, or shaped as the runtime's guard shapes a policy's",
+    )
     w.add_argument("--jobs", type=_int_in(1, 256), default=1, help="threads on this machine")
     w.add_argument("--shard", type=_shard, help="I/N: only the episodes numbered I modulo N")
     w.set_defaults(func=cmd_world_collect)

@@ -2,8 +2,9 @@
 
 Owns `plot_episode`, which reads an episode folder (``score.json`` and
 ``trace.jsonl``, one line per runtime tick) and draws, over the episode's
-time, the speed, the steer, throttle and brake (the policy's raw outputs
-and what the guard sent), the three stop intentions, and the guard's mode
+time, the speed, the steer, throttle and brake (the policy's raw outputs,
+what the guard sent and, dotted, the shadow expert's labels for the same
+state), the three stop intentions (dotted: the expert's), and the guard's mode
 with the ticks where it intervened, titled with the episode's outcome.
 Reads files and writes one PNG (matplotlib, Agg); never drives anything.
 """
@@ -66,17 +67,23 @@ def plot_episode(episode: Path, out: Path | None = None) -> Path:
     ax[0].set_ylabel("speed, km/h")
     ax[1].plot(t, col("raw", 0), color="tab:gray", lw=0.8, label="policy")
     ax[1].plot(t, col("guarded", 0), color="tab:blue", label="sent")
+    if any(r.get("expert") for r in rows):
+        ax[1].plot(t, col("expert", 0), color="k", lw=0.8, ls=":", label="shadow expert")
     ax[1].set_ylabel("steer")
     ax[1].set_ylim(-1.05, 1.05)
     ax[1].legend(fontsize=7, loc="upper right")
     for i, (name, c) in enumerate((("throttle", "tab:green"), ("brake", "tab:red")), start=1):
         ax[2].plot(t, col("raw", i), color=c, lw=0.8, alpha=0.5, label=f"{name} (policy)")
         ax[2].plot(t, col("guarded", i), color=c, label=f"{name} (sent)")
+        if any(r.get("expert") for r in rows):
+            ax[2].plot(t, col("expert", i), color=c, lw=0.8, ls=":", label=f"{name} (shadow expert)")
     ax[2].set_ylabel("pedals")
     ax[2].set_ylim(-0.05, 1.05)
     ax[2].legend(fontsize=7, loc="upper right", ncol=2)
-    for i, name in enumerate(("traffic light", "pedestrian", "vehicle")):
-        ax[3].plot(t, col("stop", i), label=name)
+    for i, (name, c) in enumerate((("traffic light", "tab:blue"), ("pedestrian", "tab:orange"), ("vehicle", "tab:green"))):
+        ax[3].plot(t, col("stop", i), color=c, label=name)
+        if any(r.get("expert_stop") for r in rows):
+            ax[3].plot(t, col("expert_stop", i), color=c, lw=0.8, ls=":")
     ax[3].set_ylabel("stop intention")
     ax[3].set_ylim(-0.05, 1.05)
     ax[3].legend(fontsize=7, loc="upper right", ncol=3)

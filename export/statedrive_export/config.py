@@ -57,6 +57,8 @@ STATE_ORDER: tuple[str, ...] = ("speed", "steer", "throttle", "brake")
 STATE_UNITS: tuple[str, ...] = ("m/s", "1", "1", "1")
 #: Their ranges, inclusive: what ``statedrive infer`` accepts (check_state in
 #: runtime/src/bin/statedrive/main.rs); the reference oracle takes the same.
+#: Below this speed the car is still, m/s (the closed loop's, the guard's and the training data's).
+STILL_SPEED = 0.1
 STATE_RANGES: tuple[tuple[float, float], ...] = ((0.0, 100.0), (-1.0, 1.0), (0.0, 1.0), (0.0, 1.0))
 #: The CCM's inputs, in order (the paper: steer, throttle, brake, speed at t).
 CCM_INPUT_ORDER: tuple[str, ...] = ("steer", "throttle", "brake", "speed")

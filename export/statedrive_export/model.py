@@ -293,7 +293,8 @@ class Agent(nn.Module):
         """Training forward: each sample goes through the branch of its command.
 
         ``command_index`` [B] holds indices into ``cfg.commands``. Returns
-        stop [B, 3], controls [B, 3], attention1/2 [B, 72].
+        stop [B, 3], controls [B, 3], attention1/2 [B, 72], and the
+        backbone's features [B, 72, C] (for training-only heads).
         """
         features = self.backbone(image)
         b = image.shape[0]
@@ -310,6 +311,7 @@ class Agent(nn.Module):
             got = self.branches[name](features[mask], state[mask])
             for key in out:
                 out[key] = out[key].index_put((mask,), got[key])
+        out["features"] = features
         return out
 
 

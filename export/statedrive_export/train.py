@@ -73,6 +73,7 @@ from torch import Tensor, nn
 
 from . import checkpoint, data, train_config
 from .config import COMMANDS, CONTROL_ORDER, STATE_RANGES, STOP_ORDER
+from .config import STILL_SPEED as STILL
 from .errors import TrainError, describe
 from .model import CCM, build
 from .train_config import TrainConfig
@@ -169,6 +170,9 @@ class RunData:
     val: np.ndarray
     #: Branch index (into the model's commands) of every row; -1 for none.
     branch: np.ndarray
+    #: The control loss's weight of every row (keyframes; 1 without them),
+    #: with a mean of 1 over the training rows.
+    weight: np.ndarray
     provenance: dict[str, Any]
     split: dict[str, Any]
 
@@ -195,6 +199,12 @@ def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
     rows = np.flatnonzero(branch >= 0)
     train = rows[np.isin(samples.episode[rows], train_eps)]
     val = rows[np.isin(samples.episode[rows], val_eps)]
+    balanced = 0
+    if cfg.copycat.stationary_keep < 1.0 and len(train):
+        held = (samples.speed[train] < STILL) & (samples.controls[train, 2] > 0.0)
+        keep = ~held | (np.random.default_rng([cfg.seed, 17]).random(len(train)) < cfg.copycat.stationary_keep)
+        balanced = int((~keep).sum())
+        train = train[keep]
     if cfg.data.subsample < 1.0 and len(train):
         k = max(1, int(round(cfg.data.subsample * len(train))))
         train = np.sort(np.random.default_rng(cfg.seed).choice(train, size=k, replace=False))
@@ -207,6 +217,7 @@ def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
     if samples.stop is not None:
         h.update(np.ascontiguousarray(samples.stop).tobytes())
     skipped = list(samples.skipped)
+    weight = keyframe_weights(samples, train, cfg.copycat.keyframe_weight)
     provenance = {
         "format": cfg.data.format,
         "paths": [str(Path(p).resolve()) for p in paths],
@@ -215,6 +226,7 @@ def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
         "train_samples": len(train),
         "val_samples": len(val),
         "stop_labels": samples.stop is not None,
+        "stationary_left_out": balanced,
         "labels_sha256": h.hexdigest(),
         "skipped": skipped,
     }
@@ -222,12 +234,98 @@ def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
         "train": [names[i] for i in train_eps],
         "validation": [names[i] for i in val_eps],
     }
-    return RunData(samples=samples, train=train, val=val, branch=branch, provenance=provenance, split=split)
+    return RunData(samples=samples, train=train, val=val, branch=branch, weight=weight, provenance=provenance, split=split)
 
 
-def _images(samples: data.Samples, rows: np.ndarray, device: torch.device) -> Tensor:
+def keyframe_weights(samples: data.Samples, train: np.ndarray, k: float) -> np.ndarray:
+    """Every row's control-loss weight: ``1 + k · Δ``, Δ the L1 change of the
+    expert's (steer, throttle, brake) from the previous frame of the same
+    episode (0 on an episode's first frame), scaled to a mean of 1 over
+    ``train``; all ones when ``k`` is 0."""
+    n = len(samples)
+    if k == 0.0 or n == 0:
+        return np.ones(n, np.float32)
+    change = np.zeros(n, np.float64)
+    same = samples.episode[1:] == samples.episode[:-1]
+    change[1:] = np.where(same, np.abs(samples.controls[1:] - samples.controls[:-1]).sum(axis=1), 0.0)
+    w = 1.0 + k * change
+    return (w / w[train].mean()).astype(np.float32) if len(train) else w.astype(np.float32)
+
+
+def _images(samples: data.Samples, rows: np.ndarray, device: torch.device, channels_last: bool = False) -> Tensor:
     x = torch.from_numpy(np.ascontiguousarray(samples.images[rows]))
-    return x.to(device).permute(0, 3, 1, 2).float().div_(255.0)
+    x = x.to(device).permute(0, 3, 1, 2).float().div_(255.0)
+    # [B, H, W, C] storage permuted is channels-last already; plain NCHW copies it.
+    return x.contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+
+
+def apply_compute(cfg: TrainConfig, agent: nn.Module) -> None:
+    """Set the process's threads and the agent's memory format as ``[compute]`` says."""
+    c = cfg.compute
+    if c.threads:
+        torch.set_num_threads(c.threads)
+    if c.interop_threads:
+        try:
+            torch.set_num_interop_threads(c.interop_threads)
+        except RuntimeError:
+            # Only settable before torch's first parallel work: a second run in one process keeps the first's.
+            pass
+    if c.channels_last:
+        agent.backbone.to(memory_format=torch.channels_last)
+
+
+class SpeedHead(nn.Module):
+    """CILRS's speed prediction from the perception: the backbone's tokens,
+    averaged, through a small MLP to the speed (m/s). Training only: it
+    shapes the backbone and is never exported."""
+
+    def __init__(self, channels: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(channels, hidden), nn.ELU(), nn.Linear(hidden, 1))
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.net(features.mean(dim=1))
+
+
+class Trainee(nn.Module):
+    """What a training step runs: the agent and the training-only heads.
+    Its forward is the agent's, with ``speed`` [B, 1] added when there is a
+    speed head; the checkpoint keeps the agent's weights as the bundle needs
+    them and the heads' apart."""
+
+    def __init__(self, agent: nn.Module, speed_head: SpeedHead | None) -> None:
+        super().__init__()
+        self.agent = agent
+        self.speed_head = speed_head
+
+    def forward(self, image: Tensor, state: Tensor, command_index: Tensor) -> dict[str, Tensor]:
+        out = self.agent(image, state, command_index)
+        if self.speed_head is not None:
+            out["speed"] = self.speed_head(out["features"])
+        return out
+
+
+def trainee(cfg: TrainConfig, agent: nn.Module) -> Trainee:
+    """The agent with the heads ``cfg`` asks for (seeded from the config's seed)."""
+    head = None
+    if cfg.copycat.speed_head > 0.0:
+        gen = torch.random.get_rng_state()
+        try:
+            torch.manual_seed(cfg.seed + 1)
+            head = SpeedHead(cfg.model.feature_channels)
+        finally:
+            torch.random.set_rng_state(gen)
+    return Trainee(agent, head)
+
+
+def optimizer(cfg: TrainConfig, params: list[nn.Parameter]) -> torch.optim.Optimizer:
+    """Adam at ``optim.lr``; its fused kernel with ``compute.fused_optimizer``."""
+    return torch.optim.Adam(params, lr=cfg.optim.lr, fused=True if cfg.compute.fused_optimizer else None)
+
+
+def training_forward(cfg: TrainConfig, model: nn.Module) -> Callable[..., dict[str, Tensor]]:
+    """The training step's forward: ``model`` itself, or compiled (``compute.compile``)."""
+    return torch.compile(model, dynamic=True) if cfg.compute.compile else model
 
 
 def _f(a: np.ndarray, device: torch.device) -> Tensor:
@@ -259,6 +357,11 @@ def state_token(cfg: TrainConfig, d: RunData, rows: np.ndarray, epoch: int, trai
         state = state + _table(cfg.seed, epoch, 1, n)[rows] * sigma
         if cfg.noise.clip:
             state = torch.maximum(torch.minimum(state, _HI), _LO)
+    if training and cfg.copycat.previous_dropout > 0.0:
+        # A standard-normal draw below the quantile: the share asked for, per (seed, epoch, row).
+        cut = float(torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(cfg.copycat.previous_dropout).clamp(1e-12, 1 - 1e-12)))
+        dropped = _table(cfg.seed, epoch, 3, n)[rows, 0] < cut
+        state[dropped, 1:] = 0.0
     return state.to(device)
 
 
@@ -378,6 +481,8 @@ class Terms:
     n: float
     n_ccm: float
     n_stop: float
+    #: The speed head's L1 error summed over the rows (zero without a head).
+    speed: Tensor | None = None
 
 
 def _weights(cfg: TrainConfig) -> Tensor:
@@ -385,17 +490,36 @@ def _weights(cfg: TrainConfig) -> Tensor:
 
 
 def losses(
-    cfg: TrainConfig, agent: nn.Module, ccm: CCM | None, d: RunData, rows: np.ndarray, epoch: int, training: bool, device: torch.device
+    cfg: TrainConfig,
+    agent: Callable[..., dict[str, Tensor]],
+    ccm: CCM | None,
+    d: RunData,
+    rows: np.ndarray,
+    epoch: int,
+    training: bool,
+    device: torch.device,
 ) -> tuple[Terms, dict[str, Tensor]]:
-    """The loss terms' sums over ``rows`` and the model's outputs."""
+    """The loss terms' sums over ``rows`` and the model's outputs. In
+    training the forward runs under ``compute.autocast``; validation is
+    always float32, as the bundle runs."""
     s = d.samples
-    image = _images(s, rows, device)
+    image = _images(s, rows, device, cfg.compute.channels_last)
     state = state_token(cfg, d, rows, epoch, training, device)
-    out = agent(image, state, torch.from_numpy(d.branch[rows]).to(device))
+    bf16 = training and cfg.compute.autocast == "bf16"
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+        out = agent(image, state, torch.from_numpy(d.branch[rows]).to(device))
+    if bf16:
+        out = {k: v.float() for k, v in out.items()}
     labels = _f(s.controls[rows], device)
     err = (out["controls"] - labels).abs()
-    controls = (err * _weights(cfg).to(device)).sum()
+    weighted = err * _weights(cfg).to(device)
+    if cfg.copycat.keyframe_weight and training:
+        weighted = weighted * _f(d.weight[rows, None], device)
+    controls = weighted.sum()
     zero = out["controls"].new_zeros(())
+    speed_err = None
+    if "speed" in out:
+        speed_err = (out["speed"].squeeze(1) - _f(s.speed[rows], device)).abs().sum()
     n_stop = 0.0
     stop = zero
     if cfg.stop_loss and s.stop is not None:
@@ -412,7 +536,7 @@ def losses(
             pred = ccm(torch.cat([out["controls"], speed], dim=1))
             ccm_sum = ((pred - _f(s.next_speed[rows, None], device)).abs().squeeze(1) * has).sum()
             n_ccm = float(has.sum())
-    return Terms(controls, ccm_sum, stop, err.detach().sum(dim=0), float(len(rows)), n_ccm, n_stop), out
+    return Terms(controls, ccm_sum, stop, err.detach().sum(dim=0), float(len(rows)), n_ccm, n_stop, speed_err), out
 
 
 def _total(cfg: TrainConfig, t: Terms, counts: Tensor, size: int) -> Tensor:
@@ -422,6 +546,7 @@ def _total(cfg: TrainConfig, t: Terms, counts: Tensor, size: int) -> Tensor:
         cfg.loss.lambda_controls * t.controls / n
         + (cfg.loss.kappa_ccm * t.ccm / n_ccm if not cfg.ablation.no_ccm else 0.0)
         + (cfg.loss.tau_stop * t.stop / n_stop if cfg.stop_loss else 0.0)
+        + (cfg.copycat.speed_head * t.speed / n if t.speed is not None else 0.0)
     )
 
 
@@ -480,6 +605,16 @@ def mean_baseline(d: RunData) -> dict[str, float]:
         majority = (s.stop[d.train] > 0.5).mean(axis=0) > 0.5
         acc = ((s.stop[d.val] > 0.5) == majority).mean(axis=0)
         out.update({f"baseline_stop_acc_{name}": float(v) for name, v in zip(STOP_ORDER, acc)})
+    return out
+
+
+def _recipe(config: dict[str, Any]) -> dict[str, Any]:
+    """A config without the settings a resume may change (the threads: another machine)."""
+    out = dict(config)
+    compute = dict(out.get("compute", {}))
+    compute.pop("threads", None)
+    compute.pop("interop_threads", None)
+    out["compute"] = compute
     return out
 
 
@@ -589,31 +724,43 @@ def train(
             state = fitted.state_dict()
         agent.ccm.load_state_dict(state)
     ccm = None if cfg.ablation.no_ccm else agent.ccm.eval()
-    params = [p for p in agent.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.optim.lr)
+    model = trainee(cfg, agent).to(w.device).train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = optimizer(cfg, params)
     gamma = cfg.optim.step_gamma if cfg.optim.scheduler == "step" else 1.0
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.optim.step_epochs, gamma=gamma)
-    start, step, best = 0, 0, math.inf
+    start, step = 0, 0
+    best: list[float] = [math.inf, math.inf]
+    exe = None
+    if cfg.drive.every and w.main:
+        from .world import binary
+
+        exe = binary()
     history: list[dict[str, Any]] = []
     if resume:
         payload = _load_run(last)
         tr = payload["train"]
-        diff = _config_diff(tr["config"], cfg.to_dict())
+        diff = _config_diff(_recipe(tr["config"]), _recipe(cfg.to_dict()))
         if diff:
             raise TrainError(f"--resume: {last} was trained with another config (key {diff} differs)")
         if tr["data"]["labels_sha256"] != d.provenance["labels_sha256"]:
             raise TrainError(f"--resume: {last} was trained on other data (labels differ; it had {tr['data']['paths']})")
         agent.load_state_dict(payload["state_dict"])
+        if model.speed_head is not None:
+            model.speed_head.load_state_dict(tr["speed_head"])
         opt.load_state_dict(tr["optimizer"])
         sched.load_state_dict(tr["scheduler"])
         torch.random.set_rng_state(tr["rng"])
-        start, step, best = int(tr["epoch"]), int(tr["step"]), float(tr["best"])
+        start, step = int(tr["epoch"]), int(tr["step"])
+        best = [float(v) for v in tr["best"]] if isinstance(tr["best"], list) else [float(tr["best"]), math.inf]
         if (out / METRICS).exists():
             history = [json.loads(line) for line in (out / METRICS).read_text().splitlines() if line.strip()][:start]
         info(f"resumed {last} after epoch {start} (step {step})")
-    ddp = agent
+    apply_compute(cfg, agent)
+    ddp: nn.Module = model
     if w.size > 1:
-        ddp = nn.parallel.DistributedDataParallel(agent, device_ids=[w.device.index] if w.device.type == "cuda" else None)
+        ddp = nn.parallel.DistributedDataParallel(model, device_ids=[w.device.index] if w.device.type == "cuda" else None)
+    forward = training_forward(cfg, ddp)
     if w.main:
         out.mkdir(parents=True, exist_ok=True)
         (out / CONFIG).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
@@ -632,10 +779,11 @@ def train(
         positions = np.fromiter(iter(sampler), np.int64)
         batches = [d.train[positions[i : i + local]] for i in range(0, len(positions), local)]
         sums = torch.zeros(6, dtype=torch.float64)  # this process's loss sums and counts
+        speed_sum = torch.zeros(1, dtype=torch.float64)
         t0 = time.perf_counter()
         bar = _progress(w.main, len(batches), f"epoch {epoch + 1}/{cfg.optim.epochs}")
         for k, rows in enumerate(batches):
-            terms, _ = losses(cfg, ddp, ccm, d, rows, epoch, True, w.device)
+            terms, _ = losses(cfg, forward, ccm, d, rows, epoch, True, w.device)
             part = torch.stack([terms.controls.detach(), terms.ccm.detach(), terms.stop.detach()]).double().cpu()
             finite = float(torch.isfinite(part).all())
             got = w.sum([terms.n, terms.n_ccm, terms.n_stop, 1.0 - finite])
@@ -652,6 +800,8 @@ def train(
             opt.step()
             step += 1
             sums += torch.cat([part, torch.tensor([terms.n, terms.n_ccm, terms.n_stop], dtype=torch.float64)])
+            if terms.speed is not None:
+                speed_sum += float(terms.speed.detach())
             if on_step is not None:
                 on_step(step)
             if w.main:
@@ -669,6 +819,7 @@ def train(
         bar.close()
         sched.step()
         sums = w.sum(sums)
+        speed_sum = w.sum(speed_sum)
         seconds = time.perf_counter() - t0
         n, n_ccm, n_stop = (max(float(c), 1.0) for c in sums[3:6])
         metrics = {
@@ -683,18 +834,31 @@ def train(
             metrics["loss_ccm"] = float(sums[1]) / n_ccm
         if cfg.stop_loss:
             metrics["loss_stop"] = float(sums[2]) / n_stop
+        if model.speed_head is not None:
+            metrics["loss_speed"] = float(speed_sum[0]) / n
         metrics["loss"] = (
             cfg.loss.lambda_controls * metrics["loss_controls"]
             + (cfg.loss.kappa_ccm * metrics.get("loss_ccm", 0.0))
             + (cfg.loss.tau_stop * metrics.get("loss_stop", 0.0))
+            + (cfg.copycat.speed_head * metrics.get("loss_speed", 0.0))
         )
         metrics.update(validate(cfg, agent, ccm, d, w, max(local, 64)))
         metrics.update(baseline)
         history.append(metrics)
+        if exe is not None and ((epoch + 1) % cfg.drive.every == 0 or epoch + 1 == cfg.optim.epochs):
+            from . import drive_eval
+
+            folder = out / "drive" / f"epoch-{epoch + 1:03d}"
+            metrics.update(drive_eval.evaluate(agent, cfg.drive, folder, exe, {"training": {"epoch": epoch + 1, "config": cfg.to_dict()}}))
+            info(
+                f"epoch {epoch + 1}: driving {metrics['drive_success']:.0%} success, {metrics['drive_completion']:.0%} completion, "
+                f"{metrics['drive_inertia']:.0%} inertia over {int(metrics['drive_episodes'])} episodes ({metrics['drive_seconds']:.0f} s)"
+            )
         if w.main:
-            score = metrics.get("val_mae", metrics["loss_controls"])
-            is_best = score < best
-            best = min(best, score)
+            score = selection(cfg, metrics)
+            is_best = score is not None and score < best
+            if is_best:
+                best = score
             payload = {
                 "format": checkpoint.FORMAT,
                 "version": checkpoint.VERSION,
@@ -713,6 +877,7 @@ def train(
                     "scheduler": sched.state_dict(),
                     "sampler": {"seed": cfg.seed, "epoch": epoch + 1},
                     "rng": torch.random.get_rng_state(),
+                    "speed_head": None if model.speed_head is None else model.speed_head.state_dict(),
                 },
             }
             with open(out / METRICS, "w") as f:
@@ -733,6 +898,19 @@ def train(
     if writer is not None:
         writer.close()
     return metrics
+
+
+def selection(cfg: TrainConfig, metrics: dict[str, Any]) -> list[float] | None:
+    """What ``best.pt`` is chosen by, lower first (compared as a list):
+    the validation MAE, or with ``drive.select = "driving"`` one minus the
+    driving completion, ties broken by the validation MAE; None on an epoch
+    that was not driven (it cannot be the best by driving)."""
+    mae = float(metrics.get("val_mae", metrics["loss_controls"]))
+    if cfg.drive.select == "val_mae":
+        return [mae, math.inf]
+    if "drive_completion" not in metrics:
+        return None
+    return [1.0 - float(metrics["drive_completion"]), mae]
 
 
 def _load_run(path: Path) -> dict[str, Any]:

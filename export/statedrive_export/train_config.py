@@ -24,12 +24,24 @@ Training" section, or our stated choice):
     [ablation]  single_stage, no_noise, no_state_token, no_stop_loss,
                 no_ccm: all false (the paper's table, one switch each)
     [ccm]       epochs 20, lr 1e-3, batch_size 256: the CCM's pretraining
+    [copycat]   previous_dropout 0.0, keyframe_weight 0.0, stationary_keep
+                1.0, speed_head 0.0: remedies for copying the previous
+                controls, each off (the paper's recipe) unless set
+    [drive]     every 0 (epochs; 0 = never), episodes
+                "training-empty,training-regular", time_limit 60 (s),
+                suite_seed 1, jobs 2, select "val_mae" | "driving": the
+                closed-loop evaluation during training
+    [compute]   autocast "none" | "bf16", channels_last false, compile false,
+                fused_optimizer false, threads 0 (all), interop_threads 0
+                (torch's): how the step
+                runs, measured by ``statedrive-export train-bench``
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,6 +114,59 @@ class AblationConfig:
 
 
 @dataclass(frozen=True)
+class CopycatConfig:
+    """Remedies for a model that copies its previous controls (each off by default: the paper's recipe)."""
+
+    #: Share of training samples whose previous controls in the state token
+    #: are zeroed (ChauffeurNet's past-motion dropout); the speed stays.
+    previous_dropout: float = field(default=0.0, metadata=_range(0.0, 1.0))
+    #: Keyframe weighting (Wen et al. 2021): a sample's control loss is
+    #: weighted by ``1 + k · |Δ label|`` (the expert's change of steer,
+    #: throttle and brake from the frame before), normalised to a mean of 1.
+    keyframe_weight: float = field(default=0.0, metadata=_range(0.0, 1000.0))
+    #: Share of the still frames where the expert holds the brake that are
+    #: kept for training (CILRS's balancing of stationary frames).
+    stationary_keep: float = field(default=1.0, metadata=_range(0.0, 1.0, lo_open=True))
+    #: Weight of CILRS's speed-prediction head (the speed from the backbone's
+    #: features, L1, training only); 0 = no head.
+    speed_head: float = field(default=0.0, metadata=_range(0.0, 100.0))
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """The closed-loop evaluation during training, and which checkpoint is the best."""
+
+    #: Drive every this many epochs (and after the last); 0 = never.
+    every: int = field(default=0, metadata=_range(0, 100000))
+    #: Which nocrash-small episodes: comma-separated parts of their names.
+    episodes: str = field(default="training-empty,training-regular", metadata={"pattern": r"[a-z0-9-]+(,[a-z0-9-]+)*"})
+    #: Each episode ends by this many simulated seconds, s.
+    time_limit: float = field(default=60.0, metadata=_range(1.0, 3600.0))
+    #: The suite's seed (routes, towns, traffic).
+    suite_seed: int = field(default=1, metadata=_range(0, 2**32 - 1))
+    #: Threads of the benchmark.
+    jobs: int = field(default=2, metadata=_range(1, 64))
+    #: What makes ``best.pt``: the lowest validation MAE, or the best driving
+    #: (the highest mean completion, success counting 1; ties by val_mae).
+    select: str = field(default="val_mae", metadata=_choice("val_mae", "driving"))
+
+
+@dataclass(frozen=True)
+class ComputeConfig:
+    """How the training step runs on this machine (not the recipe; bf16 changes the numerics)."""
+
+    autocast: str = field(default="none", metadata=_choice("none", "bf16"))
+    channels_last: bool = False
+    compile: bool = False
+    #: Adam's fused kernel (one pass over all parameters; the same update).
+    fused_optimizer: bool = False
+    #: torch's intra-op threads; 0 = the cores this process may use.
+    threads: int = field(default=0, metadata=_range(0, 1024))
+    #: torch's inter-op threads; 0 = torch's default.
+    interop_threads: int = field(default=0, metadata=_range(0, 1024))
+
+
+@dataclass(frozen=True)
 class CcmConfig:
     epochs: int = field(default=20, metadata=_range(1, 100000))
     lr: float = field(default=1e-3, metadata=_range(0.0, 1.0, lo_open=True))
@@ -115,6 +180,9 @@ _SECTIONS: dict[str, type] = {
     "optim": OptimConfig,
     "ablation": AblationConfig,
     "ccm": CcmConfig,
+    "copycat": CopycatConfig,
+    "drive": DriveConfig,
+    "compute": ComputeConfig,
 }
 
 
@@ -128,6 +196,9 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     ablation: AblationConfig = field(default_factory=AblationConfig)
     ccm: CcmConfig = field(default_factory=CcmConfig)
+    copycat: CopycatConfig = field(default_factory=CopycatConfig)
+    drive: DriveConfig = field(default_factory=DriveConfig)
+    compute: ComputeConfig = field(default_factory=ComputeConfig)
 
     @property
     def stop_loss(self) -> bool:
@@ -149,6 +220,10 @@ def _value(section: str, f: dataclasses.Field, v: Any) -> Any:
             raise TrainConfigError(f"{key} is {describe(v)}, expected true or false")
         return v
     if want is str:
+        if "pattern" in f.metadata:
+            if not isinstance(v, str) or len(v) > 1000 or not re.fullmatch(f.metadata["pattern"], v):
+                raise TrainConfigError(f"{key} is {describe(v)}, expected text matching {f.metadata['pattern']}")
+            return v
         choices = f.metadata.get("choices", ())
         if not isinstance(v, str) or v not in choices:
             raise TrainConfigError(f"{key} is {describe(v)}, expected one of {list(choices)}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -13,74 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from conftest import TINY, run_cli, sha, tiny, weights
 from statedrive_export import checkpoint, train, train_config
 from statedrive_export.episode import EpisodeWriter, Measurement
 from statedrive_export.errors import EpisodeError, TrainError
 from statedrive_export.train_config import TrainConfig, TrainConfigError
 from statedrive_export.world import COLUMNS, _write
 
-TINY = """
-seed = 3
-[data]
-validation = 0.25
-[optim]
-batch_size = 8
-epochs = 2
-[ccm]
-epochs = 2
-batch_size = 16
-"""
-
-
-@pytest.fixture(autouse=True)
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("STATEDRIVE_CACHE", str(tmp_path / "cache"))
-
-
-def episode(root: Path, frames: int, seed: int) -> Path:
-    """A compact episode: every frame has a command (2-5), a speed, stops, noisy applied controls."""
-    w = EpisodeWriter(root, {"fps": 10.0, "compact": True})
-    rng = np.random.default_rng(seed)
-    speed = 3.0
-    for k in range(frames):
-        steer = float(rng.uniform(-0.3, 0.3))
-        throttle = float(rng.uniform(0, 1))
-        brake = float(rng.uniform(0, 1) > 0.8)
-        speed = max(0.0, speed + throttle - 2 * brake - 0.2)
-        stops = [float(rng.uniform() > 0.5), 1.0, float(rng.uniform() > 0.3)]
-        m = Measurement(steer, throttle, brake, speed, 2 + (k + seed) % 4, *stops)
-        extra = {"steer_noise": steer + 0.05, "throttle_noise": throttle, "brake_noise": brake}
-        w.write(rng.integers(0, 256, (88, 200, 3), np.uint8), m, extra)
-    return root
-
-
-@pytest.fixture
-def dataset(tmp_path) -> Path:
-    root = tmp_path / "data"
-    for e in range(4):
-        episode(root / f"episode_{e:05d}", 16, e)
-    return root
-
-
-def tiny(extra: str = "") -> TrainConfig:
-    import tomllib
-
-    d = tomllib.loads(TINY)
-    for k, v in tomllib.loads(extra).items():
-        if isinstance(v, dict):
-            d.setdefault(k, {}).update(v)
-        else:
-            d[k] = v
-    return train_config.from_dict(d)
-
-
-def weights(path: Path) -> dict[str, torch.Tensor]:
-    return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
-
-
-def sha(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+pytestmark = pytest.mark.usefixtures("train_cache")
 
 
 # --- the config --------------------------------------------------------------------

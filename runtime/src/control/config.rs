@@ -146,6 +146,14 @@ pub struct GuardSettings {
     pub ccm_margin: f32,
     /// Brake applied when the commands are incoherent; [0, 1].
     pub incoherent_brake: f32,
+    /// The CCM check looks at stop intentions at or above this (stronger
+    /// than `stop_threshold`: a soft intention while the car slows toward a
+    /// light is coherent); [0, 1].
+    pub coherency_threshold: f32,
+    /// Ticks in a row the commands must be incoherent before the guard
+    /// brakes (one tick of a transition is not a policy that will not
+    /// stop); 1..=100.
+    pub coherency_ticks: u32,
     /// Below this speed (m/s) the vehicle is still; (0, 5].
     pub still_speed: f32,
     /// Inertia: still for this long while stage 1 says go is flagged (s);
@@ -166,6 +174,8 @@ impl Default for GuardSettings {
             stop_threshold: 0.5,
             ccm_margin: 0.0,
             incoherent_brake: 0.3,
+            coherency_threshold: 0.7,
+            coherency_ticks: 3,
             still_speed: 0.1,
             inertia_seconds: 8.0,
             state_from_applied: true,
@@ -371,6 +381,19 @@ impl VehicleConfig {
             false,
             (0.0, 1.0),
             "",
+        )?;
+        real(
+            "guard.coherency_threshold",
+            g.coherency_threshold,
+            false,
+            (0.0, 1.0),
+            "",
+        )?;
+        whole(
+            "guard.coherency_ticks",
+            u64::from(g.coherency_ticks),
+            (1, 100),
+            None,
         )?;
         real("guard.still_speed", g.still_speed, true, (0.0, 5.0), " m/s")?;
         real(

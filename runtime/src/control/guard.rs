@@ -33,11 +33,21 @@
 //! per-tick rate limits (steer both ways, throttle rise; brake rise at its
 //! own, fast rate); finally never both pedals above ε (brake wins).
 //!
+//! **The CCM check** fires when a stop intention is at least
+//! `coherency_threshold` (0.7: stronger than the `stop_threshold` that
+//! says "stop") and the CCM predicts that the commands would not slow the
+//! moving vehicle, on `coherency_ticks` (3) engaged ticks in a row. Chosen
+//! from the expert's ticks through the runtime on nocrash-small: at the
+//! threshold 0.5 and one tick it fired on 10 % of them (a soft intention
+//! while the car slows toward a light, or coasts under a CCM without
+//! rolling resistance); at 0.7 and 3 ticks on 0.2 %, while a policy that
+//! says stop and throttles is braked from its third tick.
+//!
 //! **Inertia** (the paper's definition): the vehicle still for
 //! `inertia_seconds` while stage 1 says go is counted as an event
 //! (telemetry only).
 
-use crate::control::config::VehicleConfig;
+use crate::control::config::{Limits, VehicleConfig};
 
 /// Engagement state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -398,6 +408,7 @@ pub struct Guard {
     soft_ticks: u32,
     still_since_us: Option<u64>,
     inertia_flagged: bool,
+    incoherent_run: u32,
 }
 
 fn finite_or(v: f32, fallback: f32) -> f32 {
@@ -414,6 +425,7 @@ impl Guard {
             soft_ticks: 0,
             still_since_us: None,
             inertia_flagged: false,
+            incoherent_run: 0,
         }
     }
 
@@ -500,6 +512,22 @@ impl Guard {
         }
 
         let mut iv = Interventions::default();
+        // The CCM check's persistence: strong stop intentions and commands
+        // that would not slow the car, tick after tick while engaged.
+        let strong_stop = stop_raw
+            .iter()
+            .any(|&v| v.is_finite() && v >= g.coherency_threshold);
+        let not_slowing = inp
+            .raw
+            .and_then(|r| r.ccm_next_speed)
+            .is_some_and(|next| next >= speed - g.ccm_margin);
+        self.incoherent_run =
+            if self.mode == Mode::Engaged && strong_stop && speed >= g.still_speed && not_slowing {
+                self.incoherent_run.saturating_add(1)
+            } else {
+                0
+            };
+        let incoherent = self.incoherent_run >= g.coherency_ticks;
         let command = match self.mode {
             Mode::Disengaged | Mode::Fault => SafeCommand::IDLE,
             Mode::SoftDisable => {
@@ -522,7 +550,7 @@ impl Guard {
             Mode::Engaged => {
                 // Engaged implies finite raw outputs (faults move us out).
                 let raw = inp.raw.unwrap_or_default();
-                self.shape(&raw, speed, says_stop, stop, &mut iv)
+                self.shape(&raw, incoherent, stop, &mut iv)
             }
         };
         self.prev = command;
@@ -555,8 +583,7 @@ impl Guard {
     fn shape(
         &self,
         raw: &RawOutput,
-        speed: f32,
-        says_stop: bool,
+        incoherent: bool,
         stop: [bool; 3],
         iv: &mut Interventions,
     ) -> SafeCommand {
@@ -569,54 +596,24 @@ impl Guard {
             }
             c
         };
-        let mut steer = clamp(raw.steer, -1.0, 1.0, iv);
-        let mut throttle = clamp(raw.throttle, 0.0, 1.0, iv);
-        let mut brake = clamp(raw.brake, 0.0, 1.0, iv);
-        // CILRS post-processing.
-        if brake > 0.0 && brake < l.pedal_epsilon {
-            brake = 0.0;
-            iv.add(Interventions::PEDAL_RULE);
-        }
-        if throttle > 0.0 && brake > 0.0 {
-            if throttle >= brake {
-                brake = 0.0;
-            } else {
-                throttle = 0.0;
-            }
-            iv.add(Interventions::PEDAL_RULE);
-        }
-        // CCM coherency: stop, but the commands would not slow the vehicle.
-        if says_stop
-            && speed >= g.still_speed
-            && raw
-                .ccm_next_speed
-                .is_some_and(|next| next >= speed - g.ccm_margin)
-        {
+        let steer = clamp(raw.steer, -1.0, 1.0, iv);
+        let throttle = clamp(raw.throttle, 0.0, 1.0, iv);
+        let brake = clamp(raw.brake, 0.0, 1.0, iv);
+        let (mut throttle, mut brake) = pedal_rule(&l, throttle, brake, iv);
+        // CCM coherency: a strong stop, but the commands would not slow the
+        // vehicle, for `coherency_ticks` ticks in a row.
+        if incoherent {
             throttle = 0.0;
             brake = brake.max(g.incoherent_brake);
             iv.add(Interventions::INCOHERENT);
         }
-        // Limits table.
-        steer = clamp(steer, -l.steer_max, l.steer_max, iv);
-        throttle = clamp(throttle, 0.0, l.throttle_max, iv);
-        brake = clamp(brake, 0.0, l.brake_max, iv);
-        // Rate limits from what was applied last tick.
         let p = self.prev;
-        let limited_steer = p.steer + (steer - p.steer).clamp(-l.steer_rate, l.steer_rate);
-        let limited_throttle = throttle.min(p.throttle + l.throttle_rate);
-        let limited_brake = brake.min(p.brake + l.brake_rate);
-        if limited_steer != steer || limited_throttle != throttle || limited_brake != brake {
-            iv.add(Interventions::RATE_LIMIT);
-        }
-        // Keep within limits after the arithmetic (floating point rounding).
-        steer = limited_steer.clamp(-l.steer_max, l.steer_max);
-        throttle = limited_throttle.clamp(0.0, l.throttle_max);
-        brake = limited_brake.clamp(0.0, l.brake_max);
-        // Never both pedals above epsilon: brake wins.
-        if throttle > l.pedal_epsilon && brake > l.pedal_epsilon {
-            throttle = 0.0;
-            iv.add(Interventions::PEDAL_RULE);
-        }
+        let [steer, throttle, brake] = limit(
+            &l,
+            [p.steer, p.throttle, p.brake],
+            [steer, throttle, brake],
+            iv,
+        );
         SafeCommand {
             steer,
             throttle,
@@ -625,6 +622,73 @@ impl Guard {
             stop,
         }
     }
+}
+
+/// The CILRS post-processing of the pedals: a brake below the limits'
+/// `pedal_epsilon` is 0, and of two pedals pressed the larger wins.
+pub fn pedal_rule(l: &Limits, throttle: f32, brake: f32, iv: &mut Interventions) -> (f32, f32) {
+    let (mut throttle, mut brake) = (throttle, brake);
+    if brake > 0.0 && brake < l.pedal_epsilon {
+        brake = 0.0;
+        iv.add(Interventions::PEDAL_RULE);
+    }
+    if throttle > 0.0 && brake > 0.0 {
+        if throttle >= brake {
+            brake = 0.0;
+        } else {
+            throttle = 0.0;
+        }
+        iv.add(Interventions::PEDAL_RULE);
+    }
+    (throttle, brake)
+}
+
+/// The limits table and the per-tick rate limits from what was applied the
+/// tick before (`prev`: steer, throttle, brake), then never both pedals
+/// above `pedal_epsilon` (brake wins). Inputs are finite and in range
+/// (clamped by the caller); the result is within the limits.
+pub fn limit(l: &Limits, prev: [f32; 3], wanted: [f32; 3], iv: &mut Interventions) -> [f32; 3] {
+    let clamp = |v: f32, lo: f32, hi: f32, iv: &mut Interventions| {
+        let c = finite_or(v, 0.0).clamp(lo, hi);
+        if c != v {
+            iv.add(Interventions::CLAMP);
+        }
+        c
+    };
+    let steer = clamp(wanted[0], -l.steer_max, l.steer_max, iv);
+    let throttle = clamp(wanted[1], 0.0, l.throttle_max, iv);
+    let brake = clamp(wanted[2], 0.0, l.brake_max, iv);
+    let [ps, pt, pb] = prev;
+    let limited_steer = ps + (steer - ps).clamp(-l.steer_rate, l.steer_rate);
+    let limited_throttle = throttle.min(pt + l.throttle_rate);
+    let limited_brake = brake.min(pb + l.brake_rate);
+    if limited_steer != steer || limited_throttle != throttle || limited_brake != brake {
+        iv.add(Interventions::RATE_LIMIT);
+    }
+    // Keep within limits after the arithmetic (floating point rounding).
+    let steer = limited_steer.clamp(-l.steer_max, l.steer_max);
+    let mut throttle = limited_throttle.clamp(0.0, l.throttle_max);
+    let brake = limited_brake.clamp(0.0, l.brake_max);
+    // Never both pedals above epsilon: brake wins.
+    if throttle > l.pedal_epsilon && brake > l.pedal_epsilon {
+        throttle = 0.0;
+        iv.add(Interventions::PEDAL_RULE);
+    }
+    [steer, throttle, brake]
+}
+
+/// What an engaged guard sends for `wanted` (steer, throttle, brake) after
+/// `prev` when stage 1 does not ask to stop: clamped, the pedal rule, the
+/// limits table and the rate limits. Data collection drives the expert
+/// through it, so that the controls the car received in the data are
+/// shaped as the runtime shapes them.
+pub fn actuate(l: &Limits, prev: [f32; 3], wanted: [f32; 3]) -> [f32; 3] {
+    let mut iv = Interventions::default();
+    let steer = finite_or(wanted[0], 0.0).clamp(-1.0, 1.0);
+    let throttle = finite_or(wanted[1], 0.0).clamp(0.0, 1.0);
+    let brake = finite_or(wanted[2], 0.0).clamp(0.0, 1.0);
+    let (throttle, brake) = pedal_rule(l, throttle, brake, &mut iv);
+    limit(l, prev, [steer, throttle, brake], &mut iv)
 }
 
 #[cfg(test)]
@@ -860,6 +924,40 @@ mod tests {
     }
 
     #[test]
+    fn actuate_is_the_engaged_guards_shaping_without_a_stop() {
+        let cfg = VehicleConfig::default();
+        let mut g = Guard::new(cfg);
+        let _ = g.step(
+            &GuardInputs {
+                engage_request: true,
+                ..healthy(RawOutput::default())
+            },
+            0,
+        );
+        let mut prev = [0.0f32; 3];
+        for (k, want) in [
+            [0.5, 0.9, 0.0],
+            [0.4, 0.9, 0.02],
+            [-1.2, 0.2, 0.6],
+            [0.0, 0.0, 1.0],
+            [0.3, 0.7, 0.0],
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let raw = RawOutput {
+                steer: want[0],
+                throttle: want[1],
+                brake: want[2],
+                ..RawOutput::default()
+            };
+            let c = g.step(&healthy(raw), (k as u64 + 1) * TICK_US).command;
+            prev = actuate(&cfg.limits, prev, want);
+            assert_eq!([c.steer(), c.throttle(), c.brake()], prev, "step {k}");
+        }
+    }
+
+    #[test]
     fn cilrs_rule_rate_limits_and_ccm_check() {
         let mut g = engaged_guard();
         // Brake below epsilon is zero; the larger pedal wins.
@@ -904,11 +1002,24 @@ mod tests {
             brake: 0.0,
             ccm_next_speed: Some(5.5),
         };
-        let o = g.step(&healthy(stop_but_go), 4 * TICK_US);
+        // Two ticks of it are let pass; the third brakes.
+        let ticks = VehicleConfig::default().guard.coherency_ticks;
+        assert_eq!(ticks, 3);
+        for k in 0..ticks - 1 {
+            let o = g.step(&healthy(stop_but_go), (4 + u64::from(k)) * TICK_US);
+            assert!(
+                !o.interventions.contains(Interventions::INCOHERENT),
+                "tick {k}"
+            );
+        }
+        let o = g.step(&healthy(stop_but_go), 10 * TICK_US);
         assert!(o.interventions.contains(Interventions::INCOHERENT));
         assert_eq!(o.command.throttle(), 0.0);
         assert!(o.command.brake() >= 0.3);
         assert_eq!(o.command.stop(), [true, false, false]);
+        // It goes on braking while the policy keeps it up.
+        let o = g.step(&healthy(stop_but_go), 11 * TICK_US);
+        assert!(o.interventions.contains(Interventions::INCOHERENT));
         // The same stop with commands that do slow the vehicle is coherent.
         let coherent = RawOutput {
             ccm_next_speed: Some(4.0),
@@ -916,8 +1027,21 @@ mod tests {
             brake: 0.4,
             ..stop_but_go
         };
-        let o = g.step(&healthy(coherent), 5 * TICK_US);
+        let o = g.step(&healthy(coherent), 12 * TICK_US);
         assert!(!o.interventions.contains(Interventions::INCOHERENT));
+        // A soft intention (below the coherency threshold) while the car
+        // is driven on is a car slowing toward a light: never incoherent.
+        let soft = RawOutput {
+            stop: [0.6, 0.0, 0.0],
+            ..stop_but_go
+        };
+        for k in 0..20 {
+            let o = g.step(&healthy(soft), (13 + k) * TICK_US);
+            assert!(
+                !o.interventions.contains(Interventions::INCOHERENT),
+                "tick {k}"
+            );
+        }
     }
 
     #[test]

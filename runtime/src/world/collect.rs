@@ -90,6 +90,40 @@ pub struct Options {
     pub lateral: bool,
     /// Write the compact form (200 × 88, preprocessed).
     pub compact: bool,
+    /// How the (noisy) expert controls reach the car.
+    pub actuation: Actuation,
+}
+
+/// How the controls the collector applies reach the ego car.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Actuation {
+    /// As they are (CARLA100's collector).
+    #[default]
+    Direct,
+    /// Through the runtime's shaping of an engaged guard's output
+    /// ([`crate::control::guard::actuate`]: the pedal rule, the limits table,
+    /// the steer and throttle rate limits of the default vehicle config), as
+    /// the car receives a policy's controls in the closed loop: the applied
+    /// controls (`*_noise`), which the state token's previous controls are
+    /// read from, then hold what the runtime would feed back.
+    Runtime,
+}
+
+impl Actuation {
+    /// Its name in files and flags.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Actuation::Direct => "direct",
+            Actuation::Runtime => "runtime",
+        }
+    }
+
+    /// The actuation named `s`.
+    pub fn parse(s: &str) -> Option<Actuation> {
+        [Actuation::Direct, Actuation::Runtime]
+            .into_iter()
+            .find(|a| a.name() == s)
+    }
 }
 
 /// Why an episode was not written.
@@ -271,6 +305,8 @@ impl Collector {
         let dir = OutputDir::create(&target, &[])?;
         let dt = 1.0 / FPS;
         let mut frame = 0;
+        let limits = crate::control::config::Limits::default();
+        let mut previous = [0.0f32; 3];
         let outcome = loop {
             let decision = Expert.decide(&ep);
             let mut applied = decision.control;
@@ -279,6 +315,15 @@ impl Collector {
             }
             if lateral_noise {
                 applied = lat.apply(ep.time, &applied, ep.ego.speed);
+            }
+            if self.options.actuation == Actuation::Runtime {
+                let wanted = [applied.steer, applied.throttle, applied.brake].map(|v| v as f32);
+                previous = crate::control::guard::actuate(&limits, previous, wanted);
+                applied = Control {
+                    steer: f64::from(previous[0]),
+                    throttle: f64::from(previous[1]),
+                    brake: f64::from(previous[2]),
+                };
             }
             let pose = ep.ego.pose;
             let solids: [&[Solid]; 3] = [
@@ -339,6 +384,7 @@ impl Collector {
             "outcome": outcome.name(),
             "red_lights": ep.measurements.red_lights,
             "compact": self.options.compact,
+            "actuation": self.options.actuation.name(),
             "cameras": self.cams.iter().map(|c| c.rgb).collect::<Vec<_>>(),
         });
         write_json(&dir.path().join("metadata.json"), &meta)?;
@@ -572,6 +618,7 @@ mod tests {
             noise: true,
             lateral: !compact,
             compact,
+            actuation: Actuation::Direct,
         }
     }
 
@@ -658,6 +705,58 @@ mod tests {
                 .find(|f| f.0 == "measurements_00000.json"),
             fa.iter().find(|f| f.0 == "measurements_00000.json")
         );
+    }
+
+    /// `(label, applied)` throttle of every frame of episode `index`.
+    fn throttles(dir: &Path) -> Vec<(f64, f64)> {
+        (0..)
+            .map_while(|k| std::fs::read(dir.join(format!("measurements_{k:05}.json"))).ok())
+            .map(|b| {
+                let m: Value = serde_json::from_slice(&b).unwrap();
+                (
+                    m["throttle"].as_f64().unwrap(),
+                    m["throttle_noise"].as_f64().unwrap(),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn runtime_actuation_shapes_the_applied_controls_as_the_guard_does_and_keeps_the_labels() {
+        let tmp = tempfile::tempdir().unwrap();
+        let run = |actuation: Actuation, to: &str| {
+            let mut c = Collector::new(Options {
+                actuation,
+                noise: false,
+                density: Density::Empty,
+                frames: 30,
+                ..options(true)
+            })
+            .unwrap();
+            c.episode(&tmp.path().join(to), 0, 0, &mut |_| {}).unwrap();
+            throttles(&tmp.path().join(to).join("episode_00000"))
+        };
+        let direct = run(Actuation::Direct, "direct");
+        let shaped = run(Actuation::Runtime, "runtime");
+        // The expert moves off at full throttle; the car receives it as is...
+        assert!(
+            direct[0].0 > 0.7 && direct[0].1 == direct[0].0,
+            "{direct:?}"
+        );
+        // ...or through the guard's throttle rise limit, its label unchanged.
+        let rate = f64::from(crate::control::config::Limits::default().throttle_rate);
+        assert!(shaped[0].0 > 0.7, "{shaped:?}");
+        assert!((shaped[0].1 - rate).abs() < 1e-6, "{shaped:?}");
+        for w in shaped.windows(2) {
+            assert!(w[1].1 <= w[0].1 + rate + 1e-6, "{shaped:?}");
+        }
+        // It still gets going: by 3 s the throttle reached the expert's.
+        assert!(shaped[29].1 > 0.3, "{shaped:?}");
+        let meta: Value = serde_json::from_slice(
+            &std::fs::read(tmp.path().join("runtime/episode_00000/metadata.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(meta["actuation"], "runtime");
     }
 
     #[test]

@@ -65,7 +65,7 @@ use crate::model::contract::Command;
 use crate::model::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 use crate::world::camera::Camera;
 use crate::world::episode::{Episode, Route};
-use crate::world::expert::Expert;
+use crate::world::expert::{Decision, Expert};
 use crate::world::render::{Frame, Renderer, Solid};
 use crate::world::town::Town;
 use crate::world::traffic::Density;
@@ -193,6 +193,84 @@ pub struct Score {
     pub bad_runtime_frames: u64,
     /// The vehicle's frames the runtime rejected.
     pub rx_rejects: u64,
+    /// The policy against the shadow expert on the way (the online error).
+    #[serde(default)]
+    pub shadow: ShadowScore,
+}
+
+/// The policy against the shadow expert over an episode: on every tick the
+/// policy ran while the guard was engaged, its raw outputs beside the
+/// expert's labels for the same state (what data collection would have
+/// written there). This is the online error per control, and where the
+/// policy first left the expert.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ShadowScore {
+    /// Ticks compared.
+    pub ticks: u64,
+    /// Mean absolute difference of steer, throttle and brake.
+    pub mae: [f64; 3],
+    /// Mean absolute difference of the three stop intentions (light,
+    /// pedestrian, vehicle) against the expert's targets.
+    pub stop_mae: [f64; 3],
+    /// The first time the policy's pedals (throttle − brake) were more than
+    /// [`DIVERGE_PEDALS`] from the expert's on [`DIVERGE_TICKS`] ticks in a
+    /// row, s (when the first of them was taken); none if never.
+    pub diverged_at_s: Option<f64>,
+}
+
+/// Pedals (throttle − brake) further than this from the expert's disagree.
+pub const DIVERGE_PEDALS: f32 = 0.5;
+/// Ticks in a row of disagreeing pedals that make a divergence (1 s at 10 Hz).
+pub const DIVERGE_TICKS: u32 = 10;
+
+/// Adds up a [`ShadowScore`] tick by tick.
+#[derive(Debug, Clone, Copy, Default)]
+struct ShadowTally {
+    ticks: u64,
+    sums: [f64; 6],
+    run: u32,
+    run_start: f64,
+    diverged_at_s: Option<f64>,
+}
+
+impl ShadowTally {
+    fn add(
+        &mut self,
+        time: f64,
+        policy: [f32; 3],
+        stop: [f32; 3],
+        expert: [f32; 3],
+        expert_stop: [f32; 3],
+    ) {
+        self.ticks += 1;
+        for i in 0..3 {
+            self.sums[i] += f64::from((policy[i] - expert[i]).abs());
+            self.sums[3 + i] += f64::from((stop[i] - expert_stop[i]).abs());
+        }
+        let pedals = |c: [f32; 3]| c[1] - c[2];
+        if (pedals(policy) - pedals(expert)).abs() > DIVERGE_PEDALS {
+            if self.run == 0 {
+                self.run_start = time;
+            }
+            self.run += 1;
+            if self.run >= DIVERGE_TICKS && self.diverged_at_s.is_none() {
+                self.diverged_at_s = Some(self.run_start);
+            }
+        } else {
+            self.run = 0;
+        }
+    }
+
+    fn score(&self) -> ShadowScore {
+        let n = self.ticks.max(1) as f64;
+        let m = |i: usize| self.sums[i] / n;
+        ShadowScore {
+            ticks: self.ticks,
+            mae: [m(0), m(1), m(2)],
+            stop_mae: [m(3), m(4), m(5)],
+            diverged_at_s: self.diverged_at_s,
+        }
+    }
 }
 
 /// One tick as the trace keeps it.
@@ -206,10 +284,22 @@ pub struct TraceRow {
     pub at: [f64; 2],
     /// The navigation command (CARLA code).
     pub nav: u8,
+    /// The state token the policy was fed: speed (m/s), steer, throttle,
+    /// brake (the previous tick's, as the runtime's config chooses them).
+    pub state: [f32; 4],
+    /// The shadow expert: the expert's label (steer, throttle, brake) for
+    /// the state the car was in when this tick's camera frame was taken,
+    /// as data collection would have written it there.
+    pub expert: [f32; 3],
+    /// The shadow expert's stop intentions (`1 −` its speed factors: light,
+    /// pedestrian, vehicle), the targets stage 1 is trained on.
+    pub expert_stop: [f32; 3],
     /// The policy's raw steer, throttle, brake (none when it did not run).
     pub raw: Option<[f32; 3]>,
     /// Its stop intentions: light, pedestrian, vehicle.
     pub stop: Option<[f32; 3]>,
+    /// The CCM's next speed for its raw controls, m/s.
+    pub ccm: Option<f32>,
     /// The guarded steer, throttle, brake.
     pub guarded: [f32; 3],
     /// The guard's mode.
@@ -382,6 +472,7 @@ pub struct Live<'t> {
     over: (bool, bool),
     max: (f64, f64),
     distance: f64,
+    shadow: Decision,
 }
 
 impl<'t> Live<'t> {
@@ -421,7 +512,14 @@ impl<'t> Live<'t> {
             over: (false, false),
             max: (0.0, 0.0),
             distance: 0.0,
+            shadow: Decision::default(),
         }
+    }
+
+    /// The shadow expert's decision for the state the car was in when the
+    /// last camera frame was taken.
+    pub fn shadow(&self) -> &Decision {
+        &self.shadow
     }
 
     /// The episode.
@@ -516,6 +614,7 @@ impl<'t> Live<'t> {
             return None;
         }
         self.next_camera = next_on_grid(self.next_camera, self.camera_us, now);
+        self.shadow = Expert.decide(&self.ep);
         observe(&self.ep);
         let ep = &self.ep;
         let pose = ep.ego.pose;
@@ -570,6 +669,7 @@ impl<'t> Live<'t> {
             drive_frames: 0,
             bad_runtime_frames: 0,
             rx_rejects: 0,
+            shadow: ShadowScore::default(),
         }
     }
 }
@@ -596,6 +696,7 @@ pub fn drive<P: Policy>(
     let clock = ManualClock::at(0);
     let mut seq = 0u64;
     let mut tally = GuardTally::default();
+    let mut shadow = ShadowTally::default();
     let mut vehicle_frames = 0u64;
     let mut last = 0u64;
     loop {
@@ -636,13 +737,32 @@ pub fn drive<P: Policy>(
             tally.add(&out.guard);
             let g = out.guard;
             let ep = live.episode();
+            let d = live.shadow();
+            let expert = [d.control.steer, d.control.throttle, d.control.brake].map(|v| v as f32);
+            let expert_stop = [d.stop_traffic_lights, d.stop_pedestrian, d.stop_vehicle]
+                .map(|v| (1.0 - v) as f32);
+            let time = t as f64 / 1e6;
+            if let (Some(p), Mode::Engaged) = (out.policy, g.mode) {
+                shadow.add(
+                    time,
+                    [p.steer, p.throttle, p.brake],
+                    p.stop,
+                    expert,
+                    expert_stop,
+                );
+            }
+            let s = out.state;
             sink.tick(&TraceRow {
-                time: t as f64 / 1e6,
+                time,
                 speed: ep.ego.speed,
                 at: [ep.ego.pose.x, ep.ego.pose.y],
                 nav: ep.command(),
+                state: [s.speed, s.steer, s.throttle, s.brake],
+                expert,
+                expert_stop,
                 raw: out.policy.map(|p| [p.steer, p.throttle, p.brake]),
                 stop: out.policy.map(|p| p.stop),
+                ccm: out.ccm_next_speed,
                 guarded: [g.command.steer(), g.command.throttle(), g.command.brake()],
                 mode: g.mode.name(),
                 faults: g.faults.0,
@@ -672,6 +792,7 @@ pub fn drive<P: Policy>(
         drive_frames: rs.drive,
         bad_runtime_frames: rs.bad_checksums + rs.counter_errors,
         rx_rejects: rt.rx().rejects.total(),
+        shadow: shadow.score(),
         ..live.score()
     }
 }
@@ -758,6 +879,15 @@ mod tests {
             let expected = s.time_s / 0.05;
             assert!((s.drive_frames as f64 - expected).abs() < 3.0, "{s:?}");
             assert!(s.engaged_ticks + 5 >= s.ticks, "engaged throughout: {s:?}");
+            // The shadow expert sees the state the oracle decided on.
+            assert!(s.shadow.ticks + 5 >= s.ticks, "{s:?}");
+            assert!(s.shadow.mae.iter().all(|&e| e < 1e-6), "{:?}", s.shadow);
+            assert!(
+                s.shadow.stop_mae.iter().all(|&e| e < 1e-6),
+                "{:?}",
+                s.shadow
+            );
+            assert_eq!(s.shadow.diverged_at_s, None);
         }
     }
 
@@ -772,6 +902,11 @@ mod tests {
         let at = s.inertia_at_s.unwrap();
         assert!((INERTIA_S - 0.01..INERTIA_S + 0.2).contains(&at), "{at}");
         assert!(s.completion < 0.01 && s.distance_m < 0.5, "{s:?}");
+        // The expert would have driven off at once (0.75 throttle at rest):
+        // the car left it on its first engaged tick.
+        let left = s.shadow.diverged_at_s.expect("diverged");
+        assert!(left < 1.0, "{:?}", s.shadow);
+        assert!(s.shadow.mae[1] > 0.5, "{:?}", s.shadow);
     }
 
     #[test]
@@ -803,6 +938,72 @@ mod tests {
         assert!(
             expert.time_s > runner.time_s + 5.0,
             "the expert waited at the light: {expert:?} {runner:?}"
+        );
+    }
+
+    /// A policy that says "stop" (a strong light intention) on every tick
+    /// while the one inside drives on: incoherent by construction.
+    struct SaysStop<P>(P);
+
+    impl<P: Policy> Policy for SaysStop<P> {
+        fn step(
+            &mut self,
+            input: &PolicyInput<'_>,
+            out: &mut PolicyOutput,
+        ) -> Result<(), PolicyError> {
+            self.0.step(input, out)?;
+            out.stop = [1.0, 0.0, 0.0];
+            Ok(())
+        }
+        fn next_speed(
+            &mut self,
+            steer: f32,
+            throttle: f32,
+            brake: f32,
+            speed: f32,
+        ) -> Result<f32, PolicyError> {
+            self.0.next_speed(steer, throttle, brake, speed)
+        }
+        fn has_branch(&self, command: Command) -> bool {
+            self.0.has_branch(command)
+        }
+    }
+
+    fn incoherent(s: &Score) -> u64 {
+        s.interventions
+            .iter()
+            .find(|(n, _)| n == "incoherent")
+            .map_or(0, |(_, k)| *k)
+    }
+
+    #[test]
+    fn the_coherency_rule_leaves_the_expert_alone_and_brakes_a_policy_that_says_stop_and_drives_on()
+    {
+        let town = Town::build(TownId::Town01, 1).unwrap();
+        let statics = buildings(&town);
+        let sc = scenario(&town, 15, Density::Empty);
+        let expert = run(OracleKind::Expert, &town, &sc);
+        assert!(
+            incoherent(&expert) * 100 <= expert.ticks,
+            "at most 1 % of the expert's ticks: {expert:?}"
+        );
+        let runner = run(OracleKind::RedRunner, &town, &sc);
+        let oracle = Oracle::new(OracleKind::RedRunner);
+        let mut observe = oracle.observer();
+        let liar = drive(
+            &town,
+            &statics,
+            &sc,
+            SaysStop(oracle),
+            &iface(),
+            &mut observe,
+            &mut NoSink,
+        );
+        // Braked on most of its ticks, it never gets far.
+        assert!(2 * incoherent(&liar) >= liar.ticks, "{liar:?}");
+        assert!(
+            liar.distance_m < 0.2 * runner.distance_m,
+            "{liar:?} {runner:?}"
         );
     }
 

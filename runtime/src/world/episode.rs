@@ -375,6 +375,7 @@ impl<'t> Episode<'t> {
             place: locate(self.town, [pose.x, pose.y], pose.yaw).map(|(p, _)| p),
             next,
             at: [pose.x, pose.y],
+            yaw: pose.yaw,
             speed: self.ego.speed,
         }
     }

@@ -70,6 +70,18 @@ pub struct Decision {
     pub stop_vehicle: f64,
 }
 
+impl Default for Decision {
+    /// No controls, nothing to stop for.
+    fn default() -> Decision {
+        Decision {
+            control: Control::default(),
+            stop_traffic_lights: 1.0,
+            stop_pedestrian: 1.0,
+            stop_vehicle: 1.0,
+        }
+    }
+}
+
 /// The expert.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Expert;

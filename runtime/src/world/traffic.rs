@@ -289,6 +289,8 @@ pub struct Ego {
     pub next: Option<usize>,
     /// Its position, m.
     pub at: [f64; 2],
+    /// Its heading, rad.
+    pub yaw: f64,
     /// Its speed, m/s.
     pub speed: f64,
 }
@@ -299,6 +301,7 @@ impl Ego {
         place: None,
         next: None,
         at: [-1.0e6, -1.0e6],
+        yaw: 0.0,
         speed: 0.0,
     };
 }
@@ -491,12 +494,22 @@ impl Traffic {
                 (p.at[0] - a[0]) * road.dir[0] + (p.at[1] - a[1]) * road.dir[1]
             };
             let step = p.speed * dt;
-            let ped = &mut self.pedestrians[k];
-            if let Some(to) = ped.crossing_to {
-                // Walk across toward `to`.
-                let w = lateral(town, ped.road, ped.at);
+            if let Some(to) = p.crossing_to {
+                // Walk across toward `to`; never into a car's footprint:
+                // blocked, walk back to the side it came from (blocked
+                // both ways, wait).
+                let w = lateral(town, p.road, p.at);
                 let dw = (to - w).clamp(-step, step);
-                ped.at = road_point(town, ped.road, u, w + dw);
+                let next = road_point(town, p.road, u, w + dw);
+                if self.occupied(town, next, ego) {
+                    let back = p.side * WALK_OFFSET;
+                    if (back - to).abs() > 1e-9 {
+                        self.pedestrians[k].crossing_to = Some(back);
+                    }
+                    continue;
+                }
+                let ped = &mut self.pedestrians[k];
+                ped.at = next;
                 ped.heading = heading_of(town, ped.road, 0.0)
                     + if to > w {
                         std::f64::consts::FRAC_PI_2
@@ -511,6 +524,7 @@ impl Traffic {
                 }
                 continue;
             }
+            let ped = &mut self.pedestrians[k];
             let u_next = u + ped.dir * step;
             let (ta, tb) = (town.nodes[road.a].kind, town.nodes[road.b].kind);
             let near_end = |node_kind: NodeKind, dist: f64| match node_kind {
@@ -547,6 +561,29 @@ impl Traffic {
             }
         }
         self.refresh_solids(town);
+    }
+
+    /// Whether a pedestrian at `q` would be inside a car: the ego car's or
+    /// a vehicle's footprint, grown by the pedestrian's half width and
+    /// [`STANDOFF`].
+    fn occupied(&self, town: &Town, q: [f64; 2], ego: &Ego) -> bool {
+        let m = PEDESTRIAN_SIZE[0] / 2.0 + STANDOFF;
+        let inside = |c: [f64; 2], h: f64, half: [f64; 2]| {
+            let (dx, dy) = (q[0] - c[0], q[1] - c[1]);
+            let (s, co) = h.sin_cos();
+            let along = dx * co + dy * s;
+            let across = -dx * s + dy * co;
+            along.abs() < half[0] + m && across.abs() < half[1] + m
+        };
+        let car = [
+            crate::world::vehicle::Car::LENGTH / 2.0,
+            crate::world::vehicle::Car::WIDTH / 2.0,
+        ];
+        inside(ego.at, ego.yaw, car)
+            || self.vehicles.iter().any(|v| {
+                let (c, h) = piece(town, v.place.on).at(v.place.s);
+                inside(c, h, [VEHICLE_SIZE[0] / 2.0, VEHICLE_SIZE[1] / 2.0])
+            })
     }
 
     /// The gap to what is nearest ahead of vehicle `k` on its path, and
@@ -730,6 +767,9 @@ impl Traffic {
         &self.solids
     }
 }
+
+/// How far from a car's side a crossing pedestrian stays, m.
+pub const STANDOFF: f64 = 0.3;
 
 /// Pedestrians walk this far from the road's centre line, m.
 const WALK_OFFSET: f64 = ROAD_HALF + SIDEWALK_WIDTH / 2.0 + 0.3;
@@ -966,6 +1006,53 @@ mod tests {
             }
         }
         assert!(crossed > 20, "{crossed} crossings in 2 minutes");
+    }
+
+    #[test]
+    fn a_crossing_pedestrian_never_walks_into_a_standing_car_and_turns_back() {
+        let t = town();
+        let mut tr = Traffic::new(&t, 0, 250, 5, [-1000.0, -1000.0]);
+        let mut ego = Ego::NONE;
+        let mut blocked = None;
+        let mut turned = false;
+        let (half_l, half_w) = (
+            crate::world::vehicle::Car::LENGTH / 2.0,
+            crate::world::vehicle::Car::WIDTH / 2.0,
+        );
+        for k in 0..1200 {
+            tr.step(&t, k as f64 * 0.1, 0.1, &ego);
+            if blocked.is_none()
+                && let Some((i, p)) = tr
+                    .pedestrians
+                    .iter()
+                    .enumerate()
+                    .find(|(_, p)| p.crossing_to.is_some())
+            {
+                // A car stands across its path, mid-road, along the road.
+                let road = &t.roads[p.road];
+                let a = t.nodes[road.a].at;
+                let u = (p.at[0] - a[0]) * road.dir[0] + (p.at[1] - a[1]) * road.dir[1];
+                ego = Ego {
+                    at: road_point(&t, p.road, u, 0.0),
+                    yaw: road.dir[1].atan2(road.dir[0]),
+                    ..Ego::NONE
+                };
+                blocked = Some((i, p.crossing_to));
+            }
+            if let Some((i, Some(to))) = blocked
+                && tr.pedestrians[i].crossing_to == Some(-to)
+            {
+                turned = true;
+            }
+            for p in &tr.pedestrians {
+                let (dx, dy) = (p.at[0] - ego.at[0], p.at[1] - ego.at[1]);
+                let (s, c) = ego.yaw.sin_cos();
+                let inside = (dx * c + dy * s).abs() < half_l && (-dx * s + dy * c).abs() < half_w;
+                assert!(!inside, "step {k}: {p:?} inside the car at {:?}", ego.at);
+            }
+        }
+        assert!(blocked.is_some(), "somebody crossed");
+        assert!(turned, "the pedestrian the car blocked walked back");
     }
 
     #[test]

@@ -21,7 +21,7 @@ use anyhow::{Context, Result, bail};
 use serde_json::json;
 
 use statedrive::world::classes::Class;
-use statedrive::world::collect::{CollectError, Collector, Options, Outcome};
+use statedrive::world::collect::{Actuation, CollectError, Collector, Options, Outcome};
 use statedrive::world::episode::{Episode, plan};
 use statedrive::world::expert::Expert;
 use statedrive::world::map::Surface;
@@ -124,6 +124,11 @@ pub struct CollectArgs {
     /// Also the ±30° lateral cameras.
     #[arg(long)]
     pub lateral: bool,
+    /// How the expert's (noisy) controls reach the car: `direct` (as they
+    /// are, CARLA100's collector) or `runtime` (shaped as the runtime's
+    /// guard shapes a policy's: pedal rule, limits, rate limits).
+    #[arg(long, default_value = "direct", value_parser = actuation)]
+    pub actuation: Actuation,
     /// Threads on this machine (1 to 256).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=256))]
     pub jobs: u64,
@@ -164,6 +169,10 @@ fn weather(s: &str) -> Result<Weather, String> {
 
 fn density(s: &str) -> Result<Density, String> {
     Density::parse(s).ok_or_else(|| format!("{s:?} is not a density (empty, regular, dense)"))
+}
+
+fn actuation(s: &str) -> Result<Actuation, String> {
+    Actuation::parse(s).ok_or_else(|| format!("`{s}` is not an actuation (direct, runtime)"))
 }
 
 pub(crate) fn shard(s: &str) -> Result<(u64, u64), String> {
@@ -207,6 +216,7 @@ fn collect(args: CollectArgs) -> Result<()> {
         noise: args.noise,
         lateral: args.lateral,
         compact: args.compact,
+        actuation: args.actuation,
     };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create", args.out.display()))?;

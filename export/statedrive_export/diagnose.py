@@ -1,0 +1,212 @@
+"""What the state token holds: in a closed-loop episode and in training data, side by side.
+
+Owns the instruments behind the inertia diagnosis:
+
+- `episode_start` — the first ticks of a closed-loop episode (a
+  ``statedrive world benchmark`` folder): the guard's mode, the state token
+  the policy was fed (speed, previous steer, throttle, brake), the policy's
+  raw controls, what the guard sent and the shadow expert's label for the
+  same state;
+- `online_error` — the policy against the shadow expert over the episodes'
+  engaged ticks: MAE per control, and per regime (the car still or moving,
+  the expert going or braking), with where each episode first left the
+  expert (the score's ``shadow.diverged_at_s``);
+- `data_starts` and `data_move_offs` — what the training data's state token
+  holds on the first frames of its episodes and on the frames where the
+  expert moves off after a stop (a light turning green, a leader moving
+  off), as means over the episodes and over the move-offs;
+- `stationary` — how much of the data stands still, and how much of that
+  is the expert moving off (the frames a copycat never learns from);
+- `coherency` — how often the guard's CCM check would fire on an agent's
+  ticks under each candidate rule (threshold and persistence): the data
+  the guard's defaults were chosen from.
+
+``statedrive-export diagnose`` prints them as Markdown. Reads files, writes
+nothing.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .closed_loop import _read
+from .config import STILL_SPEED as STILL
+from .data import Samples
+
+
+def _f(v: Any, k: int | None = None) -> float:
+    if v is None:
+        return float("nan")
+    return float(v[k]) if k is not None else float(v)
+
+
+def episode_start(episode: Path, ticks: int = 12) -> str:
+    """The first ``ticks`` ticks of a closed-loop episode, as a Markdown table."""
+    _, rows = _read(Path(episode))
+    head = "| t s | mode | state: speed, steer, throttle, brake | raw: steer, throttle, brake | sent | shadow expert |"
+    lines = [head, "|---:|---|---|---|---|---|"]
+    for r in rows[:ticks]:
+        state = r.get("state")
+        lines.append(
+            f"| {r['time']:.2f} | {r['mode']} | "
+            + (", ".join(f"{v:.2f}" for v in state) if state else "–")
+            + " | "
+            + (", ".join(f"{v:.2f}" for v in r["raw"]) if r.get("raw") else "–")
+            + " | "
+            + ", ".join(f"{v:.2f}" for v in r["guarded"])
+            + " | "
+            + (", ".join(f"{v:.2f}" for v in r["expert"]) if r.get("expert") else "–")
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def online_error(episodes: Sequence[Path]) -> str:
+    """The policy against the shadow expert on engaged ticks, by regime."""
+    regimes = {
+        "all": lambda r: True,
+        "car still, expert goes": lambda r: r["speed"] < STILL and r["expert"][1] > 0.0,
+        "car still, expert brakes": lambda r: r["speed"] < STILL and r["expert"][2] > 0.0,
+        "car moving": lambda r: r["speed"] >= STILL,
+    }
+    sums = {k: [np.zeros(3), 0] for k in regimes}
+    diverged = []
+    for ep in episodes:
+        doc, rows = _read(Path(ep))
+        shadow = doc["score"].get("shadow", {})
+        diverged.append(shadow.get("diverged_at_s"))
+        for r in rows:
+            if r.get("mode") != "engaged" or not r.get("raw") or not r.get("expert"):
+                continue
+            err = np.abs(np.asarray(r["raw"], float) - np.asarray(r["expert"], float))
+            for k, keep in regimes.items():
+                if keep(r):
+                    sums[k][0] += err
+                    sums[k][1] += 1
+    lines = ["| engaged ticks | n | MAE steer | MAE throttle | MAE brake |", "|---|---:|---:|---:|---:|"]
+    for k, (s, n) in sums.items():
+        m = s / max(n, 1)
+        lines.append(f"| {k} | {n} | {m[0]:.3f} | {m[1]:.3f} | {m[2]:.3f} |")
+    left = [d for d in diverged if d is not None]
+    lines.append("")
+    lines.append(
+        f"{len(left)} of {len(diverged)} episode(s) left the expert (pedals more than 0.5 apart for 1 s)"
+        + (f"; first at {min(left):.1f} s, median {float(np.median(left)):.1f} s" if left else "")
+    )
+    return "\n".join(lines)
+
+
+#: The coherency rules `coherency` tries: (stop threshold, ticks in a row).
+RULES = ((0.5, 1), (0.5, 3), (0.5, 10), (0.7, 1), (0.7, 3), (0.7, 5), (0.9, 1), (0.9, 3))
+
+
+def coherency(episodes: Sequence[Path], margin: float = 0.0, rules: Sequence[tuple[float, int]] = RULES) -> str:
+    """How often the guard's CCM check would fire on the engaged ticks of
+    ``episodes`` under each rule: a stop intention at or above the
+    threshold, the car moving, the CCM's next speed (from the trace) at
+    least ``speed − margin``, on that many ticks in a row."""
+    counts = dict.fromkeys(rules, 0)
+    total = 0
+    for ep in episodes:
+        _, rows = _read(Path(ep))
+        runs = dict.fromkeys(rules, 0)
+        for r in rows:
+            if r.get("mode") != "engaged" or r.get("stop") is None or r.get("ccm") is None:
+                runs = dict.fromkeys(rules, 0)
+                continue
+            total += 1
+            moving_on = r["speed"] >= STILL and r["ccm"] >= r["speed"] - margin
+            for rule in rules:
+                tau, ticks = rule
+                runs[rule] = runs[rule] + 1 if moving_on and max(r["stop"]) >= tau else 0
+                counts[rule] += runs[rule] >= ticks
+    lines = [f"| stop threshold | ticks in a row | fires on (of {total} engaged ticks) |", "|---:|---:|---:|"]
+    for (tau, ticks), n in counts.items():
+        lines.append(f"| {tau:.1f} | {ticks} | {100 * n / max(total, 1):.2f} % |")
+    return "\n".join(lines)
+
+
+def _starts(s: Samples) -> np.ndarray:
+    """The first row of every episode."""
+    return np.flatnonzero(np.r_[True, s.episode[1:] != s.episode[:-1]])
+
+
+def move_offs(s: Samples) -> np.ndarray:
+    """Rows where the expert moves off after a stop within an episode: the
+    car still, the previous applied brake on, the label throttling."""
+    first = np.zeros(len(s), bool)
+    first[_starts(s)] = True
+    return np.flatnonzero(~first & (s.speed < STILL) & (s.previous[:, 2] > 0.5) & (s.controls[:, 1] > 0.0))
+
+
+def _frames_table(s: Samples, anchors: np.ndarray, frames: int, title: str) -> str:
+    lines = [
+        f"{title}: {len(anchors)} anchor(s), means over them",
+        "",
+        "| frame | speed m/s | prev steer | prev throttle | prev brake | label throttle | label brake |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for k in range(frames):
+        inside = anchors[anchors + k < len(s)]
+        rows = (inside + k)[s.episode[inside + k] == s.episode[inside]]
+        if not len(rows):
+            break
+        p = s.previous[rows].mean(axis=0)
+        c = s.controls[rows].mean(axis=0)
+        lines.append(f"| {k} | {s.speed[rows].mean():.2f} | {p[0]:.2f} | {p[1]:.2f} | {p[2]:.2f} | {c[1]:.2f} | {c[2]:.2f} |")
+    return "\n".join(lines)
+
+
+def data_starts(s: Samples, frames: int = 12) -> str:
+    """The state token on the first ``frames`` frames of the episodes."""
+    return _frames_table(s, _starts(s), frames, "episode starts")
+
+
+def data_move_offs(s: Samples, frames: int = 12) -> str:
+    """The state token from each move-off after a stop on."""
+    return _frames_table(s, move_offs(s), frames, "move-offs after a stop (the car still, previous brake on, the expert throttling)")
+
+
+def stationary(s: Samples) -> str:
+    """How the still frames split: held by the expert, moving off, starts."""
+    still = s.speed < STILL
+    n = len(s)
+    held = still & (s.controls[:, 2] > 0.0)
+    going = still & (s.controls[:, 1] > 0.0)
+    offs = len(move_offs(s))
+    starts = len(_starts(s))
+    return "\n".join(
+        [
+            "| frames | n | share |",
+            "|---|---:|---:|",
+            f"| all | {n} | 100 % |",
+            f"| still (< {STILL} m/s) | {int(still.sum())} | {100 * still.mean():.1f} % |",
+            f"| still, the expert braking | {int(held.sum())} | {100 * held.mean():.1f} % |",
+            f"| still, the expert throttling | {int(going.sum())} | {100 * going.mean():.1f} % |",
+            f"| episode starts | {starts} | {100 * starts / max(n, 1):.2f} % |",
+            f"| move-offs after a stop | {offs} | {100 * offs / max(n, 1):.2f} % |",
+        ]
+    )
+
+
+def report(episodes: Sequence[Path], samples: Samples | None, ticks: int = 12) -> str:
+    """Every table the inputs allow, as one Markdown text."""
+    parts: list[str] = []
+    if episodes:
+        parts += ["## The closed loop: the first ticks of " + str(episodes[0]), "", episode_start(episodes[0], ticks), ""]
+        parts += [f"## The policy against the shadow expert ({len(episodes)} episode(s))", "", online_error(episodes), ""]
+        parts += ["## The guard's CCM check under other rules", "", coherency(episodes), ""]
+    if samples is not None:
+        parts += ["## The training data's state token", "", data_starts(samples, ticks), "", data_move_offs(samples, ticks), ""]
+        parts += ["## Still frames", "", stationary(samples), ""]
+    return "\n".join(parts)
+
+
+def scores(out: Path) -> list[Path]:
+    """Every episode folder (with a score) under a benchmark's agent folder."""
+    return sorted(p.parent for p in Path(out).glob("*/score.json") if json.loads(p.read_text()).get("score"))

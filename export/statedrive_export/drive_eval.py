@@ -1,0 +1,108 @@
+"""Checkpoints judged by driving: a small closed-loop evaluation during training.
+
+Owns `evaluate`: the agent as it is now, exported to a bundle, driven by
+``statedrive world benchmark`` (lockstep, through the runtime: camera, CAN,
+guard) on a few fixed episodes of ``nocrash-small`` (``[drive]`` in the
+training config: which episodes, their time limit, the suite's seed), and
+the figures that come of it, for ``metrics.jsonl``:
+
+- ``drive_success``: the share of episodes that reached the goal;
+- ``drive_completion``: the mean route completion (1 for a success), the
+  measure ``drive.select = "driving"`` keeps the best checkpoint by;
+- ``drive_inertia``: the share of episodes with an inertia event;
+- ``drive_collisions``, ``drive_red_lights``: counts;
+- ``drive_online_mae_*``: the policy against the shadow expert (the online
+  error per control), over the engaged ticks of every episode;
+- ``drive_episodes``, ``drive_seconds`` (wall).
+
+These are also the online figures the paper's offline/online correlation
+needs (Pearson, over checkpoints). Writes the bundle and the benchmark's
+folders under the run (``RUN/drive/epoch-NNN``); runs the ``statedrive``
+binary (`world.binary`), and fails with its message if that fails.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+from .bundle import write_bundle
+from .errors import TrainError, one_line
+from .model import Agent
+from .train_config import DriveConfig
+
+#: The agent's name under the evaluation's folder.
+NAME = "model"
+
+
+def command(cfg: DriveConfig, bundle: Path, out: Path, exe: Path) -> list[str]:
+    """The benchmark's command line."""
+    only = [a for part in cfg.episodes.split(",") for a in ("--only", part)]
+    return [
+        str(exe),
+        "world",
+        "benchmark",
+        "--bundle",
+        str(bundle),
+        "--name",
+        NAME,
+        "--suite",
+        "nocrash-small",
+        "--seed",
+        str(cfg.suite_seed),
+        *only,
+        "--time-limit",
+        f"{cfg.time_limit:g}",
+        "--jobs",
+        str(cfg.jobs),
+        "--out",
+        str(out),
+    ]
+
+
+def summarise(folder: Path) -> dict[str, float]:
+    """The figures of every episode under ``folder`` (a benchmark's agent folder)."""
+    scores = []
+    for p in sorted(Path(folder).glob("*/score.json")):
+        try:
+            scores.append(json.loads(p.read_text())["score"])
+        except (OSError, ValueError, KeyError) as e:
+            raise TrainError(f"{p}: not a benchmark score ({one_line(e)})") from None
+    n = len(scores)
+    if n == 0:
+        raise TrainError(f"{folder}: the closed-loop evaluation drove no episode")
+    out: dict[str, float] = {
+        "drive_episodes": float(n),
+        "drive_success": sum(s["outcome"] == "success" for s in scores) / n,
+        "drive_completion": sum(1.0 if s["outcome"] == "success" else float(s["completion"]) for s in scores) / n,
+        "drive_inertia": sum(bool(s["inertia"]) for s in scores) / n,
+        "drive_collisions": float(sum(s["outcome"] == "collision" for s in scores)),
+        "drive_red_lights": float(sum(int(s["red_lights"]) for s in scores)),
+    }
+    ticks = sum(int(s.get("shadow", {}).get("ticks", 0)) for s in scores)
+    if ticks:
+        for i, name in enumerate(("steer", "throttle", "brake")):
+            out[f"drive_online_mae_{name}"] = sum(s["shadow"]["mae"][i] * s["shadow"]["ticks"] for s in scores) / ticks
+    return out
+
+
+def evaluate(agent: Agent, cfg: DriveConfig, folder: Path, exe: Path, provenance: dict[str, Any]) -> dict[str, float]:
+    """Drive ``agent`` on ``cfg``'s episodes into ``folder``; its figures."""
+    folder = Path(folder)
+    bundle = folder / "bundle"
+    was_training = agent.training
+    t0 = time.perf_counter()
+    try:
+        write_bundle(agent, bundle, provenance)
+    finally:
+        agent.train(was_training)
+    done = subprocess.run(command(cfg, bundle, folder, exe), check=False, capture_output=True, text=True)
+    if done.returncode != 0:
+        tail = one_line(done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit status {done.returncode}")
+        raise TrainError(f"the closed-loop evaluation in {folder} failed: {tail}")
+    out = summarise(folder / NAME)
+    out["drive_seconds"] = time.perf_counter() - t0
+    return out
