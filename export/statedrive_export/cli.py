@@ -148,7 +148,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     agent = checkpoint.load(args.checkpoint)
     prov = {
         "source": "checkpoint",
-        "checkpoint": str(Path(args.checkpoint).resolve()),
+        # Its name and hash, never a machine's path.
+        "checkpoint": Path(args.checkpoint).name,
         "checkpoint_sha256": files.sha256(Path(args.checkpoint), checkpoint.LIMIT, CheckpointError),
         "versions": versions(),
     }

@@ -220,7 +220,9 @@ def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
     weight = keyframe_weights(samples, train, cfg.copycat.keyframe_weight)
     provenance = {
         "format": cfg.data.format,
-        "paths": [str(Path(p).resolve()) for p in paths],
+        "paths": relative_names([Path(p) for p in paths]),
+        "collection": collection(sources) if cfg.data.format == "carla100" else None,
+        "images_sha256": images_sha256(samples),
         "sources": len(names),
         "frames": len(samples),
         "train_samples": len(train),
@@ -235,6 +237,64 @@ def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
         "validation": [names[i] for i in val_eps],
     }
     return RunData(samples=samples, train=train, val=val, branch=branch, weight=weight, provenance=provenance, split=split)
+
+
+def relative_names(paths: Sequence[Path]) -> list[str]:
+    """The data paths as names under their common folder (no machine's
+    absolute paths in a run's provenance): ``w1-empty``, ``w1-regular``…"""
+    resolved = [Path(p).resolve() for p in paths]
+    if not resolved:
+        return []
+    if len(resolved) == 1:
+        return [resolved[0].name]
+    common = Path(os.path.commonpath(resolved))
+    return [str(p.relative_to(common)) or p.name for p in resolved]
+
+
+def collection(episodes: Sequence[Path]) -> dict[str, Any]:
+    """What the episodes' ``metadata.json`` say of how they were collected:
+    the seeds, towns, weathers, densities, actuation, noise, compact form."""
+    keys = ("seed", "town", "weather", "density", "actuation", "compact", "lateral_noise", "longitudinal_noise")
+    seen: dict[str, set[Any]] = {k: set() for k in keys}
+    read = 0
+    for ep in episodes:
+        try:
+            meta = json.loads((Path(ep) / "metadata.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if not isinstance(meta, dict):
+            continue
+        read += 1
+        for k in keys:
+            v = meta.get(k)
+            if isinstance(v, (str, int, float, bool)):
+                seen[k].add(v)
+    out: dict[str, Any] = {"episodes": len(episodes), "with_metadata": read}
+    for k, vs in seen.items():
+        out[k] = sorted(vs, key=lambda v: (str(type(v)), v))
+    return out
+
+
+def images_sha256(samples: data.Samples) -> str:
+    """A SHA-256 of every image the run reads, in order (the labels have their own)."""
+    h = hashlib.sha256()
+    step = 4096
+    for i in range(0, len(samples), step):
+        h.update(np.ascontiguousarray(samples.images[i : i + step]).tobytes())
+    return h.hexdigest()
+
+
+def git_commit() -> dict[str, Any] | None:
+    """The training code's git commit, and whether its work tree had changes; None outside a checkout."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True, timeout=10, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": head, "dirty": bool(status.strip())}
 
 
 def keyframe_weights(samples: data.Samples, train: np.ndarray, k: float) -> np.ndarray:
@@ -730,6 +790,7 @@ def train(
     gamma = cfg.optim.step_gamma if cfg.optim.scheduler == "step" else 1.0
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.optim.step_epochs, gamma=gamma)
     start, step = 0, 0
+    code = git_commit() if w.main else None
     best: list[float] = [math.inf, math.inf]
     exe = None
     if cfg.drive.every and w.main:
@@ -878,6 +939,7 @@ def train(
                     "sampler": {"seed": cfg.seed, "epoch": epoch + 1},
                     "rng": torch.random.get_rng_state(),
                     "speed_head": None if model.speed_head is None else model.speed_head.state_dict(),
+                    "code": code,
                 },
             }
             with open(out / METRICS, "w") as f:
@@ -929,7 +991,7 @@ def run_provenance(path: Path) -> dict[str, Any] | None:
     except TrainError:
         return None
     tr = payload["train"]
-    return {k: tr.get(k) for k in ("config", "data", "ccm", "epoch", "step", "metrics")}
+    return {k: tr.get(k) for k in ("config", "data", "ccm", "epoch", "step", "metrics", "code")}
 
 
 def load_config(path: Path | None) -> TrainConfig:

@@ -181,7 +181,7 @@ def table(results: Sequence[Result], info: dict[str, Any]) -> str:
     """The Markdown table: samples/s (median of rounds, min–max), ratio to base, quality."""
     base = next(r for r in results if r.name == "base")
     quality = any(r.val_loss is not None for r in results)
-    head = "| variant | samples/s median (min–max) | × base |"
+    head = "| variant | samples/s median (min–max) | × base (median of rounds) |"
     rule = "|---|---:|---:|"
     if quality:
         head += f" validation L_c after {info.get('quality_steps')} steps | Δ vs base |"
@@ -189,7 +189,9 @@ def table(results: Sequence[Result], info: dict[str, Any]) -> str:
     lines = [head, rule]
     for r in results:
         if r.samples_per_s:
-            row = f"| {r.name} | {r.median:.1f} ({min(r.samples_per_s):.1f}–{max(r.samples_per_s):.1f}) | {r.median / base.median:.2f} |"
+            # The ratio is the median of each round's, measured side by side.
+            ratio = statistics.median(a / b for a, b in zip(r.samples_per_s, base.samples_per_s))
+            row = f"| {r.name} | {r.median:.1f} ({min(r.samples_per_s):.1f}–{max(r.samples_per_s):.1f}) | {ratio:.2f} |"
         else:
             row = f"| {r.name} | – | – |"
         if quality:

@@ -355,7 +355,13 @@ def test_the_best_checkpoint_exports_a_bundle_that_verifies_and_names_its_traini
     prov = json.loads((tmp_path / "bundle" / "manifest.json").read_text())["provenance"]
     assert prov["checkpoint_sha256"] == sha(best)
     assert prov["training"]["config"]["optim"]["batch_size"] == 8
-    assert prov["training"]["data"]["paths"] == [str(dataset.resolve())]
+    # Names and hashes, no machine's paths.
+    assert prov["checkpoint"] == "best.pt"
+    data = prov["training"]["data"]
+    assert data["paths"] == [dataset.name]
+    assert len(data["labels_sha256"]) == 64 and len(data["images_sha256"]) == 64
+    assert data["collection"]["episodes"] == 4
+    assert str(tmp_path) not in json.dumps(prov)
     assert checkpoint.load(best) is not None
 
 

@@ -174,7 +174,7 @@ impl Default for GuardSettings {
             stop_threshold: 0.5,
             ccm_margin: 0.0,
             incoherent_brake: 0.3,
-            coherency_threshold: 0.7,
+            coherency_threshold: 0.9,
             coherency_ticks: 3,
             still_speed: 0.1,
             inertia_seconds: 8.0,

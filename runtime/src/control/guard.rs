@@ -34,14 +34,15 @@
 //! own, fast rate); finally never both pedals above ε (brake wins).
 //!
 //! **The CCM check** fires when a stop intention is at least
-//! `coherency_threshold` (0.7: stronger than the `stop_threshold` that
-//! says "stop") and the CCM predicts that the commands would not slow the
-//! moving vehicle, on `coherency_ticks` (3) engaged ticks in a row. Chosen
-//! from the expert's ticks through the runtime on nocrash-small: at the
-//! threshold 0.5 and one tick it fired on 10 % of them (a soft intention
-//! while the car slows toward a light, or coasts under a CCM without
-//! rolling resistance); at 0.7 and 3 ticks on 0.2 %, while a policy that
-//! says stop and throttles is braked from its third tick.
+//! `coherency_threshold` (0.9: a certain stop, where the `stop_threshold`
+//! 0.5 says "stop") and the CCM predicts that the commands would not slow
+//! the moving vehicle, on `coherency_ticks` (3) engaged ticks in a row.
+//! Chosen from the expert's ticks through the runtime on nocrash-small: at
+//! the threshold 0.5 and one tick it fired on 10 % of them (a soft
+//! intention while the car slows toward a light, or coasts under a CCM
+//! without rolling resistance); at 0.7 and 3 ticks on 0.2 % (and on 2 % of
+//! an episode that creeps up to a red light's line); at 0.9 on none, while
+//! a policy that says stop and throttles is braked from its third tick.
 //!
 //! **Inertia** (the paper's definition): the vehicle still for
 //! `inertia_seconds` while stage 1 says go is counted as an event

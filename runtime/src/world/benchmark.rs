@@ -203,6 +203,23 @@ pub struct Scored {
     pub task: String,
     /// The score.
     pub score: Score,
+    /// The wall time the episode took to drive, s (0 when not recorded).
+    pub wall_s: f64,
+}
+
+/// The Wilson score interval of `k` successes in `n` trials at 95 %, as
+/// shares (0–1); `(0, 1)` for no trials.
+pub fn wilson(k: u32, n: u32) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (k, n) = (f64::from(k.min(n)), f64::from(n));
+    let z = 1.959_964;
+    let p = k / n;
+    let d = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / d;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / d;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
 }
 
 #[derive(Default, Clone, Copy)]
@@ -215,9 +232,11 @@ struct Cell {
     timeout: u32,
     inertia: u32,
     red_lights: u32,
+    lights: u32,
     lane: u32,
     sidewalk: u32,
     completion: f64,
+    wall_s: f64,
     km: f64,
     disengagements: u32,
     incoherent: u64,
@@ -225,8 +244,9 @@ struct Cell {
 }
 
 impl Cell {
-    fn add(&mut self, s: &Score) {
+    fn add(&mut self, s: &Score, wall_s: f64) {
         use crate::world::drive::Outcome;
+        self.wall_s += wall_s;
         self.n += 1;
         self.success += u32::from(s.outcome == Outcome::Success);
         self.timeout += u32::from(s.outcome == Outcome::Timeout);
@@ -237,7 +257,8 @@ impl Cell {
             Some(_) => self.other += 1,
             None => {}
         }
-        self.red_lights += s.red_lights;
+        self.red_lights = self.red_lights.saturating_add(s.red_lights);
+        self.lights = self.lights.saturating_add(s.lights_crossed);
         self.lane += s.lane_invasions;
         self.sidewalk += s.sidewalk_invasions;
         self.completion += s.completion;
@@ -284,11 +305,15 @@ pub fn report(scores: &[Scored], order: &[&str]) -> String {
         cells
             .entry((s.agent.clone(), s.condition.clone(), s.task.clone()))
             .or_default()
-            .add(&s.score);
+            .add(&s.score, s.wall_s);
         cells
             .entry((s.agent.clone(), "all".into(), s.task.clone()))
             .or_default()
-            .add(&s.score);
+            .add(&s.score, s.wall_s);
+        cells
+            .entry((s.agent.clone(), "all".into(), "all".into()))
+            .or_default()
+            .add(&s.score, s.wall_s);
     }
     let get = |a: &str, c: &str, t: &str| {
         cells
@@ -317,7 +342,7 @@ pub fn report(scores: &[Scored], order: &[&str]) -> String {
     let _ = writeln!(
         out,
         "| agent | task | episodes | success | pedestrian col. | vehicle col. | other col. | \
-         time-out | of which inertia | red lights | lane inv. | sidewalk inv. | completion % | \
+         time-out | of which inertia | red lights / lights crossed | lane inv. | sidewalk inv. | completion % | \
          km | disengagements | incoherent ticks % |"
     );
     let _ = writeln!(
@@ -332,7 +357,7 @@ pub fn report(scores: &[Scored], order: &[&str]) -> String {
             }
             let _ = writeln!(
                 out,
-                "| {a} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.2} | {} | {:.1} |",
+                "| {a} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} | {} | {} | {:.0} | {:.2} | {} | {:.1} |",
                 t.name(),
                 c.n,
                 c.success,
@@ -342,6 +367,7 @@ pub fn report(scores: &[Scored], order: &[&str]) -> String {
                 c.timeout,
                 c.inertia,
                 c.red_lights,
+                c.lights,
                 c.lane,
                 c.sidewalk,
                 100.0 * c.completion / f64::from(c.n),
@@ -350,6 +376,38 @@ pub fn report(scores: &[Scored], order: &[&str]) -> String {
                 100.0 * c.incoherent as f64 / c.ticks.max(1) as f64,
             );
         }
+    }
+    let _ = writeln!(
+        out,
+        "\nIn all (success with its 95 % Wilson interval; inertia: time-outs after 8 s still with \
+         nothing to stop for, as a share of episodes; red lights as a share of the lights crossed)\n"
+    );
+    let _ = writeln!(
+        out,
+        "| agent | episodes | success % | inertia % | red lights % of lights | wall time s |"
+    );
+    let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|");
+    for a in &agents {
+        let c = get(a, "all", "all");
+        if c.n == 0 {
+            continue;
+        }
+        let (lo, hi) = wilson(c.success, c.n);
+        let red = if c.lights == 0 {
+            "– (0 lights)".to_string()
+        } else {
+            format!("{:.0} ({} / {})", 100.0 * f64::from(c.red_lights) / f64::from(c.lights), c.red_lights, c.lights)
+        };
+        let _ = writeln!(
+            out,
+            "| {a} | {} | {} ({:.0}–{:.0}) | {} | {red} | {:.0} |",
+            c.n,
+            c.pct(c.success),
+            100.0 * lo,
+            100.0 * hi,
+            c.pct(c.inertia),
+            c.wall_s,
+        );
     }
     out
 }
@@ -406,6 +464,7 @@ mod tests {
             completion: 0.5,
             distance_m: 100.0,
             red_lights: 1,
+            lights_crossed: 4,
             lane_invasions: 0,
             sidewalk_invasions: 2,
             otherlane_max: 0.0,
@@ -421,6 +480,7 @@ mod tests {
             drive_frames: 0,
             bad_runtime_frames: 0,
             rx_rejects: 0,
+            shadow: Default::default(),
         }
     }
 
@@ -432,6 +492,7 @@ mod tests {
             condition: condition.into(),
             task: task.into(),
             score,
+            wall_s: 2.0,
         };
         let scores = vec![
             at("m", "training", "empty", score(Success, None, false)),
@@ -462,13 +523,26 @@ mod tests {
         // episodes, success, ped., veh., other, time-out, inertia, red, lane, sidewalk, completion, km
         assert!(
             row("| m | empty |").starts_with(
-                "| m | empty | 2 | 1 | 0 | 0 | 0 | 1 | 1 | 2 | 0 | 4 | 50 | 0.20 | 0 | 10.0 |"
+                "| m | empty | 2 | 1 | 0 | 0 | 0 | 1 | 1 | 2 / 8 | 0 | 4 | 50 | 0.20 | 0 | 10.0 |"
             ),
             "{t}"
         );
         assert!(
-            row("| m | dense |").starts_with("| m | dense | 1 | 0 | 1 | 0 | 0 | 0 | 0 | 1 |"),
+            row("| m | dense |").starts_with("| m | dense | 1 | 0 | 1 | 0 | 0 | 0 | 0 | 1 / 4 |"),
             "{t}"
         );
+        // In all: 1 success in 3, one inertia failure, 3 red lights of 12 crossed, 6 s.
+        assert_eq!(row("| m | 3 |"), "| m | 3 | 33 (6–79) | 33 | 25 (3 / 12) | 6 |", "{t}");
+    }
+
+    #[test]
+    fn wilson_intervals_are_the_textbook_ones() {
+        let (lo, hi) = wilson(9, 10);
+        assert!((lo - 0.5958).abs() < 1e-3 && (hi - 0.9821).abs() < 1e-3, "{lo} {hi}");
+        assert_eq!(wilson(0, 0), (0.0, 1.0));
+        let (lo, hi) = wilson(0, 3);
+        assert!(lo == 0.0 && (hi - 0.5615).abs() < 1e-3, "{hi}");
+        let (lo, hi) = wilson(30, 30);
+        assert!((lo - 0.8865).abs() < 1e-3 && hi == 1.0, "{lo}");
     }
 }

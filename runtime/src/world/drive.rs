@@ -163,6 +163,9 @@ pub struct Score {
     pub distance_m: f64,
     /// Red lights crossed.
     pub red_lights: u32,
+    /// Stop lines with a light the car crossed (any state): the lights met.
+    #[serde(default)]
+    pub lights_crossed: u32,
     /// Lane invasions (events).
     pub lane_invasions: u32,
     /// Sidewalk invasions (events).
@@ -650,6 +653,7 @@ impl<'t> Live<'t> {
             },
             distance_m: self.distance,
             red_lights: m.red_lights,
+            lights_crossed: m.lights_crossed,
             lane_invasions: self.invasions.0,
             sidewalk_invasions: self.invasions.1,
             otherlane_max: self.max.0,
@@ -999,8 +1003,9 @@ mod tests {
             &mut observe,
             &mut NoSink,
         );
-        // Braked on most of its ticks, it never gets far.
-        assert!(2 * incoherent(&liar) >= liar.ticks, "{liar:?}");
+        // Braked each time it gets going (from the third moving tick on: a
+        // quarter of its ticks and more), it never gets far.
+        assert!(4 * incoherent(&liar) >= liar.ticks, "{liar:?}");
         assert!(
             liar.distance_m < 0.2 * runner.distance_m,
             "{liar:?} {runner:?}"

@@ -181,6 +181,9 @@ pub struct Measurements {
     pub intersection_offroad: f64,
     /// Red lights crossed so far.
     pub red_lights: u32,
+    /// Stop lines with a light (in any state) the car's front crossed so
+    /// far: the lights it met, which `red_lights` is a share of.
+    pub lights_crossed: u32,
 }
 
 impl Measurements {
@@ -350,11 +353,14 @@ impl<'t> Episode<'t> {
         // A red light is run when the car's front crosses the stop line
         // while it is red (a car that entered on green and stopped over
         // the line, yielding, has not run the red that follows).
-        if let (Some(l), Some((LightState::Red, d))) = (lane, before)
+        if let (Some(l), Some((state, d))) = (lane, before)
             && d > 0.0
             && self.front_to_line(l) <= 0.0
         {
-            self.measurements.red_lights += 1;
+            self.measurements.lights_crossed = self.measurements.lights_crossed.saturating_add(1);
+            if state == LightState::Red {
+                self.measurements.red_lights = self.measurements.red_lights.saturating_add(1);
+            }
         }
         let ego = self.ego_view();
         self.traffic.step(self.town, self.time, dt, &ego);
@@ -598,6 +604,8 @@ mod tests {
             }
             assert!(ep.progress > 0, "it drove into the junction");
             assert_eq!(ep.measurements.red_lights, runs, "from {front_to_line} m");
+            // The line crossed is a light met; one already behind the front is not.
+            assert_eq!(ep.measurements.lights_crossed, runs, "from {front_to_line} m");
         }
     }
 

@@ -453,6 +453,7 @@ fn read_scores(out: &Path) -> Result<Vec<Scored>> {
                 condition: field("condition")?,
                 task: field("task")?,
                 score,
+                wall_s: v.get("wall_s").and_then(|w| w.as_f64()).unwrap_or(0.0),
             });
         }
     }
