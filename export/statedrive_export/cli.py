@@ -16,6 +16,7 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export train [--config FILE] --data PATH... --out RUN [--resume] [--ccm FILE.pt] [--device auto|cpu|cuda]
     statedrive-export train-bench [--config FILE] --data PATH... [--variants NAME...] [--steps N] [--rounds R] [--quality-steps N]
     statedrive-export diagnose [EPISODE|AGENT_DIR...] [--data PATH...] [--ticks N]
+    statedrive-export runs RUN... [--into FILE... --block NAME [--note TEXT]]
     statedrive-export verify DIR
     statedrive-export reference --bundle DIR --image PNG --command NAME --state SPEED,STEER,THROTTLE,BRAKE
     statedrive-export reference --bundle DIR --requests FILE.jsonl
@@ -26,6 +27,9 @@ JSON: a model output that is not finite is an error naming it.
         [--jobs N] [--shard I/N]
     statedrive-export world show --town T --weather W --density D --seed S --seconds T --out PNG
     statedrive-export world plot EPISODE_DIR [--out PNG]
+    statedrive-export world score EPISODE_DIR
+    statedrive-export world plot-examples OUT
+    statedrive-export world tables OUT --into FILE... --block NAME [--note TEXT]
 
 ``world`` runs the ``statedrive`` binary built with its ``world`` feature
 (``$STATEDRIVE_BIN`` or ``PATH``) and, for ``--format corl2017``, packs its
@@ -220,6 +224,20 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_runs(args: argparse.Namespace) -> int:
+    from .closed_loop import splice_file
+    from .drive_eval import runs_table
+
+    text = runs_table(args.runs)
+    print(text)
+    if args.into:
+        if not args.block:
+            raise CommandError("--into needs --block")
+        for doc in args.into:
+            splice_file(doc, args.block, f"{args.note.strip()}\n\n{text}" if args.note else text)
+    return 0
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
     from .verify import verify
 
@@ -361,6 +379,15 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _block(text: str) -> str:
+    """An argparse type: a tables block's name."""
+    import re
+
+    if not re.fullmatch(r"[a-z0-9][a-z0-9-]{0,63}", text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a block name (lower-case letters, digits and -, at most 64)")
+    return text
+
+
 def _shard(text: str) -> tuple[int, int]:
     """An argparse type: ``I/N`` with ``0 <= I < N``."""
     try:
@@ -408,6 +435,31 @@ def cmd_world_plot(args: argparse.Namespace) -> int:
     from .closed_loop import plot_episode
 
     print(json.dumps({"plot": str(plot_episode(args.episode, args.out))}))
+    return 0
+
+
+def cmd_world_score(args: argparse.Namespace) -> int:
+    from .closed_loop import summary
+
+    print(summary(args.episode))
+    return 0
+
+
+def cmd_world_plot_examples(args: argparse.Namespace) -> int:
+    from .closed_loop import examples, plot_episode
+
+    plots = [str(plot_episode(ep)) for ep in examples(args.out)]
+    print(json.dumps({"plots": plots}))
+    return 0
+
+
+def cmd_world_tables(args: argparse.Namespace) -> int:
+    from .closed_loop import splice_file, tables
+
+    text = tables(args.out / "report.md", args.note or "")
+    for doc in args.into:
+        splice_file(doc, args.block, text)
+        print(f"tables {args.block}: {args.out / 'report.md'} into {doc}", file=sys.stderr)
     return 0
 
 
@@ -480,6 +532,13 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--config", type=Path, help="the training config the data is read with")
     s.add_argument("--ticks", type=_int_in(1, 1000), default=12, help="ticks and frames per table")
     s.set_defaults(func=cmd_diagnose)
+
+    s = command("runs", "training runs side by side: the last driven epoch's offline and closed-loop figures (Markdown)")
+    s.add_argument("runs", type=Path, nargs="+", help="run folders (their metrics.jsonl)")
+    s.add_argument("--into", type=Path, nargs="+", help="also put the table between these files' <!-- tables:BLOCK --> markers")
+    s.add_argument("--block", type=_block, help="the block's name")
+    s.add_argument("--note", help="a line put before the table")
+    s.set_defaults(func=cmd_runs)
 
     s = command("verify", "check hashes, names, shapes, and onnxruntime against torch")
     s.add_argument("bundle", type=Path)
@@ -554,6 +613,26 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("episode", type=Path, help="an episode folder: OUT/AGENT/EPISODE")
     w.add_argument("--out", type=Path, help="the PNG (default: EPISODE/plot.png)")
     w.set_defaults(func=cmd_world_plot)
+
+    w = wsub.add_parser("score", help="a closed-loop episode's score in a few lines")
+    w.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback on failure")
+    w.add_argument("episode", type=Path, help="an episode folder: OUT/AGENT/EPISODE")
+    w.set_defaults(func=cmd_world_score)
+
+    w = wsub.add_parser("plot-examples", help="plot one episode of each outcome per agent of a benchmark's folder")
+    w.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback on failure")
+    w.add_argument("out", type=Path, help="the benchmark's --out")
+    w.set_defaults(func=cmd_world_plot_examples)
+
+    w = wsub.add_parser("tables", help="put a benchmark's tables (OUT/report.md) between a document's markers")
+    w.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback on failure")
+    w.add_argument("out", type=Path, help="the benchmark's --out (its report.md)")
+    w.add_argument(
+        "--into", type=Path, nargs="+", required=True, help="Markdown files holding <!-- tables:BLOCK --> ... <!-- /tables:BLOCK -->"
+    )
+    w.add_argument("--block", type=_block, required=True, help="the block's name: lower-case letters, digits and -")
+    w.add_argument("--note", help="a line put before the tables (the command, the date, the machine)")
+    w.set_defaults(func=cmd_world_tables)
     return p
 
 

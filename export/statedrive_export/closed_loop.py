@@ -7,6 +7,11 @@ what the guard sent and, dotted, the shadow expert's labels for the same
 state), the three stop intentions (dotted: the expert's), and the guard's mode
 with the ticks where it intervened, titled with the episode's outcome.
 Reads files and writes one PNG (matplotlib, Agg); never drives anything.
+
+Also `examples` (one episode of each outcome per agent, the ones
+``scripts/benchmark.sh`` plots) and `splice` / `tables` (a benchmark's
+tables put between a document's markers, so that the README's and the
+docs' tables come from the benchmark's files, never typed).
 """
 
 from __future__ import annotations
@@ -111,3 +116,89 @@ def plot_episode(episode: Path, out: Path | None = None) -> Path:
     plt.close(fig)
     os.replace(tmp, out)
     return out
+
+
+def examples(out: Path) -> list[Path]:
+    """One episode of each outcome (success, collision, time-out) per agent
+    under a benchmark's folder ``out``, the first in name order of each."""
+    found: list[Path] = []
+    for agent in sorted(p for p in Path(out).iterdir() if p.is_dir() and not p.name.startswith(".")):
+        seen: set[str] = set()
+        for f in sorted(agent.glob("*/score.json")):
+            try:
+                outcome = json.loads(f.read_text())["score"]["outcome"]
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise InputError(f"{f}: not a benchmark score: {one_line(e)}") from e
+            if outcome not in seen:
+                seen.add(outcome)
+                found.append(f.parent)
+    return found
+
+
+def begin_marker(block: str) -> str:
+    return f"<!-- tables:{block} -->"
+
+
+def end_marker(block: str) -> str:
+    return f"<!-- /tables:{block} -->"
+
+
+def splice(document: str, block: str, text: str) -> str:
+    """``document`` with what lies between its markers for ``block``
+    (``<!-- tables:BLOCK -->`` … ``<!-- /tables:BLOCK -->``) replaced by
+    ``text``; an error when the markers are not there once each, in order."""
+    begin, end = begin_marker(block), end_marker(block)
+    if document.count(begin) != 1 or document.count(end) != 1 or document.index(begin) > document.index(end):
+        raise InputError(f"the document has no single {begin} … {end} pair to put the tables between")
+    head, rest = document.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{text.strip()}\n{end}{tail}"
+
+
+def tables(report: Path, note: str = "") -> str:
+    """The tables of a benchmark's ``report.md`` (its title and count lines
+    left out), with ``note`` first."""
+    lines = Path(report).read_text().splitlines()
+    if not lines or not lines[0].startswith("# Closed-loop benchmark"):
+        raise InputError(f"{report}: not a report of `statedrive world report`")
+    body = "\n".join(lines[1:]).strip()
+    if body.split("\n", 1)[0].endswith("episode(s)."):
+        body = body.split("\n", 1)[1].strip()
+    return f"{note.strip()}\n\n{body}" if note.strip() else body
+
+
+def splice_file(path: Path, block: str, text: str) -> None:
+    """`splice` into the file ``path``, written atomically."""
+    path = Path(path)
+    if not path.is_file() or path.is_symlink():
+        raise InputError(f"{path}: not a regular file to put tables into")
+    new = splice(path.read_text(), block, text)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(new)
+    os.replace(tmp, path)
+
+
+def summary(episode: Path) -> str:
+    """A closed-loop episode's score in a few lines: how it ended, how far,
+    what happened on the way, the runtime's part, the shadow expert."""
+    doc, rows = _read(Path(episode))
+    s = doc["score"]
+    outcome = s.get("outcome", "?") + (f" ({s['collision']})" if s.get("collision") else "") + (", inertia" if s.get("inertia") else "")
+    lines = [
+        f"{doc.get('agent', '?')} · {doc.get('episode', Path(episode).name)} ({doc.get('town', '?')}, {doc.get('weather_name', '?')}, {doc.get('task', '?')}): {outcome}",
+        f"   {100 * float(s.get('completion', 0)):.0f} % of {float(s.get('route_m', 0)):.0f} m in {float(s.get('time_s', 0)):.1f} s "
+        f"(time-out {float(s.get('timeout_s', 0)):.0f} s), {float(s.get('distance_m', 0)):.0f} m driven, "
+        f"{s.get('red_lights', 0)} red light(s) of {s.get('lights_crossed', 0)} crossed, "
+        f"{s.get('lane_invasions', 0)} lane / {s.get('sidewalk_invasions', 0)} sidewalk invasion(s)",
+        f"   runtime: {s.get('ticks', 0)} ticks ({s.get('engaged_ticks', 0)} engaged), {s.get('drive_frames', 0)} drive commands read, "
+        f"{s.get('bad_runtime_frames', 0)} bad, {s.get('rx_rejects', 0)} frames rejected; {len(rows)} trace rows",
+    ]
+    shadow = s.get("shadow") or {}
+    if shadow.get("ticks"):
+        mae = shadow.get("mae", [math.nan] * 3)
+        left = shadow.get("diverged_at_s")
+        lines.append(
+            f"   against the shadow expert: MAE steer {mae[0]:.3f}, throttle {mae[1]:.3f}, brake {mae[2]:.3f}; "
+            + (f"left it at {left:.1f} s" if left is not None else "never left it")
+        )
+    return "\n".join(lines)

@@ -106,3 +106,41 @@ def evaluate(agent: Agent, cfg: DriveConfig, folder: Path, exe: Path, provenance
     out = summarise(folder / NAME)
     out["drive_seconds"] = time.perf_counter() - t0
     return out
+
+
+def last_metrics(run: Path) -> dict[str, Any]:
+    """The last epoch's row of a run's ``metrics.jsonl`` that was driven
+    (the last row when none was)."""
+    path = Path(run) / "metrics.jsonl"
+    try:
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    except (OSError, ValueError) as e:
+        raise TrainError(f"{path}: not a run's metrics ({one_line(e)})") from None
+    if not rows:
+        raise TrainError(f"{path}: no epoch yet")
+    driven = [r for r in rows if "drive_completion" in r]
+    return driven[-1] if driven else rows[-1]
+
+
+def runs_table(runs: list[Path]) -> str:
+    """One row per run: its offline and its closed-loop figures, side by side."""
+    head = (
+        "| run | epoch | val MAE steer / throttle / brake | episodes | success % | completion % | inertia % | "
+        "collisions | red lights | online MAE steer / throttle / brake |"
+    )
+    lines = [head, "|---|---:|---|---:|---:|---:|---:|---:|---:|---|"]
+    for run in runs:
+        m = last_metrics(run)
+
+        def f(key: str, scale: float = 1.0, digits: int = 3, m: dict[str, Any] = m) -> str:
+            v = m.get(key)
+            return "–" if v is None else f"{scale * float(v):.{digits}f}"
+
+        lines.append(
+            f"| {Path(run).name} | {m.get('epoch', '–')} | "
+            f"{f('val_mae_steer')} / {f('val_mae_throttle')} / {f('val_mae_brake')} | {f('drive_episodes', digits=0)} | "
+            f"{f('drive_success', 100, 0)} | {f('drive_completion', 100, 0)} | {f('drive_inertia', 100, 0)} | "
+            f"{f('drive_collisions', digits=0)} | {f('drive_red_lights', digits=0)} | "
+            f"{f('drive_online_mae_steer')} / {f('drive_online_mae_throttle')} / {f('drive_online_mae_brake')} |"
+        )
+    return "\n".join(lines)

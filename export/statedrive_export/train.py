@@ -669,12 +669,18 @@ def mean_baseline(d: RunData) -> dict[str, float]:
 
 
 def _recipe(config: dict[str, Any]) -> dict[str, Any]:
-    """A config without the settings a resume may change (the threads: another machine)."""
+    """A config without the settings a resume may change: the threads
+    (another machine) and the number of epochs (a run extended: nothing an
+    epoch draws depends on how many there are, so an extended run reaches
+    the weights of one that had the larger number from the start)."""
     out = dict(config)
     compute = dict(out.get("compute", {}))
     compute.pop("threads", None)
     compute.pop("interop_threads", None)
     out["compute"] = compute
+    optim = dict(out.get("optim", {}))
+    optim.pop("epochs", None)
+    out["optim"] = optim
     return out
 
 

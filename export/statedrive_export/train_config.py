@@ -10,6 +10,7 @@ the file is the only I/O; nothing here touches data or models.
 The file's sections and their defaults (the paper's "Architecture and
 Training" section, or our stated choice):
 
+    extends = "other.toml"   (optional: that file's settings under this one's)
     seed = 0
     [model]     ModelConfig's fields (config.py): the paper's architecture
     [data]      format "carla100" | "corl2017"; previous "applied" | "expert";
@@ -266,14 +267,41 @@ def from_dict(d: Any) -> TrainConfig:
     return TrainConfig(seed=seed, model=model, **sections)
 
 
-def load(path: Path) -> TrainConfig:
-    """Read and check a TOML training config."""
-    path = Path(path)
+#: How deep ``extends`` may chain.
+MAX_EXTENDS = 8
+
+
+def _parse(path: Path, depth: int, seen: tuple[Path, ...]) -> dict[str, Any]:
+    """The TOML file at ``path``, over the file its ``extends`` names (a
+    path relative to it): tables merged key by key, this file's values win."""
     data = files.read_bytes(path, LIMIT, TrainConfigError)
     try:
         parsed = tomllib.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise TrainConfigError(f"{path}: not a TOML file ({one_line(e)})") from None
+    base = parsed.pop("extends", None)
+    if base is None:
+        return parsed
+    if not isinstance(base, str) or not base:
+        raise TrainConfigError(f"{path}: extends is {describe(base)}, expected the path of another config")
+    target = (path.parent / base).resolve()
+    if target in seen:
+        raise TrainConfigError(f"{path}: extends {base} makes a loop")
+    if depth >= MAX_EXTENDS:
+        raise TrainConfigError(f"{path}: extends chains more than {MAX_EXTENDS} files")
+    merged = _parse(target, depth + 1, (*seen, target))
+    for key, value in parsed.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return merged
+
+
+def load(path: Path) -> TrainConfig:
+    """Read and check a TOML training config (and the ones it ``extends``)."""
+    path = Path(path)
+    parsed = _parse(path, 0, (path.resolve(),))
     try:
         return from_dict(parsed)
     except TrainConfigError as e:

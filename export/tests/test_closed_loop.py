@@ -47,3 +47,50 @@ def test_a_folder_that_is_not_an_episode_is_refused_naming_the_file(episode: Pat
     (bad / "trace.jsonl").write_text((episode / "trace.jsonl").read_text())
     with pytest.raises(InputError, match="no `score` object"):
         plot_episode(bad)
+
+
+def test_the_shadow_expert_is_in_the_trace_and_the_score(episode: Path) -> None:
+    rows = [json.loads(line) for line in (episode / "trace.jsonl").read_text().splitlines()]
+    assert all(len(r["expert"]) == 3 and len(r["expert_stop"]) == 3 and len(r["state"]) == 4 for r in rows)
+    shadow = json.loads((episode / "score.json").read_text())["score"]["shadow"]
+    # The expert behind the runtime is its own shadow.
+    assert shadow["ticks"] > 100 and max(shadow["mae"]) < 1e-6 and shadow["diverged_at_s"] is None
+
+
+def test_one_episode_per_outcome_and_agent_is_picked_for_plotting(episode: Path, tmp_path: Path) -> None:
+    from statedrive_export.closed_loop import examples
+
+    assert examples(episode.parent.parent) == [episode]
+    for agent, name, outcome in [("a", "x-1", "success"), ("a", "x-2", "success"), ("a", "x-3", "timeout"), ("b", "x-1", "collision")]:
+        (tmp_path / agent / name).mkdir(parents=True)
+        (tmp_path / agent / name / "score.json").write_text(json.dumps({"score": {"outcome": outcome}}))
+    (tmp_path / ".hidden").mkdir()
+    assert examples(tmp_path) == [tmp_path / "a" / "x-1", tmp_path / "a" / "x-3", tmp_path / "b" / "x-1"]
+
+
+def test_tables_go_between_the_markers_and_nowhere_else(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from statedrive_export.closed_loop import splice
+
+    doc = "intro\n<!-- tables:small -->\nold\n<!-- /tables:small -->\nafter\n"
+    assert splice(doc, "small", "| a |") == "intro\n<!-- tables:small -->\n| a |\n<!-- /tables:small -->\nafter\n"
+    for bad in ("no markers\n", doc + doc, "<!-- /tables:small -->\n<!-- tables:small -->\n"):
+        with pytest.raises(InputError, match="tables:small"):
+            splice(bad, "small", "x")
+    out = tmp_path / "bench"
+    out.mkdir()
+    (out / "report.md").write_text("# Closed-loop benchmark: bench\n\n36 episode(s).\n\nSuccess rate\n\n| agent |\n")
+    readme = tmp_path / "README.md"
+    readme.write_text(doc)
+    assert main(["world", "tables", str(out), "--into", str(readme), "--block", "small", "--note", "seed 1, 2026"]) == 0
+    assert readme.read_text() == "intro\n<!-- tables:small -->\nseed 1, 2026\n\nSuccess rate\n\n| agent |\n<!-- /tables:small -->\nafter\n"
+    assert main(["world", "tables", str(out), "--into", str(tmp_path), "--block", "small"]) == 1
+    assert "not a regular file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["world", "tables", str(out), "--into", str(readme), "--block", "Bad Name"])
+
+
+def test_an_episodes_score_is_summed_up_in_a_few_lines(episode: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["world", "score", str(episode)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("expert · training-empty-r00-w1 (Town01, ClearNoon, empty): ")
+    assert "red light(s) of" in text and "drive commands read" in text and "never left it" in text

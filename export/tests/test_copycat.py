@@ -275,3 +275,43 @@ def test_the_coherency_table_counts_the_ticks_each_rule_would_brake_on(tmp_path)
     assert "fires on (of 10 engaged ticks)" in table
     assert "| 0.5 | 1 | 80.00 % |" in table  # every tick that does not slow
     assert "| 0.7 | 3 | 20.00 % |" in table  # the 3rd and 4th strong ticks
+
+
+def test_a_config_extends_another_key_by_key_and_a_loop_is_refused(tmp_path):
+    (tmp_path / "base.toml").write_text("seed = 4\n[optim]\nepochs = 7\nbatch_size = 32\n[copycat]\nkeyframe_weight = 2.0\n")
+    (tmp_path / "lever.toml").write_text('extends = "base.toml"\n[optim]\nepochs = 3\n[copycat]\nprevious_dropout = 0.5\n')
+    c = train_config.load(tmp_path / "lever.toml")
+    assert (c.seed, c.optim.epochs, c.optim.batch_size) == (4, 3, 32)
+    assert (c.copycat.keyframe_weight, c.copycat.previous_dropout) == (2.0, 0.5)
+    (tmp_path / "a.toml").write_text('extends = "b.toml"\n')
+    (tmp_path / "b.toml").write_text('extends = "a.toml"\n')
+    with pytest.raises(TrainConfigError, match="loop"):
+        train_config.load(tmp_path / "a.toml")
+    (tmp_path / "c.toml").write_text("extends = 3\n")
+    with pytest.raises(TrainConfigError, match="extends is"):
+        train_config.load(tmp_path / "c.toml")
+    (tmp_path / "d.toml").write_text('extends = "missing.toml"\n')
+    with pytest.raises(TrainConfigError, match="missing.toml"):
+        train_config.load(tmp_path / "d.toml")
+
+
+def test_runs_are_tabled_by_their_last_driven_epoch(tmp_path):
+    run = tmp_path / "keyframes"
+    run.mkdir()
+    rows = [
+        {"epoch": 1, "val_mae_steer": 0.1, "drive_completion": 0.2, "drive_success": 0.0, "drive_episodes": 9},
+        {"epoch": 2, "val_mae_steer": 0.05},
+    ]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    table = drive_eval.runs_table([run])
+    assert "| keyframes | 1 | 0.100 / – / – | 9 | 0 | 20 |" in table
+    with pytest.raises(TrainError, match="metrics"):
+        drive_eval.runs_table([tmp_path / "none"])
+
+
+def test_a_run_extended_by_more_epochs_reaches_the_weights_of_the_longer_run(dataset, tmp_path):
+    train.train(tiny("[optim]\nepochs = 3"), [dataset], tmp_path / "long", log=lambda m: None)
+    train.train(tiny("[optim]\nepochs = 2"), [dataset], tmp_path / "short", log=lambda m: None)
+    train.train(tiny("[optim]\nepochs = 3"), [dataset], tmp_path / "short", resume=True, log=lambda m: None)
+    a, b = weights(tmp_path / "long" / "last.pt"), weights(tmp_path / "short" / "last.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -396,7 +396,12 @@ pub fn report(scores: &[Scored], order: &[&str]) -> String {
         let red = if c.lights == 0 {
             "– (0 lights)".to_string()
         } else {
-            format!("{:.0} ({} / {})", 100.0 * f64::from(c.red_lights) / f64::from(c.lights), c.red_lights, c.lights)
+            format!(
+                "{:.0} ({} / {})",
+                100.0 * f64::from(c.red_lights) / f64::from(c.lights),
+                c.red_lights,
+                c.lights
+            )
         };
         let _ = writeln!(
             out,
@@ -532,13 +537,20 @@ mod tests {
             "{t}"
         );
         // In all: 1 success in 3, one inertia failure, 3 red lights of 12 crossed, 6 s.
-        assert_eq!(row("| m | 3 |"), "| m | 3 | 33 (6–79) | 33 | 25 (3 / 12) | 6 |", "{t}");
+        assert_eq!(
+            row("| m | 3 |"),
+            "| m | 3 | 33 (6–79) | 33 | 25 (3 / 12) | 6 |",
+            "{t}"
+        );
     }
 
     #[test]
     fn wilson_intervals_are_the_textbook_ones() {
         let (lo, hi) = wilson(9, 10);
-        assert!((lo - 0.5958).abs() < 1e-3 && (hi - 0.9821).abs() < 1e-3, "{lo} {hi}");
+        assert!(
+            (lo - 0.5958).abs() < 1e-3 && (hi - 0.9821).abs() < 1e-3,
+            "{lo} {hi}"
+        );
         assert_eq!(wilson(0, 0), (0.0, 1.0));
         let (lo, hi) = wilson(0, 3);
         assert!(lo == 0.0 && (hi - 0.5615).abs() < 1e-3, "{hi}");

@@ -605,7 +605,10 @@ mod tests {
             assert!(ep.progress > 0, "it drove into the junction");
             assert_eq!(ep.measurements.red_lights, runs, "from {front_to_line} m");
             // The line crossed is a light met; one already behind the front is not.
-            assert_eq!(ep.measurements.lights_crossed, runs, "from {front_to_line} m");
+            assert_eq!(
+                ep.measurements.lights_crossed, runs,
+                "from {front_to_line} m"
+            );
         }
     }
 
