@@ -15,7 +15,7 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export train-ccm [--config FILE] --data PATH... --out FILE.pt
     statedrive-export train [--config FILE] --data PATH... --out RUN [--resume] [--ccm FILE.pt] [--device auto|cpu|cuda]
     statedrive-export train-bench [--config FILE] --data PATH... [--variants NAME...] [--steps N] [--rounds R] [--quality-steps N]
-    statedrive-export diagnose [EPISODE|AGENT_DIR...] [--data PATH...] [--ticks N]
+    statedrive-export diagnose [EPISODE|AGENT_DIR...] [--data PATH...] [--checkpoint CK] [--ticks N]
     statedrive-export runs RUN... [--into FILE... --block NAME [--note TEXT]]
     statedrive-export verify DIR
     statedrive-export reference --bundle DIR --image PNG --command NAME --state SPEED,STEER,THROTTLE,BRAKE
@@ -220,7 +220,14 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         samples = load_data(load_config(args.config), args.data).samples
     if not episodes and samples is None:
         raise CommandError("give closed-loop episodes (EPISODE or AGENT folders) or --data")
-    print(report(episodes, samples, args.ticks))
+    agent = None
+    if args.checkpoint is not None:
+        if samples is None:
+            raise CommandError("--checkpoint needs --data (the frames the model is run on)")
+        from .checkpoint import load
+
+        agent = load(args.checkpoint)
+    print(report(episodes, samples, args.ticks, agent))
     return 0
 
 
@@ -530,6 +537,11 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("episodes", type=Path, nargs="*", help="closed-loop episode folders, or agent folders of them (OUT/AGENT)")
     s.add_argument("--data", type=Path, nargs="+", help="training data (as train takes it)")
     s.add_argument("--config", type=Path, help="the training config the data is read with")
+    s.add_argument(
+        "--checkpoint",
+        type=Path,
+        help="a trained model: its pedals where the expert starts braking or moving off, against where it already does",
+    )
     s.add_argument("--ticks", type=_int_in(1, 1000), default=12, help="ticks and frames per table")
     s.set_defaults(func=cmd_diagnose)
 

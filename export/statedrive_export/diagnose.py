@@ -19,7 +19,13 @@ Owns the instruments behind the inertia diagnosis:
   is the expert moving off (the frames a copycat never learns from);
 - `coherency` — how often the guard's CCM check would fire on an agent's
   ticks under each candidate rule (threshold and persistence): the data
-  the guard's defaults were chosen from.
+  the guard's defaults were chosen from;
+- `copycat` — a trained model on the data's frames, by what the state
+  token tells it: where the expert starts braking while moving (the
+  previous brake off) against where it already brakes, and where it moves
+  off after a stop against where it already throttles. A model that reads
+  its pedals off the state token brakes only once it braked, and moves off
+  only once it throttled.
 
 ``statedrive-export diagnose`` prints them as Markdown. Reads files, writes
 nothing.
@@ -35,8 +41,16 @@ from typing import Any
 import numpy as np
 
 from .closed_loop import _read
+from .config import COMMANDS
 from .config import STILL_SPEED as STILL
 from .data import Samples
+
+#: Moving, for the braking regimes: above this speed (m/s), a brake is a slow-down, not a hold.
+MOVING = 2.0
+#: A pedal "on" in the labels and the state token.
+PEDAL_ON = 0.5
+#: A pedal "off" in the state token (the guard's pedal epsilon).
+PEDAL_OFF = 0.05
 
 
 def _f(v: Any, k: int | None = None) -> float:
@@ -194,7 +208,60 @@ def stationary(s: Samples) -> str:
     )
 
 
-def report(episodes: Sequence[Path], samples: Samples | None, ticks: int = 12) -> str:
+def copycat_regimes(s: Samples) -> list[tuple[str, int, np.ndarray]]:
+    """The rows of each regime: (what, which control, rows)."""
+    moving = s.speed > MOVING
+    brake_label = s.controls[:, 2] > PEDAL_ON
+    first = np.zeros(len(s), bool)
+    first[_starts(s)] = True
+    still_go = (s.speed < STILL) & (s.controls[:, 1] > 0.0) & ~first
+    return [
+        (
+            "the expert starts braking, moving (previous brake off)",
+            2,
+            np.flatnonzero(moving & brake_label & (s.previous[:, 2] < PEDAL_OFF)),
+        ),
+        ("the expert brakes on, moving (previous brake on)", 2, np.flatnonzero(moving & brake_label & (s.previous[:, 2] > PEDAL_ON))),
+        ("the expert moves off, still (previous brake on)", 1, move_offs(s)),
+        ("the expert throttles on, still (previous throttle on)", 1, np.flatnonzero(still_go & (s.previous[:, 1] > PEDAL_ON))),
+    ]
+
+
+def copycat(s: Samples, agent: Any, batch: int = 64) -> str:
+    """The model's pedal against the label in each `copycat_regimes` regime.
+
+    ``agent`` is a trained `Agent` (or any module with its forward:
+    image [B, 3, 88, 200] in 0–1, state [B, 4], command index [B] →
+    ``{"controls": [B, 3]}``), run on the regimes' rows only, as training
+    feeds it (the recorded state token, no noise)."""
+    import torch
+
+    names = list(agent.cfg.commands)
+    code = {c: names.index(n) for n, c in COMMANDS if n in names}
+    control = ("steer", "throttle", "brake")
+    lines = [
+        "| regime | frames | pedal | label mean | model mean | MAE |",
+        "|---|---:|---|---:|---:|---:|",
+    ]
+    for what, k, rows in copycat_regimes(s):
+        rows = rows[np.isin(s.command[rows], list(code))]
+        if not len(rows):
+            lines.append(f"| {what} | 0 | {control[k]} | – | – | – |")
+            continue
+        got = np.zeros(len(rows), np.float64)
+        with torch.no_grad():
+            for i in range(0, len(rows), batch):
+                r = rows[i : i + batch]
+                image = torch.from_numpy(np.ascontiguousarray(s.images[r])).permute(0, 3, 1, 2).float().div_(255.0)
+                state = torch.from_numpy(np.concatenate([s.speed[r, None], s.previous[r]], axis=1).astype(np.float32))
+                index = torch.tensor([code[int(c)] for c in s.command[r]], dtype=torch.long)
+                got[i : i + len(r)] = agent(image, state, index)["controls"][:, k].double().numpy()
+        want = s.controls[rows, k].astype(np.float64)
+        lines.append(f"| {what} | {len(rows)} | {control[k]} | {want.mean():.3f} | {got.mean():.3f} | {np.abs(got - want).mean():.3f} |")
+    return "\n".join(lines)
+
+
+def report(episodes: Sequence[Path], samples: Samples | None, ticks: int = 12, agent: Any = None) -> str:
     """Every table the inputs allow, as one Markdown text."""
     parts: list[str] = []
     if episodes:
@@ -204,6 +271,8 @@ def report(episodes: Sequence[Path], samples: Samples | None, ticks: int = 12) -
     if samples is not None:
         parts += ["## The training data's state token", "", data_starts(samples, ticks), "", data_move_offs(samples, ticks), ""]
         parts += ["## Still frames", "", stationary(samples), ""]
+        if agent is not None:
+            parts += ["## The model's pedals by what the state token tells it", "", copycat(samples, agent), ""]
     return "\n".join(parts)
 
 
