@@ -226,7 +226,10 @@ fn bad_flags_and_bad_bundles_are_refused_naming_them() {
         &["--oracle", "still", "--only", "no-such-episode"],
         "no episode of nocrash-small matches --only no-such-episode",
     );
-    refused(&["--oracle", "still", "--name", "a/b"], "--name `a/b`");
+    refused(
+        &["--oracle", "still", "--name", "a/b"],
+        "`a/b`: `/` is not allowed",
+    );
     refused(&["--oracle", "still", "--time-limit", "0"], "--time-limit");
     let missing = support::scratch().join("no-bundle-here");
     refused(&["--bundle", missing.to_str().unwrap()], "no-bundle-here");

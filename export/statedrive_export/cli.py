@@ -17,7 +17,7 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export train-bench [--config FILE] --data PATH... [--variants NAME...] [--steps N] [--rounds R] [--quality-steps N]
     statedrive-export diagnose [EPISODE|AGENT_DIR...] [--data PATH...] [--checkpoint CK] [--ticks N]
     statedrive-export runs RUN... [--into FILE... --block NAME [--note TEXT]]
-    statedrive-export verify DIR
+    statedrive-export verify DIR [--checkpoint CK]
     statedrive-export reference --bundle DIR --image PNG --command NAME --state SPEED,STEER,THROTTLE,BRAKE
     statedrive-export reference --bundle DIR --requests FILE.jsonl
     statedrive-export bench --bundle DIR [--image PNG] [--frames N]
@@ -107,13 +107,19 @@ def _state(text: str) -> list[float]:
     return values
 
 
-def _check_out(path: Path, flag: str) -> None:
-    """Refuse an output path below something that is not a folder, before any work is done."""
+def _check_out(path: Path, flag: str, folder: bool = True) -> None:
+    """Refuse an output path below something that is not a folder, or one that
+    exists as something the command does not write (a device, a FIFO, a
+    link; a file where a folder is written, or the reverse), before any work
+    is done."""
+    from .files import check_target
+
     for parent in Path(path).absolute().parents:
         if parent.exists():
             if not parent.is_dir():
                 raise ExportError(f"{flag} {path}: {parent} is not a folder")
-            return
+            break
+    check_target(Path(path), ExportError, folder=folder)
 
 
 def _provenance_init(seed: int) -> dict[str, Any]:
@@ -130,9 +136,7 @@ def cmd_init(args: argparse.Namespace) -> int:
 
     _check_out(args.out, "--out")
     if args.save_checkpoint:
-        _check_out(args.save_checkpoint, "--save-checkpoint")
-        if args.save_checkpoint.is_dir():
-            raise ExportError(f"--save-checkpoint {args.save_checkpoint}: is a folder")
+        _check_out(args.save_checkpoint, "--save-checkpoint", folder=False)
     agent = build(ModelConfig(), args.seed)
     manifest = write_bundle(agent, args.out, _provenance_init(args.seed))
     if args.save_checkpoint:
@@ -169,7 +173,7 @@ def cmd_train_ccm(args: argparse.Namespace) -> int:
     from .train import load_config, load_data, train_ccm
 
     cfg = load_config(args.config)
-    _check_out(args.out, "--out")
+    _check_out(args.out, "--out", folder=False)
     _, report = train_ccm(cfg, load_data(cfg, args.data), args.out, log=lambda m: print(m, file=sys.stderr))
     print(json.dumps(report, allow_nan=False))
     return 0
@@ -179,6 +183,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .train import load_config, train
 
     cfg = load_config(args.config)
+    _check_out(args.out, "--out")
     metrics = train(cfg, args.data, args.out, resume=args.resume, ccm_path=args.ccm, device=args.device)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(metrics, allow_nan=False))
@@ -232,7 +237,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 def cmd_runs(args: argparse.Namespace) -> int:
-    from .closed_loop import splice_file
+    from .closed_loop import splice_files
     from .drive_eval import runs_table
 
     text = runs_table(args.runs)
@@ -240,15 +245,14 @@ def cmd_runs(args: argparse.Namespace) -> int:
     if args.into:
         if not args.block:
             raise CommandError("--into needs --block")
-        for doc in args.into:
-            splice_file(doc, args.block, f"{args.note.strip()}\n\n{text}" if args.note else text)
+        splice_files(args.into, args.block, f"{args.note.strip()}\n\n{text}" if args.note else text)
     return 0
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
     from .verify import verify
 
-    report = verify(args.bundle)
+    report = verify(args.bundle, args.checkpoint)
     if args.json:
         print(json.dumps(report, indent=2, allow_nan=False))
         return 0
@@ -441,6 +445,8 @@ def cmd_world_collect(args: argparse.Namespace) -> int:
 def cmd_world_plot(args: argparse.Namespace) -> int:
     from .closed_loop import plot_episode
 
+    if args.out is not None:
+        _check_out(args.out, "--out", folder=False)
     print(json.dumps({"plot": str(plot_episode(args.episode, args.out))}))
     return 0
 
@@ -461,11 +467,11 @@ def cmd_world_plot_examples(args: argparse.Namespace) -> int:
 
 
 def cmd_world_tables(args: argparse.Namespace) -> int:
-    from .closed_loop import splice_file, tables
+    from .closed_loop import splice_files, tables
 
     text = tables(args.out / "report.md", args.note or "")
+    splice_files(args.into, args.block, text)
     for doc in args.into:
-        splice_file(doc, args.block, text)
         print(f"tables {args.block}: {args.out / 'report.md'} into {doc}", file=sys.stderr)
     return 0
 
@@ -554,6 +560,11 @@ def parser() -> argparse.ArgumentParser:
 
     s = command("verify", "check hashes, names, shapes, and onnxruntime against torch")
     s.add_argument("bundle", type=Path)
+    s.add_argument(
+        "--checkpoint",
+        type=Path,
+        help="the checkpoint it was exported from (its sha256 must match the provenance's): torch is compared with it",
+    )
     s.add_argument("--json", action="store_true", help="print the report as JSON")
     s.set_defaults(func=cmd_verify)
 

@@ -22,29 +22,57 @@ import os
 from pathlib import Path
 from typing import Any
 
+from . import files
 from .errors import InputError, one_line
 
 MODES = ("disengaged", "engaged", "soft_disable", "fault")
 
 
+#: The largest score.json and trace.jsonl read (the longest suite episode's trace is a few MB).
+SCORE_LIMIT = 16 * files.MIB
+TRACE_LIMIT = 256 * files.MIB
+TRACE_LINE_LIMIT = 64 * files.KIB
+#: Trace fields drawn, and how many numbers each holds (None: a number).
+_TRACE_NUMBERS = {"time": None, "speed": None, "raw": 3, "guarded": 3, "stop": 3, "expert": 3, "expert_stop": 3}
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_row(row: Any) -> str | None:
+    """Why a trace row cannot be drawn, or None."""
+    if not isinstance(row, dict):
+        return "not an object"
+    for key, n in _TRACE_NUMBERS.items():
+        v = row.get(key)
+        if v is None and key not in ("time", "speed"):
+            continue
+        if n is None:
+            if not _finite(v):
+                return f"field {key!r} is not a finite number"
+        elif not (isinstance(v, list) and len(v) == n and all(_finite(x) for x in v)):
+            return f"field {key!r} is not {n} finite numbers"
+    if not isinstance(row.get("mode", ""), str):
+        return "field 'mode' is not a string"
+    return None
+
+
 def _read(episode: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     score_path, trace_path = episode / "score.json", episode / "trace.jsonl"
     for p in (score_path, trace_path):
-        if not p.is_file():
+        if not p.exists():
             raise InputError(f"{p}: missing (not an episode folder of `statedrive world benchmark`)")
-    try:
-        score = json.loads(score_path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"{score_path}: not JSON: {one_line(e)}") from e
+    score = files.read_json(score_path, SCORE_LIMIT)
     rows = []
-    with trace_path.open() as f:
-        for n, line in enumerate(f, 1):
-            try:
-                row = json.loads(line)
-                float(row["time"]), float(row["speed"])
-            except (ValueError, KeyError, TypeError) as e:
-                raise InputError(f"{trace_path}:{n}: not a trace row: {one_line(e)}") from e
-            rows.append(row)
+    for n, line in files.read_lines(trace_path, TRACE_LIMIT, TRACE_LINE_LIMIT):
+        if not line.strip():
+            continue
+        row = files.loads(line, f"{trace_path}:{n}")
+        why = _check_row(row)
+        if why:
+            raise InputError(f"{trace_path}:{n}: not a trace row: {why}")
+        rows.append(row)
     if not rows:
         raise InputError(f"{trace_path}: no ticks")
     if not isinstance(score, dict) or not isinstance(score.get("score"), dict):
@@ -111,10 +139,11 @@ def plot_episode(episode: Path, out: Path | None = None) -> Path:
     )
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
+    files.check_target(out)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
     fig.savefig(tmp, dpi=80)
     plt.close(fig)
-    os.replace(tmp, out)
+    files.replace(tmp, out)
     return out
 
 
@@ -167,15 +196,27 @@ def tables(report: Path, note: str = "") -> str:
     return f"{note.strip()}\n\n{body}" if note.strip() else body
 
 
+def splice_files(paths: list[Path], block: str, text: str) -> None:
+    """`splice` into each file of ``paths``, all or none: every file is read
+    and spliced before any is written (a file without the markers leaves
+    every file as it was), each written atomically."""
+    done: list[tuple[Path, str]] = []
+    for path in map(Path, paths):
+        if not path.is_file() or path.is_symlink():
+            raise InputError(f"{path}: not a regular file to put tables into")
+        try:
+            done.append((path, splice(files.read_text(path, 16 * files.MIB), block, text)))
+        except InputError as e:
+            raise InputError(f"{path}: {e}") from None
+    for path, new in done:
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp.write_text(new)
+        files.replace(tmp, path)
+
+
 def splice_file(path: Path, block: str, text: str) -> None:
     """`splice` into the file ``path``, written atomically."""
-    path = Path(path)
-    if not path.is_file() or path.is_symlink():
-        raise InputError(f"{path}: not a regular file to put tables into")
-    new = splice(path.read_text(), block, text)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(new)
-    os.replace(tmp, path)
+    splice_files([path], block, text)
 
 
 def summary(episode: Path) -> str:

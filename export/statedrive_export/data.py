@@ -53,7 +53,7 @@ from typing import Literal
 
 import numpy as np
 
-from .episode import Episode, load_rgb
+from .episode import LABEL_RANGES, SPEED_RANGE, Episode, load_rgb
 from .errors import EpisodeError
 from .preprocess import Preprocessing
 
@@ -387,13 +387,33 @@ def load_corl2017(paths: Sequence[Path], previous: Previous = "applied", colour_
     )
 
 
+#: CoRL2017's range-checked target columns: (column, name, range); speed in km/h.
+_CORL2017_RANGES = (
+    (0, "steer", LABEL_RANGES["steer"]),
+    (1, "gas", LABEL_RANGES["throttle"]),
+    (2, "brake", LABEL_RANGES["brake"]),
+    (5, "steer_noise", LABEL_RANGES["steer"]),
+    (6, "gas_noise", LABEL_RANGES["throttle"]),
+    (7, "brake_noise", LABEL_RANGES["brake"]),
+    (10, "speed", (SPEED_RANGE[0] * 3.6, SPEED_RANGE[1] * 3.6)),
+)
+
+
 def _corl2017_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
     from .world import read_corl2017
 
     rgb, t = read_corl2017(path)
+    if len(t) == 0:
+        raise EpisodeError(f"{path}: no samples")
     bad = ~np.isfinite(t[:, [0, 1, 2, 5, 6, 7, 10, 24]]).all(axis=1)
     if bad.any():
         raise EpisodeError(f"{path}: sample {int(np.argmax(bad))} has a target that is not finite")
+    # The same ranges as CARLA100's measurements (episode.LABEL_RANGES, SPEED_RANGE).
+    for col, name, (lo, hi) in _CORL2017_RANGES:
+        out = (t[:, col] < lo) | (t[:, col] > hi)
+        if out.any():
+            i = int(np.argmax(out))
+            raise EpisodeError(f"{path}: sample {i}: target {name!r} (column {col}) is {float(t[i, col]):g}, outside [{lo:g}, {hi:g}]")
     codes = t[:, 24]
     wrong = ~np.isin(codes, (0.0, 2.0, 3.0, 4.0, 5.0))
     if wrong.any():

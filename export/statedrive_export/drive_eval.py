@@ -122,6 +122,11 @@ def last_metrics(run: Path) -> dict[str, Any]:
     return driven[-1] if driven else rows[-1]
 
 
+def _run_name(run: Path) -> str:
+    """A run folder's name in tables: its own, or its parent's when it is called ``run``."""
+    return run.parent.name if run.name == "run" and run.parent.name else run.name
+
+
 def runs_table(runs: list[Path]) -> str:
     """One row per run: its offline and its closed-loop figures, side by side."""
     head = (
@@ -137,7 +142,7 @@ def runs_table(runs: list[Path]) -> str:
             return "–" if v is None else f"{scale * float(v):.{digits}f}"
 
         lines.append(
-            f"| {Path(run).name} | {m.get('epoch', '–')} | "
+            f"| {_run_name(Path(run))} | {m.get('epoch', '–')} | "
             f"{f('val_mae_steer')} / {f('val_mae_throttle')} / {f('val_mae_brake')} | {f('drive_episodes', digits=0)} | "
             f"{f('drive_success', 100, 0)} | {f('drive_completion', 100, 0)} | {f('drive_inertia', 100, 0)} | "
             f"{f('drive_collisions', digits=0)} | {f('drive_red_lights', digits=0)} | "

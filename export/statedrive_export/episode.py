@@ -61,6 +61,16 @@ _NUMBERED = re.compile(r"^(CentralRGB|measurements)_([0-9]{5})\.(png|json)$")
 JSON_LIMIT = files.MIB
 #: Forward speeds read, m/s; frame rates read, frames per second (the runtime's ranges).
 SPEED_RANGE = (-100.0, 100.0)
+#: The range of every label and applied control a data source may hold, both
+#: formats (CARLA100 measurements, CoRL2017 targets): inclusive.
+LABEL_RANGES: dict[str, tuple[float, float]] = {
+    "steer": (-1.0, 1.0),
+    "throttle": (0.0, 1.0),
+    "brake": (0.0, 1.0),
+    "stop_pedestrian": (0.0, 1.0),
+    "stop_vehicle": (0.0, 1.0),
+    "stop_traffic_lights": (0.0, 1.0),
+}
 FPS_RANGE = (0.1, 1000.0)
 #: The largest PNG read, and the longest side it may have (the runtime's limits).
 PNG_LIMIT = 64 * files.MIB
@@ -131,11 +141,10 @@ def parse_measurement(d: Any, where: str) -> Measurement:
         raise EpisodeError(f"{where}: field 'directions' is {directions}, expected 2-5 (or 0)")
     values = {k: _number(d, k, where) for k in ("steer", "throttle", "brake")}
     stops = {k: _number(d, k, where) for k in ("stop_pedestrian", "stop_vehicle", "stop_traffic_lights")}
-    for k, v in {**stops, "throttle": values["throttle"], "brake": values["brake"]}.items():
-        if not 0.0 <= v <= 1.0:
-            raise EpisodeError(f"{where}: field {k!r} is {v}, outside [0, 1]")
-    if not -1.0 <= values["steer"] <= 1.0:
-        raise EpisodeError(f"{where}: field 'steer' is {values['steer']}, outside [-1, 1]")
+    for k, v in {**values, **stops}.items():
+        lo, hi = LABEL_RANGES[k]
+        if not lo <= v <= hi:
+            raise EpisodeError(f"{where}: field {k!r} is {v}, outside [{lo:g}, {hi:g}]")
     speed = _number(player, "forwardSpeed", f"{where}: playerMeasurements", default=0.0)
     if not SPEED_RANGE[0] <= speed <= SPEED_RANGE[1]:
         raise EpisodeError(

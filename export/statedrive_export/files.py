@@ -13,6 +13,12 @@ JSON is read as serde_json reads it on the runtime side: the constants
 ``NaN``, ``Infinity`` and ``-Infinity`` are refused, and so is nesting deeper
 than `JSON_DEPTH` (serde_json stops at 128) or an integer too long to convert.
 Every error names the file and is raised as the caller's error type.
+
+Writing follows one rule too (`replace`, `check_target`): an output is
+written beside its target under a hidden temporary name and renamed over
+it, and the rename is refused when the target exists and is not what the
+writer makes (a regular file, or a folder for a folder): a device node, a
+FIFO, a socket or a symbolic link is never replaced.
 """
 
 from __future__ import annotations
@@ -101,6 +107,32 @@ def sha256(path: Path, limit: int, error: type[ExportError] = InputError) -> str
                 raise error(f"{path}: more than the {limit} bytes this reads")
             h.update(chunk)
     return h.hexdigest()
+
+
+def check_target(path: Path, error: type[ExportError] = InputError, folder: bool = False) -> None:
+    """Refuse an output ``path`` that exists and is not a regular file (``folder``: a folder)."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as e:
+        raise error(f"{path}: cannot write there ({one_line(getattr(e, 'strerror', None) or e)})") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise error(f"{path}: a symbolic link; refusing to replace it (name the file itself)")
+    want = stat.S_ISDIR if folder else stat.S_ISREG
+    if not want(st.st_mode):
+        kind = "a regular file" if stat.S_ISREG(st.st_mode) else _kind(st.st_mode)
+        raise error(f"{path}: {kind}; refusing to replace it with {'a folder' if folder else 'a file'}")
+
+
+def replace(tmp: Path, target: Path, error: type[ExportError] = InputError) -> None:
+    """Rename the finished ``tmp`` over ``target`` (`check_target` first); ``tmp`` is removed on refusal."""
+    try:
+        check_target(target, error)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    os.replace(tmp, target)
 
 
 class _NonFinite(ValueError):

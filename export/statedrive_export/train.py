@@ -71,7 +71,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from . import checkpoint, data, train_config
+from . import checkpoint, data, files, train_config
 from .config import COMMANDS, CONTROL_ORDER, STATE_RANGES, STOP_ORDER
 from .config import STILL_SPEED as STILL
 from .errors import TrainError, describe
@@ -143,9 +143,12 @@ def _is_episode(path: Path) -> bool:
 
 
 def _episode_dirs(path: Path) -> list[Path]:
+    if path.name.startswith("."):
+        raise TrainError(f"{path}: a hidden folder (a writer's unfinished temporary, such as a killed collect's); not an episode")
     if _is_episode(path):
         return [path]
-    found = sorted(p for p in path.iterdir() if p.is_dir() and _is_episode(p))
+    # Hidden names are writers' temporaries (a killed collect leaves .episode_N.tmp-PID): never data.
+    found = sorted(p for p in path.iterdir() if not p.name.startswith(".") and p.is_dir() and _is_episode(p))
     if not found:
         raise TrainError(f"{path}: no CARLA100 episode in it (a folder with metadata.json or measurements_00000.json)")
     return found
@@ -187,9 +190,19 @@ def load_data(cfg: TrainConfig, paths: Sequence[Path]) -> RunData:
             raise TrainError(f"{p}: no such file or folder")
     if cfg.data.format == "carla100":
         sources = [d for p in paths for d in _episode_dirs(Path(p))]
-        samples = data.load_carla100(sources, previous=cfg.data.previous, skip_bad=cfg.data.skip_bad)
     else:
         sources = [f for p in paths for f in _h5_files(Path(p))]
+    seen: dict[Path, Path] = {}
+    for src in sources:
+        key = src.resolve()
+        if key in seen:
+            raise TrainError(
+                f"{src}: given twice in --data (also as {seen[key]}); an episode in both splits would validate on training data"
+            )
+        seen[key] = src
+    if cfg.data.format == "carla100":
+        samples = data.load_carla100(sources, previous=cfg.data.previous, skip_bad=cfg.data.skip_bad)
+    else:
         samples = data.load_corl2017(sources, previous=cfg.data.previous, colour_order=cfg.data.colour_order, skip_bad=cfg.data.skip_bad)
     code_to_branch = {code: cfg.model.commands.index(name) for name, code in COMMANDS if name in cfg.model.commands}
     branch = np.full(len(samples), -1, np.int64)
@@ -523,7 +536,7 @@ def _atomic_save(payload: dict[str, Any], path: Path) -> None:
             torch.save(payload, f)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        files.replace(tmp, path, TrainError)
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -726,7 +739,7 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
     fig.savefig(tmp, dpi=90)
     plt.close(fig)
-    os.replace(tmp, path)
+    files.replace(tmp, path, TrainError)
 
 
 def _progress(enabled: bool, total: int, desc: str):
@@ -765,6 +778,11 @@ def train(
     if resume and not last.exists():
         raise TrainError(f"--resume: {last} does not exist")
     d = load_data(cfg, paths)
+    if len(d.val) == 0:
+        raise TrainError(
+            f"no validation samples: data.validation {cfg.data.validation} of {len(np.unique(d.samples.episode))} episode(s) or file(s) "
+            "leaves none, and best.pt is chosen on them (give at least two episodes and a validation share above 0)"
+        )
     stop_labels = d.samples.stop is not None
     if cfg.stop_loss and not stop_labels:
         warnings.warn(f"the {cfg.data.format} data carry no stop labels: the stop/go loss is off (τ L_SG = 0)", stacklevel=2)

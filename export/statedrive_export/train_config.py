@@ -264,6 +264,11 @@ def from_dict(d: Any) -> TrainConfig:
     except ConfigError as e:
         raise TrainConfigError(f"[model]: {e}") from None
     sections = {name: _section(name, cls, d.get(name, {})) for name, cls in _SECTIONS.items()}
+    loss = sections["loss"]
+    if loss.lambda_controls * (loss.alpha_steer + loss.beta_throttle + loss.gamma_brake) == 0.0:
+        raise TrainConfigError(
+            "[loss]: lambda_controls × (alpha_steer + beta_throttle + gamma_brake) is 0: the controls would never be trained"
+        )
     return TrainConfig(seed=seed, model=model, **sections)
 
 
@@ -279,6 +284,8 @@ def _parse(path: Path, depth: int, seen: tuple[Path, ...]) -> dict[str, Any]:
         parsed = tomllib.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise TrainConfigError(f"{path}: not a TOML file ({one_line(e)})") from None
+    except RecursionError:
+        raise TrainConfigError(f"{path}: not a TOML file this reads (arrays or tables nested too deep)") from None
     base = parsed.pop("extends", None)
     if base is None:
         return parsed

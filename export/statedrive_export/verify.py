@@ -26,8 +26,10 @@ from .oracle import Oracle
 TOLERANCE = 1e-5
 
 
-def known_agent(bundle: Bundle) -> tuple[Agent | None, str]:
-    """The torch model behind a bundle, when its provenance lets us rebuild it."""
+def known_agent(bundle: Bundle, ckpt: Path | None = None) -> tuple[Agent | None, str]:
+    """The torch model behind a bundle, when its provenance lets us rebuild it:
+    an init seed, or a checkpoint. The provenance holds a checkpoint's name
+    and hash, never a path: ``ckpt`` is the file (its hash must match)."""
     prov = bundle.manifest["provenance"]
     where = bundle.path("manifest.json")
     source = prov.get("source")
@@ -40,9 +42,9 @@ def known_agent(bundle: Bundle) -> tuple[Agent | None, str]:
         name = prov.get("checkpoint", "")
         if not isinstance(name, str):
             raise BundleError(f"{where}: provenance.checkpoint: {describe(name)}, expected a path")
-        path = Path(name)
-        if not name or not path.exists():
-            return None, f"checkpoint {path} not found here: torch comparison skipped"
+        if ckpt is None:
+            return None, f"checkpoint {name or '?'} not given (--checkpoint FILE): torch comparison skipped"
+        path = Path(ckpt)
         if files.sha256(path, checkpoint.LIMIT, BundleError) != prov.get("checkpoint_sha256"):
             raise BundleError(f"{path}: sha256 differs from provenance.checkpoint_sha256 (the checkpoint changed)")
         agent = checkpoint.load(path)
@@ -70,8 +72,9 @@ def torch_vs_onnx(agent: Agent, oracle: Oracle, samples: int = 3) -> dict[str, f
     return out
 
 
-def verify(root: Path) -> dict[str, Any]:
-    """Check a bundle; raise `BundleError` on the first problem, else a report."""
+def verify(root: Path, ckpt: Path | None = None) -> dict[str, Any]:
+    """Check a bundle; raise `BundleError` on the first problem, else a report.
+    ``ckpt``: the checkpoint it was exported from, to compare torch with."""
     bundle = load_manifest(root)
     check_files(bundle)
     oracle = Oracle(bundle)
@@ -86,7 +89,7 @@ def verify(root: Path) -> dict[str, Any]:
             if not np.all(np.isfinite(value)):
                 raise BundleError(f"{bundle.path(rel)}: output {spec['name']!r} is not finite on sample inputs")
         shapes[rel] = {s["name"]: s["shape"] for s in entry["outputs"]}
-    agent, how = known_agent(bundle)
+    agent, how = known_agent(bundle, ckpt)
     diffs = torch_vs_onnx(agent, oracle) if agent is not None else {}
     bad = {rel: d for rel, d in diffs.items() if not d <= TOLERANCE}
     if bad:

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from .episode import Episode, load_rgb
-from .errors import EpisodeError, InputError
+from .errors import EpisodeError, InputError, one_line
 
 #: The ``targets`` columns of CoRL2017's HDF5 files, in order (the dataset's README).
 COLUMNS = (
@@ -74,6 +74,8 @@ COLUMNS = (
 )
 #: Samples in every file.
 SAMPLES_PER_FILE = 200
+#: The most samples a file read may declare (its images are 52 800 bytes each).
+MAX_SAMPLES_PER_FILE = 10_000
 #: The image every sample holds: rows, columns, channels.
 IMAGE_SHAPE = (88, 200, 3)
 
@@ -178,25 +180,46 @@ def pack_corl2017(episodes: Sequence[Path], out: Path, shard: tuple[int, int] = 
 
 
 def read_corl2017(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A CoRL2017 file's ``rgb`` and ``targets``, checked."""
+    """A CoRL2017 file's ``rgb`` and ``targets``, checked: each a dataset of
+    this file (no group, no link out of it), of the shapes the format has,
+    and no more samples than `MAX_SAMPLES_PER_FILE` (an uncompressed dataset
+    must hold the bytes its shape declares) before anything is read."""
     import h5py
 
     path = Path(path)
     try:
         f = h5py.File(path, "r")
     except (OSError, ValueError) as e:
-        raise EpisodeError(f"{path}: not a readable HDF5 file ({e})") from e
+        raise EpisodeError(f"{path}: not a readable HDF5 file ({one_line(e)})") from None
     with f:
-        for key in ("rgb", "targets"):
-            if key not in f:
-                raise EpisodeError(f"{path}: no dataset {key!r} (has {sorted(f.keys())})")
-        rgb, targets = f["rgb"], f["targets"]
-        n = rgb.shape[0] if rgb.ndim else 0
-        if rgb.shape != (n, *IMAGE_SHAPE) or rgb.dtype != np.uint8:
-            raise EpisodeError(f"{path}: 'rgb' is {rgb.shape} {rgb.dtype}, expected (N, 88, 200, 3) uint8")
-        if targets.shape != (n, len(COLUMNS)) or targets.dtype != np.float32:
-            raise EpisodeError(f"{path}: 'targets' is {targets.shape} {targets.dtype}, expected ({n}, 28) float32")
         try:
+            got = {}
+            for key in ("rgb", "targets"):
+                link = f.get(key, getlink=True)
+                if link is None:
+                    raise EpisodeError(f"{path}: no dataset {key!r} (has {sorted(f.keys())})")
+                if not isinstance(link, h5py.HardLink):
+                    raise EpisodeError(f"{path}: {key!r} is a {type(link).__name__}, expected a dataset stored in this file")
+                obj = f[key]
+                if not isinstance(obj, h5py.Dataset):
+                    raise EpisodeError(f"{path}: {key!r} is a {type(obj).__name__}, expected a dataset")
+                got[key] = obj
+            rgb, targets = got["rgb"], got["targets"]
+            n = rgb.shape[0] if rgb.ndim else 0
+            if rgb.shape != (n, *IMAGE_SHAPE) or rgb.dtype != np.uint8:
+                raise EpisodeError(f"{path}: 'rgb' is {rgb.shape} {rgb.dtype}, expected (N, 88, 200, 3) uint8")
+            if targets.shape != (n, len(COLUMNS)) or targets.dtype != np.float32:
+                raise EpisodeError(f"{path}: 'targets' is {targets.shape} {targets.dtype}, expected ({n}, 28) float32")
+            if n > MAX_SAMPLES_PER_FILE:
+                raise EpisodeError(
+                    f"{path}: declares {n} samples, more than the {MAX_SAMPLES_PER_FILE} a file may hold (the format's files hold {SAMPLES_PER_FILE})"
+                )
+            for key, d in got.items():
+                declared = int(np.prod(d.shape)) * d.dtype.itemsize
+                if d.compression is None and d.id.get_storage_size() < declared:
+                    raise EpisodeError(f"{path}: {key!r} declares {declared} bytes but stores {d.id.get_storage_size()}")
             return rgb[()], targets[()]
-        except (OSError, ValueError) as e:
-            raise EpisodeError(f"{path}: cannot read its data ({e})") from e
+        except EpisodeError:
+            raise
+        except (OSError, ValueError, KeyError, RuntimeError, TypeError) as e:
+            raise EpisodeError(f"{path}: cannot read its data ({type(e).__name__}: {one_line(e)})") from None

@@ -39,6 +39,9 @@ def test_export_from_checkpoint_and_verify_against_it(tmp_path):
     assert r.returncode == 0, r.stderr
     r = run_cli("verify", "--json", str(tmp_path / "b"))
     assert r.returncode == 0, r.stderr
+    assert "not given (--checkpoint FILE)" in json.loads(r.stdout)["torch_reference"]
+    r = run_cli("verify", "--json", str(tmp_path / "b"), "--checkpoint", str(ckpt))
+    assert r.returncode == 0, r.stderr
     report = json.loads(r.stdout)
     assert report["torch_reference"].startswith("checkpoint ") and max(report["max_abs_diff"].values()) <= 1e-5
     a = json.loads((tmp_path / "a" / "manifest.json").read_text())["files"]

@@ -87,6 +87,14 @@ def test_tables_go_between_the_markers_and_nowhere_else(tmp_path: Path, capsys: 
     assert "not a regular file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["world", "tables", str(out), "--into", str(readme), "--block", "Bad Name"])
+    # All documents or none: one without the markers leaves the others as they were.
+    before = readme.read_text()
+    other = tmp_path / "other.md"
+    other.write_text("no markers here\n")
+    (out / "report.md").write_text("# Closed-loop benchmark: bench\n\n1 episode(s).\n\nNew\n")
+    assert main(["world", "tables", str(out), "--into", str(readme), str(other), "--block", "small"]) == 1
+    assert "other.md" in capsys.readouterr().err
+    assert readme.read_text() == before and other.read_text() == "no markers here\n"
 
 
 def test_an_episodes_score_is_summed_up_in_a_few_lines(episode: Path, capsys: pytest.CaptureFixture[str]) -> None:

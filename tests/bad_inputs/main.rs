@@ -16,6 +16,8 @@ mod can;
 mod config;
 mod process;
 mod replay;
+#[cfg(feature = "world")]
+mod world;
 
 use std::process::Command;
 use std::time::Duration;

@@ -668,3 +668,243 @@ def test_strict_json_helpers_name_the_file(tmp_path):
         files.read_json(big, 1 << 20)
     with pytest.raises(InputError, match="not a regular file \\(a directory\\)"):
         files.read_bytes(tmp_path, 10)
+
+
+# 9. Training data, configs and closed-loop files (the hostile-user pass on the new surfaces) --
+
+
+TINY_CONFIG = """
+seed = 0
+[data]
+validation = 0.25
+[optim]
+epochs = 1
+batch_size = 4
+[ccm]
+epochs = 1
+"""
+
+
+def write_config(path: Path, extra: str = "") -> Path:
+    path.write_text(TINY_CONFIG + extra)
+    return path
+
+
+def tiny_episode(root: Path, frames: int = 8, seed: int = 0) -> Path:
+    from statedrive_export.episode import EpisodeWriter, Measurement
+
+    w = EpisodeWriter(root, {"fps": 10.0, "compact": True})
+    rng = np.random.default_rng(seed)
+    for k in range(frames):
+        m = Measurement(0.0, 0.5, 0.0, 3.0, 2 + k % 4, 0.0, 0.0, 0.0)
+        w.write(rng.integers(0, 256, (88, 200, 3), np.uint8), m, {"steer_noise": 0.0, "throttle_noise": 0.5, "brake_noise": 0.0})
+    return root
+
+
+def corl_file(path: Path, n: int = 8, edit=None) -> Path:
+    import h5py
+    from statedrive_export.world import COLUMNS
+
+    t = np.zeros((n, len(COLUMNS)), np.float32)
+    t[:, 1] = 0.5
+    t[:, 10] = 20.0
+    t[:, 24] = 2.0
+    if edit:
+        edit(t)
+    with h5py.File(path, "w") as f:
+        f.create_dataset("rgb", data=np.zeros((n, 88, 200, 3), np.uint8))
+        f.create_dataset("targets", data=t)
+    return path
+
+
+@pytest.fixture
+def data_dir(tmp_path, monkeypatch) -> Path:
+    monkeypatch.setenv("STATEDRIVE_CACHE", str(tmp_path / "cache"))
+    root = tmp_path / "data"
+    for e in range(4):
+        tiny_episode(root / f"episode_{e:05d}", seed=e)
+    return root
+
+
+@pytest.mark.parametrize("kind", ["fifo", "symlink"])
+def test_world_plot_never_replaces_what_is_not_a_regular_file(capsys, tmp_path, kind):
+    ep = tmp_path / "model" / "training-empty-r00-w1"
+    ep.mkdir(parents=True)
+    (ep / "score.json").write_text(json.dumps({"agent": "model", "score": {"outcome": "success", "completion": 1.0}}))
+    (ep / "trace.jsonl").write_text(json.dumps({"time": 0.0, "speed": 0.0, "mode": "engaged", "raw": [0, 0, 0]}) + "\n")
+    target = tmp_path / "out.png"
+    if kind == "fifo":
+        fifo(target)
+    else:
+        (tmp_path / "elsewhere.png").write_bytes(b"keep")
+        target.symlink_to(tmp_path / "elsewhere.png")
+    status, _, err = main(capsys, "world", "plot", ep, "--out", target)
+    one_error(status, err, str(target), "refusing to replace")
+    assert target.is_fifo() if kind == "fifo" else target.is_symlink(), "the target was replaced"
+    assert kind == "fifo" or (tmp_path / "elsewhere.png").read_bytes() == b"keep"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.png.tmp")], "a temporary was left"
+
+
+def test_train_ccm_never_replaces_a_fifo(capsys, tmp_path, data_dir):
+    target = fifo(tmp_path / "ccm.pt")
+    status, _, err = main(capsys, "train-ccm", "--config", write_config(tmp_path / "c.toml"), "--data", data_dir, "--out", target)
+    one_error(status, err, str(target), "a FIFO", "refusing to replace")
+    assert target.is_fifo()
+
+
+def test_a_killed_collects_temporary_folder_is_never_training_data(capsys, tmp_path, data_dir):
+    partial = data_dir / ".episode_00004.tmp-4242"
+    tiny_episode(partial, seed=9)
+    (partial / "metadata.json").unlink()
+    out = tmp_path / "run"
+    status, _, err = main(capsys, "train", "--config", write_config(tmp_path / "c.toml"), "--data", data_dir, "--out", out)
+    assert status == 0, err[-2000:]
+    split = json.loads((out / "split.json").read_text())
+    assert not [p for p in split["train"] + split["validation"] if ".tmp-" in p], split
+    status, _, err = main(capsys, "train", "--config", tmp_path / "c.toml", "--data", partial, "--out", tmp_path / "run2")
+    one_error(status, err, str(partial), "hidden folder")
+
+
+def test_the_same_data_given_twice_is_refused(capsys, tmp_path, data_dir):
+    a = data_dir / "episode_00000"
+    status, _, err = main(
+        capsys,
+        "train",
+        "--config",
+        write_config(tmp_path / "c.toml"),
+        "--data",
+        a,
+        a,
+        data_dir / "episode_00001",
+        "--out",
+        tmp_path / "run",
+    )
+    one_error(status, err, str(a), "given twice")
+    assert not (tmp_path / "run" / "best.pt").exists()
+
+
+def test_a_config_that_trains_no_controls_is_refused(capsys, tmp_path, data_dir):
+    config = write_config(tmp_path / "c.toml", "[loss]\nlambda_controls = 0.0\nkappa_ccm = 0.0\ntau_stop = 0.0\n")
+    status, _, err = main(capsys, "train", "--config", config, "--data", data_dir, "--out", tmp_path / "run")
+    one_error(status, err, "lambda_controls", "never be trained")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_run_without_validation_samples_is_refused(capsys, tmp_path, data_dir):
+    config = tmp_path / "c.toml"
+    config.write_text(TINY_CONFIG.replace("validation = 0.25", "validation = 0.0"))
+    status, _, err = main(capsys, "train", "--config", config, "--data", data_dir, "--out", tmp_path / "run")
+    one_error(status, err, "no validation samples", "best.pt")
+    assert not (tmp_path / "run" / "best.pt").exists()
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "needle"),
+    [(1, 3.0, "'gas' (column 1) is 3"), (10, -1e6, "'speed' (column 10) is -1e+06"), (7, -0.5, "'brake_noise' (column 7)")],
+)
+def test_corl2017_targets_are_range_checked_as_carla100_measurements(capsys, tmp_path, monkeypatch, column, value, needle):
+    monkeypatch.setenv("STATEDRIVE_CACHE", str(tmp_path / "cache"))
+
+    def edit(t):
+        t[3, column] = value
+
+    files = [corl_file(tmp_path / f"data_{k:05d}.h5", edit=edit if k == 1 else None) for k in range(3)]
+    config = write_config(tmp_path / "c.toml", "").read_text().replace("[data]\n", "[data]\nformat = 'corl2017'\n")
+    (tmp_path / "c.toml").write_text(config)
+    status, _, err = main(capsys, "train", "--config", tmp_path / "c.toml", "--data", *files, "--out", tmp_path / "run")
+    one_error(status, err, str(files[1]), "sample 3", needle)
+
+
+def test_a_corl2017_file_without_samples_is_refused(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("STATEDRIVE_CACHE", str(tmp_path / "cache"))
+    files = [corl_file(tmp_path / "data_00000.h5"), corl_file(tmp_path / "data_00001.h5", n=0)]
+    (tmp_path / "c.toml").write_text(TINY_CONFIG.replace("[data]\n", "[data]\nformat = 'corl2017'\n"))
+    status, _, err = main(capsys, "train", "--config", tmp_path / "c.toml", "--data", *files, "--out", tmp_path / "run")
+    one_error(status, err, str(files[1]), "no samples")
+
+
+def _h5_with(path: Path, make) -> Path:
+    import h5py
+    from statedrive_export.world import COLUMNS
+
+    with h5py.File(path, "w") as f:
+        make(f, h5py, len(COLUMNS))
+    return path
+
+
+H5_CASES = {
+    "rgb a group": (
+        lambda f, h5py, c: (f.create_group("rgb"), f.create_dataset("targets", data=np.zeros((2, c), np.float32))),
+        "'rgb' is a Group",
+    ),
+    "an external link": (lambda f, h5py, c: f.__setitem__("rgb", h5py.ExternalLink("elsewhere.h5", "/rgb")), "ExternalLink"),
+    "a soft-link loop": (
+        lambda f, h5py, c: (f.__setitem__("rgb", h5py.SoftLink("/targets")), f.__setitem__("targets", h5py.SoftLink("/rgb"))),
+        "SoftLink",
+    ),
+    "20 M samples declared": (
+        lambda f, h5py, c: (
+            f.create_dataset("rgb", shape=(20_000_000, 88, 200, 3), dtype=np.uint8),
+            f.create_dataset("targets", shape=(20_000_000, c), dtype=np.float32),
+        ),
+        "declares 20000000 samples",
+    ),
+    "a lying shape": (
+        lambda f, h5py, c: (
+            f.create_dataset("rgb", shape=(5_000, 88, 200, 3), dtype=np.uint8),
+            f.create_dataset("targets", shape=(5_000, c), dtype=np.float32),
+        ),
+        "declares 264000000 bytes but stores 0",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(H5_CASES))
+def test_an_hdf5_file_that_is_not_plain_data_is_refused_naming_it(tmp_path, case):
+    from statedrive_export.data import load_corl2017
+
+    make, needle = H5_CASES[case]
+    path = _h5_with(tmp_path / "data_00000.h5", make)
+    with pytest.raises(EpisodeError) as e:
+        load_corl2017([path])
+    assert str(path) in str(e.value) and needle in str(e.value), str(e.value)
+
+
+def test_a_deeply_nested_config_is_an_error_line(capsys, tmp_path, data_dir):
+    config = tmp_path / "c.toml"
+    config.write_text("seed = " + "[" * 5000 + "]" * 5000 + "\n")
+    status, _, err = main(capsys, "train", "--config", config, "--data", data_dir, "--out", tmp_path / "run")
+    one_error(status, err, str(config), "nested too deep")
+
+
+def _closed_loop_episode(root: Path, trace: str | None = None, score: str | None = None) -> Path:
+    ep = root / "model" / "training-empty-r00-w1"
+    ep.mkdir(parents=True)
+    (ep / "score.json").write_text(score or json.dumps({"agent": "model", "score": {"outcome": "success", "completion": 1.0}}))
+    (ep / "trace.jsonl").write_text(trace if trace is not None else json.dumps({"time": 0.0, "speed": 0.0, "mode": "engaged"}) + "\n")
+    return ep
+
+
+@pytest.mark.parametrize(
+    ("trace", "needle"),
+    [
+        ("[" * 5000 + "]" * 5000 + "\n", "nested deeper"),
+        ('{"time": NaN, "speed": 0.0, "mode": "engaged"}\n', "not a JSON number"),
+        ('{"time": 0.0, "speed": "fast", "mode": "engaged"}\n', "'speed' is not a finite number"),
+        ('{"time": 0.0, "speed": 0.0, "raw": [0, "a", 0], "mode": "engaged"}\n', "'raw' is not 3 finite numbers"),
+    ],
+)
+def test_trace_rows_that_cannot_be_drawn_are_refused_by_line(capsys, tmp_path, trace, needle):
+    ep = _closed_loop_episode(tmp_path, trace=trace)
+    status, _, err = main(capsys, "world", "plot", ep)
+    one_error(status, err, "trace.jsonl:1", needle)
+    assert not (ep / "plot.png").exists()
+
+
+@pytest.mark.parametrize("name", ["score.json", "trace.jsonl"])
+def test_a_huge_sparse_closed_loop_file_is_refused_by_its_size(capsys, tmp_path, name):
+    ep = _closed_loop_episode(tmp_path)
+    with open(ep / name, "r+b") as f:
+        f.truncate(3 * 1024**3)
+    status, _, err = main(capsys, "world", "plot", ep)
+    one_error(status, err, name, "more than the")

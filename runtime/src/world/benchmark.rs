@@ -222,23 +222,26 @@ pub fn wilson(k: u32, n: u32) -> (f64, f64) {
     ((centre - half).max(0.0), (centre + half).min(1.0))
 }
 
+/// One cell's sums. Every count is u64 and adds saturating: scores are
+/// range-checked when read ([`Score::check`]: each counter at most
+/// `MAX_COUNT`), so no sum of any number of them wraps.
 #[derive(Default, Clone, Copy)]
 struct Cell {
-    n: u32,
-    success: u32,
-    pedestrian: u32,
-    vehicle: u32,
-    other: u32,
-    timeout: u32,
-    inertia: u32,
-    red_lights: u32,
-    lights: u32,
-    lane: u32,
-    sidewalk: u32,
+    n: u64,
+    success: u64,
+    pedestrian: u64,
+    vehicle: u64,
+    other: u64,
+    timeout: u64,
+    inertia: u64,
+    red_lights: u64,
+    lights: u64,
+    lane: u64,
+    sidewalk: u64,
     completion: f64,
     wall_s: f64,
     km: f64,
-    disengagements: u32,
+    disengagements: u64,
     incoherent: u64,
     ticks: u64,
 }
@@ -246,37 +249,43 @@ struct Cell {
 impl Cell {
     fn add(&mut self, s: &Score, wall_s: f64) {
         use crate::world::drive::Outcome;
+        let inc = |v: &mut u64, by: u64| *v = v.saturating_add(by);
         self.wall_s += wall_s;
-        self.n += 1;
-        self.success += u32::from(s.outcome == Outcome::Success);
-        self.timeout += u32::from(s.outcome == Outcome::Timeout);
-        self.inertia += u32::from(s.outcome == Outcome::Timeout && s.inertia);
+        inc(&mut self.n, 1);
+        inc(&mut self.success, u64::from(s.outcome == Outcome::Success));
+        inc(&mut self.timeout, u64::from(s.outcome == Outcome::Timeout));
+        inc(
+            &mut self.inertia,
+            u64::from(s.outcome == Outcome::Timeout && s.inertia),
+        );
         match s.collision.as_deref() {
-            Some("pedestrian") => self.pedestrian += 1,
-            Some("vehicle") => self.vehicle += 1,
-            Some(_) => self.other += 1,
+            Some("pedestrian") => inc(&mut self.pedestrian, 1),
+            Some("vehicle") => inc(&mut self.vehicle, 1),
+            Some(_) => inc(&mut self.other, 1),
             None => {}
         }
-        self.red_lights = self.red_lights.saturating_add(s.red_lights);
-        self.lights = self.lights.saturating_add(s.lights_crossed);
-        self.lane += s.lane_invasions;
-        self.sidewalk += s.sidewalk_invasions;
+        inc(&mut self.red_lights, u64::from(s.red_lights));
+        inc(&mut self.lights, u64::from(s.lights_crossed));
+        inc(&mut self.lane, u64::from(s.lane_invasions));
+        inc(&mut self.sidewalk, u64::from(s.sidewalk_invasions));
         self.completion += s.completion;
         self.km += s.distance_m / 1000.0;
-        self.disengagements += s.disengagements;
-        self.incoherent += s
-            .interventions
-            .iter()
-            .find(|(n, _)| *n == "incoherent")
-            .map_or(0, |(_, k)| *k);
-        self.ticks += s.ticks;
+        inc(&mut self.disengagements, u64::from(s.disengagements));
+        inc(
+            &mut self.incoherent,
+            s.interventions
+                .iter()
+                .find(|(n, _)| *n == "incoherent")
+                .map_or(0, |(_, k)| *k),
+        );
+        inc(&mut self.ticks, s.ticks);
     }
 
-    fn pct(&self, k: u32) -> String {
+    fn pct(&self, k: u64) -> String {
         if self.n == 0 {
             "–".into()
         } else {
-            format!("{:.0}", 100.0 * f64::from(k) / f64::from(self.n))
+            format!("{:.0}", 100.0 * k as f64 / self.n as f64)
         }
     }
 }
@@ -370,7 +379,7 @@ pub fn report(scores: &[Scored], order: &[&str]) -> String {
                 c.lights,
                 c.lane,
                 c.sidewalk,
-                100.0 * c.completion / f64::from(c.n),
+                100.0 * c.completion / c.n as f64,
                 c.km,
                 c.disengagements,
                 100.0 * c.incoherent as f64 / c.ticks.max(1) as f64,
@@ -392,13 +401,16 @@ pub fn report(scores: &[Scored], order: &[&str]) -> String {
         if c.n == 0 {
             continue;
         }
-        let (lo, hi) = wilson(c.success, c.n);
+        let (lo, hi) = wilson(
+            u32::try_from(c.success).unwrap_or(u32::MAX),
+            u32::try_from(c.n).unwrap_or(u32::MAX),
+        );
         let red = if c.lights == 0 {
             "– (0 lights)".to_string()
         } else {
             format!(
                 "{:.0} ({} / {})",
-                100.0 * f64::from(c.red_lights) / f64::from(c.lights),
+                100.0 * c.red_lights as f64 / c.lights as f64,
                 c.red_lights,
                 c.lights
             )

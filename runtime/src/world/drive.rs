@@ -221,6 +221,104 @@ pub struct ShadowScore {
     pub diverged_at_s: Option<f64>,
 }
 
+/// The most any counter of one [`Score`] may read back (events, frames,
+/// ticks): an hour at 20 Hz is 72 000 ticks, so this is far above any
+/// episode and far below where sums over many episodes could overflow.
+pub const MAX_COUNT: u64 = 100_000_000;
+/// The longest episode a score may claim, s.
+pub const MAX_TIME_S: f64 = 100_000.0;
+/// The longest distance or route a score may claim, m.
+pub const MAX_DISTANCE_M: f64 = 1_000_000.0;
+
+impl Score {
+    /// Refuse a score read back from a file that no episode could have made:
+    /// a value that is not finite or out of its range, a collision kind
+    /// that is not one of the three, an outcome and a collision that
+    /// disagree, a counter above [`MAX_COUNT`]. What is wrong is named.
+    pub fn check(&self) -> Result<(), String> {
+        let within = |name: &str, v: f64, lo: f64, hi: f64| -> Result<(), String> {
+            if v.is_finite() && (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("`{name}` is {v}, outside [{lo}, {hi}]"))
+            }
+        };
+        within("completion", self.completion, 0.0, 1.0)?;
+        within("otherlane_max", self.otherlane_max, 0.0, 1.0)?;
+        within("offroad_max", self.offroad_max, 0.0, 1.0)?;
+        within("time_s", self.time_s, 0.0, MAX_TIME_S)?;
+        within("timeout_s", self.timeout_s, 0.0, MAX_TIME_S)?;
+        within("route_m", self.route_m, 0.0, MAX_DISTANCE_M)?;
+        within("distance_m", self.distance_m, 0.0, MAX_DISTANCE_M)?;
+        if let Some(t) = self.inertia_at_s {
+            within("inertia_at_s", t, 0.0, MAX_TIME_S)?;
+        }
+        for (i, v) in self.impulse.iter().enumerate() {
+            within(&format!("impulse[{i}]"), *v, 0.0, 1e12)?;
+        }
+        for (i, v) in self
+            .shadow
+            .mae
+            .iter()
+            .chain(&self.shadow.stop_mae)
+            .enumerate()
+        {
+            within(&format!("shadow mae[{i}]"), *v, 0.0, 2.0)?;
+        }
+        if let Some(t) = self.shadow.diverged_at_s {
+            within("shadow.diverged_at_s", t, 0.0, MAX_TIME_S)?;
+        }
+        match (self.outcome, self.collision.as_deref()) {
+            (Outcome::Collision, Some("vehicle" | "pedestrian" | "other")) | (_, None) => {}
+            (Outcome::Collision, Some(k)) => {
+                return Err(format!(
+                    "collision kind `{}` is not vehicle, pedestrian or other",
+                    k.escape_debug()
+                ));
+            }
+            (o, Some(_)) => return Err(format!("outcome {} with a collision", o.name())),
+        }
+        if self.outcome == Outcome::Collision && self.collision.is_none() {
+            return Err("outcome collision without its kind".into());
+        }
+        let counts = [
+            ("red_lights", u64::from(self.red_lights)),
+            ("lights_crossed", u64::from(self.lights_crossed)),
+            ("lane_invasions", u64::from(self.lane_invasions)),
+            ("sidewalk_invasions", u64::from(self.sidewalk_invasions)),
+            ("disengagements", u64::from(self.disengagements)),
+            ("guard_inertia_events", u64::from(self.guard_inertia_events)),
+            ("ticks", self.ticks),
+            ("engaged_ticks", self.engaged_ticks),
+            ("vehicle_frames", self.vehicle_frames),
+            ("drive_frames", self.drive_frames),
+            ("bad_runtime_frames", self.bad_runtime_frames),
+            ("rx_rejects", self.rx_rejects),
+            ("shadow.ticks", self.shadow.ticks),
+        ];
+        let listed = self
+            .interventions
+            .iter()
+            .chain(&self.faults)
+            .map(|(n, k)| (n.as_str(), *k));
+        for (name, k) in counts.into_iter().chain(listed) {
+            if k > MAX_COUNT {
+                return Err(format!(
+                    "`{}` is {k}, more than {MAX_COUNT}",
+                    name.escape_debug()
+                ));
+            }
+        }
+        if self.engaged_ticks > self.ticks {
+            return Err(format!(
+                "{} engaged ticks of {} ticks",
+                self.engaged_ticks, self.ticks
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Pedals (throttle − brake) further than this from the expert's disagree.
 pub const DIVERGE_PEDALS: f32 = 0.5;
 /// Ticks in a row of disagreeing pedals that make a divergence (1 s at 10 Hz).

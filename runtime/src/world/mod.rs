@@ -35,6 +35,7 @@ pub mod episode;
 pub mod expert;
 pub mod map;
 pub mod render;
+pub mod results;
 pub mod survey;
 pub mod town;
 pub mod traffic;

@@ -13,9 +13,12 @@
 //! mode, faults and interventions), `can.log` (every frame on the bus,
 //! both ways, candump format, on the episode's clock from a fixed epoch)
 //! and `sheet.png` (12 camera frames, 200 × 150, evenly over the episode,
-//! row by row). An episode whose `score.json` exists is not driven again,
-//! so a stopped run resumes and shards (`--shard I/N`: the episodes whose
-//! number is I modulo N) merge by their files. `--jobs` threads each load
+//! row by row). An episode already there and complete
+//! (`statedrive::world::results::read_episode`) is not driven again, so a
+//! stopped run resumes and shards (`--shard I/N`: the episodes whose
+//! number is I modulo N) merge by their files; one driven with another key
+//! (agent, bundle hash or oracle, suite, seed, time limit: `RunKey`) is
+//! refused, never counted as this run's; an incomplete one is driven again. `--jobs` threads each load
 //! the bundle once. Progress goes to stderr (a bar on a terminal, a line
 //! per episode); the tables of every agent under `OUT` go to stdout and
 //! `OUT/report.md`. File I/O on every tick: a tool, not the vehicle's loop.
@@ -37,6 +40,7 @@ use statedrive::world::drive::{
 };
 use statedrive::world::episode::Episode;
 use statedrive::world::render::{Frame, Solid, buildings};
+use statedrive::world::results::{RunKey, check_name, read_episode, visible_dirs};
 use statedrive::world::town::{Town, TownId};
 use statedrive_can::candump;
 use statedrive_can::frame::CanFrame;
@@ -226,14 +230,33 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
         (None, None, Some(k)) => k.name().to_string(),
         (None, None, None) => bail!("give --bundle or --oracle"),
     };
-    if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
-        bail!("--name `{name}`: a folder name, without / and not starting with .");
-    }
+    check_name(&name).map_err(|e| {
+        anyhow::anyhow!(
+            "the agent's name {e}{}",
+            if a.name.is_none() {
+                "; give --name"
+            } else {
+                ""
+            }
+        )
+    })?;
     // Refuse a bad bundle before any work.
     let size = (800, 600);
-    if let Some(b) = &a.bundle {
-        TractPolicy::load(b, size.0, size.1)?;
-    }
+    let bundle_sha256 = match &a.bundle {
+        Some(b) => {
+            TractPolicy::load(b, size.0, size.1)?;
+            Some(manifest_sha256(b)?)
+        }
+        None => None,
+    };
+    let key = RunKey {
+        agent: name.clone(),
+        bundle_sha256,
+        oracle: a.oracle.map(|k| k.name().to_string()),
+        suite: a.suite.name().to_string(),
+        suite_seed: a.seed,
+        time_limit_s: a.time_limit,
+    };
     let towns: Vec<(Town, Vec<Solid>)> = [TownId::Town01, TownId::Town02]
         .into_iter()
         .map(|id| {
@@ -269,10 +292,32 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
     let matched = mine.len();
     let root = a.out.join(&name);
     std::fs::create_dir_all(&root).with_context(|| format!("{}: cannot create", root.display()))?;
-    let todo: Vec<&EpisodeSpec> = mine
-        .into_iter()
-        .filter(|e| !root.join(&e.id).join("score.json").is_file())
-        .collect();
+    let mut todo: Vec<&EpisodeSpec> = Vec::new();
+    for e in mine {
+        let dir = root.join(&e.id);
+        if !dir.exists() {
+            todo.push(e);
+            continue;
+        }
+        match read_episode(&dir) {
+            Ok((_, theirs)) => {
+                if let Some((field, was, now)) = key.differs(&theirs) {
+                    bail!(
+                        "{}: driven by another run ({field} {was}; this run's is {now}): \
+                         give another --out or --name",
+                        dir.display()
+                    );
+                }
+            }
+            Err(why) => {
+                eprintln!(
+                    "world benchmark: {}: not complete ({why}): driving it again",
+                    e.id
+                );
+                todo.push(e);
+            }
+        }
+    }
     let total = todo.len();
     let next = AtomicUsize::new(0);
     let finished = AtomicUsize::new(0);
@@ -301,7 +346,7 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
                             shown.show(done, total, n);
                         });
                         let t0 = std::time::Instant::now();
-                        let score = episode(&root, spec, t, statics, &iface, &mut agent, &name, &a, progress)?;
+                        let score = episode(&root, spec, t, statics, &iface, &mut agent, &key, &a, progress)?;
                         bar.clear();
                         eprintln!(
                             "world benchmark: {name} {} ({}/{total}): {}{}{}, {:.0} s of {:.0}, {:.0} % of {:.0} m, {} red lights, {:.1} s wall",
@@ -339,7 +384,7 @@ fn episode(
     statics: &[Solid],
     iface: &Interface,
     agent: &mut Agent,
-    name: &str,
+    key: &RunKey,
     args: &BenchmarkArgs,
     progress: Box<dyn FnMut() + Send>,
 ) -> Result<Score> {
@@ -371,12 +416,8 @@ fn episode(
     };
     let wall = t0.elapsed().as_secs_f64();
     files.finish(&dir)?;
-    let doc = json!({
-        "suite": args.suite.name(),
-        "suite_seed": args.seed,
-        "time_limit_s": args.time_limit,
+    let mut doc = json!({
         "bundle": args.bundle.as_ref().map(|b| b.display().to_string()),
-        "agent": name,
         "episode": spec.id,
         "condition": spec.condition.name,
         "task": spec.task.name(),
@@ -389,6 +430,9 @@ fn episode(
         "wall_s": wall,
         "ticks_per_wall_s": score.ticks as f64 / wall.max(1e-9),
     });
+    if let Some(m) = doc.as_object_mut() {
+        m.extend(key.to_json());
+    }
     let p = dir.join("score.json");
     std::fs::write(&p, serde_json::to_string_pretty(&doc)? + "\n")
         .with_context(|| format!("{}: cannot write", p.display()))?;
@@ -408,63 +452,37 @@ fn run<P: Policy>(
     drive(town, statics, scenario, policy, iface, observe, sink)
 }
 
-/// Whether `p` is a folder the benchmark wrote: not a hidden one (an
-/// episode being written lives in a hidden sibling until it is complete).
-fn visible_dir(p: &Path) -> bool {
-    p.is_dir()
-        && p.file_name()
-            .is_some_and(|n| !n.to_string_lossy().starts_with('.'))
+/// The sha256 of a bundle's `manifest.json`, which holds every part's hash.
+fn manifest_sha256(bundle: &Path) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let bytes = statedrive::files::read(&bundle.join("manifest.json"), 1 << 20)?;
+    Ok(hex::encode(Sha256::digest(&bytes)))
 }
 
-/// Every `score.json` under `out/AGENT/EPISODE/` (complete episodes only).
-fn read_scores(out: &Path) -> Result<Vec<Scored>> {
+/// Every complete episode under `out/AGENT/EPISODE/`, and why each other
+/// visible episode folder is not complete.
+fn read_scores(out: &Path) -> Result<(Vec<Scored>, Vec<String>)> {
     let mut scores = Vec::new();
-    let agents =
-        std::fs::read_dir(out).with_context(|| format!("{}: cannot read", out.display()))?;
-    let mut dirs: Vec<PathBuf> = agents
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| visible_dir(p))
-        .collect();
-    dirs.sort();
-    for agent in dirs {
-        let mut eps: Vec<PathBuf> = std::fs::read_dir(&agent)
-            .with_context(|| format!("{}: cannot read", agent.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| visible_dir(p))
-            .map(|p| p.join("score.json"))
-            .filter(|p| p.is_file())
-            .collect();
-        eps.sort();
-        for p in eps {
-            let text = std::fs::read_to_string(&p)
-                .with_context(|| format!("{}: cannot read", p.display()))?;
-            let v: serde_json::Value = serde_json::from_str(&text)
-                .with_context(|| format!("{}: not JSON", p.display()))?;
-            let field = |k: &str| -> Result<String> {
-                v.get(k)
-                    .and_then(|x| x.as_str())
-                    .map(str::to_string)
-                    .with_context(|| format!("{}: no `{k}`", p.display()))
-            };
-            let score: Score = serde_json::from_value(v.get("score").cloned().unwrap_or_default())
-                .with_context(|| format!("{}: `score` is not a score", p.display()))?;
-            scores.push(Scored {
-                agent: field("agent")?,
-                condition: field("condition")?,
-                task: field("task")?,
-                score,
-                wall_s: v.get("wall_s").and_then(|w| w.as_f64()).unwrap_or(0.0),
-            });
+    let mut incomplete = Vec::new();
+    for agent in visible_dirs(out).map_err(anyhow::Error::msg)? {
+        for ep in visible_dirs(&agent).map_err(anyhow::Error::msg)? {
+            match read_episode(&ep) {
+                Ok((scored, _)) => scores.push(scored),
+                Err(why) => incomplete.push(why),
+            }
         }
     }
-    Ok(scores)
+    Ok((scores, incomplete))
 }
 
 fn write_report(out: &Path) -> Result<()> {
-    let scores = read_scores(out)?;
+    let (scores, incomplete) = read_scores(out)?;
+    for why in &incomplete {
+        eprintln!("world report: left out, not complete: {why}");
+    }
     if scores.is_empty() {
         bail!(
-            "{}: no episode scores (AGENT/EPISODE/score.json) under it",
+            "{}: no complete episode (AGENT/EPISODE/score.json and its files) under it",
             out.display()
         );
     }
@@ -475,8 +493,21 @@ fn write_report(out: &Path) -> Result<()> {
         out.display(),
         scores.len()
     );
+    if !incomplete.is_empty() {
+        let _ = writeln!(
+            text,
+            "{} incomplete episode folder(s) left out (drive them again with the same command).\n",
+            incomplete.len()
+        );
+    }
     text.push_str(&report(&scores, &["expert"]));
     let p = out.join("report.md");
+    if std::fs::symlink_metadata(&p).is_ok_and(|m| !m.is_file()) {
+        bail!(
+            "{}: not a regular file; refusing to replace it",
+            p.display()
+        );
+    }
     std::fs::write(&p, &text).with_context(|| format!("{}: cannot write", p.display()))?;
     print!("{text}");
     Ok(())
