@@ -119,7 +119,10 @@ def _check_out(path: Path, flag: str, folder: bool = True) -> None:
             if not parent.is_dir():
                 raise ExportError(f"{flag} {path}: {parent} is not a folder")
             break
-    check_target(Path(path), ExportError, folder=folder)
+    try:
+        check_target(Path(path), ExportError, folder=folder)
+    except ExportError as e:
+        raise ExportError(f"{flag} {e}") from None
 
 
 def _provenance_init(seed: int) -> dict[str, Any]:

@@ -38,7 +38,10 @@ def test_a_folder_that_is_not_an_episode_is_refused_naming_the_file(episode: Pat
     bad.mkdir()
     (bad / "score.json").write_text((episode / "score.json").read_text())
     (bad / "trace.jsonl").write_text('{"time": 0.0, "speed": 1.0}\nnot json\n')
-    with pytest.raises(InputError, match=r"trace\.jsonl:2: not a trace row"):
+    with pytest.raises(InputError, match=r"trace\.jsonl:2: not valid JSON"):
+        plot_episode(bad)
+    (bad / "trace.jsonl").write_text('{"time": 0.0, "speed": 1.0}\n{"time": 0.1}\n')
+    with pytest.raises(InputError, match=r"trace\.jsonl:2: not a trace row: field 'speed' is not a finite number"):
         plot_episode(bad)
     (bad / "trace.jsonl").write_text("")
     with pytest.raises(InputError, match="no ticks"):

@@ -201,7 +201,9 @@ def test_out_below_a_file_is_a_clear_error(tmp_path, ckpt, command):
 def test_save_checkpoint_onto_a_folder_is_refused_before_the_export(tmp_path):
     (tmp_path / "dir").mkdir()
     proc_error(
-        run("init", "--seed", "1", "--out", tmp_path / "b", "--save-checkpoint", tmp_path / "dir"), "--save-checkpoint", "is a folder"
+        run("init", "--seed", "1", "--out", tmp_path / "b", "--save-checkpoint", tmp_path / "dir"),
+        "--save-checkpoint",
+        "a directory; refusing to replace it",
     )
     assert not (tmp_path / "b").exists()
 
@@ -217,7 +219,7 @@ def test_debug_shows_the_traceback(tmp_path, where):
 def test_an_unexpected_failure_is_one_error_line_too(capsys, monkeypatch, tmp_path):
     import statedrive_export.verify
 
-    def broken(root):
+    def broken(root, checkpoint=None):
         raise RuntimeError("a failure\nover two lines")
 
     monkeypatch.setattr(statedrive_export.verify, "verify", broken)
