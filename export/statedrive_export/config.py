@@ -146,6 +146,11 @@ class ModelConfig:
     #: 2: the paper's stop/go stage then command stage; 1: the single-stage
     #: ablation (the command stage alone, on the backbone tokens).
     stages: int = 2
+    #: Whether the state token holds the previous steer, throttle and brake
+    #: (the paper: true). False: speed only; the three inputs stay in the
+    #: graph (the runtime's state contract is the same) and are multiplied by
+    #: zero before their lift, so a model cannot copy its previous pedals.
+    previous_controls: bool = True
     commands: tuple[str, ...] = field(default=COMMAND_NAMES)
 
     def __post_init__(self) -> None:
@@ -168,6 +173,8 @@ class ModelConfig:
         d = self.dropout
         if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0.0 <= d < 1.0:
             raise ConfigError(f"model config: dropout is {describe(d)}, expected a number in [0, 1)")
+        if not isinstance(self.previous_controls, bool):
+            raise ConfigError(f"model config: previous_controls is {describe(self.previous_controls)}, expected true or false")
         c = self.commands
         if not isinstance(c, tuple) or not all(isinstance(x, str) for x in c):
             raise ConfigError(f"model config: commands is {describe(c)}, expected a list of command names")

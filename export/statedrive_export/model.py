@@ -135,6 +135,7 @@ def _embed(stage: nn.Module, features: Tensor, state: Tensor) -> Tensor:
     """The state token (each scalar lifted to D / 4) before the projected
     visual tokens, plus the positional embedding: [B, N + 1, D]."""
     tokens = stage.projection(features)
+    state = state * stage.state_mask
     x_state = torch.cat([lift(state[:, i : i + 1]) for i, lift in enumerate(stage.state_lift)], dim=-1)
     return torch.cat([x_state.unsqueeze(1), tokens], dim=1) + stage.pos_embedding
 
@@ -144,6 +145,10 @@ def _embedding(stage: nn.Module, cfg: ModelConfig) -> None:
     lift = cfg.dim // cfg.state_size
     stage.state_lift = nn.ModuleList(nn.Linear(1, lift) for _ in range(cfg.state_size))
     stage.pos_embedding = nn.Parameter(torch.randn(1, cfg.num_tokens + 1, cfg.dim) * 0.02)
+    # Speed only (``previous_controls = false``): the previous controls reach
+    # the graph and are zeroed here. Not a parameter, not saved: the config says it.
+    mask = torch.tensor([1.0] + [1.0 if cfg.previous_controls else 0.0] * (cfg.state_size - 1))
+    stage.register_buffer("state_mask", mask, persistent=False)
 
 
 def _controls(stage: nn.Module, token: Tensor) -> Tensor:
@@ -194,6 +199,7 @@ class SingleStageEmbedding(nn.Module):
         self.projection = stage.projection
         self.state_lift = stage.state_lift
         self.pos_embedding = stage.pos_embedding
+        self.register_buffer("state_mask", stage.state_mask, persistent=False)
 
     def forward(self, features: Tensor, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         seq = _embed(self, features, state)

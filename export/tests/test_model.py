@@ -85,7 +85,29 @@ def test_training_forward_routes_each_sample_to_its_branch_and_trains(agent):
     agent.zero_grad(set_to_none=True)
 
 
+@pytest.mark.parametrize("stages", [1, 2])
+def test_speed_only_state_ignores_the_previous_controls(stages):
+    image = torch.rand(2, 3, 88, 200)
+    state = torch.tensor([[3.0, 0.4, 0.7, 0.0], [1.0, -0.5, 0.0, 1.0]])
+    other = state.clone()
+    other[:, 1:] = torch.tensor([[-0.9, 0.0, 1.0], [0.3, 1.0, 0.0]])
+    speed_only = build(ModelConfig(previous_controls=False, stages=stages), 0).eval()
+    full = build(ModelConfig(stages=stages), 0).eval()
+    with torch.no_grad():
+        a, b = (speed_only.forward_command(image, s, "left") for s in (state, other))
+        assert all(torch.equal(a[k], b[k]) for k in a)
+        c, d = (full.forward_command(image, s, "left") for s in (state, other))
+        assert not torch.allclose(c["controls"], d["controls"])
+        faster = state.clone()
+        faster[:, 0] += 5.0
+        assert not torch.allclose(a["controls"], speed_only.forward_command(image, faster, "left")["controls"])
+    # Same parameters, same checkpoint keys: the switch is the config's, not the weights'.
+    assert speed_only.state_dict().keys() == full.state_dict().keys()
+
+
 def test_config_rejects_bad_values():
+    with pytest.raises(ConfigError, match="previous_controls"):
+        ModelConfig(previous_controls=1)
     with pytest.raises(ConfigError, match="dim"):
         ModelConfig(dim=66)
     with pytest.raises(ConfigError, match="unknown command"):
