@@ -323,8 +323,13 @@ def _write_bundle(agent: Agent, out: Path, provenance: dict[str, Any], pre: Prep
 
 
 def _swap_into_place(tmp: Path, out: Path) -> None:
+    """``tmp`` becomes ``out``: a rename, or a swap with the old bundle in one
+    step (killed at any point, ``out`` is the old bundle or the new one)."""
     if not out.exists():
         tmp.rename(out)
+        return
+    if files.exchange(tmp, out):
+        shutil.rmtree(tmp, ignore_errors=True)  # the old bundle, under the temporary name
         return
     old = out.parent / f".{out.name}.old-{os.getpid()}"
     if old.exists():

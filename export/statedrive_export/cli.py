@@ -42,7 +42,9 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -668,9 +670,26 @@ def _fail(message: str, status: int = 1) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .child import Terminated, terminate_on_sigterm
+
     args = parser().parse_args(argv)
-    if args.debug:
-        return int(args.func(args))
+    # SIGTERM becomes an exception while a command runs: its clean-up runs and
+    # its children are killed, as on Ctrl-C. The caller's handler comes back after.
+    previous = signal.getsignal(signal.SIGTERM) if threading.current_thread() is threading.main_thread() else None
+    if previous is not None:
+        terminate_on_sigterm()
+    try:
+        if args.debug:
+            return int(args.func(args))
+        return _run(args)
+    except Terminated:
+        return _fail("terminated (SIGTERM)", 143)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return int(args.func(args))
     except ExportError as e:

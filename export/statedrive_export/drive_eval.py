@@ -24,11 +24,11 @@ binary (`world.binary`), and fails with its message if that fails.
 from __future__ import annotations
 
 import json
-import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
+from . import child
 from .bundle import write_bundle
 from .errors import TrainError, one_line
 from .model import Agent
@@ -99,10 +99,10 @@ def evaluate(agent: Agent, cfg: DriveConfig, folder: Path, exe: Path, provenance
         write_bundle(agent, bundle, provenance)
     finally:
         agent.train(was_training)
-    done = subprocess.run(command(cfg, bundle, folder, exe), check=False, capture_output=True, text=True)
+    argv = command(cfg, bundle, folder, exe)
+    done = child.run(argv, capture=True)
     if done.returncode != 0:
-        tail = one_line(done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit status {done.returncode}")
-        raise TrainError(f"the closed-loop evaluation in {folder} failed: {tail}")
+        raise TrainError(f"the closed-loop evaluation in {folder} failed: {child.failure(argv, done)}")
     out = summarise(folder / NAME)
     out["drive_seconds"] = time.perf_counter() - t0
     return out

@@ -18,11 +18,15 @@ Writing follows one rule too (`replace`, `check_target`): an output is
 written beside its target under a hidden temporary name and renamed over
 it, and the rename is refused when the target exists and is not what the
 writer makes (a regular file, or a folder for a folder): a device node, a
-FIFO, a socket or a symbolic link is never replaced.
+FIFO, a socket or a symbolic link is never replaced. A folder that exists
+is swapped with its replacement in one step (`exchange`, Linux's
+``renameat2(RENAME_EXCHANGE)``), so a writer killed at any point leaves the
+old folder or the new one under the name, never neither.
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import os
@@ -133,6 +137,30 @@ def replace(tmp: Path, target: Path, error: type[ExportError] = InputError) -> N
         Path(tmp).unlink(missing_ok=True)
         raise
     os.replace(tmp, target)
+
+
+#: ``renameat2`` flag: swap the two names (linux/fs.h).
+RENAME_EXCHANGE = 2
+#: ``AT_FDCWD``: paths relative to the working folder (fcntl.h).
+_AT_FDCWD = -100
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Swap the names ``a`` and ``b`` in one step; False where the system
+    cannot (no ``renameat2``, or a file system without the flag), and then
+    nothing was changed."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: not here
+        return False
+    raise OSError(err, os.strerror(err), str(b))
 
 
 class _NonFinite(ValueError):

@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
 from pathlib import Path
 
+from . import child
 from .config import MAX_SEED
 from .errors import EpisodeError, one_line
 
@@ -49,10 +49,9 @@ def synthesize(out: Path, frames: int, seed: int) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         exe = binary()
         args = ["world", "collect", *SCENE, "--episodes", "1", "--frames", str(frames), "--seed", str(seed), "--out", str(tmp)]
-        done = subprocess.run([str(exe), *args], capture_output=True, text=True, check=False)
+        done = child.run([exe, *args], capture=True)
         if done.returncode != 0:
-            why = (done.stderr.strip().splitlines() or ["no message"])[-1]
-            raise EpisodeError(f"{out}: {exe} world collect failed: {why}")
+            raise EpisodeError(f"{out}: {child.failure([exe, *args], done)}")
         if out.exists():
             raise EpisodeError(f"{out}: exists; refusing to overwrite an episode")
         (tmp / "episode_00000").rename(out)

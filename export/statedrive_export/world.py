@@ -31,13 +31,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from . import child
 from .episode import Episode, load_rgb
 from .errors import EpisodeError, InputError, one_line
 
@@ -94,12 +94,16 @@ def binary() -> Path:
 
 
 def run_world(args: Sequence[str]) -> int:
-    """Run ``statedrive world ARGS``, its stderr (progress) passed through."""
+    """Run ``statedrive world ARGS``, its stderr (progress) passed through;
+    0, or a `ChildError` naming how it failed (a usage error: refused)."""
     exe = binary()
-    done = subprocess.run([str(exe), "world", *args], check=False)
+    argv = [str(exe), "world", *args]
+    done = child.run(argv, capture=False)
     if done.returncode == 2 and "--help" not in args:
         raise InputError(f"{exe} world {' '.join(args)}: refused (see the line above)")
-    return done.returncode
+    if done.returncode != 0:
+        raise child.ChildError(child.failure(argv, done))
+    return 0
 
 
 def targets_row(m: dict[str, Any], noise: bool) -> np.ndarray:

@@ -910,3 +910,188 @@ def test_a_huge_sparse_closed_loop_file_is_refused_by_its_size(capsys, tmp_path,
         f.truncate(3 * 1024**3)
     status, _, err = main(capsys, "world", "plot", ep)
     one_error(status, err, name, "more than the")
+
+
+# 10. Children: the statedrive binary dies with its parent, and its failure is named --
+
+
+def _fake_binary(tmp_path: Path, body: str) -> Path:
+    exe = tmp_path / "statedrive"
+    exe.write_text("#!/bin/sh\n" + body + "\n")
+    exe.chmod(0o755)
+    return exe
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is dead too: it only waits for its parent to reap it.
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _wait_for(predicate, seconds: float) -> bool:
+    import time
+
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+@pytest.mark.parametrize("signal_name", ["SIGTERM", "SIGKILL"])
+def test_a_killed_corl2017_collect_leaves_no_child_writing(tmp_path, signal_name):
+    import signal
+
+    pidfile = tmp_path / "child.pid"
+    # The binary's stand-in: says who it is, then writes files into its --out for as long as it lives.
+    exe = _fake_binary(
+        tmp_path,
+        'exec >/dev/null 2>&1\nfor last; do :; done\nmkdir -p "$last"\necho $$ > "$PIDFILE"\ni=0\nwhile :; do i=$((i+1)); : > "$last/f$i"; sleep 0.01; done',
+    )
+    out = tmp_path / "out"
+    env = {**os.environ, "STATEDRIVE_BIN": str(exe), "PIDFILE": str(pidfile)}
+    cmd = [sys.executable, "-m", "statedrive_export.cli", "world", "collect", "--format", "corl2017", "--out", str(out)]
+    parent = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pid = None
+    try:
+        assert _wait_for(lambda: pidfile.exists() and pidfile.read_text().strip(), 30), "the child never started"
+        pid = int(pidfile.read_text())
+        parent.send_signal(getattr(signal, signal_name))
+        _, err = parent.communicate(timeout=30)
+        orphaned = not _wait_for(lambda: not _alive(pid), 5)
+    finally:
+        parent.kill()
+        if pid is not None and _alive(pid):
+            os.kill(pid, signal.SIGKILL)
+    assert not orphaned, f"the statedrive child {pid} outlived its {signal_name}ed parent"
+    if signal_name == "SIGTERM":
+        one_error(parent.returncode, err, "terminated", expect=143)
+        assert not list(out.glob(".compact-*")), "the parent's temporary folder was left behind"
+
+
+@pytest.mark.parametrize(
+    ("body", "needle"),
+    [("kill -9 $$", "killed by SIGKILL"), ("exit 101", "exit status 101")],
+)
+def test_a_failing_binary_is_named_with_how_it_ended(capsys, tmp_path, monkeypatch, body, needle):
+    monkeypatch.setenv("STATEDRIVE_BIN", str(_fake_binary(tmp_path, body)))
+    for fmt in ("carla100", "corl2017"):
+        status, _, err = main(capsys, "world", "collect", "--format", fmt, "--out", tmp_path / fmt)
+        one_error(status, err, "world collect", needle)
+
+
+# 11. Writers killed at any point: the output holds nothing new or a complete unit --
+#
+# A property over the kill time: each writer runs once to measure how long it
+# takes, then again and again, SIGKILLed after a delay drawn (seeded) across
+# that time. Whatever the moment, what a reader finds under the output name
+# is the old unit, nothing, or a complete new one; hidden temporary names
+# (`.NAME.tmp-PID`) may stay behind, and no reader takes them for data.
+
+KILLS = 5
+
+
+def _kill_points(seed: int, seconds: float) -> list[float]:
+    import random
+
+    rng = random.Random(seed)
+    return sorted(rng.uniform(0.0, 1.1 * seconds) for _ in range(KILLS))
+
+
+def _killed_at(cmd: list[str], delay: float, env: dict[str, str] | None = None) -> None:
+    import signal
+    import time
+
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(delay)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=60)
+
+
+def _timed(cmd: list[str], env: dict[str, str] | None = None) -> float:
+    import time
+
+    t0 = time.monotonic()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return time.monotonic() - t0
+
+
+def _cli(*args: object) -> list[str]:
+    return [sys.executable, "-m", "statedrive_export.cli", *map(str, args)]
+
+
+def _bundle_seed(root: Path) -> int:
+    from statedrive_export import bundle as bundle_mod
+
+    b = bundle_mod.load_manifest(root)
+    bundle_mod.check_files(b)
+    return int(b.manifest["provenance"]["seed"])
+
+
+def test_a_bundle_and_checkpoint_killed_while_written_are_the_old_or_the_new(tmp_path):
+    out, weights = tmp_path / "bundle", tmp_path / "w.pt"
+    _timed(_cli("init", "--seed", 1, "--out", out, "--save-checkpoint", weights))
+    seconds = _timed(_cli("init", "--seed", 2, "--out", out, "--save-checkpoint", weights))
+    seen = set()
+    for i, delay in enumerate(_kill_points(11, seconds)):
+        _killed_at(_cli("init", "--seed", 3 + i, "--out", out, "--save-checkpoint", weights), delay)
+        # The name always holds a whole bundle: the one before, or this run's.
+        seed = _bundle_seed(out)
+        assert seed in (1, 2, *range(3, 3 + i + 1)), seed
+        seen.add(seed)
+        checkpoint.load(weights)  # whole, or the one before
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name not in ("bundle", "w.pt")]
+    assert all(n.startswith(".") for n in leftovers), leftovers
+
+
+def test_a_synthesized_episode_killed_while_written_is_absent_or_whole(tmp_path):
+    from statedrive_export.episode import Episode
+
+    env = {**os.environ, "STATEDRIVE_BIN": statedrive_bin()}
+    seconds = _timed(_cli("synth", "--out", tmp_path / "timed", "--frames", 40, "--seed", 0), env)
+    for i, delay in enumerate(_kill_points(12, seconds)):
+        out = tmp_path / f"ep{i}"
+        _killed_at(_cli("synth", "--out", out, "--frames", 40, "--seed", 0), delay, env)
+        if out.exists():
+            assert len(Episode(out)) == 40
+
+
+def test_corl2017_files_killed_while_packed_are_each_whole(tmp_path):
+    from statedrive_export.world import SAMPLES_PER_FILE, read_corl2017
+
+    env = {**os.environ, "STATEDRIVE_BIN": statedrive_bin()}
+    args = ("--episodes", 2, "--frames", 200, "--density", "empty")
+    seconds = _timed(_cli("world", "collect", "--format", "corl2017", *args, "--out", tmp_path / "timed"), env)
+    for i, delay in enumerate(_kill_points(13, seconds)):
+        out = tmp_path / f"c{i}"
+        _killed_at(_cli("world", "collect", "--format", "corl2017", *args, "--out", out), delay, env)
+        for f in sorted(out.glob("data_*.h5")) if out.exists() else []:
+            rgb, targets = read_corl2017(f)
+            assert len(rgb) == len(targets) == SAMPLES_PER_FILE, f
+
+
+def test_world_episodes_killed_while_collected_are_each_whole(tmp_path):
+    from statedrive_export.episode import Episode
+    from statedrive_export.train import TrainError, _episode_dirs
+
+    exe = statedrive_bin()
+    cmd = [exe, "world", "collect", "--episodes", "3", "--frames", "60", "--density", "empty", "--compact"]
+    seconds = _timed([*cmd, "--out", str(tmp_path / "timed")])
+    for i, delay in enumerate(_kill_points(14, seconds)):
+        out = tmp_path / f"w{i}"
+        _killed_at([*cmd, "--out", str(out)], delay)
+        # What training would read: every episode it lists is whole.
+        try:
+            listed = _episode_dirs(out) if out.exists() else []
+        except TrainError:  # killed before the first episode was whole: none listed
+            listed = []
+        for ep in listed:
+            assert len(Episode(ep)) == 60, ep
