@@ -17,8 +17,9 @@ the figures that come of it, for ``metrics.jsonl``:
 
 These are also the online figures the paper's offline/online correlation
 needs (Pearson, over checkpoints). Writes the bundle and the benchmark's
-folders under the run (``RUN/drive/epoch-NNN``); runs the ``statedrive``
-binary (`world.binary`), and fails with its message if that fails.
+folders under the run (``RUN/drive/epoch-NNN/bundle`` and
+``RUN/drive/epoch-NNN/closed-loop``); runs the ``statedrive`` binary
+(`world.binary`), and fails with its message if that fails.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ from .train_config import DriveConfig
 
 #: The agent's name under the evaluation's folder.
 NAME = "model"
+#: The benchmark's folder under the evaluation's (``RUN/drive/epoch-NNN/closed-loop/model/EPISODE``).
+DRIVEN = "closed-loop"
 
 
 def command(cfg: DriveConfig, bundle: Path, out: Path, exe: Path) -> list[str]:
@@ -99,11 +102,14 @@ def evaluate(agent: Agent, cfg: DriveConfig, folder: Path, exe: Path, provenance
         write_bundle(agent, bundle, provenance)
     finally:
         agent.train(was_training)
-    argv = command(cfg, bundle, folder, exe)
+    # The benchmark's folder holds agents only: beside it, the bundle's
+    # branch folders would be read as an agent's unfinished episodes.
+    driven = folder / DRIVEN
+    argv = command(cfg, bundle, driven, exe)
     done = child.run(argv, capture=True)
     if done.returncode != 0:
         raise TrainError(f"the closed-loop evaluation in {folder} failed: {child.failure(argv, done)}")
-    out = summarise(folder / NAME)
+    out = summarise(driven / NAME)
     out["drive_seconds"] = time.perf_counter() - t0
     return out
 
