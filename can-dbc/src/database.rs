@@ -27,6 +27,12 @@
 //! not unsigned ≤ 16 bits (which checksum shape each end-to-end scheme needs
 //! is checked where the scheme is chosen, [`crate::e2e`]).
 //!
+//! A message that loads but gives itself a frame-format attribute the codec
+//! does not honour as written (an extended `VFrameFormat` on an 11-bit ID or
+//! a standard one on a 29-bit ID, `CANFD_BRS` on a classic frame or neither
+//! 0 nor 1) is kept, as its ID and length say, and listed in
+//! [`Database::notes`], which the binaries print as warnings.
+//!
 //! The whole file is refused only when it does not parse, is longer than
 //! [`MAX_DBC_BYTES`], or its `GenMsgCycleTime` default or declared range is
 //! unusable. The `GenMsgCycleTime` values honour the attribute's declared
@@ -79,6 +85,75 @@ pub enum DbcError {
 pub struct Database {
     messages: Vec<MessageLayout>,
     skipped: Vec<Skipped>,
+    notes: Vec<Note>,
+}
+
+/// A message that loaded, but with an attribute the codec does not honour
+/// as written: a warning at start, never an error (the frame is sent and
+/// read as its ID and length say).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Note {
+    /// Message name.
+    pub message: String,
+    /// What was ignored, and what the codec does instead.
+    pub problem: String,
+}
+
+impl core::fmt::Display for Note {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "message {}: {}", self.message, self.problem)
+    }
+}
+
+/// The frame-format attributes a message gives itself (`BA_ ... BO_ id`,
+/// not the file's defaults, which real DBCs set for every message) that
+/// contradict what loaded: an extended format on an 11-bit ID or a standard
+/// one on a 29-bit ID (the ID decides), bit rate switching on a classic
+/// frame, a `CANFD_BRS` that is neither 0 nor 1.
+fn frame_notes(dbc: &Dbc, m: &can_dbc::Message, layout: &MessageLayout) -> Vec<Note> {
+    let own = |attribute: &str| {
+        dbc.attribute_values_message
+            .iter()
+            .any(|a| a.name == attribute && a.message_id == m.id)
+            .then(|| message_attribute(dbc, attribute, m.id))
+            .flatten()
+    };
+    let mut problems = Vec::new();
+    if let Some(format) = own("VFrameFormat") {
+        let format = format.trim();
+        let (bits, as_) = if layout.extended {
+            ("29-bit", "an extended")
+        } else {
+            ("11-bit", "a standard")
+        };
+        if (format.starts_with("Extended") && !layout.extended)
+            || (format.starts_with("Standard") && layout.extended)
+        {
+            problems.push(format!(
+                "VFrameFormat {format} on the {bits} ID {:#x}: sent and read as {as_} frame (the ID decides)",
+                layout.id
+            ));
+        }
+    }
+    if let Some(brs) = own("CANFD_BRS") {
+        let brs = brs.trim();
+        if !layout.fd {
+            problems.push(format!(
+                "CANFD_BRS {brs} on a classic CAN frame: ignored (bit rate switching is CAN FD's)"
+            ));
+        } else if brs != "0" && brs != "1" {
+            problems.push(format!(
+                "CANFD_BRS {brs} is neither 0 nor 1: sent without bit rate switching"
+            ));
+        }
+    }
+    problems
+        .into_iter()
+        .map(|problem| Note {
+            message: m.name.clone(),
+            problem,
+        })
+        .collect()
 }
 
 fn numeric(v: &NumericValue) -> f64 {
@@ -513,6 +588,7 @@ impl Database {
         let default_cycle = default_cycle_ms(dbc, declared)?;
         let mut messages: Vec<MessageLayout> = Vec::with_capacity(dbc.messages.len());
         let mut skipped: Vec<Skipped> = Vec::new();
+        let mut notes: Vec<Note> = Vec::new();
         for m in &dbc.messages {
             let (id, extended) = match m.id {
                 MessageId::Standard(id) => (u32::from(id), false),
@@ -554,13 +630,20 @@ impl Database {
                 continue;
             }
             match message_layout(dbc, m, id, extended, declared, default_cycle) {
-                Ok(layout) => messages.push(layout),
+                Ok(layout) => {
+                    notes.extend(frame_notes(dbc, m, &layout));
+                    messages.push(layout);
+                }
                 Err((reason, signal, problem)) => {
                     skipped.push(skip(reason, signal.as_deref(), problem));
                 }
             }
         }
-        Ok(Database { messages, skipped })
+        Ok(Database {
+            messages,
+            skipped,
+            notes,
+        })
     }
 
     /// Every message, in DBC order.
@@ -571,6 +654,11 @@ impl Database {
     /// The messages left out, in DBC order, each with its reason.
     pub fn skipped(&self) -> &[Skipped] {
         &self.skipped
+    }
+
+    /// The messages that loaded with an attribute ignored, in DBC order.
+    pub fn notes(&self) -> &[Note] {
+        &self.notes
     }
 
     /// The message with this ID (standard or extended), and its index.

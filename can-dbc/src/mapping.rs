@@ -30,7 +30,8 @@
 //!   none on the message's counter or checksum under its protection (the
 //!   E2E layer writes them),
 //!   no `tx.*` on a multiplexor or multiplexed signal (the runtime's frames
-//!   do not set a multiplexor);
+//!   do not set a multiplexor), no engage input on a multiplexor (a change
+//!   of page would read as a press);
 //! - **conversion**: `scale` finite and non-zero, `offset` finite; `values`
 //!   only on `rx.nav_command`, where it must name exactly the four commands
 //!   with distinct values, each of which the signal holds exactly (its bits,
@@ -485,6 +486,13 @@ fn resolve(db: &Database, logical: &str, b: &BindingFile) -> Result<Binding, Map
     if logical.starts_with("tx.") && s.multiplex != Multiplex::Plain {
         return Err(err(format!(
             "signal {} of {} is multiplexed or the multiplexor; the runtime's frames do not set a multiplexor",
+            s.name, m.name
+        )));
+    }
+    if matches!(logical, "rx.engage" | "rx.disengage") && s.multiplex.is_switch() {
+        return Err(err(format!(
+            "signal {} of {} is a multiplexor: its value selects which signals the frame holds, \
+             and a change of page would read as a press",
             s.name, m.name
         )));
     }

@@ -638,6 +638,52 @@ fn can_fd_lengths_and_the_dbcs_fd_attributes() {
 }
 
 #[test]
+fn frame_format_attributes_the_id_contradicts_are_kept_and_noted() {
+    let head = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: A\n\n";
+    // 2147483748 = 100 with the extended flag (bit 31).
+    let text = format!(
+        "{head}BO_ 81 EXT_FD_ON_11: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 2147483748 STD_ON_29: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 83 CLASSIC_BRS: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 84 FD_BRS_2: 16 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 85 FINE: 16 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\
+         BO_ 2147483749 FINE_EXT: 8 A\n SG_ X : 0|8@1+ (1,0) [0|0] \"\" A\n\n\
+         BA_DEF_ BO_ \"VFrameFormat\" ENUM \"StandardCAN\",\"ExtendedCAN\",\"reserved\",\"J1939PG\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"reserved\",\"StandardCAN_FD\",\"ExtendedCAN_FD\";\n\
+         BA_DEF_ BO_ \"CANFD_BRS\" STRING ;\n\
+         BA_DEF_DEF_ \"VFrameFormat\" \"StandardCAN\";\n\
+         BA_ \"VFrameFormat\" BO_ 81 15;\n\
+         BA_ \"VFrameFormat\" BO_ 2147483748 0;\n\
+         BA_ \"CANFD_BRS\" BO_ 83 \"1\";\n\
+         BA_ \"CANFD_BRS\" BO_ 84 \"2\";\n\
+         BA_ \"VFrameFormat\" BO_ 85 14;\n\
+         BA_ \"CANFD_BRS\" BO_ 85 \"1\";\n\
+         BA_ \"VFrameFormat\" BO_ 2147483749 1;\n"
+    );
+    let db = Database::parse(&text).unwrap();
+    assert!(db.skipped().is_empty(), "{:?}", db.skipped());
+    // Every message loads as its ID and length say.
+    let shape = |name: &str| {
+        let m = db.by_name(name).unwrap().1;
+        (m.extended, m.fd, m.brs)
+    };
+    assert_eq!(shape("EXT_FD_ON_11"), (false, true, true));
+    assert_eq!(shape("STD_ON_29"), (true, false, false));
+    assert_eq!(shape("CLASSIC_BRS"), (false, false, false));
+    assert_eq!(shape("FD_BRS_2"), (false, true, false));
+    assert_eq!(shape("FINE"), (false, true, true));
+    let notes: Vec<String> = db.notes().iter().map(ToString::to_string).collect();
+    assert_eq!(
+        notes,
+        [
+            "message EXT_FD_ON_11: VFrameFormat ExtendedCAN_FD on the 11-bit ID 0x51: sent and read as a standard frame (the ID decides)",
+            "message STD_ON_29: VFrameFormat StandardCAN on the 29-bit ID 0x64: sent and read as an extended frame (the ID decides)",
+            "message CLASSIC_BRS: CANFD_BRS 1 on a classic CAN frame: ignored (bit rate switching is CAN FD's)",
+            "message FD_BRS_2: CANFD_BRS 2 is neither 0 nor 1: sent without bit rate switching",
+        ]
+    );
+}
+
+#[test]
 fn extended_multiplexing_cascades_and_ranges() {
     // ROOT selects page 1 (SUB, a switch itself) or pages 2-3 (WIDE); SUB
     // selects LEAF for raw 0-1 or 5, and OTHER for 7; LEAF and OTHER and

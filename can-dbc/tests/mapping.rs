@@ -303,6 +303,25 @@ fn bindings_are_checked_for_meaning_not_only_names() {
             "tx.engaged",
             "is multiplexed or the multiplexor",
         ),
+        (
+            // A change of page is no button press.
+            STATEDRIVE_DBC.replace(
+                "SG_ ENGAGE_BUTTON : 19|1@1+",
+                "SG_ ENGAGE_BUTTON M : 19|1@1+",
+            ),
+            STATEDRIVE_MAP.into(),
+            "rx.engage",
+            "signal ENGAGE_BUTTON of DRIVER_OVERRIDES is a multiplexor",
+        ),
+        (
+            STATEDRIVE_DBC.replace(
+                "SG_ CANCEL_BUTTON : 20|1@1+",
+                "SG_ CANCEL_BUTTON M : 20|1@1+",
+            ),
+            STATEDRIVE_MAP.into(),
+            "rx.disengage",
+            "signal CANCEL_BUTTON of DRIVER_OVERRIDES is a multiplexor",
+        ),
     ];
     for (dbc, map, logical, problem) in cases {
         let (l, p) = binding_error(&dbc, &map);

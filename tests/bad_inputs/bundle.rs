@@ -319,3 +319,21 @@ fn nan_attention_with_finite_controls_is_a_non_finite_output_fault() {
         t.guard.faults
     );
 }
+
+#[test]
+fn a_manifest_whose_stages_do_not_match_the_graphs_is_refused_at_check() {
+    // A two-stage bundle told it is single-stage: its stage 1 attends, which
+    // a single stage's token embedding never does. Before, check-bundle and
+    // the benchmark took it; only verify refused, blaming the outputs.
+    let dir = copy_bundle("stages-flipped");
+    edit_manifest(&dir, |m| m["model"]["stages"] = 1.into());
+    refused(
+        &dir,
+        Duration::from_secs(60),
+        &[
+            "stage1.onnx",
+            "4 attention layers (Softmax nodes)",
+            "model.stages 1 and model.depth 4 say 0",
+        ],
+    );
+}

@@ -40,6 +40,10 @@ fn rates_and_sizes_out_of_range_are_refused_where_parsed() {
         ("png:/tmp@1e-300", "frame rate 1e-300 is outside"),
         ("raw:-:0x0@10", "each side must be 1 to 8192 pixels"),
         ("raw:-:100000x1@10", "each side must be 1 to 8192 pixels"),
+        (
+            "raw:-:8192x8192@10",
+            "8192x8192: 201326592 bytes of RGB, more than the 67108864 (64 MiB) a camera frame may have",
+        ),
         ("raw::8x6@10", "no path"),
         ("v4l:/dev/video0", "expected raw:PATH:WxH@FPS"),
         ("v4l:/dev/video0:320x240@0", "frame rate 0.0 is outside"),
@@ -248,7 +252,12 @@ fn simulator_numbers_are_bounded_where_parsed() {
         (&["--flood", "100000:1-2"][..], "count of 1 to 100"),
         (
             &["--camera-size", "100000x100000"][..],
-            "each side 1 to 8192",
+            "each side must be 1 to 8192",
+        ),
+        (
+            // Each side in range, the frame not: said before anything starts.
+            &["--camera-size", "8192x8192"][..],
+            "201326592 bytes of RGB, more than the 67108864 (64 MiB)",
         ),
     ] {
         let mut all = vec!["sim", "--can", "vcan-none"];

@@ -314,6 +314,62 @@ fn mappings_against_their_meaning_are_refused_before_the_loop() {
     }
 }
 
+#[test]
+fn an_engage_input_on_a_slow_message_is_refused_like_an_override() {
+    // A cruise-control message of its own at 10 s: 100 s of staleness with
+    // the default 10 periods, which the brake pedal's message may not have.
+    let cruise = "BO_ 448 CRUISE_STATE: 1 VEHICLE\n SG_ CRUISE_ON : 0|1@1+ (1,0) [0|1] \"\" RUNTIME\n SG_ CRUISE_CANCEL : 1|1@1+ (1,0) [0|1] \"\" RUNTIME\n\nBO_ 512 DRIVE_COMMAND";
+    let cycle = "BA_ \"GenMsgCycleTime\" BO_ 528 100;";
+    let dbc = edited_dbc(
+        "slow-cruise.dbc",
+        &[
+            ("BO_ 512 DRIVE_COMMAND", cruise),
+            (
+                cycle,
+                &format!("{cycle}\nBA_ \"GenMsgCycleTime\" BO_ 448 10000;"),
+            ),
+        ],
+    );
+    for (name, from, to, input) in [
+        (
+            "engage-slow.toml",
+            "message = \"DRIVER_OVERRIDES\"\nsignal = \"ENGAGE_BUTTON\"\nmode = \"button\"",
+            "message = \"CRUISE_STATE\"\nsignal = \"CRUISE_ON\"\nmode = \"level\"",
+            "engage",
+        ),
+        (
+            "disengage-slow.toml",
+            "message = \"DRIVER_OVERRIDES\"\nsignal = \"CANCEL_BUTTON\"",
+            "message = \"CRUISE_STATE\"\nsignal = \"CRUISE_CANCEL\"",
+            "disengage",
+        ),
+    ] {
+        let path = edited_mapping(name, from, to);
+        let out = scratch().join(format!("replay-{name}"));
+        let wants = format!(
+            "{input}: a timeout of 100000 ms (timeouts.stale_periods 10 x the 10000 ms cycle time of CRUISE_STATE)"
+        );
+        refused(
+            statedrive()
+                .args([
+                    "replay",
+                    "--bundle",
+                    "/nonexistent",
+                    "--episode",
+                    "/nonexistent",
+                ])
+                .arg("--out")
+                .arg(&out)
+                .arg("--dbc")
+                .arg(&dbc)
+                .arg("--mapping")
+                .arg(&path),
+            &[wants.as_str(), "10000 ms the guard allows"],
+        );
+        assert!(!out.exists());
+    }
+}
+
 fn log(lines: &str) -> (Option<i32>, Vec<serde_json::Value>, String) {
     static N: AtomicUsize = AtomicUsize::new(0);
     let path = scratch().join(format!("log-{}.log", N.fetch_add(1, Ordering::Relaxed)));

@@ -377,14 +377,10 @@ impl Stream {
         name: &str,
         joined: bool,
     ) -> Result<Stream, CameraError> {
-        let len = width
-            .checked_mul(height)
-            .and_then(|n| n.checked_mul(3))
-            .filter(|&n| n > 0 && n <= 64 << 20)
-            .ok_or_else(|| CameraError::Source {
-                source_name: name.into(),
-                problem: format!("{width}x{height} is not a usable frame size"),
-            })?;
+        let len = frame_bytes(width, height).map_err(|problem| CameraError::Source {
+            source_name: name.into(),
+            problem,
+        })?;
         let buffers = Arc::new([
             Mutex::new(vec![0u8; len]),
             Mutex::new(vec![0u8; len]),
@@ -795,6 +791,28 @@ pub const FPS_RANGE: core::ops::RangeInclusive<f64> = 0.1..=1000.0;
 /// The longest side of a frame or image, pixels.
 pub const MAX_SIDE: usize = 8192;
 
+/// The largest frame a camera stream holds, bytes of RGB (64 MiB: 4096 ×
+/// 4096 fits, 8192 × 8192 does not). The stream keeps three of them.
+pub const MAX_FRAME_BYTES: usize = 64 << 20;
+
+/// The RGB bytes of a `width` × `height` frame, or why a camera cannot take
+/// it: a side outside 1..=[`MAX_SIDE`], or more than [`MAX_FRAME_BYTES`].
+pub fn frame_bytes(width: usize, height: usize) -> Result<usize, String> {
+    let sides = 1..=MAX_SIDE;
+    if !(sides.contains(&width) && sides.contains(&height)) {
+        return Err(format!(
+            "frame size {width}x{height}: each side must be 1 to {MAX_SIDE} pixels"
+        ));
+    }
+    let bytes = width * height * 3;
+    if bytes > MAX_FRAME_BYTES {
+        return Err(format!(
+            "frame size {width}x{height}: {bytes} bytes of RGB, more than the {MAX_FRAME_BYTES} (64 MiB) a camera frame may have"
+        ));
+    }
+    Ok(bytes)
+}
+
 /// The largest PNG file read.
 pub const PNG_LIMIT: u64 = 64 * crate::files::MIB;
 
@@ -873,12 +891,7 @@ impl CameraSpec {
         let geometry = |size: &str| {
             let (width, height) =
                 parse_size(size).ok_or_else(|| bad(format!("frame size {size:?} is not WxH")))?;
-            let sides = 1..=MAX_SIDE;
-            if !(sides.contains(&width) && sides.contains(&height)) {
-                return Err(bad(format!(
-                    "frame size {width}x{height}: each side must be 1 to {MAX_SIDE} pixels"
-                )));
-            }
+            frame_bytes(width, height).map_err(bad)?;
             Ok((width, height))
         };
         if let Some(rest) = spec.strip_prefix("raw:") {
@@ -988,7 +1001,8 @@ mod tests {
         loop {
             match s.next_frame(Duration::from_millis(200)) {
                 Ok(Some(f)) => {
-                    assert!(f.rgb.iter().all(|&b| b == f.rgb[0]));
+                    // Whole: every byte from one frame, the frame its seq says.
+                    assert!(f.rgb.iter().all(|&b| u64::from(b) == f.seq), "{}", f.seq);
                     seen.push(f.seq);
                 }
                 Ok(None) => continue,
@@ -996,7 +1010,18 @@ mod tests {
                 Err(e) => panic!("{e}"),
             }
         }
-        assert_eq!(seen, vec![0, 1, 2, 3, 4]);
+        // What the stream guarantees, not what an idle machine shows: the
+        // stream is newest-wins, so a reader that is late (a loaded machine)
+        // sees fewer frames, in order, each one counted as delivered or
+        // dropped, and the last one always.
+        assert!(seen.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+        assert_eq!(
+            seen.len() as u64 + s.dropped(),
+            5,
+            "{seen:?}, {} dropped",
+            s.dropped()
+        );
+        assert_eq!(seen.last(), Some(&4), "{seen:?}");
     }
 
     #[test]

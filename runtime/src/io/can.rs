@@ -173,7 +173,15 @@ pub fn check_interface(
             "timeouts.overrides_ms",
         ),
     ];
-    for (input, message, override_ms, key) in inputs {
+    // The engage inputs are timed like the overrides (`RxStore::new`): a
+    // stale disengage button is as unsafe as a stale brake pedal.
+    let controls = [
+        ("engage", map.engage.engage.map(|(b, _)| b.message)),
+        ("disengage", map.engage.disengage.map(|b| b.message)),
+    ]
+    .into_iter()
+    .filter_map(|(input, m)| Some((input, m?, cfg.overrides_ms, "timeouts.overrides_ms")));
+    for (input, message, override_ms, key) in inputs.into_iter().chain(controls) {
         let ms = input_timeout(db, message, override_ms, cfg.stale_periods) / 1000;
         if ms > MAX_INPUT_TIMEOUT_MS {
             let m = &db.messages()[message];

@@ -106,6 +106,26 @@ pub enum BundleError {
         /// What the contract says.
         expected: String,
     },
+    /// A stage's graph is not the model the manifest's `model.stages` says:
+    /// a two-stage model's stage 1 attends (`model.depth` softmaxes), a
+    /// single stage's stage 1 is the token embedding alone (none); stage 2
+    /// attends in both.
+    #[error(
+        "{path}: the graph has {found} attention layers (Softmax nodes), where the manifest's \
+         model.stages {stages} and model.depth {depth} say {expected}: the manifest does not describe this file"
+    )]
+    Stages {
+        /// The file.
+        path: PathBuf,
+        /// The manifest's `model.stages`.
+        stages: usize,
+        /// The manifest's `model.depth`.
+        depth: usize,
+        /// Softmax nodes the graph holds.
+        found: usize,
+        /// Softmax nodes the manifest implies.
+        expected: usize,
+    },
     /// tract could not type, optimise or plan a part.
     #[error("{path}: {stage} failed: {message}")]
     Engine {
@@ -350,6 +370,25 @@ fn check_file(
     check_graph_io(&path, "inputs", &inputs, want_in)?;
     let outputs: Vec<&pb::ValueInfoProto> = graph.output.iter().collect();
     check_graph_io(&path, "outputs", &outputs, want_out)?;
+    let model = &manifest.model;
+    let attention = match part.role {
+        Role::Stage1 if model.has_stop_stage() => Some(model.depth),
+        Role::Stage1 => Some(0),
+        Role::Stage2 => Some(model.depth),
+        Role::Backbone | Role::Ccm => None,
+    };
+    if let Some(expected) = attention {
+        let found = graph.node.iter().filter(|n| n.op_type == "Softmax").count();
+        if found != expected {
+            return Err(BundleError::Stages {
+                path,
+                stages: model.stages,
+                depth: model.depth,
+                found,
+                expected,
+            });
+        }
+    }
     let stored_weights = graph
         .initializer
         .iter()

@@ -197,7 +197,7 @@ fn lookup(db: &Database, id: u32, extended: bool) -> Option<(usize, &MessageLayo
     db.by_id(id, extended)
 }
 
-/// The `can check` report: what loaded and what was left out.
+/// The `can check` report: what loaded, what was left out, what was ignored.
 fn check_json(db: &Database) -> Value {
     let messages: Vec<Value> = db
         .messages()
@@ -229,7 +229,12 @@ fn check_json(db: &Database) -> Value {
             })
         })
         .collect();
-    json!({"messages": messages, "skipped": skipped})
+    let notes: Vec<Value> = db
+        .notes()
+        .iter()
+        .map(|n| json!({"message": n.message, "problem": n.to_string()}))
+        .collect();
+    json!({"messages": messages, "skipped": skipped, "notes": notes})
 }
 
 /// Signals and labels of one frame as JSON, and whether its checksum holds.

@@ -92,6 +92,9 @@ pub fn warn_skipped(name: &str, db: &Database) {
     for s in db.skipped() {
         log::warn!("{name}: {s} ({}): left out", s.reason.name());
     }
+    for n in db.notes() {
+        log::warn!("{name}: {n}");
+    }
 }
 
 fn load_config(path: Option<&Path>) -> Result<VehicleConfig> {
