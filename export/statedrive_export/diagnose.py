@@ -51,6 +51,10 @@ MOVING = 2.0
 PEDAL_ON = 0.5
 #: A pedal "off" in the state token (the guard's pedal epsilon).
 PEDAL_OFF = 0.05
+#: Steering, for the steering regimes: the label's magnitude above this
+#: (the expert's steer changes by at most about 0.05 a tick, so an onset is
+#: the tick that crosses it).
+STEERING = 0.15
 
 
 def _f(v: Any, k: int | None = None) -> float:
@@ -224,6 +228,16 @@ def copycat_regimes(s: Samples) -> list[tuple[str, int, np.ndarray]]:
         ("the expert brakes on, moving (previous brake on)", 2, np.flatnonzero(moving & brake_label & (s.previous[:, 2] > PEDAL_ON))),
         ("the expert moves off, still (previous brake on)", 1, move_offs(s)),
         ("the expert throttles on, still (previous throttle on)", 1, np.flatnonzero(still_go & (s.previous[:, 1] > PEDAL_ON))),
+        (
+            "the expert starts steering, moving (previous steer under the threshold)",
+            0,
+            np.flatnonzero(moving & (np.abs(s.controls[:, 0]) > STEERING) & (np.abs(s.previous[:, 0]) <= STEERING)),
+        ),
+        (
+            "the expert steers on, moving (previous steer over the threshold)",
+            0,
+            np.flatnonzero(moving & (np.abs(s.controls[:, 0]) > STEERING) & (np.abs(s.previous[:, 0]) > STEERING)),
+        ),
     ]
 
 
@@ -257,7 +271,10 @@ def copycat(s: Samples, agent: Any, batch: int = 64) -> str:
                 index = torch.tensor([code[int(c)] for c in s.command[r]], dtype=torch.long)
                 got[i : i + len(r)] = agent(image, state, index)["controls"][:, k].double().numpy()
         want = s.controls[rows, k].astype(np.float64)
-        lines.append(f"| {what} | {len(rows)} | {control[k]} | {want.mean():.3f} | {got.mean():.3f} | {np.abs(got - want).mean():.3f} |")
+        # Steer is signed: its means are of the magnitude, and the model's along the label's sign.
+        shown = (np.abs(want), got * np.sign(want)) if k == 0 else (want, got)
+        label = f"|{control[k]}|" if k == 0 else control[k]
+        lines.append(f"| {what} | {len(rows)} | {label} | {shown[0].mean():.3f} | {shown[1].mean():.3f} | {np.abs(got - want).mean():.3f} |")
     return "\n".join(lines)
 
 

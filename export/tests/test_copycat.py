@@ -229,24 +229,31 @@ def test_the_diagnosis_tables_the_state_token_at_starts_and_move_offs(tmp_path):
 
 
 class _Copycat(torch.nn.Module):
-    """A model that reads its pedals off the state token: the previous throttle and brake."""
+    """A model that reads its controls off the state token: the previous steer, throttle and brake."""
 
     class cfg:  # noqa: N801 - the attribute the probe reads, as on an Agent
         commands = ("follow_lane", "left", "right", "straight")
 
     def forward(self, image, state, command_index):
         assert image.shape[1:] == (3, 88, 200) and float(image.max()) <= 1.0
-        return {"controls": torch.stack([torch.zeros(len(state)), state[:, 2], state[:, 3]], dim=1)}
+        return {"controls": torch.stack([state[:, 1], state[:, 2], state[:, 3]], dim=1)}
 
 
 def test_the_copycat_probe_shows_a_model_that_brakes_only_once_it_braked():
     from statedrive_export.data import Samples
 
     # rows: 0 episode start; 1 cruising; 2 the expert starts braking; 3 brakes on;
-    # 4 still, held; 5 moves off; 6 throttles on from rest.
-    speed = np.array([0.0, 8.0, 8.0, 6.0, 0.0, 0.0, 0.0], np.float32)
-    previous = np.array([[0, 0, 0], [0, 0.5, 0], [0, 0.5, 0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, 0.9], [0, 0.8, 0]], np.float32)
-    controls = np.array([[0, 0.75, 0], [0, 0.5, 0], [0, 0, 1.0], [0, 0, 0.8], [0, 0, 1.0], [0, 0.75, 0], [0, 0.75, 0]], np.float32)
+    # 4 still, held; 5 moves off; 6 throttles on from rest; 7 starts steering
+    # left (previous steer 0.1); 8 steers on right (previous 0.5).
+    speed = np.array([0.0, 8.0, 8.0, 6.0, 0.0, 0.0, 0.0, 8.0, 8.0], np.float32)
+    previous = np.array(
+        [[0, 0, 0], [0, 0.5, 0], [0, 0.5, 0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, 0.9], [0, 0.8, 0], [-0.1, 0.5, 0], [0.5, 0.5, 0]],
+        np.float32,
+    )
+    controls = np.array(
+        [[0, 0.75, 0], [0, 0.5, 0], [0, 0, 1.0], [0, 0, 0.8], [0, 0, 1.0], [0, 0.75, 0], [0, 0.75, 0], [-0.2, 0.5, 0], [0.6, 0.5, 0]],
+        np.float32,
+    )
     n = len(speed)
     s = Samples(
         images=np.full((n, 88, 200, 3), 128, np.uint8),
@@ -263,12 +270,16 @@ def test_the_copycat_probe_shows_a_model_that_brakes_only_once_it_braked():
     names = [what for what, _, _ in diagnose.copycat_regimes(s)]
     rows = {what: list(r) for what, _, r in diagnose.copycat_regimes(s)}
     assert rows[names[0]] == [2] and rows[names[1]] == [3] and rows[names[2]] == [5] and rows[names[3]] == [6]
+    assert rows[names[4]] == [7] and rows[names[5]] == [8]
     table = diagnose.copycat(s, _Copycat())
     # Where the expert starts braking the copycat sends the previous brake (0): MAE 1.
     assert f"| {names[0]} | 1 | brake | 1.000 | 0.000 | 1.000 |" in table, table
     assert f"| {names[1]} | 1 | brake | 0.800 | 1.000 | 0.200 |" in table, table
     assert f"| {names[2]} | 1 | throttle | 0.750 | 0.000 | 0.750 |" in table, table
     assert f"| {names[3]} | 1 | throttle | 0.750 | 0.800 | 0.050 |" in table, table
+    # Steer's means are magnitudes, the model's along the label's sign.
+    assert f"| {names[4]} | 1 | |steer| | 0.200 | 0.100 | 0.100 |" in table, table
+    assert f"| {names[5]} | 1 | |steer| | 0.600 | 0.500 | 0.100 |" in table, table
 
 
 def test_the_diagnosis_reads_a_closed_loop_episode_and_its_shadow(tmp_path):
