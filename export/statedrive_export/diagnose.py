@@ -274,7 +274,9 @@ def copycat(s: Samples, agent: Any, batch: int = 64) -> str:
         # Steer is signed: its means are of the magnitude, and the model's along the label's sign.
         shown = (np.abs(want), got * np.sign(want)) if k == 0 else (want, got)
         label = f"|{control[k]}|" if k == 0 else control[k]
-        lines.append(f"| {what} | {len(rows)} | {label} | {shown[0].mean():.3f} | {shown[1].mean():.3f} | {np.abs(got - want).mean():.3f} |")
+        lines.append(
+            f"| {what} | {len(rows)} | {label} | {shown[0].mean():.3f} | {shown[1].mean():.3f} | {np.abs(got - want).mean():.3f} |"
+        )
     return "\n".join(lines)
 
 
