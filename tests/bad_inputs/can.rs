@@ -134,6 +134,30 @@ fn a_dbc_that_is_a_device_or_too_large_is_not_read() {
     );
 }
 
+/// `statedrive replay` with this DBC and mapping is refused before the loop
+/// (one error line holding every `wants`) and writes nothing.
+fn replay_refused(name: &str, dbc: &Path, mapping: &Path, wants: &[&str]) {
+    let out = scratch().join(format!("replay-{name}"));
+    refused(
+        statedrive()
+            .args([
+                "replay",
+                "--bundle",
+                "/nonexistent",
+                "--episode",
+                "/nonexistent",
+            ])
+            .arg("--out")
+            .arg(&out)
+            .arg("--dbc")
+            .arg(dbc)
+            .arg("--mapping")
+            .arg(mapping),
+        wants,
+    );
+    assert!(!out.exists());
+}
+
 /// The default DBC with each `(from, to)` replaced, written to the scratch folder.
 fn edited_dbc(name: &str, edits: &[(&str, &str)]) -> PathBuf {
     let mut text = std::fs::read_to_string(dbc()).unwrap();
@@ -204,25 +228,7 @@ fn dbcs_with_contradictions_leave_the_message_out_and_the_runtime_refuses_them()
         };
         refused(&mut decode(&path, id, data), wants);
         // The runtime's commands refuse it too, before anything else.
-        let out = scratch().join(format!("replay-{name}"));
-        refused(
-            statedrive()
-                .args([
-                    "replay",
-                    "--bundle",
-                    "/nonexistent",
-                    "--episode",
-                    "/nonexistent",
-                ])
-                .arg("--out")
-                .arg(&out)
-                .arg("--dbc")
-                .arg(&path)
-                .arg("--mapping")
-                .arg(mapping()),
-            wants,
-        );
-        assert!(!out.exists());
+        replay_refused(name, &path, &mapping(), wants);
     }
 }
 
@@ -292,25 +298,7 @@ fn mappings_against_their_meaning_are_refused_before_the_loop() {
         ),
     ] {
         let path = edited_mapping(name, from, to);
-        let out = scratch().join(format!("replay-{name}"));
-        refused(
-            statedrive()
-                .args([
-                    "replay",
-                    "--bundle",
-                    "/nonexistent",
-                    "--episode",
-                    "/nonexistent",
-                ])
-                .arg("--out")
-                .arg(&out)
-                .arg("--dbc")
-                .arg(dbc())
-                .arg("--mapping")
-                .arg(&path),
-            wants,
-        );
-        assert!(!out.exists());
+        replay_refused(name, &dbc(), &path, wants);
     }
 }
 
@@ -345,28 +333,15 @@ fn an_engage_input_on_a_slow_message_is_refused_like_an_override() {
         ),
     ] {
         let path = edited_mapping(name, from, to);
-        let out = scratch().join(format!("replay-{name}"));
         let wants = format!(
             "{input}: a timeout of 100000 ms (timeouts.stale_periods 10 x the 10000 ms cycle time of CRUISE_STATE)"
         );
-        refused(
-            statedrive()
-                .args([
-                    "replay",
-                    "--bundle",
-                    "/nonexistent",
-                    "--episode",
-                    "/nonexistent",
-                ])
-                .arg("--out")
-                .arg(&out)
-                .arg("--dbc")
-                .arg(&dbc)
-                .arg("--mapping")
-                .arg(&path),
+        replay_refused(
+            name,
+            &dbc,
+            &path,
             &[wants.as_str(), "10000 ms the guard allows"],
         );
-        assert!(!out.exists());
     }
 }
 
