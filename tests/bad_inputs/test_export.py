@@ -1040,13 +1040,11 @@ def test_a_bundle_and_checkpoint_killed_while_written_are_the_old_or_the_new(tmp
     out, weights = tmp_path / "bundle", tmp_path / "w.pt"
     _timed(_cli("init", "--seed", 1, "--out", out, "--save-checkpoint", weights))
     seconds = _timed(_cli("init", "--seed", 2, "--out", out, "--save-checkpoint", weights))
-    seen = set()
     for i, delay in enumerate(_kill_points(11, seconds)):
         _killed_at(_cli("init", "--seed", 3 + i, "--out", out, "--save-checkpoint", weights), delay)
         # The name always holds a whole bundle: the one before, or this run's.
         seed = _bundle_seed(out)
         assert seed in (1, 2, *range(3, 3 + i + 1)), seed
-        seen.add(seed)
         checkpoint.load(weights)  # whole, or the one before
     leftovers = [p.name for p in tmp_path.iterdir() if p.name not in ("bundle", "w.pt")]
     assert all(n.startswith(".") for n in leftovers), leftovers
