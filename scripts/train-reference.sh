@@ -4,7 +4,8 @@
 # from this script.
 #
 # Data: Town01 (the training town), the four training weathers (1, 3, 6, 8),
-# the three NoCrash densities, the data collector's noise injection on, the
+# the three NoCrash densities, the data collector's noise injection on
+# ($NOISE_SHARE of the episodes each, default CARLA100's 20 in 102), the
 # expert's controls reaching the car as the runtime's guard shapes a
 # policy's ($ACTUATION, default runtime); $EPISODES episodes (default 20) of
 # at most $FRAMES frames (default 600: a minute, so that starts from rest are
@@ -23,6 +24,7 @@ out=${OUT:-$root/out/reference}
 episodes=${EPISODES:-20}
 frames=${FRAMES:-600}
 actuation=${ACTUATION:-runtime}
+noise_share=${NOISE_SHARE:-0.19607843137254902}
 procs=${PROCS:-1}
 config=${CONFIG:-export/configs/reference.toml}
 venv=$(scripts/setup-python.sh)
@@ -37,12 +39,12 @@ for weather in 1 3 6 8; do
   for density in empty regular dense; do
     dir=$out/data/w$weather-$density
     seed=$((seed + 1))
-    want="episodes=$episodes frames=$frames seed=$seed actuation=$actuation"
+    want="episodes=$episodes frames=$frames seed=$seed actuation=$actuation noise_share=$noise_share seeds=sequence"
     if [ ! -f "$dir/.complete" ] || [ "$(cat "$dir/.complete")" != "$want" ]; then
       rm -rf "$dir"
       statedrive-export world collect --town Town01 --weather "$weather" --density "$density" \
         --episodes "$episodes" --frames "$frames" --seed "$seed" --format carla100 --compact --noise \
-        --actuation "$actuation" --jobs "$(nproc)" --out "$dir"
+        --noise-share "$noise_share" --actuation "$actuation" --jobs "$(nproc)" --out "$dir"
       echo "$want" > "$dir/.complete"
     fi
   done

@@ -249,3 +249,57 @@ fn bad_flags_and_bad_bundles_are_refused_naming_them() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("empty-report"));
 }
+
+#[test]
+fn a_recorded_episode_is_complete_only_with_its_data() {
+    let out = support::scratch().join("recorded");
+    let _ = std::fs::remove_dir_all(&out);
+    let args = [
+        "--oracle",
+        "kerb",
+        "--only",
+        "training-empty-r00",
+        "--time-limit",
+        "4",
+        "--record-data",
+    ];
+    ok(&out, &args);
+    let data = out.join("kerb/training-empty-r00-w1/carla100");
+    let frames = std::fs::read_dir(&data)
+        .unwrap()
+        .filter(|e| {
+            let name = e.as_ref().unwrap().file_name();
+            name.to_string_lossy().starts_with("measurements_")
+        })
+        .count();
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("metadata.json")).unwrap()).unwrap();
+    assert_eq!(meta["frames"], frames, "{meta}");
+    assert!(frames > 10, "{frames} frames in 4 s at 10 Hz");
+    for f in ["CentralRGB_00000.png", "SegCentral_00000.png"] {
+        assert!(data.join(f).is_file(), "{f}");
+    }
+    // Its data lost, the episode is driven again, byte for byte as before.
+    let before = std::fs::read(data.join("measurements_00010.json")).unwrap();
+    std::fs::remove_file(data.join("metadata.json")).unwrap();
+    let o = benchmark(&out, &args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("not complete") && err.contains("carla100/metadata.json: missing"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(data.join("measurements_00010.json")).unwrap(),
+        before
+    );
+    // Recording is part of the run's key: unrecorded into the same folder
+    // is refused, naming the flag.
+    let o = benchmark(&out, &args[..6]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("--record-data recorded; this run's is not recorded"),
+        "{err}"
+    );
+}

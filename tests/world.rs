@@ -118,6 +118,15 @@ fn bad_flags_are_refused_with_one_line_naming_them() {
         (&["--shard", "2/2"][..], "want 0 <= I < N"),
         (&["--format", "corl2017"][..], "corl2017"),
         (&["--episodes", "0"][..], "episodes"),
+        (
+            &["--noise", "--noise-share", "1.5"][..],
+            "1.5\" is not a share from 0 to 1",
+        ),
+        (
+            &["--noise", "--noise-share", "NaN"][..],
+            "\"NaN\" is not a share from 0 to 1",
+        ),
+        (&["--noise-share", "0.5"][..], "--noise"),
     ] {
         let o = statedrive()
             .args(["world", "collect", "--out", "/nonexistent/never"])

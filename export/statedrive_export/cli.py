@@ -23,7 +23,7 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export bench --bundle DIR [--image PNG] [--frames N]
     statedrive-export synth --out DIR --frames N --seed S
     statedrive-export world collect --town T --weather W --density D --episodes N --seed S
-        --format carla100|corl2017 --out DIR [--frames N] [--compact] [--noise] [--lateral] [--actuation direct|runtime]
+        --format carla100|corl2017 --out DIR [--frames N] [--compact] [--noise [--noise-share P]] [--lateral] [--actuation direct|runtime]
         [--jobs N] [--shard I/N]
     statedrive-export world show --town T --weather W --density D --seed S --seconds T --out PNG
     statedrive-export world plot EPISODE_DIR [--out PNG]
@@ -66,6 +66,17 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"error: {one_line(message)} (see {self.prog} --help)\n")
+
+
+def _share(text: str) -> float:
+    """An argparse type: a share from 0 to 1 (never NaN)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{describe(text)} is not a share from 0 to 1") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{describe(text)} is not a share from 0 to 1")
+    return v
 
 
 def _int_in(lo: int, hi: int) -> Callable[[str], int]:
@@ -426,6 +437,10 @@ def cmd_world_collect(args: argparse.Namespace) -> int:
 
     forward = [*_world_scene(args), "--episodes", str(args.episodes), "--frames", str(args.frames), "--jobs", str(args.jobs)]
     forward += ["--noise"] * args.noise + ["--lateral"] * args.lateral + ["--actuation", args.actuation]
+    if args.noise_share is not None:
+        if not args.noise:
+            raise CommandError("--noise-share: without --noise there is no noise to share out")
+        forward += ["--noise-share", repr(args.noise_share)]
     if args.shard:
         forward += ["--shard", f"{args.shard[0]}/{args.shard[1]}"]
     if args.format == "carla100":
@@ -620,6 +635,12 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--format", choices=("carla100", "corl2017"), default="carla100")
     w.add_argument("--compact", action="store_true", help="carla100: frames preprocessed to 200 x 88")
     w.add_argument("--noise", action="store_true", help="the data collector's noise on its share of episodes")
+    w.add_argument(
+        "--noise-share",
+        type=_share,
+        metavar="P",
+        help="with --noise: the share of episodes with lateral (and apart, longitudinal) noise; CARLA100's is 20/102",
+    )
     w.add_argument("--lateral", action="store_true", help="carla100: also the +-30 degree cameras")
     w.add_argument(
         "--actuation",

@@ -6,6 +6,7 @@ import json
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 from statedrive_export.cli import main
 from statedrive_export.closed_loop import plot_episode
@@ -105,3 +106,30 @@ def test_an_episodes_score_is_summed_up_in_a_few_lines(episode: Path, capsys: py
     text = capsys.readouterr().out
     assert text.startswith("expert · training-empty-r00-w1 (Town01, ClearNoon, empty): ")
     assert "red light(s) of" in text and "drive commands read" in text and "never left it" in text
+
+
+def test_a_recorded_drive_is_training_data_labelled_by_the_shadow_expert(tmp_path: Path) -> None:
+    """``--record-data`` (DAgger): the states a policy reaches, each camera
+    frame with the expert's labels there, read by the training side as
+    any CARLA100 episode. The kerb oracle steers off the road: the labels
+    are the expert's correction, the applied controls the oracle's."""
+    from statedrive_export.data import IMAGE_SHAPE, load_carla100
+
+    out = tmp_path / "bench"
+    args = ["world", "benchmark", "--oracle", "kerb", "--only", "training-empty-r00", "--time-limit", "6", "--record-data"]
+    subprocess.run([str(binary()), *args, "--out", str(out)], check=True, capture_output=True)
+    episode = out / "kerb" / "training-empty-r00-w1"
+    rows = [json.loads(line) for line in (episode / "trace.jsonl").read_text().splitlines()]
+    meta = json.loads((episode / "carla100" / "metadata.json").read_text())
+    assert meta["source"] == "closed-loop" and meta["agent"] == "kerb" and meta["compact"] is True
+    samples = load_carla100([episode / "carla100"], cache=False)
+    n = len(samples.speed)
+    assert n == meta["frames"] and abs(n - len(rows)) <= 1, (n, len(rows))
+    # Frame k is tick k's camera frame: the label is the trace's shadow expert.
+    k = min(n, len(rows))
+    expert = np.array([r["expert"] for r in rows[:k]], np.float32)
+    assert np.allclose(samples.controls[:k], expert, atol=1e-6)
+    assert np.allclose(samples.speed[:k], [r["speed"] for r in rows[:k]], atol=1e-5)
+    # The car is under the oracle's steer, not the expert's.
+    assert np.abs(samples.applied[k // 2 :, 0] - samples.controls[k // 2 :, 0]).max() > 0.3
+    assert samples.images.shape[1:] == IMAGE_SHAPE

@@ -316,6 +316,19 @@ def test_counts_are_range_checked(tmp_path, bundle_dir, args, needle):
     assert not (tmp_path / "ep").exists()
 
 
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (("--noise", "--noise-share", "1.5"), "argument --noise-share: '1.5' is not a share from 0 to 1"),
+        (("--noise", "--noise-share", "nan"), "argument --noise-share: 'nan' is not a share from 0 to 1"),
+        (("--noise-share", "0.5"), "--noise-share: without --noise there is no noise to share out"),
+    ],
+)
+def test_the_noise_share_is_a_share_of_the_noisy_collection(tmp_path, args, needle):
+    proc_error(run("world", "collect", *args, "--out", tmp_path / "ep", timeout=60), needle, expect=2 if "argument" in needle else 1)
+    assert not (tmp_path / "ep").exists()
+
+
 # 4. The state is range-checked; outputs are strict JSON ----------------------------
 
 
@@ -1093,3 +1106,29 @@ def test_world_episodes_killed_while_collected_are_each_whole(tmp_path):
             listed = []
         for ep in listed:
             assert len(Episode(ep)) == 60, ep
+
+
+def test_benchmark_episodes_killed_while_driven_are_absent_or_whole_and_resume_to_the_same_bytes(tmp_path):
+    from statedrive_export.episode import Episode
+
+    exe = statedrive_bin()
+    cmd = [exe, "world", "benchmark", "--oracle", "expert", "--only", "training-empty", "--time-limit", "5", "--record-data"]
+    seconds = _timed([*cmd, "--out", str(tmp_path / "timed")])
+    names = sorted(p.name for p in (tmp_path / "timed" / "expert").iterdir())
+    assert len(names) == 3, names
+    out = tmp_path / "killed"
+    for delay in _kill_points(15, seconds):
+        _killed_at([*cmd, "--out", str(out)], delay)
+        agent = out / "expert"
+        # Every episode folder in sight is whole: its score, its files, its recorded data.
+        for ep in sorted(p for p in agent.iterdir() if not p.name.startswith(".")) if agent.exists() else []:
+            score = json.loads((ep / "score.json").read_text())
+            assert score["recorded"] is True and (ep / "sheet.png").stat().st_size > 0, ep
+            assert len(Episode(ep / "carla100")) == json.loads((ep / "carla100" / "metadata.json").read_text())["frames"]
+    # Resumed to the end, the drives are the untouched run's, byte for byte.
+    _timed([*cmd, "--out", str(out)])
+    for name in names:
+        for f in ("trace.jsonl", "can.log", "carla100/measurements_00020.json"):
+            assert (out / "expert" / name / f).read_bytes() == (tmp_path / "timed" / "expert" / name / f).read_bytes(), (name, f)
+    leftovers = [p.name for p in (out / "expert").iterdir() if p.name not in names]
+    assert all(n.startswith(".") for n in leftovers), leftovers

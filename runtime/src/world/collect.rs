@@ -3,8 +3,11 @@
 //!
 //! Owns [`Options`] (town, weather, density, seed, noise, cameras, the
 //! compact form), [`Collector`] (one town's renderers and buffers, reused
-//! across episodes) and [`Collector::episode`], which drives one episode and
-//! writes `episode_NNNNN/` (all or nothing, through [`OutputDir`]):
+//! across episodes), [`Collector::episode`], which drives one episode and
+//! writes `episode_NNNNN/` (all or nothing, through [`OutputDir`]), and
+//! [`Recorder`], which writes another driver's episode (the closed loop's)
+//! in the same compact form, labelled by the expert: DAgger's data. The
+//! files:
 //!
 //! - `CentralRGB_XXXXX.png` (800 × 600 RGB), `SegCentral_XXXXX.png` (CARLA
 //!   0.8's tag in the red channel, as CARLA stores it; the light state of
@@ -38,8 +41,9 @@
 //! which the ego car collides is not written (the collector deletes and
 //! redoes it): [`CollectError::Collision`], and the caller draws the next
 //! attempt. Each episode's draws come from the seed, its number and the
-//! attempt alone, so any split over processes or machines writes the same
-//! episodes. Frames are stepped at 10 Hz, CARLA100's rate. The first frame
+//! attempt alone (a seed sequence, [`child_seed`]: two collections of
+//! distinct seeds share no episode), so any split over processes or
+//! machines writes the same episodes. Frames are stepped at 10 Hz, CARLA100's rate. The first frame
 //! is the car at rest at the route's start (CARLA's 25 frames of the car
 //! falling into place have no counterpart here). I/O on every tick: this is
 //! a tool, not the vehicle's loop.
@@ -54,7 +58,7 @@ use crate::model::manifest::PreprocessingSpec;
 use crate::model::preprocess::{Frame as InputFrame, Preprocessor};
 use crate::world::camera::{Camera, Mount};
 use crate::world::classes::LightState;
-use crate::world::draw::{Draw, stream};
+use crate::world::draw::{Draw, child_seed, stream};
 use crate::world::episode::{Episode, draw_route};
 use crate::world::expert::{Decision, Expert, NoiseKind, Noiser};
 use crate::world::render::{Frame, Renderer, Solid, buildings};
@@ -84,8 +88,10 @@ pub struct Options {
     pub seed: u64,
     /// The most frames an episode has.
     pub frames: usize,
-    /// Inject the collector's noise (on its share of episodes).
-    pub noise: bool,
+    /// Inject the collector's noise on this share of episodes (each of
+    /// lateral and longitudinal drawn apart; the collector's is
+    /// [`NOISE_SHARE`]), or none.
+    pub noise: Option<f64>,
     /// Also the ±30° lateral cameras.
     pub lateral: bool,
     /// Write the compact form (200 × 88, preprocessed).
@@ -269,11 +275,7 @@ impl Collector {
 
     /// The seed of episode `index`'s attempt `attempt`.
     fn episode_seed(&self, index: usize, attempt: u32) -> u64 {
-        let mut d = Draw::new(
-            self.options.seed ^ ((index as u64) << 20) ^ u64::from(attempt),
-            stream::ROUTES,
-        );
-        (d.unit() * (1u64 << 53) as f64) as u64
+        child_seed(self.options.seed, &[index as u64, u64::from(attempt)])
     }
 
     /// Drive and write episode `index` (attempt `attempt`) into
@@ -295,8 +297,9 @@ impl Collector {
         })?;
         let route_length = route.length(town);
         let (vehicles, pedestrians) = self.options.density.counts(self.options.town);
-        let lateral_noise = self.options.noise && draw.chance(NOISE_SHARE);
-        let longitudinal_noise = self.options.noise && draw.chance(NOISE_SHARE);
+        let share = self.options.noise.unwrap_or(0.0);
+        let lateral_noise = draw.chance(share);
+        let longitudinal_noise = draw.chance(share);
         let mut lat = Noiser::new(NoiseKind::Lateral, seed);
         let mut lon = Noiser::new(NoiseKind::Longitudinal, seed);
         let mut ep = Episode::new(town, route, vehicles, pedestrians, seed, &self.statics);
@@ -335,10 +338,19 @@ impl Collector {
                 cam.renderer
                     .render(town, &pose, &solids, ep.tick, &mut cam.frame);
             }
+            let shots: Vec<Shot<'_>> = self
+                .cams
+                .iter()
+                .map(|c| Shot {
+                    rgb: c.rgb,
+                    seg: c.seg,
+                    frame: &c.frame,
+                })
+                .collect();
             write_frame(
                 dir.path(),
                 frame,
-                &self.cams,
+                &shots,
                 self.options.compact,
                 &mut self.pre,
                 &mut self.input,
@@ -380,6 +392,7 @@ impl Collector {
             "attempt": attempt,
             "lateral_noise": lateral_noise,
             "longitudinal_noise": longitudinal_noise,
+            "noise_share": share,
             "route_length_m": route_length,
             "outcome": outcome.name(),
             "red_lights": ep.measurements.red_lights,
@@ -397,6 +410,94 @@ impl Collector {
             route: route_length,
             noise: (lateral_noise, longitudinal_noise),
         })
+    }
+}
+
+/// A drive that is not the expert's (the closed loop's: a policy at the
+/// wheel) written as a compact CARLA100 episode: its central camera's
+/// frames, each with the labels the expert gives in the state the car is
+/// in (the shadow expert) and the controls the car received. DAgger's data
+/// (Ross et al. 2011): the states the policy reaches, labelled as the
+/// collector would have labelled them there. Unlike the collector's, an
+/// episode that ends in a collision is kept, up to its last frame: the
+/// frames before it are the states the data lacked.
+///
+/// The caller owns the folder (the benchmark's episode folder is written
+/// all or nothing); this writes into a subfolder it creates. Allocates per
+/// frame (a tool's writer, not the vehicle's loop).
+pub struct Recorder {
+    dir: PathBuf,
+    pre: Preprocessor,
+    input: Vec<f32>,
+    frames: usize,
+}
+
+impl Recorder {
+    /// The folder a recorder writes in: `dir`, which must not exist yet.
+    pub fn create(dir: &Path) -> Result<Recorder, CollectError> {
+        std::fs::create_dir(dir).map_err(|e| CollectError::Write {
+            path: dir.to_path_buf(),
+            problem: format!("cannot create: {e}"),
+        })?;
+        let central = Camera::carla100_central();
+        let pre = Preprocessor::new(
+            &PreprocessingSpec::carla100(),
+            central.width as usize,
+            central.height as usize,
+        )
+        .map_err(|e| CollectError::Write {
+            path: dir.to_path_buf(),
+            problem: format!("preprocessing: {e}"),
+        })?;
+        Ok(Recorder {
+            dir: dir.to_path_buf(),
+            pre,
+            input: vec![0.0; 3 * IMAGE_WIDTH * IMAGE_HEIGHT],
+            frames: 0,
+        })
+    }
+
+    /// Frames written so far.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Write the next frame: `image` (the central camera, 800 × 600) of
+    /// `ep`, with `label` the expert's decision there and `applied` the
+    /// controls the car is under.
+    pub fn frame(
+        &mut self,
+        ep: &Episode<'_>,
+        label: &Decision,
+        applied: &Control,
+        image: &Frame,
+    ) -> Result<(), CollectError> {
+        let shot = Shot {
+            rgb: "CentralRGB",
+            seg: "SegCentral",
+            frame: image,
+        };
+        let n = self.frames;
+        write_frame(&self.dir, n, &[shot], true, &mut self.pre, &mut self.input)?;
+        let m = measurements(ep, n, label, applied);
+        write_json(&self.dir.join(format!("measurements_{n:05}.json")), &m)?;
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// End the episode: `metadata.json`, the caller's fields (`meta`, an
+    /// object) with the form's (`fps`, `compact`, `cameras`, `frames`).
+    pub fn finish(self, meta: Value) -> Result<usize, CollectError> {
+        let mut doc = match meta {
+            Value::Object(m) => m,
+            _ => serde_json::Map::new(),
+        };
+        doc.insert("fps".into(), json!(FPS));
+        doc.insert("compact".into(), json!(true));
+        doc.insert("cameras".into(), json!(["CentralRGB"]));
+        doc.insert("frames".into(), json!(self.frames));
+        write_json(&self.dir.join("metadata.json"), &Value::Object(doc))?;
+        Ok(self.frames)
     }
 }
 
@@ -428,16 +529,24 @@ fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), Col
         .map_err(|e| fail(e.to_string()))
 }
 
+/// One camera's frame as it is written: its RGB and segmentation file
+/// prefixes and the frame.
+struct Shot<'a> {
+    rgb: &'static str,
+    seg: &'static str,
+    frame: &'a Frame,
+}
+
 fn write_frame(
     dir: &Path,
     frame: usize,
-    cams: &[Cam],
+    shots: &[Shot<'_>],
     compact: bool,
     pre: &mut Preprocessor,
     input: &mut [f32],
 ) -> Result<(), CollectError> {
-    for cam in cams {
-        let f = &cam.frame;
+    for cam in shots {
+        let f = cam.frame;
         let rgb_path = dir.join(format!("{}_{frame:05}.png", cam.rgb));
         if compact {
             let fail = |problem: String| CollectError::Write {
@@ -615,7 +724,7 @@ mod tests {
             density: Density::Regular,
             seed: 11,
             frames: 12,
-            noise: true,
+            noise: Some(NOISE_SHARE),
             lateral: !compact,
             compact,
             actuation: Actuation::Direct,
@@ -722,12 +831,54 @@ mod tests {
     }
 
     #[test]
+    fn the_noise_share_sets_how_many_episodes_are_perturbed_and_seeds_never_repeat() {
+        let tmp = tempfile::tempdir().unwrap();
+        let summaries = |noise: Option<f64>, to: &str| {
+            let mut c = Collector::new(Options {
+                noise,
+                density: Density::Empty,
+                frames: 2,
+                ..options(true)
+            })
+            .unwrap();
+            (0..8)
+                .map(|k| c.episode(&tmp.path().join(to), k, 0, &mut |_| {}).unwrap())
+                .collect::<Vec<_>>()
+        };
+        assert!(
+            summaries(Some(1.0), "all")
+                .iter()
+                .all(|s| s.noise == (true, true))
+        );
+        assert!(
+            summaries(None, "none")
+                .iter()
+                .all(|s| s.noise == (false, false))
+        );
+        let meta: Value = serde_json::from_slice(
+            &std::fs::read(tmp.path().join("all/episode_00003/metadata.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(meta["noise_share"], 1.0);
+        // Episode 1 of seed 11 is not episode 0 of seed 11 | 1 << 20 (the
+        // old `seed ^ index << 20` gave both one seed).
+        let c = Collector::new(options(true)).unwrap();
+        let other = Collector::new(Options {
+            seed: 11 | (1 << 20),
+            ..options(true)
+        })
+        .unwrap();
+        assert_ne!(c.episode_seed(1, 0), other.episode_seed(0, 0));
+        assert_ne!(c.episode_seed(0, 1), c.episode_seed(1, 0));
+    }
+
+    #[test]
     fn runtime_actuation_shapes_the_applied_controls_as_the_guard_does_and_keeps_the_labels() {
         let tmp = tempfile::tempdir().unwrap();
         let run = |actuation: Actuation, to: &str| {
             let mut c = Collector::new(Options {
                 actuation,
-                noise: false,
+                noise: None,
                 density: Density::Empty,
                 frames: 30,
                 ..options(true)

@@ -34,14 +34,35 @@ pub mod stream {
     pub const LIGHTS: u64 = 6;
 }
 
+/// SplitMix64's finaliser: a bijection of `u64` that spreads every input
+/// bit over the output.
+const fn mix(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The seed of child `path` of `seed` (a seed sequence, as NumPy's
+/// `SeedSequence.spawn`): each word is absorbed by a SplitMix64 step, so
+/// distinct `(seed, path)` give seeds that agree by chance alone
+/// (2⁻⁶⁴ a pair), never by construction as `seed ^ (index << 20)` did
+/// (seed 1's episode 1 was seed 1048577's episode 0).
+pub fn child_seed(seed: u64, path: &[u64]) -> u64 {
+    const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
+    let mut z = mix(seed.wrapping_add(GOLDEN));
+    for &w in path {
+        // Absorb the word, then step: never a plain XOR of shifted fields.
+        z = mix(z.wrapping_add(GOLDEN) ^ mix(w.wrapping_add(GOLDEN)));
+    }
+    z
+}
+
 impl Draw {
     /// The stream `stream` of `seed`.
     pub fn new(seed: u64, stream: u64) -> Draw {
         // SplitMix64's finaliser spreads (seed, stream) over the state.
-        let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        Draw(Pcg64Mcg::seed_from_u64(z ^ (z >> 31)))
+        let z = mix(seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        Draw(Pcg64Mcg::seed_from_u64(z))
     }
 
     /// A real in `[0, 1)`, 53 random bits.
@@ -71,6 +92,24 @@ impl Draw {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn child_seeds_of_distinct_paths_differ() {
+        // The old scheme's collision: (1, [1]) against (1 << 20 | 1, [0]).
+        assert_ne!(child_seed(1, &[1, 0]), child_seed((1 << 20) | 1, &[0, 0]));
+        let mut seen = std::collections::HashSet::new();
+        for seed in 0..64u64 {
+            for index in 0..64u64 {
+                for attempt in 0..4u64 {
+                    assert!(seen.insert(child_seed(seed, &[index, attempt])));
+                }
+            }
+        }
+        // A path is not its own prefix, nor a seed its parent.
+        assert_ne!(child_seed(5, &[]), child_seed(5, &[0]));
+        assert_ne!(child_seed(5, &[0]), child_seed(5, &[0, 0]));
+        assert_eq!(child_seed(5, &[3, 1]), child_seed(5, &[3, 1]));
+    }
 
     #[test]
     fn one_seed_and_stream_give_one_sequence_and_streams_differ() {

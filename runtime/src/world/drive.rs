@@ -419,8 +419,21 @@ pub trait Sink {
     fn can(&mut self, _at_us: u64, _frame: &CanFrame) {}
     /// One tick.
     fn tick(&mut self, _row: &TraceRow) {}
-    /// A camera frame, as the runtime was handed it.
-    fn camera(&mut self, _at_us: u64, _frame: &Frame) {}
+    /// A camera frame, as the runtime was handed it, with the world it shows.
+    fn camera(&mut self, _at_us: u64, _shot: &Shot<'_>) {}
+}
+
+/// A camera frame and the world at the instant it was taken.
+pub struct Shot<'a> {
+    /// The frame, as the runtime is handed it.
+    pub frame: &'a Frame,
+    /// The episode at that instant.
+    pub episode: &'a Episode<'a>,
+    /// The shadow expert's decision there: the labels collection would
+    /// have written for this frame.
+    pub expert: &'a Decision,
+    /// The controls the car is under (the last drive command read).
+    pub applied: Control,
 }
 
 /// A sink that keeps nothing.
@@ -662,8 +675,10 @@ impl<'t> Live<'t> {
         self.outcome
     }
 
-    fn step(&mut self) {
-        let control = self.command.map_or(Control::default(), |c| Control {
+    /// The controls the car is under: the last drive command read, as the
+    /// vehicle applies it (no throttle unless engaged, all in range).
+    pub fn applied(&self) -> Control {
+        self.command.map_or(Control::default(), |c| Control {
             steer: finite(c.steer).clamp(-1.0, 1.0),
             throttle: if c.engaged {
                 finite(c.throttle).clamp(0.0, 1.0)
@@ -671,7 +686,21 @@ impl<'t> Live<'t> {
                 0.0
             },
             brake: finite(c.brake).clamp(0.0, 1.0),
-        });
+        })
+    }
+
+    /// The last camera frame with the world it shows.
+    pub fn shot(&self) -> Shot<'_> {
+        Shot {
+            frame: &self.frame,
+            episode: &self.ep,
+            expert: &self.shadow,
+            applied: self.applied(),
+        }
+    }
+
+    fn step(&mut self) {
+        let control = self.applied();
         let ep = &mut self.ep;
         let before = [ep.ego.pose.x, ep.ego.pose.y];
         ep.step(&control, STEP_US as f64 / 1e6);
@@ -818,10 +847,11 @@ pub fn drive<P: Policy>(
             // A rejection is the runtime's to count (the score shows it).
             let _ = rt.receive(&f, t);
         });
-        if let Some(frame) = live.camera(t, observe) {
-            sink.camera(t, frame);
+        if live.camera(t, observe).is_some() {
+            let shot = live.shot();
+            sink.camera(t, &shot);
             // The frame is the runtime's own size: this cannot be refused.
-            let _ = rt.camera_frame(&frame.rgb, seq, t);
+            let _ = rt.camera_frame(&shot.frame.rgb, seq, t);
             seq += 1;
         }
         if matches!(rt.mode(), Mode::Disengaged | Mode::Fault) {
@@ -1127,7 +1157,7 @@ mod tests {
             self.ticks.push_str(&serde_json::to_string(row).unwrap());
             self.ticks.push('\n');
         }
-        fn camera(&mut self, _at_us: u64, _frame: &Frame) {
+        fn camera(&mut self, _at_us: u64, _shot: &Shot<'_>) {
             self.frames += 1;
         }
     }

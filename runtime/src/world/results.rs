@@ -70,7 +70,15 @@ pub struct RunKey {
     pub suite_seed: u64,
     /// `--time-limit`, s.
     pub time_limit_s: Option<f64>,
+    /// `--record-data`: the drive is also written as a CARLA100 episode
+    /// (`RECORDED/`, the shadow expert's labels), part of a complete
+    /// episode.
+    pub recorded: bool,
 }
+
+/// The subfolder of an episode where `--record-data` writes its drive as
+/// a CARLA100 episode.
+pub const RECORDED: &str = "carla100";
 
 impl RunKey {
     /// The fields as `score.json` holds them.
@@ -91,6 +99,7 @@ impl RunKey {
             "time_limit_s".into(),
             self.time_limit_s.map_or(Value::Null, Value::from),
         );
+        m.insert("recorded".into(), Value::from(self.recorded));
         m
     }
 
@@ -118,6 +127,10 @@ impl RunKey {
                         .filter(|t| t.is_finite())
                         .ok_or("`time_limit_s` is not a number")?,
                 ),
+            },
+            recorded: match v.get("recorded") {
+                None => false,
+                Some(r) => r.as_bool().ok_or("`recorded` is not true or false")?,
             },
         })
     }
@@ -153,6 +166,10 @@ impl RunKey {
                 limit(other.time_limit_s),
                 limit(self.time_limit_s),
             ));
+        }
+        if self.recorded != other.recorded {
+            let said = |r: bool| if r { "recorded" } else { "not recorded" }.to_string();
+            return Some(("--record-data", said(other.recorded), said(self.recorded)));
         }
         None
     }
@@ -197,7 +214,8 @@ pub fn read_episode(dir: &Path) -> Result<(Scored, RunKey), String> {
             .filter(|w| w.is_finite() && (0.0..=1e7).contains(w))
             .ok_or_else(|| bad("`wall_s` is not a number of seconds in 0..1e7".into()))?,
     };
-    for name in OUTPUTS {
+    let recorded = key.recorded.then(|| format!("{RECORDED}/metadata.json"));
+    for name in OUTPUTS.iter().copied().chain(recorded.as_deref()) {
         let p = dir.join(name);
         match std::fs::symlink_metadata(&p) {
             Ok(m) if m.is_file() && m.len() > 0 => {}
@@ -266,6 +284,7 @@ mod tests {
             suite: "nocrash-small".into(),
             suite_seed: 1,
             time_limit_s: None,
+            recorded: false,
         };
         assert_eq!(ours.differs(&ours.clone()), None);
         let theirs = RunKey {
@@ -287,6 +306,18 @@ mod tests {
             ..ours.clone()
         };
         assert_eq!(ours.differs(&limited).map(|d| d.0), Some("time limit"));
+        let recorded = RunKey {
+            recorded: true,
+            ..ours.clone()
+        };
+        assert_eq!(
+            ours.differs(&recorded),
+            Some(("--record-data", "recorded".into(), "not recorded".into()))
+        );
+        // A score written before `recorded` existed was not recorded.
+        let mut old = ours.to_json();
+        old.remove("recorded");
+        assert_eq!(RunKey::from_json(&Value::Object(old)).unwrap(), ours);
         // What is written is what is read.
         let back = RunKey::from_json(&Value::Object(ours.to_json())).unwrap();
         assert_eq!(back, ours);

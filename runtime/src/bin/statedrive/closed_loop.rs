@@ -13,11 +13,14 @@
 //! mode, faults and interventions), `can.log` (every frame on the bus,
 //! both ways, candump format, on the episode's clock from a fixed epoch)
 //! and `sheet.png` (12 camera frames, 200 × 150, evenly over the episode,
-//! row by row). An episode already there and complete
+//! row by row); with `--record-data`, also `carla100/`: the drive as a
+//! compact CARLA100 episode, every camera frame with the shadow expert's
+//! labels (`statedrive::world::collect::Recorder`), DAgger's data, which
+//! `statedrive-export train --data OUT/AGENT/*/carla100` reads. An episode already there and complete
 //! (`statedrive::world::results::read_episode`) is not driven again, so a
 //! stopped run resumes and shards (`--shard I/N`: the episodes whose
 //! number is I modulo N) merge by their files; one driven with another key
-//! (agent, bundle hash or oracle, suite, seed, time limit: `RunKey`) is
+//! (agent, bundle hash or oracle, suite, seed, time limit, recording: `RunKey`) is
 //! refused, never counted as this run's; an incomplete one is driven again. `--jobs` threads each load
 //! the bundle once. Progress goes to stderr (a bar on a terminal, a line
 //! per episode); the tables of every agent under `OUT` go to stdout and
@@ -35,12 +38,13 @@ use statedrive::files::OutputDir;
 use statedrive::model::policy::Policy;
 use statedrive::model::tract_policy::TractPolicy;
 use statedrive::world::benchmark::{EpisodeSpec, Scored, Suite, report};
+use statedrive::world::collect::Recorder;
 use statedrive::world::drive::{
-    CAMERA_HZ, Interface, Oracle, OracleKind, Scenario, Score, Sink, TraceRow, drive,
+    CAMERA_HZ, Interface, Oracle, OracleKind, Scenario, Score, Shot, Sink, TraceRow, drive,
 };
 use statedrive::world::episode::Episode;
-use statedrive::world::render::{Frame, Solid, buildings};
-use statedrive::world::results::{RunKey, check_name, read_episode, visible_dirs};
+use statedrive::world::render::{Solid, buildings};
+use statedrive::world::results::{RECORDED, RunKey, check_name, read_episode, visible_dirs};
 use statedrive::world::town::{Town, TownId};
 use statedrive_can::candump;
 use statedrive_can::frame::CanFrame;
@@ -79,6 +83,12 @@ pub struct BenchmarkArgs {
     /// NoCrash's.
     #[arg(long, value_parser = crate::within(1.0, 3600.0))]
     pub time_limit: Option<f64>,
+    /// Also write each drive as a compact CARLA100 episode
+    /// (`EPISODE/carla100/`: the camera frames the policy saw, each with
+    /// the expert's labels in that state): data from the policy's own
+    /// states (DAgger).
+    #[arg(long)]
+    pub record_data: bool,
     /// Threads (1 to 64), each with its own policy.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
     pub jobs: u64,
@@ -110,7 +120,13 @@ fn suite(s: &str) -> Result<Suite, String> {
 }
 
 /// The files an episode folder holds.
-const OUTPUTS: [&str; 4] = ["score.json", "trace.jsonl", "can.log", "sheet.png"];
+const OUTPUTS: [&str; 5] = [
+    "score.json",
+    "trace.jsonl",
+    "can.log",
+    "sheet.png",
+    RECORDED,
+];
 /// µs added to the episode's clock in the CAN log.
 const LOG_EPOCH_US: u64 = 1_700_000_000_000_000;
 /// Contact sheet: tiles, columns, tile size.
@@ -124,11 +140,13 @@ struct Files {
     thumbs: Vec<image::RgbImage>,
     frames: u64,
     error: Option<std::io::Error>,
+    record: Option<Recorder>,
+    record_error: Option<String>,
     progress: Box<dyn FnMut() + Send>,
 }
 
 impl Files {
-    fn create(dir: &Path, progress: Box<dyn FnMut() + Send>) -> Result<Files> {
+    fn create(dir: &Path, record: bool, progress: Box<dyn FnMut() + Send>) -> Result<Files> {
         let open = |name: &str| -> Result<std::io::BufWriter<std::fs::File>> {
             let p = dir.join(name);
             Ok(std::io::BufWriter::new(
@@ -143,6 +161,12 @@ impl Files {
             thumbs: Vec::new(),
             frames: 0,
             error: None,
+            record: if record {
+                Some(Recorder::create(&dir.join(RECORDED))?)
+            } else {
+                None
+            },
+            record_error: None,
             progress,
         })
     }
@@ -153,11 +177,17 @@ impl Files {
         }
     }
 
-    fn finish(mut self, dir: &Path) -> Result<()> {
+    fn finish(mut self, dir: &Path, meta: serde_json::Value) -> Result<()> {
         let r = self.can.flush().and(self.trace.flush());
         self.keep(r);
         if let Some(e) = self.error {
             bail!("{}: write failed: {e}", dir.display());
+        }
+        if let Some(e) = self.record_error {
+            bail!("{}: recording the drive failed: {e}", dir.display());
+        }
+        if let Some(r) = self.record.take() {
+            r.finish(meta)?;
         }
         let (tiles, cols, w, h) = SHEET;
         let n = self.thumbs.len();
@@ -197,7 +227,14 @@ impl Sink for Files {
         self.keep(r);
     }
 
-    fn camera(&mut self, _at_us: u64, frame: &Frame) {
+    fn camera(&mut self, _at_us: u64, shot: &Shot<'_>) {
+        let frame = shot.frame;
+        if let Some(r) = &mut self.record
+            && self.record_error.is_none()
+            && let Err(e) = r.frame(shot.episode, shot.expert, &shot.applied, frame)
+        {
+            self.record_error = Some(e.to_string());
+        }
         // One thumbnail a second.
         if self.frames.is_multiple_of(CAMERA_HZ as u64)
             && let Some(img) =
@@ -256,6 +293,7 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
         suite: a.suite.name().to_string(),
         suite_seed: a.seed,
         time_limit_s: a.time_limit,
+        recorded: a.record_data,
     };
     let towns: Vec<(Town, Vec<Solid>)> = [TownId::Town01, TownId::Town02]
         .into_iter()
@@ -390,7 +428,7 @@ fn episode(
 ) -> Result<Score> {
     let out = OutputDir::create(&root.join(&spec.id), &OUTPUTS)?;
     let dir = out.path().to_path_buf();
-    let mut files = Files::create(&dir, progress)?;
+    let mut files = Files::create(&dir, args.record_data, progress)?;
     let scenario = Scenario {
         route: spec.route.clone(),
         weather: spec.weather,
@@ -415,7 +453,24 @@ fn episode(
         }
     };
     let wall = t0.elapsed().as_secs_f64();
-    files.finish(&dir)?;
+    files.finish(
+        &dir,
+        json!({
+            "source": "closed-loop",
+            "agent": key.agent,
+            "bundle_sha256": key.bundle_sha256,
+            "oracle": key.oracle,
+            "episode": spec.id,
+            "town": spec.condition.town.name(),
+            "weather": spec.weather.id,
+            "weather_name": spec.weather.name,
+            "density": spec.task.name(),
+            "seed": spec.seed,
+            "outcome": score.outcome.name(),
+            "route_length_m": score.route_m,
+            "actuation": "runtime",
+        }),
+    )?;
     let mut doc = json!({
         "bundle": args.bundle.as_ref().map(|b| b.display().to_string()),
         "episode": spec.id,

@@ -15,7 +15,7 @@
 //! statedrive run --bundle DIR --camera SOURCE [--can IFACE] [--config FILE] [--engage] [--mlock] [--fifo P] [--cpu N] [--flush-denormals]
 //! statedrive sim --can IFACE (feature `sim`) [--speed V] [--duration S] [--nav T:CODE] [--drop|--corrupt|--freeze MSG:FROM-TO] [--silence|--override FROM-TO] [--flood N:FROM-TO] [--camera-out FIFO]
 //! statedrive replay --bundle DIR --episode DIR --out DIR [--config FILE] [--dbc FILE --mapping FILE]
-//! statedrive world collect (feature `world`) --town T --weather W --density D --episodes N --seed S --out DIR [--frames N] [--compact] [--noise] [--lateral] [--jobs N] [--shard I/N]
+//! statedrive world collect (feature `world`) --town T --weather W --density D --episodes N --seed S --out DIR [--frames N] [--compact] [--noise [--noise-share P]] [--lateral] [--jobs N] [--shard I/N]
 //! statedrive world show (feature `world`) --town T --weather W --density D --seed S --seconds T --out PNG
 //! ```
 

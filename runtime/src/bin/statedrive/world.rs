@@ -21,7 +21,9 @@ use anyhow::{Context, Result, bail};
 use serde_json::json;
 
 use statedrive::world::classes::Class;
-use statedrive::world::collect::{Actuation, CollectError, Collector, Options, Outcome};
+use statedrive::world::collect::{
+    Actuation, CollectError, Collector, NOISE_SHARE, Options, Outcome,
+};
 use statedrive::world::episode::{Episode, plan};
 use statedrive::world::expert::Expert;
 use statedrive::world::map::Surface;
@@ -121,6 +123,10 @@ pub struct CollectArgs {
     /// Inject the data collector's noise on its share of episodes.
     #[arg(long)]
     pub noise: bool,
+    /// The share of episodes with lateral noise, and apart from it with
+    /// longitudinal noise (0 to 1; CARLA100's collector: 20 in 102).
+    #[arg(long, requires = "noise", value_name = "P", value_parser = share)]
+    pub noise_share: Option<f64>,
     /// Also the ±30° lateral cameras.
     #[arg(long)]
     pub lateral: bool,
@@ -175,6 +181,13 @@ fn actuation(s: &str) -> Result<Actuation, String> {
     Actuation::parse(s).ok_or_else(|| format!("`{s}` is not an actuation (direct, runtime)"))
 }
 
+fn share(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
+        _ => Err(format!("{s:?} is not a share from 0 to 1")),
+    }
+}
+
 pub(crate) fn shard(s: &str) -> Result<(u64, u64), String> {
     let (i, n) = s
         .split_once('/')
@@ -213,7 +226,9 @@ fn collect(args: CollectArgs) -> Result<()> {
         density: args.scene.density,
         seed: args.scene.seed,
         frames: args.frames as usize,
-        noise: args.noise,
+        noise: args
+            .noise
+            .then_some(args.noise_share.unwrap_or(NOISE_SHARE)),
         lateral: args.lateral,
         compact: args.compact,
         actuation: args.actuation,
