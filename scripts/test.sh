@@ -48,6 +48,12 @@ rm -rf "$root/out/closed-loop-tiny"
 OUT=$root/out/closed-loop-tiny BUNDLE=$root/out/train-tiny/bundle-1 NAME=tiny ONLY=training-empty-r00 TIME_LIMIT=20 \
   scripts/benchmark.sh > /dev/null
 
+echo "== DAgger, tiny (scripts/dagger.sh: the tiny bundle drives one route for 3 s with --record-data, a fine-tune from its checkpoint on the data and the drive)"
+rm -rf "$root/out/dagger-tiny"
+BUNDLE=$root/out/train-tiny/bundle-1 INIT=$root/out/train-tiny/run-1/best.pt DATA=$root/out/train-tiny/data \
+  OUT=$root/out/dagger-tiny SEEDS=101 ONLY=training-empty-r00 TIME_LIMIT=3 CONFIG=export/configs/tiny.toml \
+  scripts/dagger.sh
+
 echo "== vehicle side: cargo test (workspace, release, with the exporter tests, the simulator and the world)"
 cargo test --release --workspace --features "$features"
 

@@ -200,7 +200,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     _check_out(args.out, "--out")
-    metrics = train(cfg, args.data, args.out, resume=args.resume, ccm_path=args.ccm, device=args.device)
+    metrics = train(cfg, args.data, args.out, resume=args.resume, ccm_path=args.ccm, device=args.device, init=args.init)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(metrics, allow_nan=False))
     return 0
@@ -540,6 +540,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, required=True, help="the run folder: checkpoints, metrics, plot, TensorBoard")
     s.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     s.add_argument("--ccm", type=Path, help="a CCM from train-ccm (default: fit one first, into RUN/ccm.pt)")
+    s.add_argument(
+        "--init", type=Path, help="start from this checkpoint's weights and CCM, with a fresh optimizer (a fine-tune: DAgger's rounds)"
+    )
     s.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     s.set_defaults(func=cmd_train)
 

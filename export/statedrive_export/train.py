@@ -72,9 +72,9 @@ import torch
 from torch import Tensor, nn
 
 from . import checkpoint, data, files, train_config
-from .config import COMMANDS, CONTROL_ORDER, STATE_RANGES, STOP_ORDER
+from .config import COMMANDS, CONTROL_ORDER, STATE_RANGES, STOP_ORDER, ModelConfig
 from .config import STILL_SPEED as STILL
-from .errors import TrainError, describe
+from .errors import CheckpointError, TrainError, describe
 from .model import CCM, build
 from .train_config import TrainConfig
 
@@ -757,8 +757,15 @@ def train(
     device: str = "auto",
     on_step: Callable[[int], None] | None = None,
     log: Callable[[str], None] | None = None,
+    init: Path | None = None,
 ) -> dict[str, Any]:
     """Train the agent into the run folder ``out``; return the last epoch's metrics.
+
+    ``init`` starts from a checkpoint's weights (its CCM too, unless
+    ``ccm_path`` is given) with a fresh optimizer: a fine-tune, such as a
+    DAgger round on data that adds the policy's own drives. Its model
+    config must be this config's; the run's provenance names it by file
+    name and sha256.
 
     ``on_step(step)`` is called after each optimizer step (the global step
     count, from 1), on every process."""
@@ -777,6 +784,10 @@ def train(
         raise TrainError(f"{out}: already holds a run ({LAST}); pass --resume to continue it or choose another --out")
     if resume and not last.exists():
         raise TrainError(f"--resume: {last} does not exist")
+    if resume and init is not None:
+        raise TrainError("--init with --resume: a resumed run starts from its own last.pt; give one of them")
+    run_model = dataclasses.replace(cfg.model, stages=1) if cfg.ablation.single_stage else cfg.model
+    start_from = _init_agent(init, run_model) if init is not None else None
     d = load_data(cfg, paths)
     if len(d.val) == 0:
         raise TrainError(
@@ -795,6 +806,11 @@ def train(
     )
 
     agent = build(cfg.model, cfg.seed).to(w.device).train()
+    init_report: dict[str, Any] | None = None
+    if start_from is not None:
+        agent.load_state_dict(start_from[0].state_dict())
+        init_report = start_from[1]
+        info(f"starting from {init_report['checkpoint']} ({init_report['sha256'][:12]})")
     for p in agent.ccm.parameters():
         p.requires_grad_(False)
     ccm_report: dict[str, Any] = {}
@@ -803,6 +819,8 @@ def train(
             state, ccm_report = load_ccm(ccm_path, cfg)
         elif resume and (out / CCM_FILE).exists():
             state, ccm_report = load_ccm(out / CCM_FILE, cfg)
+        elif start_from is not None:
+            state, ccm_report = agent.ccm.state_dict(), {"from": "init", **start_from[1]}
         else:
             fitted, ccm_report = train_ccm(cfg, d, out / CCM_FILE if w.main else None, log=info)
             state = fitted.state_dict()
@@ -828,6 +846,7 @@ def train(
         diff = _config_diff(_recipe(tr["config"]), _recipe(cfg.to_dict()))
         if diff:
             raise TrainError(f"--resume: {last} was trained with another config (key {diff} differs)")
+        init_report = tr.get("init")
         if tr["data"]["labels_sha256"] != d.provenance["labels_sha256"]:
             raise TrainError(f"--resume: {last} was trained on other data (labels differ; it had {tr['data']['paths']})")
         agent.load_state_dict(payload["state_dict"])
@@ -964,6 +983,7 @@ def train(
                     "rng": torch.random.get_rng_state(),
                     "speed_head": None if model.speed_head is None else model.speed_head.state_dict(),
                     "code": code,
+                    "init": init_report,
                 },
             }
             with open(out / METRICS, "w") as f:
@@ -999,6 +1019,26 @@ def selection(cfg: TrainConfig, metrics: dict[str, Any]) -> list[float] | None:
     return [1.0 - float(metrics["drive_completion"]), mae]
 
 
+def _init_agent(path: Path, model: ModelConfig) -> tuple[Any, dict[str, Any]]:
+    """The agent of checkpoint ``path`` to start from, and how the run's
+    provenance names it; refused if its model is not the config's."""
+    try:
+        agent = checkpoint.load(path)
+    except CheckpointError as e:
+        raise TrainError(f"--init: {e}") from None
+    ours, theirs = model.to_dict(), agent.cfg.to_dict()
+    for key in sorted(set(ours) | set(theirs)):
+        if ours.get(key) != theirs.get(key):
+            raise TrainError(
+                f"--init: {path} has model.{key} = {theirs.get(key)!r}, this config's is {ours.get(key)!r} (a fine-tune keeps the model)"
+            )
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return agent, {"checkpoint": Path(path).name, "sha256": h.hexdigest()}
+
+
 def _load_run(path: Path) -> dict[str, Any]:
     payload = checkpoint.read(path, TrainError)
     if not isinstance(payload, dict) or not isinstance(payload.get("train"), dict):
@@ -1015,7 +1055,7 @@ def run_provenance(path: Path) -> dict[str, Any] | None:
     except TrainError:
         return None
     tr = payload["train"]
-    return {k: tr.get(k) for k in ("config", "data", "ccm", "epoch", "step", "metrics", "code")}
+    return {k: tr.get(k) for k in ("config", "data", "ccm", "epoch", "step", "metrics", "code", "init")}
 
 
 def load_config(path: Path | None) -> TrainConfig:

@@ -223,6 +223,29 @@ def test_resume_refuses_another_config(dataset, tmp_path):
         train.train(tiny("[optim]\nepochs = 1\n[loss]\ntau_stop = 0.2"), [dataset], tmp_path / "r", resume=True, log=lambda m: None)
 
 
+def test_a_fine_tune_starts_from_the_checkpoints_weights_and_names_it(dataset, tmp_path):
+    train.train(tiny("[optim]\nepochs = 1"), [dataset], tmp_path / "base", log=lambda m: None)
+    base = tmp_path / "base" / "best.pt"
+    # At a learning rate of 1e-12 the fine-tune's weights are the checkpoint's, CCM included.
+    train.train(tiny("[optim]\nepochs = 1\nlr = 1e-12"), [dataset], tmp_path / "ft", init=base, log=lambda m: None)
+    a, b = weights(base), weights(tmp_path / "ft" / "last.pt")
+    assert all(torch.allclose(a[k], b[k], atol=1e-8) for k in a)
+    init = torch.load(tmp_path / "ft" / "last.pt", weights_only=True)["train"]["init"]
+    assert init == {"checkpoint": "best.pt", "sha256": sha(base)}
+    assert train.run_provenance(tmp_path / "ft" / "last.pt")["init"] == init
+    assert not (tmp_path / "ft" / "ccm.pt").exists()  # the CCM came with the weights
+    # Another model is refused naming the key; so are --resume beside it and a file that is not a checkpoint.
+    with pytest.raises(
+        TrainError, match=r"--init: .*best\.pt has model\.mlp_dim = 128, this config's is 64 \(a fine-tune keeps the model\)"
+    ):
+        train.train(tiny("[model]\nmlp_dim = 64"), [dataset], tmp_path / "other", init=base, log=lambda m: None)
+    with pytest.raises(TrainError, match="--init with --resume"):
+        train.train(tiny("[optim]\nepochs = 1"), [dataset], tmp_path / "base", init=base, resume=True, log=lambda m: None)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(TrainError, match=r"--init: .*junk\.pt"):
+        train.train(tiny(), [dataset], tmp_path / "junk", init=tmp_path / "junk.pt", log=lambda m: None)
+
+
 def _torchrun(*args: str) -> subprocess.CompletedProcess[str]:
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", *args]
     return subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)

@@ -1132,3 +1132,22 @@ def test_benchmark_episodes_killed_while_driven_are_absent_or_whole_and_resume_t
             assert (out / "expert" / name / f).read_bytes() == (tmp_path / "timed" / "expert" / name / f).read_bytes(), (name, f)
     leftovers = [p.name for p in (out / "expert").iterdir() if p.name not in names]
     assert all(n.startswith(".") for n in leftovers), leftovers
+
+
+def test_a_replay_killed_while_written_leaves_the_earlier_output_whole(tmp_path, bundle_dir):
+    exe = statedrive_bin()
+    env = {**os.environ, "STATEDRIVE_BIN": exe}
+    episode, out = tmp_path / "ep", tmp_path / "replay"
+    _timed(_cli("synth", "--out", episode, "--frames", 40, "--seed", 0), env)
+    cmd = [exe, "replay", "--bundle", str(bundle_dir), "--episode", str(episode), "--out", str(out)]
+    seconds = _timed(cmd)
+    can = (out / "can.log").read_bytes()  # on the episode's clock: the same bytes every run
+    for delay in _kill_points(16, seconds):
+        _killed_at(cmd, delay)
+        # The folder is the last whole replay's: all three files, every tick, never a mix.
+        assert sorted(p.name for p in out.iterdir()) == ["can.log", "summary.txt", "telemetry.jsonl"]
+        assert (out / "can.log").read_bytes() == can
+        ticks = [json.loads(line) for line in (out / "telemetry.jsonl").read_text().splitlines()]
+        assert len(ticks) == 40 and "ticks" in (out / "summary.txt").read_text()
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name not in ("ep", "replay")]
+    assert all(n.startswith(".") for n in leftovers), leftovers

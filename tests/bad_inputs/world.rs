@@ -202,3 +202,51 @@ fn agent_names_are_folder_and_table_safe() {
     }
     assert!(!out.join("report.md").is_dir());
 }
+
+/// What `world collect` draws for each episode of `seed`: its seed (the
+/// metadata's `seeds_vehicles`) and its measurements files (the route,
+/// the traffic, the labels; the frames differ anyway, the town's
+/// buildings coming from the collection's seed).
+fn collected(seed: u64, episodes: u32) -> Vec<(serde_json::Value, Vec<Vec<u8>>)> {
+    let out = scratch().join(format!("bad-world-seed-{seed}"));
+    let _ = std::fs::remove_dir_all(&out);
+    let o = statedrive()
+        .args(["world", "collect", "--town", "Town02", "--density", "empty"])
+        .args(["--frames", "2", "--compact", "--seed", &seed.to_string()])
+        .args(["--episodes", &episodes.to_string(), "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    (0..episodes)
+        .map(|k| {
+            let dir = out.join(format!("episode_{k:05}"));
+            let meta: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(dir.join("metadata.json")).unwrap()).unwrap();
+            let frames = (0..2)
+                .map(|f| std::fs::read(dir.join(format!("measurements_{f:05}.json"))).unwrap())
+                .collect();
+            (meta["seeds_vehicles"].clone(), frames)
+        })
+        .collect()
+}
+
+#[test]
+fn two_collections_of_distinct_seeds_share_no_episode() {
+    // `seed ^ index << 20` made seed 1's episode 1 seed 1048577's episode 0:
+    // the same episode seed, the same measurements byte for byte.
+    let a = collected(1, 2);
+    let b = collected(1 | 1 << 20, 2);
+    for (i, x) in a.iter().enumerate() {
+        for (j, y) in b.iter().enumerate() {
+            assert!(
+                x.0 != y.0,
+                "seed 1's episode {i} has seed 1048577's episode {j}'s seed"
+            );
+            assert!(
+                x.1 != y.1,
+                "seed 1's episode {i} drives as seed 1048577's episode {j}"
+            );
+        }
+    }
+}
