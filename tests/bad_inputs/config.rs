@@ -142,3 +142,15 @@ fn a_config_that_is_a_device_or_too_large_is_not_read() {
         .unwrap();
     refused_path(&big, &["big.toml", "2097152 bytes"], "big");
 }
+
+#[test]
+fn a_key_that_moved_is_refused_naming_where_it_is_now() {
+    refused(
+        "moved-state-from-applied.toml",
+        "[guard]\nstate_from_applied = false\n",
+        &[
+            "`guard.state_from_applied`",
+            "it is `policy.state_from_applied` now",
+        ],
+    );
+}

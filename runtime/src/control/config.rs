@@ -159,9 +159,15 @@ pub struct GuardSettings {
     /// Inertia: still for this long while stage 1 says go is flagged (s);
     /// (0, 600].
     pub inertia_seconds: f32,
-    /// Whether the state token carries the guarded (applied) controls of the
-    /// previous tick (`true`, the default) or the policy's raw predictions.
-    pub state_from_applied: bool,
+    /// `state_from_applied`, which was here until 2026-12: present, it is
+    /// refused naming `policy.state_from_applied`, where it is now.
+    #[serde(rename = "state_from_applied", deserialize_with = "present")]
+    pub moved_state_from_applied: bool,
+}
+
+/// True for a key that is there, whatever its value (a moved key).
+fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<bool, D::Error> {
+    serde::de::IgnoredAny::deserialize(d).map(|_| true)
 }
 
 impl Default for GuardSettings {
@@ -178,7 +184,7 @@ impl Default for GuardSettings {
             coherency_ticks: 3,
             still_speed: 0.1,
             inertia_seconds: 8.0,
-            state_from_applied: true,
+            moved_state_from_applied: false,
         }
     }
 }
@@ -206,11 +212,17 @@ pub struct PolicySettings {
     /// the loop's thread; more start a pool of that many workers at start
     /// (pinned to the CPUs after `--cpu`, when it is given).
     pub threads: usize,
+    /// Whether the state token carries the guarded (applied) controls of the
+    /// previous tick (`true`, the default) or the policy's raw predictions.
+    pub state_from_applied: bool,
 }
 
 impl Default for PolicySettings {
     fn default() -> Self {
-        PolicySettings { threads: 1 }
+        PolicySettings {
+            threads: 1,
+            state_from_applied: true,
+        }
     }
 }
 
@@ -341,6 +353,14 @@ impl VehicleConfig {
             per_tick,
         )?;
         let g = &self.guard;
+        if g.moved_state_from_applied {
+            return Err(ConfigError::Field {
+                field: "guard.state_from_applied",
+                problem: "moved: it is `policy.state_from_applied` now (what the policy is fed, \
+                          not what the guard does)"
+                    .into(),
+            });
+        }
         whole(
             "guard.warmup_ticks",
             u64::from(g.warmup_ticks),
@@ -486,6 +506,19 @@ mod tests {
         }
         let e = VehicleConfig::parse("[limits]\nsteer_mx = 1").unwrap_err();
         assert!(e.to_string().contains("steer_mx"), "{e}");
+        // A moved key names where it went, whatever its value.
+        for v in ["true", "false", "1"] {
+            let e =
+                VehicleConfig::parse(&format!("[guard]\nstate_from_applied = {v}")).unwrap_err();
+            assert!(
+                e.to_string().contains(
+                    "`guard.state_from_applied`: moved: it is `policy.state_from_applied` now"
+                ),
+                "{e}"
+            );
+        }
+        let c = VehicleConfig::parse("[policy]\nstate_from_applied = false").unwrap();
+        assert!(!c.policy.state_from_applied);
     }
 
     #[test]
@@ -678,8 +711,8 @@ mod tests {
                 "(line 3)",
             ),
             (
-                "[guard]\nstate_from_applied = 1",
-                "guard.state_from_applied",
+                "[policy]\nstate_from_applied = 1",
+                "policy.state_from_applied",
                 "expected a boolean",
             ),
             ("limits = 3", "limits", "expected struct Limits"),

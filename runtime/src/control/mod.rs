@@ -17,7 +17,7 @@
 //! **State token** (our reading of the paper's "speed, steer, throttle,
 //! brake at t − 1"): the vehicle speed now, from CAN, and the controls
 //! *applied* at the previous tick (the guard's output), so the policy sees
-//! what the vehicle actually did. `guard.state_from_applied = false` feeds
+//! what the vehicle actually did. `policy.state_from_applied = false` feeds
 //! the policy's own previous raw predictions instead.
 
 pub mod clock;
@@ -247,7 +247,7 @@ impl<P: Policy> Controller<P> {
         let command = valid.unwrap_or(Command::FollowLane);
         let speed = inputs.speed.map_or(0.0, |s| s.value);
         let applied = self.guard.applied();
-        let state = if self.cfg.guard.state_from_applied {
+        let state = if self.cfg.policy.state_from_applied {
             VehicleState {
                 speed,
                 steer: applied.steer(),
