@@ -2,7 +2,7 @@
 
 Owns the export → runtime contract: the file layout, the fixed I/O names and
 batch-1 shapes of every ONNX part, and ``manifest.json`` (schema in
-the README, "The model bundle"). A bundle is written into a temporary folder beside the
+``docs/bundle.md``). A bundle is written into a temporary folder beside the
 target and moved into place only once every part has been exported, checked
 and hashed, so a failed export never leaves a partial bundle where a good one
 was. Reading a bundle checks everything the manifest claims before trusting it,

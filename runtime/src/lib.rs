@@ -20,7 +20,8 @@
 //! - [`files`]: the one way a command reads a file it was given (regular
 //!   files only, the size checked first, never blocking on a FIFO);
 //! - [`world`] (feature `world`, not in the vehicle binary): the driving
-//!   world's geometry (cameras on the car; towns and agents to come);
+//!   world (towns, traffic, the renderer, the expert) and what drives the
+//!   runtime through it (the closed loop, the benchmark, data collection);
 //! - [`sim`] (feature `sim`, not in the vehicle binary): the vehicle
 //!   simulator of the HIL tests and the test doubles.
 //!
