@@ -15,7 +15,7 @@
 #   ONLY        only the episodes whose name contains this
 #   TIME_LIMIT  end each episode by this many seconds (quick checks only)
 #   TABLES      a block name: put the tables between the <!-- tables:NAME -->
-#               markers of README.md and docs/closed-loop.md (the published
+#               markers of docs/closed-loop.md (the published
 #               tables are made this way, never typed)
 #
 # Episodes already in OUT are not driven again: a stopped run resumes.
@@ -56,5 +56,5 @@ wall=$(( $(date +%s) - start ))
 echo "benchmark: $suite seed $seed in $wall s: $out/report.md" >&2
 if [ -n "${TABLES:-}" ]; then
   note="\`SUITE=$suite SEED=$seed scripts/benchmark.sh\`, $(date -u +%F), $(nproc) cores ($(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)), lockstep through the runtime; wall time per agent in the last table (this run: $wall s for the episodes it drove)."
-  "$venv/bin/statedrive-export" world tables "$out" --into README.md docs/closed-loop.md --block "$TABLES" --note "$note"
+  "$venv/bin/statedrive-export" world tables "$out" --into docs/closed-loop.md --block "$TABLES" --note "$note"
 fi

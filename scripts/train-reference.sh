@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The reference model: the world's training data, the paper's recipe on this
-# machine's CPU, exported to a bundle. The README's "Training" figures come
-# from this script.
+# machine's CPU, exported to a bundle. docs/driving.md's runs come from this
+# script.
 #
 # Data: Town01 (the training town), the four training weathers (1, 3, 6, 8),
 # the three NoCrash densities, the data collector's noise injection on

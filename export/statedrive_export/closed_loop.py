@@ -10,7 +10,7 @@ Reads files and writes one PNG (matplotlib, Agg); never drives anything.
 
 Also `examples` (one episode of each outcome per agent, the ones
 ``scripts/benchmark.sh`` plots) and `splice` / `tables` (a benchmark's
-tables put between a document's markers, so that the README's and the
+tables put between a document's markers, so that the
 docs' tables come from the benchmark's files, never typed).
 """
 

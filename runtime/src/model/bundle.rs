@@ -540,7 +540,7 @@ fn plan_part(
 }
 
 /// The tract kernels a build selects on the machine it runs on: what the
-/// README reports per target (`statedrive check-bundle DIR --kernels`).
+/// docs/cross.md reports per target (`statedrive check-bundle DIR --kernels`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct KernelReport {
     /// The instruction-set rung tract detected (`TRACT_CPU_ISA` edits it),
