@@ -236,7 +236,7 @@ fn two_collections_of_distinct_seeds_share_no_episode() {
     // `seed ^ index << 20` made seed 1's episode 1 seed 1048577's episode 0:
     // the same episode seed, the same measurements byte for byte.
     let a = collected(1, 2);
-    let b = collected(1 | 1 << 20, 2);
+    let b = collected(1 | (1 << 20), 2);
     for (i, x) in a.iter().enumerate() {
         for (j, y) in b.iter().enumerate() {
             assert!(
