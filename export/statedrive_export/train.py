@@ -1027,16 +1027,12 @@ def _init_agent(path: Path, model: ModelConfig) -> tuple[Any, dict[str, Any]]:
     except CheckpointError as e:
         raise TrainError(f"--init: {e}") from None
     ours, theirs = model.to_dict(), agent.cfg.to_dict()
-    for key in sorted(set(ours) | set(theirs)):
-        if ours.get(key) != theirs.get(key):
-            raise TrainError(
-                f"--init: {path} has model.{key} = {theirs.get(key)!r}, this config's is {ours.get(key)!r} (a fine-tune keeps the model)"
-            )
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return agent, {"checkpoint": Path(path).name, "sha256": h.hexdigest()}
+    key = _config_diff(ours, theirs)
+    if key is not None:
+        raise TrainError(
+            f"--init: {path} has model.{key} = {theirs.get(key)!r}, this config's is {ours.get(key)!r} (a fine-tune keeps the model)"
+        )
+    return agent, {"checkpoint": Path(path).name, "sha256": files.sha256(Path(path), checkpoint.LIMIT, TrainError)}
 
 
 def _load_run(path: Path) -> dict[str, Any]:

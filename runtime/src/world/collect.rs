@@ -338,23 +338,22 @@ impl Collector {
                 cam.renderer
                     .render(town, &pose, &solids, ep.tick, &mut cam.frame);
             }
-            let shots: Vec<Shot<'_>> = self
-                .cams
-                .iter()
-                .map(|c| Shot {
+            for c in &self.cams {
+                let cam = CameraFrame {
                     rgb: c.rgb,
                     seg: c.seg,
                     frame: &c.frame,
-                })
-                .collect();
-            write_frame(
-                dir.path(),
-                frame,
-                &shots,
-                self.options.compact,
-                &mut self.pre,
-                &mut self.input,
-            )?;
+                };
+                let compact = self.options.compact;
+                write_frame(
+                    dir.path(),
+                    frame,
+                    cam,
+                    compact,
+                    &mut self.pre,
+                    &mut self.input,
+                )?;
+            }
             let m = measurements(&ep, frame, &decision, &applied);
             let mpath = dir.path().join(format!("measurements_{frame:05}.json"));
             write_json(&mpath, &m)?;
@@ -472,13 +471,13 @@ impl Recorder {
         applied: &Control,
         image: &Frame,
     ) -> Result<(), CollectError> {
-        let shot = Shot {
+        let cam = CameraFrame {
             rgb: "CentralRGB",
             seg: "SegCentral",
             frame: image,
         };
         let n = self.frames;
-        write_frame(&self.dir, n, &[shot], true, &mut self.pre, &mut self.input)?;
+        write_frame(&self.dir, n, cam, true, &mut self.pre, &mut self.input)?;
         let m = measurements(ep, n, label, applied);
         write_json(&self.dir.join(format!("measurements_{n:05}.json")), &m)?;
         self.frames += 1;
@@ -531,83 +530,81 @@ fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), Col
 
 /// One camera's frame as it is written: its RGB and segmentation file
 /// prefixes and the frame.
-struct Shot<'a> {
+struct CameraFrame<'a> {
     rgb: &'static str,
     seg: &'static str,
     frame: &'a Frame,
 }
 
+/// Write `cam`'s files for frame number `frame`.
 fn write_frame(
     dir: &Path,
     frame: usize,
-    shots: &[Shot<'_>],
+    cam: CameraFrame<'_>,
     compact: bool,
     pre: &mut Preprocessor,
     input: &mut [f32],
 ) -> Result<(), CollectError> {
-    for cam in shots {
-        let f = cam.frame;
-        let rgb_path = dir.join(format!("{}_{frame:05}.png", cam.rgb));
-        if compact {
-            let fail = |problem: String| CollectError::Write {
-                path: rgb_path.clone(),
-                problem,
-            };
-            pre.run(
-                InputFrame {
-                    width: f.width as usize,
-                    height: f.height as usize,
-                    rgb: &f.rgb,
-                },
-                input,
-            )
-            .map_err(|e| fail(e.to_string()))?;
-            let plane = IMAGE_WIDTH * IMAGE_HEIGHT;
-            let mut small = vec![0u8; 3 * plane];
-            for k in 0..plane {
-                for ch in 0..3 {
-                    small[3 * k + ch] =
-                        (input[ch * plane + k] * 255.0).round().clamp(0.0, 255.0) as u8;
-                }
+    let f = cam.frame;
+    let rgb_path = dir.join(format!("{}_{frame:05}.png", cam.rgb));
+    if compact {
+        let fail = |problem: String| CollectError::Write {
+            path: rgb_path.clone(),
+            problem,
+        };
+        pre.run(
+            InputFrame {
+                width: f.width as usize,
+                height: f.height as usize,
+                rgb: &f.rgb,
+            },
+            input,
+        )
+        .map_err(|e| fail(e.to_string()))?;
+        let plane = IMAGE_WIDTH * IMAGE_HEIGHT;
+        let mut small = vec![0u8; 3 * plane];
+        for k in 0..plane {
+            for ch in 0..3 {
+                small[3 * k + ch] = (input[ch * plane + k] * 255.0).round().clamp(0.0, 255.0) as u8;
             }
-            write_png(&rgb_path, IMAGE_WIDTH as u32, IMAGE_HEIGHT as u32, &small)?;
-            // Tags cannot be averaged: each output pixel takes the tag at
-            // the centre of the crop's area it covers.
-            let [left, top, right, bottom] = pre.crop_box();
-            let (cw, ch) = (right - left, bottom - top);
-            let mut seg = vec![0u8; 3 * plane];
-            for i in 0..IMAGE_HEIGHT {
-                let y = top + (2 * i + 1) * ch / (2 * IMAGE_HEIGHT);
-                for j in 0..IMAGE_WIDTH {
-                    let x = left + (2 * j + 1) * cw / (2 * IMAGE_WIDTH);
-                    let src = y * f.width as usize + x;
-                    let k = 3 * (i * IMAGE_WIDTH + j);
-                    seg[k] = f.class[src];
-                    seg[k + 1] = f.light[src];
-                }
-            }
-            write_png(
-                &dir.join(format!("{}_{frame:05}.png", cam.seg)),
-                IMAGE_WIDTH as u32,
-                IMAGE_HEIGHT as u32,
-                &seg,
-            )?;
-            continue;
         }
-        write_png(&rgb_path, f.width, f.height, &f.rgb)?;
-        let seg: Vec<u8> = f
-            .class
-            .iter()
-            .zip(&f.light)
-            .flat_map(|(&c, &l)| [c, l, 0])
-            .collect();
+        write_png(&rgb_path, IMAGE_WIDTH as u32, IMAGE_HEIGHT as u32, &small)?;
+        // Tags cannot be averaged: each output pixel takes the tag at
+        // the centre of the crop's area it covers.
+        let [left, top, right, bottom] = pre.crop_box();
+        let (cw, ch) = (right - left, bottom - top);
+        let mut seg = vec![0u8; 3 * plane];
+        for i in 0..IMAGE_HEIGHT {
+            let y = top + (2 * i + 1) * ch / (2 * IMAGE_HEIGHT);
+            for j in 0..IMAGE_WIDTH {
+                let x = left + (2 * j + 1) * cw / (2 * IMAGE_WIDTH);
+                let src = y * f.width as usize + x;
+                let k = 3 * (i * IMAGE_WIDTH + j);
+                seg[k] = f.class[src];
+                seg[k + 1] = f.light[src];
+            }
+        }
         write_png(
             &dir.join(format!("{}_{frame:05}.png", cam.seg)),
-            f.width,
-            f.height,
+            IMAGE_WIDTH as u32,
+            IMAGE_HEIGHT as u32,
             &seg,
         )?;
+        return Ok(());
     }
+    write_png(&rgb_path, f.width, f.height, &f.rgb)?;
+    let seg: Vec<u8> = f
+        .class
+        .iter()
+        .zip(&f.light)
+        .flat_map(|(&c, &l)| [c, l, 0])
+        .collect();
+    write_png(
+        &dir.join(format!("{}_{frame:05}.png", cam.seg)),
+        f.width,
+        f.height,
+        &seg,
+    )?;
     Ok(())
 }
 

@@ -141,7 +141,6 @@ struct Files {
     frames: u64,
     error: Option<std::io::Error>,
     record: Option<Recorder>,
-    record_error: Option<String>,
     progress: Box<dyn FnMut() + Send>,
 }
 
@@ -166,7 +165,6 @@ impl Files {
             } else {
                 None
             },
-            record_error: None,
             progress,
         })
     }
@@ -182,9 +180,6 @@ impl Files {
         self.keep(r);
         if let Some(e) = self.error {
             bail!("{}: write failed: {e}", dir.display());
-        }
-        if let Some(e) = self.record_error {
-            bail!("{}: recording the drive failed: {e}", dir.display());
         }
         if let Some(r) = self.record.take() {
             r.finish(meta)?;
@@ -229,12 +224,14 @@ impl Sink for Files {
 
     fn camera(&mut self, _at_us: u64, shot: &Shot<'_>) {
         let frame = shot.frame;
-        if let Some(r) = &mut self.record
-            && self.record_error.is_none()
-            && let Err(e) = r.frame(shot.episode, shot.expert, &shot.applied, frame)
-        {
-            self.record_error = Some(e.to_string());
-        }
+        // The recorded episode's errors are the episode's (`finish` names the first).
+        let recorded = match &mut self.record {
+            Some(r) if self.error.is_none() => r
+                .frame(shot.episode, shot.expert, &shot.applied, frame)
+                .map_err(std::io::Error::other),
+            _ => Ok(()),
+        };
+        self.keep(recorded);
         // One thumbnail a second.
         if self.frames.is_multiple_of(CAMERA_HZ as u64)
             && let Some(img) =
