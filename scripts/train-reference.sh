@@ -1,17 +1,22 @@
 #!/usr/bin/env bash
-# The reference model: the world's training data, the paper's recipe on this
-# machine's CPU, exported to a bundle. docs/driving.md's runs come from this
-# script.
+# The reference model: the world's training data, the shipped recipe on this
+# machine's CPU, exported to a bundle. The shipped model (runtime/reference)
+# and docs/driving.md's runs come from this script; with no variables set it
+# reproduces the shipped one (then `cp -r out/reference/bundle
+# runtime/reference`).
 #
 # Data: Town01 (the training town), the four training weathers (1, 3, 6, 8),
 # the three NoCrash densities, the data collector's noise injection on
-# ($NOISE_SHARE of the episodes each, default CARLA100's 20 in 102), the
+# ($NOISE_SHARE of the episodes each, default 1: every episode, which keeps
+# the car in its lane where CARLA100's 20 in 102 did not), the
 # expert's controls reaching the car as the runtime's guard shapes a
 # policy's ($ACTUATION, default runtime); $EPISODES episodes (default 20) of
 # at most $FRAMES frames (default 600: a minute, so that starts from rest are
 # many) per weather and density, compact (200 x 88). Each (weather, density)
 # has its own seed, 101 to 112. Then `statedrive-export train`
-# with export/configs/reference.toml ($PROCS processes, default 1) and
+# with $CONFIG (default export/configs/driving.toml, the shipped recipe;
+# export/configs/reference.toml is the paper's) on $PROCS processes
+# (default 1), and
 # `export` of the best checkpoint. Outputs under $OUT (default
 # ./out/reference): data/, run/, bundle/. COLLECT_ONLY=1 stops after the data;
 # a rerun reuses collected data and resumes an unfinished run.
@@ -24,9 +29,9 @@ out=${OUT:-$root/out/reference}
 episodes=${EPISODES:-20}
 frames=${FRAMES:-600}
 actuation=${ACTUATION:-runtime}
-noise_share=${NOISE_SHARE:-0.19607843137254902}
+noise_share=${NOISE_SHARE:-1}
 procs=${PROCS:-1}
-config=${CONFIG:-export/configs/reference.toml}
+config=${CONFIG:-export/configs/driving.toml}
 venv=$(scripts/setup-python.sh)
 export PATH=$venv/bin:$PATH
 if [ -z "${STATEDRIVE_BIN:-}" ]; then

@@ -1,7 +1,8 @@
 //! Parity: the runtime's outputs against onnxruntime's (`statedrive-export
 //! reference`) on the same bundle, for all four commands, several images
 //! (full-size frames through the crop and resize, noise at other camera
-//! sizes) and several states. Every output within 1e-4; the preprocessed
+//! sizes) and several states, on a seed-11 bundle and on the shipped model
+//! (`runtime/reference`). Every output within 1e-4; the preprocessed
 //! input within 1/255 of the Python implementation.
 // Test code: a failed unwrap is a failed test (the library denies them).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
@@ -9,7 +10,8 @@
 mod support;
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use serde_json::Value;
 use statedrive::model::bundle::Bundle;
@@ -20,7 +22,14 @@ use support::{Rgb, bundle, episode, export, max_abs_diff, scratch};
 
 const TOLERANCE: f64 = 1e-4;
 
-fn images() -> Vec<PathBuf> {
+/// The test images, written once per test binary (the tests run in
+/// parallel and share them).
+fn images() -> &'static [PathBuf] {
+    static IMAGES: OnceLock<Vec<PathBuf>> = OnceLock::new();
+    IMAGES.get_or_init(write_images)
+}
+
+fn write_images() -> Vec<PathBuf> {
     let dir = scratch().join("images");
     std::fs::create_dir_all(&dir).unwrap();
     let mut out = vec![
@@ -71,11 +80,23 @@ fn floats(v: &Value, key: &str) -> Vec<f64> {
 
 #[test]
 fn runtime_matches_onnxruntime_on_every_output() {
+    parity(bundle(), "requests.jsonl");
+}
+
+/// The shipped model too: trained weights have other ranges than an init
+/// seed's (saturated sigmoids, peaked attention).
+#[test]
+fn the_shipped_model_matches_onnxruntime_on_every_output() {
+    let reference = Path::new(env!("CARGO_MANIFEST_DIR")).join("reference");
+    parity(&reference, "requests-reference.jsonl");
+}
+
+fn parity(bundle: &Path, requests_file: &str) {
     let images = images();
     // One exporter call answers every (image, command, state).
     let mut requests = String::new();
     let mut keys = Vec::new();
-    for image in &images {
+    for image in images {
         for command in Command::ALL {
             for (si, s) in STATES.iter().enumerate() {
                 requests.push_str(
@@ -91,12 +112,12 @@ fn runtime_matches_onnxruntime_on_every_output() {
             }
         }
     }
-    let req_path = scratch().join("requests.jsonl");
+    let req_path = scratch().join(requests_file);
     std::fs::write(&req_path, requests).unwrap();
     let out = export(&[
         "reference",
         "--bundle",
-        bundle().to_str().unwrap(),
+        bundle.to_str().unwrap(),
         "--requests",
         req_path.to_str().unwrap(),
         "--with-input",
@@ -107,10 +128,10 @@ fn runtime_matches_onnxruntime_on_every_output() {
         .collect();
     assert_eq!(refs.len(), keys.len());
 
-    let b = Bundle::open(bundle()).expect("bundle");
+    let b = Bundle::open(bundle).expect("bundle");
     let plans = b.plan().expect("plans");
     let mut policies: HashMap<PathBuf, (Rgb, TractPolicy)> = HashMap::new();
-    for image in &images {
+    for image in images {
         let rgb = Rgb::load(image).unwrap();
         let policy =
             TractPolicy::new(&plans, &b.manifest().preprocessing, rgb.width, rgb.height).unwrap();
@@ -172,7 +193,8 @@ fn runtime_matches_onnxruntime_on_every_output() {
     let mut names: Vec<_> = worst.into_iter().collect();
     names.sort_by(|a, b| a.0.cmp(b.0));
     println!(
-        "parity over {} cases, max abs diff per output: {names:?}",
+        "parity of {} over {} cases, max abs diff per output: {names:?}",
+        bundle.display(),
         keys.len()
     );
 }

@@ -209,3 +209,17 @@ def test_checkpoint_with_a_wrong_tensor_names_it(tmp_path, agent):
     ckpt.write_bytes(b"garbage")
     with pytest.raises(CheckpointError, match="not a readable torch checkpoint"):
         checkpoint.load(ckpt)
+
+
+REFERENCE = Path(__file__).resolve().parents[2] / "runtime" / "reference"
+
+
+def test_the_shipped_reference_bundle_verifies():
+    """The committed model (runtime/reference): hashes, names, shapes and
+    finite onnxruntime outputs; its provenance names a training checkpoint
+    by name and hash (the checkpoint is not shipped, so torch is not run)."""
+    report = verify(REFERENCE)
+    assert report["hashes"] == "ok" and set(report["outputs"]) == EXPECTED_FILES
+    assert report["torch_reference"].startswith("checkpoint ") and "not given" in report["torch_reference"]
+    prov = load_manifest(REFERENCE).manifest["provenance"]
+    assert prov["source"] == "checkpoint" and len(prov["checkpoint_sha256"]) == 64
