@@ -10,7 +10,8 @@ metrics, the plot and the checkpoints. Rank 0 alone writes files.
 ``L = λ L_c + κ L_CCM + τ L_SG``, with
 ``L_c = α|s − s̄| + β|t − t̄| + γ|b − b̄|`` on the branch of the sample's
 command, ``L_SG`` the mean L1 error of the three stop intentions against
-``1 − stop_*``, and ``L_CCM`` — which the paper names but does not write
+``1 − stop_*`` (or, with ``loss.stop_form = "bce"``, their binary
+cross-entropy: our switch, not the paper's), and ``L_CCM`` — which the paper names but does not write
 out — the L1 error between the frozen CCM's next speed for the *predicted*
 controls (with the recorded speed at t) and the recorded speed at t + 1,
 over the samples that have a next frame. Each term is a mean over the
@@ -599,7 +600,11 @@ def losses(
         # `Samples.stop` already holds intentions (1 − CARLA100's speed
         # factors; 1 = stop), the bundle's meaning of the stop outputs.
         target = _f(s.stop[rows], device)
-        stop = (out["stop"] - target).abs().mean(dim=1).sum()
+        if cfg.loss.stop_form == "bce":
+            # Float32 here (outside the autocast); torch clamps the logs at -100.
+            stop = nn.functional.binary_cross_entropy(out["stop"], target, reduction="none").mean(dim=1).sum()
+        else:
+            stop = (out["stop"] - target).abs().mean(dim=1).sum()
         n_stop = float(len(rows))
     ccm_sum, n_ccm = zero, 0.0
     if ccm is not None:

@@ -18,7 +18,8 @@ Training" section, or our stated choice):
                 (the paper trains on 0.1); validation 0.1 (share of
                 episodes); skip_bad false
     [loss]      lambda_controls 0.8, kappa_ccm 0.1, tau_stop 0.1;
-                alpha_steer 0.5, beta_throttle 0.45, gamma_brake 0.05
+                alpha_steer 0.5, beta_throttle 0.45, gamma_brake 0.05;
+                stop_form "l1" | "bce" (L_SG's form; the paper's is L1)
     [noise]     sigma_controls 0.1, sigma_speed 1.0 (m/s), clip true
     [optim]     lr 1e-4, batch_size 64 (the global batch), epochs 100,
                 scheduler "none" | "step", step_epochs 10, step_gamma 0.5
@@ -86,6 +87,12 @@ class LossConfig:
     alpha_steer: float = field(default=0.5, metadata=_range(0.0, 100.0))
     beta_throttle: float = field(default=0.45, metadata=_range(0.0, 100.0))
     gamma_brake: float = field(default=0.05, metadata=_range(0.0, 100.0))
+    #: L_SG's form: the paper's mean L1 error of the stop intentions, or
+    #: their binary cross-entropy (whose gradient in the sigmoid's logit,
+    #: p − y, does not vanish where the sigmoid saturates; L1's does, and
+    #: with 15–25 % of frames stopping for a pedestrian or a vehicle the L1
+    #: optimum is "go" until the image separates them).
+    stop_form: str = field(default="l1", metadata=_choice("l1", "bce"))
 
 
 @dataclass(frozen=True)

@@ -134,6 +134,27 @@ def test_the_loss_is_the_papers_weighted_sum(dataset):
     torch.testing.assert_close(one["controls"][0], out["controls"][0])
 
 
+def test_the_bce_stop_form_is_the_cross_entropy_and_keeps_its_gradient_where_l1_loses_it(dataset):
+    cfg = tiny('[loss]\nstop_form = "bce"')
+    d = train.load_data(cfg, [dataset])
+    agent = train.build(cfg.model, 0)
+    rows = d.train[:8]
+    t, out = train.losses(cfg, agent, agent.ccm, d, rows, 0, False, torch.device("cpu"))
+    p, y = out["stop"].double(), torch.from_numpy(d.samples.stop[rows]).double()
+    want = -(y * p.log() + (1 - y) * (1 - p).log()).mean(dim=1).sum()
+    np.testing.assert_allclose(float(t.stop), float(want), rtol=1e-4)
+    # A saturated "go" (logit -12) on a frame that must stop: L1's gradient
+    # in the logit is p(1 - p), 6e-6; the cross-entropy's is p - y, about -1.
+    z = torch.tensor([-12.0], requires_grad=True)
+    (torch.sigmoid(z) - 1.0).abs().sum().backward()
+    l1 = float(z.grad)
+    z.grad = None
+    torch.nn.functional.binary_cross_entropy(torch.sigmoid(z), torch.ones(1)).backward()
+    assert abs(l1) < 1e-5 and float(z.grad) < -0.99
+    with pytest.raises(train_config.TrainConfigError, match=r"loss\.stop_form"):
+        tiny('[loss]\nstop_form = "l2"')
+
+
 def test_the_ccm_is_pretrained_against_the_constant_speed_baseline_and_frozen(dataset, tmp_path):
     cfg = tiny("[ccm]\nepochs = 30")
     d = train.load_data(cfg, [dataset])
