@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import re
+from pathlib import Path
 
 from conftest import run_cli
+from statedrive_export import cli
 
 
 def test_init_verify_reference(tmp_path, episode_dir):
@@ -89,3 +93,94 @@ def test_bench_samples_threads_and_the_onnxruntime_profile(bundle_dir):
     assert "Conv" in {row[2] for row in rows}
     r = run_cli("bench", "--bundle", str(bundle_dir), "--profile", "--command", "reverse")
     assert r.returncode != 0 and "reverse" in r.stderr
+
+
+# --- the usage text -------------------------------------------------------------
+
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "cli.md"
+README = DOCS.parents[1] / "README.md"
+
+
+def _argparse_flags() -> dict[tuple[str, ...], set[str]]:
+    """Every leaf subcommand of ``statedrive-export`` and its long flags."""
+    out: dict[tuple[str, ...], set[str]] = {}
+
+    def walk(p: argparse.ArgumentParser, path: tuple[str, ...]) -> None:
+        subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            out[path] = {s for a in p._actions for s in a.option_strings if s.startswith("--")}
+            return
+        for name, child in subs[0].choices.items():
+            walk(child, (*path, name))
+
+    walk(cli.parser(), ())
+    return out
+
+
+def _command_lines(text: str) -> list[str]:
+    """The ``statedrive-export …`` lines of the indented blocks, with their
+    continuation lines; comments dropped."""
+    lines: list[str] = []
+    ours = False  # whether the last command line was statedrive-export's
+    for line in text.splitlines():
+        if not line.startswith("    "):
+            ours = False
+            continue
+        code = line[4:].split(" # ")[0].rstrip()
+        start = code.lstrip()
+        if code.startswith("  ") and start[:1] in ("[", "-"):
+            if ours:
+                lines[-1] += " " + start
+        elif start:
+            ours = start.startswith("statedrive-export ")
+            if ours:
+                lines.append(start)
+    return lines
+
+
+def _parse(line: str) -> tuple[list[tuple[str, ...]], set[str]]:
+    paths: list[tuple[str, ...]] = [()]
+    for w in line.split()[1:]:
+        alts = w.split("|")
+        if w.startswith("-") or not all(re.fullmatch(r"[a-z][a-z0-9-]*", a) for a in alts):
+            break
+        paths = [(*p, a) for p in paths for a in alts]
+    return paths, set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", line))
+
+
+def _check(path: Path, known: dict[tuple[str, ...], set[str]], complete: bool) -> list[str]:
+    errors, seen = [], {}
+    lines = _command_lines(path.read_text())
+    assert lines, f"{path}: no statedrive-export command lines"
+    for line in lines:
+        cmds, flags = _parse(line)
+        for cmd in cmds:
+            if cmd not in known:
+                # A group ("world …") names no flags of its own.
+                group = any(k[: len(cmd)] == cmd for k in known) and not flags
+                if not group:
+                    errors.append(f"`{line}`: no subcommand {' '.join(cmd)!r}")
+                continue
+            errors += [f"`{line}`: `{' '.join(cmd)}` has no {f}" for f in sorted(flags - known[cmd] - {"--help"})]
+            seen.setdefault(cmd, set()).update(flags)
+    if complete:
+        for cmd, flags in known.items():
+            errors += [f"`{' '.join(cmd)}` {f}: not in {path.name}" for f in sorted(flags - seen.get(cmd, set()) - {"--help", "--debug"})]
+    return errors
+
+
+def test_docs_cli_names_every_subcommand_and_flag_of_statedrive_export_and_nothing_else():
+    known = _argparse_flags()
+    assert ("world", "collect") in known and "--noise-share" in known[("world", "collect")]
+    assert _check(DOCS, known, complete=True) == []
+
+
+def test_the_readme_names_only_real_statedrive_export_subcommands_and_flags():
+    assert _check(README, _argparse_flags(), complete=False) == []
+
+
+def test_a_wrong_flag_in_a_doc_line_is_found(tmp_path):
+    doc = tmp_path / "cli.md"
+    doc.write_text("    statedrive-export verify DIR --no-such-flag\n    statedrive-export nope --x\n")
+    errors = _check(doc, _argparse_flags(), complete=False)
+    assert any("has no --no-such-flag" in e for e in errors) and any("no subcommand 'nope'" in e for e in errors)

@@ -4,20 +4,9 @@
 //! and output formatting; the work is in the library. Every failure is one
 //! `error: ...` line on stderr naming the file or field, and a non-zero exit.
 //!
-//! ```text
-//! statedrive check-bundle DIR [--kernels]
-//! statedrive infer --bundle DIR --image PNG --command NAME --speed V --steer S --throttle T --brake B
-//! statedrive bench --bundle DIR [--image PNG] [--command NAME] [--frames N] [--warmup N] [--heap-mb N] [--ops LIST] [--threads N] [--profile [--top N]]
-//! statedrive camera probe --camera SOURCE [--frames N] [--timeout S]
-//! statedrive can decode --dbc FILE --id ID --data HEX
-//! statedrive can encode --dbc FILE --message NAME --set SIGNAL=VALUE ...
-//! statedrive can log --dbc FILE LOG
-//! statedrive run --bundle DIR --camera SOURCE [--can IFACE] [--config FILE] [--engage] [--mlock] [--fifo P] [--cpu N] [--flush-denormals]
-//! statedrive sim --can IFACE (feature `sim`) [--speed V] [--duration S] [--nav T:CODE] [--drop|--corrupt|--freeze MSG:FROM-TO] [--silence|--override FROM-TO] [--flood N:FROM-TO] [--camera-out FIFO]
-//! statedrive replay --bundle DIR --episode DIR --out DIR [--config FILE] [--dbc FILE --mapping FILE]
-//! statedrive world collect (feature `world`) --town T --weather W --density D --episodes N --seed S --out DIR [--frames N] [--compact] [--noise [--noise-share P]] [--lateral] [--jobs N] [--shard I/N]
-//! statedrive world show (feature `world`) --town T --weather W --density D --seed S --seconds T --out PNG
-//! ```
+//! The usage text is clap's (`statedrive --help`, `statedrive SUBCOMMAND
+//! --help`); docs/cli.md's command lines are checked against it by
+//! tests/usage.rs.
 
 /// The process's allocator: the system's until `statedrive run` reserves
 /// the fixed heap (`[memory] heap_mb`).
