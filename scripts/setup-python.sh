@@ -24,13 +24,17 @@ if [ ! -f "$venv/.complete" ]; then
   "$venv/bin/pip" install -q --disable-pip-version-check -r "$lock" >&2
   touch "$venv/.complete"
 fi
-# The CAN reference tools, on top (keyed by their own file's hash).
-can_lock=$root/export/constraints-can.txt
-can_key=$(sha256sum "$can_lock" | cut -c1-12)
-if [ ! -f "$venv/.complete-can-$can_key" ]; then
-  echo "setup-python: installing the CAN reference tools (opendbc) into $venv" >&2
-  "$venv/bin/pip" install -q --disable-pip-version-check -c "$lock" -r "$can_lock" >&2
-  touch "$venv/.complete-can-$can_key"
-fi
+# Test-only layers on top, each keyed by its own file's hash, so that adding
+# one does not rebuild the torch install: export/constraints-can.txt (the CAN
+# reference tools, opendbc), export/constraints-schema.txt (jsonschema).
+for layer in "$root"/export/constraints-*.txt; do
+  name=$(basename "$layer" .txt)
+  key=$(sha256sum "$layer" | cut -c1-12)
+  if [ ! -f "$venv/.complete-${name#constraints-}-$key" ]; then
+    echo "setup-python: installing $(basename "$layer") into $venv" >&2
+    "$venv/bin/pip" install -q --disable-pip-version-check -c "$lock" -r "$layer" >&2
+    touch "$venv/.complete-${name#constraints-}-$key"
+  fi
+done
 "$venv/bin/pip" install -q --disable-pip-version-check --no-deps --no-build-isolation -e "$root/export" >&2
 echo "$venv"

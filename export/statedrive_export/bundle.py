@@ -1,8 +1,10 @@
 """The model bundle: write it from an `Agent`, read and verify it.
 
 Owns the export → runtime contract: the file layout, the fixed I/O names and
-batch-1 shapes of every ONNX part, and ``manifest.json`` (schema in
-``docs/bundle.md``). A bundle is written into a temporary folder beside the
+batch-1 shapes of every ONNX part, and ``manifest.json`` (its schema, the one
+written form of the contract: ``runtime/manifest.schema.json``; what this
+module writes validates against it and ``load_manifest`` needs exactly the
+fields its ``x-required-by`` gives the exporter, ``export/tests/test_schema.py``). A bundle is written into a temporary folder beside the
 target and moved into place only once every part has been exported, checked
 and hashed, so a failed export never leaves a partial bundle where a good one
 was. Reading a bundle checks everything the manifest claims before trusting it,

@@ -6,7 +6,11 @@
 //! preprocessing, the state/CCM/stop/control orders, the command list, and,
 //! for every file, its role, hash syntax and declared I/O. Parsing is pure
 //! (`&str` in, validated [`Manifest`] out) so it can be fuzzed; it never
-//! panics, and every error names the field that was wrong.
+//! panics, and every error names the field that was wrong. The contract's
+//! one written form is `runtime/manifest.schema.json`: `tests/schema.rs`
+//! holds this parser to it (it refuses a manifest without exactly the
+//! fields whose `x-required-by` names the runtime), as the exporter's test
+//! holds its reader and writer.
 
 use std::collections::BTreeMap;
 
