@@ -178,8 +178,8 @@ impl Episode {
                 });
             }
             let (lo, hi) = (
-                *crate::io::camera::FPS_RANGE.start(),
-                *crate::io::camera::FPS_RANGE.end(),
+                *crate::io::frame::FPS_RANGE.start(),
+                *crate::io::frame::FPS_RANGE.end(),
             );
             let compact = match v.get("compact") {
                 None => false,

@@ -5,7 +5,8 @@
 //! [`bus`] is the CAN backend (SocketCAN, the receive thread and its fixed
 //! queue); [`camera`] the frame sources, [`v4l2`] the V4L2 capture device
 //! under one of them and [`pixels`] the camera pixel formats' conversion to
-//! RGB24; [`episode`] recorded CARLA100 drives for replay; [`rt`] the
+//! RGB24, [`frame`] the limits every frame shares (sides, bytes, rate);
+//! [`episode`] recorded CARLA100 drives for replay; [`rt`] the
 //! real-time set-up and [`heap`] the fixed TLSF heap (with `v4l2`, the
 //! modules allowed `unsafe`).
 //!
@@ -18,6 +19,7 @@ pub mod bus;
 pub mod camera;
 pub mod can;
 pub mod episode;
+pub mod frame;
 pub mod heap;
 pub mod pixels;
 pub mod rt;

@@ -219,14 +219,14 @@ fn frame_image(width: usize, height: usize, distance: f64, buf: &mut [u8]) {
 }
 
 pub fn run(a: SimArgs) -> Result<()> {
-    let (cw, ch) = statedrive::io::camera::parse_size(&a.camera_size).with_context(|| {
+    let (cw, ch) = statedrive::io::frame::parse_size(&a.camera_size).with_context(|| {
         format!(
             "--camera-size {:?}: expected WxH, each side 1 to {} pixels",
             a.camera_size,
-            statedrive::io::camera::MAX_SIDE
+            statedrive::io::frame::MAX_SIDE
         )
     })?;
-    statedrive::io::camera::frame_bytes(cw, ch)
+    statedrive::io::frame::frame_bytes(cw, ch)
         .map_err(|e| anyhow::anyhow!("--camera-size {:?}: {e}", a.camera_size))?;
     let (_cfg, db, map) = a.vehicle.load()?;
     let mut sim = VehicleSim::new(db.clone(), map.clone(), a.speed);
