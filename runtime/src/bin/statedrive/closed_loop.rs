@@ -49,8 +49,8 @@ use statedrive::world::town::{Town, TownId};
 use statedrive_can::candump;
 use statedrive_can::frame::CanFrame;
 
+use crate::jobs::Bar;
 use crate::vehicle::VehicleArgs;
-use crate::world::Bar;
 
 /// `statedrive world benchmark` arguments.
 #[derive(clap::Args)]
@@ -76,7 +76,7 @@ pub struct BenchmarkArgs {
     #[arg(long)]
     pub only: Vec<String>,
     /// This machine's share: I/N drives the episodes whose number is I modulo N.
-    #[arg(long, value_parser = crate::world::shard)]
+    #[arg(long, value_parser = crate::jobs::shard)]
     pub shard: Option<(u64, u64)>,
     /// End each episode by this many simulated seconds (1 to 3600) if its
     /// NoCrash time-out is later: for quick checks; the tables then are not
@@ -359,7 +359,7 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
     let frames = std::sync::Arc::new(AtomicUsize::new(0));
     let bar = std::sync::Arc::new(Bar::new());
     let started = std::time::Instant::now();
-    crate::world::on_threads(a.jobs, total, |stopped| {
+    crate::jobs::on_threads(a.jobs, total, |stopped| {
                     let mut agent = match (&a.bundle, a.oracle) {
                         (Some(b), _) => Agent::Bundle(Box::new(TractPolicy::load(b, size.0, size.1)?.1)),
                         (None, Some(k)) => Agent::Oracle(Oracle::new(k)),

@@ -17,6 +17,8 @@ mod camera;
 mod can;
 #[cfg(feature = "world")]
 mod closed_loop;
+#[cfg(feature = "world")]
+mod jobs;
 mod logger;
 mod replay;
 mod run;
