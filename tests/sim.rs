@@ -6,12 +6,12 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use statedrive::Runtime;
-use statedrive::control::clock::ManualClock;
 use statedrive::control::config::VehicleConfig;
 use statedrive::control::guard::{Faults, Mode};
+use statedrive::driver::{Driver, Engage, lockstep};
 use statedrive::model::contract::Command;
 use statedrive::model::policy::{PolicyInput, PolicyOutput, ScriptedPolicy};
-use statedrive::sim::{Fault, FaultKind, Message, VehicleSim};
+use statedrive::sim::{Bench, Fault, FaultKind, Message, VehicleSim};
 use statedrive_can::database::Database;
 use statedrive_can::e2e;
 use statedrive_can::frame::CanFrame;
@@ -67,42 +67,18 @@ fn hil_run(
     let (db, map) = interface();
     let mut sim = VehicleSim::new(db.clone(), map.clone(), 5.0);
     sim_setup(&mut sim);
-    let mut rt = Runtime::new(
+    let rt = Runtime::new(
         ScriptedPolicy::new(policy),
         VehicleConfig::default(),
         db,
         map,
         CAMERA,
     );
-    let clock = ManualClock::at(0);
-    let pixels = vec![0u8; CAMERA.0 * CAMERA.1 * 3];
-    let mut modes = Vec::new();
-    let end = (seconds * 1e6) as u64;
-    let mut engaged_once = false;
-    for now in (0..end).step_by(1000) {
-        clock.set(now);
-        let mut frames = Vec::new();
-        sim.due_frames(now, &mut |f| frames.push(f));
-        for f in &frames {
-            let _ = rt.receive(f, now);
-        }
-        if now % 50_000 == 0 {
-            rt.camera_frame(&pixels, now / 50_000, now).unwrap();
-        }
-        if request && !engaged_once {
-            rt.request_engage();
-        }
-        let p = rt.poll(&clock);
-        if let Some(out) = p.tick {
-            engaged_once |= out.guard.mode == Mode::Engaged;
-            modes.push((now, out.guard.mode, out.guard.faults));
-        }
-        for f in &p.tx {
-            sim.on_frame(f, now);
-        }
-        sim.integrate(0.001);
-    }
-    (sim, modes)
+    // The driver's engage policy: until engaged once, as `--engage` does.
+    let mut driver = Driver::new(rt, if request { Engage::Once } else { Engage::Never });
+    let mut bench = Bench::new(sim, CAMERA, 50_000);
+    let Ok(()) = lockstep(&mut driver, &mut bench, (seconds * 1e6) as u64);
+    (bench.sim, bench.ticks)
 }
 
 #[test]

@@ -17,6 +17,11 @@
 //!   episodes, real-time set-up and the fixed heap;
 //! - [`runtime`]: the loop, [`Runtime`], driven by a caller's clock
 //!   (`poll(clock)` / `poll_at()`), which every binary and test drives;
+//! - [`driver`]: the one outer loop around it: the fault policy (a failed
+//!   camera, a troubled bus to the guard's faults), the engage policy, the
+//!   guard's tally, and the lockstep loop replay and the closed loop run;
+//! - [`replay`]: a recorded episode as the lockstep loop's vehicle side,
+//!   its CAN log, telemetry and summary;
 //! - [`files`]: the one way a command reads a file it was given (regular
 //!   files only, the size checked first, never blocking on a FIFO);
 //! - [`world`] (feature `world`, not in the vehicle binary): the driving
@@ -35,9 +40,11 @@
 #![deny(unsafe_code)]
 
 pub mod control;
+pub mod driver;
 pub mod files;
 pub mod io;
 pub mod model;
+pub mod replay;
 pub mod runtime;
 #[cfg(feature = "sim")]
 pub mod sim;

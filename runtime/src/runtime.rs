@@ -363,6 +363,11 @@ impl<P: Policy> Runtime<P> {
         (f, transition)
     }
 
+    /// The vehicle config the runtime was built with.
+    pub fn config(&self) -> &VehicleConfig {
+        &self.cfg
+    }
+
     /// The RX store: inputs, the RX-check table, rejections.
     pub fn rx(&self) -> &RxStore {
         &self.rx

@@ -553,6 +553,24 @@ pub struct KernelReport {
     pub matmul: Vec<(String, Vec<(String, usize)>)>,
 }
 
+impl KernelReport {
+    /// The parts grouped by their matrix-multiply kernels (the branches'
+    /// stages share theirs): each group's parts, in report order, and its
+    /// kernels as `NAME×COUNT` joined by spaces.
+    pub fn matmul_groups(&self) -> Vec<(Vec<&str>, String)> {
+        let mut groups: Vec<(Vec<&str>, String)> = Vec::new();
+        for (part, mmm) in &self.matmul {
+            let list: Vec<String> = mmm.iter().map(|(n, c)| format!("{n}×{c}")).collect();
+            let list = list.join(" ");
+            match groups.iter_mut().find(|g| g.1 == list) {
+                Some(g) => g.0.push(part),
+                None => groups.push((vec![part], list)),
+            }
+        }
+        groups
+    }
+}
+
 impl Plans {
     /// Every planned part with its file name, in a fixed order.
     pub fn all(&self) -> Vec<&PlannedPart> {
@@ -601,5 +619,45 @@ impl Plans {
             routines,
             matmul,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::KernelReport;
+
+    #[test]
+    fn parts_with_the_same_matmul_kernels_share_a_line_in_report_order() {
+        let k = |list: &[(&str, usize)]| -> Vec<(String, usize)> {
+            list.iter().map(|(n, c)| (n.to_string(), *c)).collect()
+        };
+        let report = KernelReport {
+            isa: String::new(),
+            routines: Vec::new(),
+            matmul: vec![
+                ("backbone.onnx".into(), k(&[("avx512_16x12", 5)])),
+                (
+                    "left/stage1.onnx".into(),
+                    k(&[("avx512_16x12", 4), ("avx512_32x6", 8)]),
+                ),
+                ("ccm.onnx".into(), Vec::new()),
+                (
+                    "right/stage1.onnx".into(),
+                    k(&[("avx512_16x12", 4), ("avx512_32x6", 8)]),
+                ),
+            ],
+        };
+        let groups = report.matmul_groups();
+        assert_eq!(
+            groups,
+            vec![
+                (vec!["backbone.onnx"], "avx512_16x12×5".to_string()),
+                (
+                    vec!["left/stage1.onnx", "right/stage1.onnx"],
+                    "avx512_16x12×4 avx512_32x6×8".to_string()
+                ),
+                (vec!["ccm.onnx"], String::new()),
+            ]
+        );
     }
 }

@@ -154,6 +154,30 @@ pub trait Policy {
     fn has_branch(&self, command: Command) -> bool;
 }
 
+/// The scripted policy of hardware-in-the-loop runs (`statedrive run
+/// --policy scripted:THROTTLE`): always go, at `throttle`, with a steer per
+/// branch so that the branch that ran shows on the bus.
+pub fn scripted_by_branch(
+    throttle: f32,
+) -> ScriptedPolicy<impl FnMut(&PolicyInput<'_>) -> PolicyOutput> {
+    ScriptedPolicy::new(move |input: &PolicyInput<'_>| PolicyOutput {
+        throttle,
+        steer: branch_steer(input.command),
+        ..PolicyOutput::default()
+    })
+}
+
+/// The steer [`scripted_by_branch`] answers a branch with: follow lane 0,
+/// left −0.1, right 0.1, straight 0.05.
+pub const fn branch_steer(command: Command) -> f32 {
+    match command {
+        Command::FollowLane => 0.0,
+        Command::Left => -0.1,
+        Command::Right => 0.1,
+        Command::Straight => 0.05,
+    }
+}
+
 /// The CCM of policies without a model: a point mass,
 /// `v + (3.5·throttle − 7·brake)·dt` with `dt` = 0.1 s, floored at 0.
 pub fn point_mass_next_speed(throttle: f32, brake: f32, speed: f32) -> f32 {

@@ -145,6 +145,16 @@ impl PartProfile {
         self.runs
     }
 
+    /// The nodes' median times summed by [`OpKind`] (µs), in the kinds'
+    /// order: where a part's time goes.
+    pub fn by_kind(&self) -> std::collections::BTreeMap<OpKind, f64> {
+        let mut by_kind = std::collections::BTreeMap::new();
+        for (n, t) in self.medians() {
+            *by_kind.entry(OpKind::of(&n.op)).or_insert(0.0) += t;
+        }
+        by_kind
+    }
+
     /// Each node with its median time over the runs (µs), slowest first.
     pub fn medians(&self) -> Vec<(&NodeInfo, f64)> {
         let mut out: Vec<(&NodeInfo, f64)> = self

@@ -121,6 +121,40 @@ pub struct RuntimeView {
     pub first_disengaged_after_engaged_us: Option<u64>,
 }
 
+/// The drive command's periods as the vehicle saw them, ms (`None` with
+/// fewer than two drive commands).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Periods {
+    /// The median period (the upper median of an even count).
+    pub median: Option<f64>,
+    /// The longest.
+    pub worst: Option<f64>,
+    /// The shortest.
+    pub best: Option<f64>,
+    /// The worst less the median.
+    pub jitter: Option<f64>,
+}
+
+impl RuntimeView {
+    /// The periods between the drive commands read.
+    pub fn drive_periods(&self) -> Periods {
+        let mut p: Vec<f64> = self
+            .drive_times_us
+            .windows(2)
+            .map(|w| w[1].saturating_sub(w[0]) as f64 / 1e3)
+            .collect();
+        p.sort_by(f64::total_cmp);
+        let median = p.get(p.len() / 2).copied();
+        let worst = p.last().copied();
+        Periods {
+            median,
+            worst,
+            best: p.first().copied(),
+            jitter: median.zip(worst).map(|(m, w)| w - m),
+        }
+    }
+}
+
 /// The simulated vehicle.
 #[derive(Debug, Clone)]
 pub struct VehicleSim {
@@ -334,5 +368,106 @@ impl VehicleSim {
                 self.speed += dv;
             }
         }
+    }
+}
+
+/// The simulator against a [`crate::Runtime`] on a manual clock: the
+/// vehicle side of [`crate::driver::lockstep`], stepping every millisecond
+/// (the vehicle model integrated over each), with a camera of fixed pixels
+/// every `camera_period_us`; each tick's mode and faults are kept. The HIL
+/// tests on a manual clock (`tests/sim.rs`) run it; `statedrive sim` puts
+/// the same [`VehicleSim`] on a socket instead.
+pub struct Bench {
+    /// The vehicle.
+    pub sim: VehicleSim,
+    /// Every tick: time, the guard's mode, its faults.
+    pub ticks: Vec<(
+        u64,
+        crate::control::guard::Mode,
+        crate::control::guard::Faults,
+    )>,
+    camera_period_us: u64,
+    pixels: Vec<u8>,
+    next_us: u64,
+    next_camera_us: u64,
+    last_us: Option<u64>,
+}
+
+/// The bench's step, µs.
+const BENCH_STEP_US: u64 = 1000;
+
+impl Bench {
+    /// `sim`, and a camera of `size` (RGB24, all zeros) every
+    /// `camera_period_us` from time 0.
+    pub fn new(sim: VehicleSim, size: (usize, usize), camera_period_us: u64) -> Bench {
+        Bench {
+            sim,
+            ticks: Vec::new(),
+            camera_period_us: camera_period_us.max(1),
+            pixels: vec![0; size.0.saturating_mul(size.1).saturating_mul(3)],
+            next_us: 0,
+            next_camera_us: 0,
+            last_us: None,
+        }
+    }
+}
+
+impl crate::driver::Vehicle for Bench {
+    type Error = core::convert::Infallible;
+
+    fn next_event_us(&self) -> u64 {
+        self.next_us
+    }
+
+    fn step(
+        &mut self,
+        t: u64,
+        send: &mut dyn FnMut(crate::driver::Input<'_>),
+    ) -> Result<core::ops::ControlFlow<()>, Self::Error> {
+        // The vehicle moves over the step that ended now, under the last
+        // drive command it read.
+        if let Some(last) = self.last_us {
+            self.sim.integrate(t.saturating_sub(last) as f64 / 1e6);
+        }
+        self.last_us = Some(t);
+        self.sim
+            .due_frames(t, &mut |f| send(crate::driver::Input::Can(&f)));
+        if t >= self.next_camera_us {
+            send(crate::driver::Input::Camera {
+                rgb: &self.pixels,
+                seq: t / self.camera_period_us,
+            });
+            self.next_camera_us += self.camera_period_us;
+        }
+        if t >= self.next_us {
+            self.next_us = t + BENCH_STEP_US;
+        }
+        Ok(core::ops::ControlFlow::Continue(()))
+    }
+
+    fn receive(&mut self, t: u64, f: &CanFrame) {
+        self.sim.on_frame(f, t);
+    }
+
+    fn tick(&mut self, t: u64, out: &crate::control::TickOutput, _wall_us: u64) {
+        self.ticks.push((t, out.guard.mode, out.guard.faults));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn drive_periods_are_median_worst_best_and_their_jitter() {
+        let mut v = RuntimeView::default();
+        assert_eq!(v.drive_periods(), Periods::default());
+        v.drive_times_us = vec![0, 50_000, 100_000, 170_000, 220_000];
+        let p = v.drive_periods();
+        // Periods 50, 50, 70, 50 ms.
+        assert_eq!(p.median, Some(50.0));
+        assert_eq!(p.worst, Some(70.0));
+        assert_eq!(p.best, Some(50.0));
+        assert_eq!(p.jitter, Some(20.0));
     }
 }

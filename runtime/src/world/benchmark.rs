@@ -9,7 +9,8 @@
 //! [`Density`]), [`Suite::episodes`] (every [`EpisodeSpec`] of a suite, in
 //! one order, each with its own seed) and [`report`] (the success table in
 //! the paper's layout and the infractions table, as Markdown, from the
-//! scores of any number of agents).
+//! scores of any number of agents), and [`Staged`]: one episode of a
+//! suite with its town built, for a caller that drives one by name.
 //!
 //! **Routes** are ours, not NoCrash's poses (this world's towns are not
 //! CARLA's): per town, drawn from the suite's seed as data collection draws
@@ -22,10 +23,12 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
+use crate::world::camera::Camera;
 use crate::world::draw::{Draw, stream};
-use crate::world::drive::Score;
+use crate::world::drive::{Live, Scenario, Score};
 use crate::world::episode::{Route, draw_route};
-use crate::world::town::{Town, TownId};
+use crate::world::render::{Solid, buildings};
+use crate::world::town::{Town, TownError, TownId};
 use crate::world::traffic::Density;
 use crate::world::weather::Weather;
 
@@ -104,6 +107,89 @@ pub struct EpisodeSpec {
     pub weather: Weather,
     /// The traffic's seed.
     pub seed: u64,
+}
+
+/// One episode of a suite, staged: its town built with the suite's seed,
+/// the town's buildings and the scenario (`statedrive sim --world`, which
+/// drives one episode on a real bus).
+pub struct Staged {
+    /// The episode's town.
+    pub town: Town,
+    /// Its buildings.
+    pub statics: Vec<Solid>,
+    /// The episode.
+    pub scenario: Scenario,
+    /// Its name in the suite.
+    pub id: String,
+}
+
+/// An episode that could not be staged.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// A town would not build.
+    #[error(transparent)]
+    Town(#[from] TownError),
+    /// The suite has no episode of that name.
+    #[error("{id:?}: not an episode of the {suite} suite (e.g. training-empty-r00-w1)")]
+    Unknown {
+        /// The name asked for.
+        id: String,
+        /// The suite's name.
+        suite: &'static str,
+    },
+}
+
+impl Staged {
+    /// The episode `id` of `suite` at suite seed `seed`.
+    pub fn load(suite: Suite, id: &str, seed: u64) -> Result<Staged, StageError> {
+        let towns: Vec<Town> = [TownId::Town01, TownId::Town02]
+            .into_iter()
+            .map(|t| Town::build(t, seed))
+            .collect::<Result<_, _>>()?;
+        let routes = |t: TownId| {
+            towns
+                .iter()
+                .find(|x| x.id == t)
+                .map_or(Vec::new(), |x| suite.routes_of(x, seed))
+        };
+        let unknown = || StageError::Unknown {
+            id: id.to_string(),
+            suite: suite.name(),
+        };
+        let spec = suite
+            .episodes(seed, &routes)
+            .into_iter()
+            .find(|e| e.id == id)
+            .ok_or_else(unknown)?;
+        let town = towns
+            .into_iter()
+            .find(|t| t.id == spec.condition.town)
+            .ok_or_else(unknown)?;
+        let statics = buildings(&town);
+        Ok(Staged {
+            town,
+            statics,
+            scenario: Scenario {
+                route: spec.route,
+                weather: spec.weather,
+                density: spec.task,
+                seed: spec.seed,
+                time_limit_s: None,
+            },
+            id: spec.id,
+        })
+    }
+
+    /// The episode live, seen by the central camera at `width × height`
+    /// and `fps`.
+    pub fn live(&self, width: usize, height: usize, fps: f64) -> Live<'_> {
+        let camera = Camera {
+            width: width as u32,
+            height: height as u32,
+            ..Camera::carla100_central()
+        };
+        Live::new(&self.town, &self.statics, &self.scenario, camera, fps)
+    }
 }
 
 impl Suite {

@@ -47,6 +47,7 @@
 //! step beyond what the sink does with what it is handed; does no I/O
 //! itself (the [`Sink`] does); never panics on any policy output.
 
+use core::ops::ControlFlow;
 use std::cell::Cell;
 use std::rc::Rc;
 
@@ -58,9 +59,10 @@ use statedrive_can::vehicle::{
 };
 
 use crate::Runtime;
-use crate::control::clock::ManualClock;
+use crate::control::TickOutput;
 use crate::control::config::VehicleConfig;
-use crate::control::guard::{Faults, GuardTally, Interventions, Mode};
+use crate::control::guard::{Faults, Interventions, Mode};
+use crate::driver::{Driver, Engage, Input, Vehicle, lockstep};
 use crate::model::contract::Command;
 use crate::model::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 use crate::world::camera::Camera;
@@ -819,91 +821,25 @@ pub fn drive<P: Policy>(
     sink: &mut dyn Sink,
 ) -> Score {
     let camera = Camera::carla100_central();
-    let mut live = Live::new(town, statics, scenario, camera, CAMERA_HZ);
     let size = (camera.width as usize, camera.height as usize);
-    let mut rt = Runtime::new(policy, iface.cfg, iface.db.clone(), iface.map.clone(), size);
-    let mut sender = VehicleSender::new(iface.db.clone(), iface.map.clone());
-    let mut receiver = VehicleReceiver::new(iface.db.clone(), iface.map.clone());
-    let clock = ManualClock::at(0);
-    let mut seq = 0u64;
-    let mut tally = GuardTally::default();
-    let mut shadow = ShadowTally::default();
-    let mut vehicle_frames = 0u64;
-    let mut last = 0u64;
-    loop {
-        let t = live
-            .next_event()
-            .min(sender.next_due_us())
-            .min(rt.poll_at())
-            .max(last);
-        last = t;
-        // The world moves first, under the last command the vehicle read.
-        if live.advance(t).is_some() {
-            break;
-        }
-        sender.poll(t, &live.signals(), |_| Tamper::default(), &mut |f| {
-            sink.can(t, &f);
-            vehicle_frames += 1;
-            // A rejection is the runtime's to count (the score shows it).
-            let _ = rt.receive(&f, t);
-        });
-        if live.camera(t, observe).is_some() {
-            let shot = live.shot();
-            sink.camera(t, &shot);
-            // The frame is the runtime's own size: this cannot be refused.
-            let _ = rt.camera_frame(&shot.frame.rgb, seq, t);
-            seq += 1;
-        }
-        if matches!(rt.mode(), Mode::Disengaged | Mode::Fault) {
-            rt.request_engage();
-        }
-        clock.set(t);
-        let p = rt.poll(&clock);
-        for f in &p.tx {
-            sink.can(t, f);
-            if let FromRuntime::Drive { command: c, .. } = receiver.read(f) {
-                live.command(c);
-            }
-        }
-        if let Some(out) = p.tick {
-            tally.add(&out.guard);
-            let g = out.guard;
-            let ep = live.episode();
-            let d = live.shadow();
-            let expert = [d.control.steer, d.control.throttle, d.control.brake].map(|v| v as f32);
-            let expert_stop = [d.stop_traffic_lights, d.stop_pedestrian, d.stop_vehicle]
-                .map(|v| (1.0 - v) as f32);
-            let time = t as f64 / 1e6;
-            if let (Some(p), Mode::Engaged) = (out.policy, g.mode) {
-                shadow.add(
-                    time,
-                    [p.steer, p.throttle, p.brake],
-                    p.stop,
-                    expert,
-                    expert_stop,
-                );
-            }
-            let s = out.state;
-            sink.tick(&TraceRow {
-                time,
-                speed: ep.ego.speed,
-                at: [ep.ego.pose.x, ep.ego.pose.y],
-                nav: ep.command(),
-                state: [s.speed, s.steer, s.throttle, s.brake],
-                expert,
-                expert_stop,
-                raw: out.policy.map(|p| [p.steer, p.throttle, p.brake]),
-                stop: out.policy.map(|p| p.stop),
-                ccm: out.ccm_next_speed,
-                guarded: [g.command.steer(), g.command.throttle(), g.command.brake()],
-                mode: g.mode.name(),
-                faults: g.faults.0,
-                interventions: g.interventions.0,
-                red_lights: ep.measurements.red_lights,
-            });
-        }
-    }
-    let rs = receiver.stats();
+    let rt = Runtime::new(policy, iface.cfg, iface.db.clone(), iface.map.clone(), size);
+    // The driver engages whenever the guard is out of control: the score
+    // counts the disengagements.
+    let mut driver = Driver::new(rt, Engage::Always);
+    let mut world = World {
+        live: Live::new(town, statics, scenario, camera, CAMERA_HZ),
+        sender: VehicleSender::new(iface.db.clone(), iface.map.clone()),
+        receiver: VehicleReceiver::new(iface.db.clone(), iface.map.clone()),
+        observe,
+        sink,
+        seq: 0,
+        shadow: ShadowTally::default(),
+        vehicle_frames: 0,
+    };
+    // The world's side never fails: it ends when the episode does.
+    let Ok(()) = lockstep(&mut driver, &mut world, u64::MAX);
+    let rs = world.receiver.stats();
+    let tally = driver.tally();
     Score {
         ticks: tally.ticks,
         engaged_ticks: tally.engaged,
@@ -920,12 +856,107 @@ pub fn drive<P: Policy>(
             .filter(|(_, k)| *k > 0)
             .map(|((_, n), k)| (n.to_string(), k))
             .collect(),
-        vehicle_frames,
+        vehicle_frames: world.vehicle_frames,
         drive_frames: rs.drive,
         bad_runtime_frames: rs.bad_checksums + rs.counter_errors,
-        rx_rejects: rt.rx().rejects.total(),
-        shadow: shadow.score(),
-        ..live.score()
+        rx_rejects: driver.runtime().rx().rejects.total(),
+        shadow: world.shadow.score(),
+        ..world.live.score()
+    }
+}
+
+/// The world as the lockstep loop's vehicle side: it moves first, under
+/// the last command the vehicle read, then sends its CAN frames and the
+/// camera frame due; the runtime's drive commands are read back by the
+/// vehicle-side receiver; every tick goes to the sink as a trace row.
+struct World<'a, 't> {
+    live: Live<'t>,
+    sender: VehicleSender,
+    receiver: VehicleReceiver,
+    observe: &'a mut dyn FnMut(&Episode<'_>),
+    sink: &'a mut dyn Sink,
+    seq: u64,
+    shadow: ShadowTally,
+    vehicle_frames: u64,
+}
+
+impl Vehicle for World<'_, '_> {
+    type Error = core::convert::Infallible;
+
+    fn next_event_us(&self) -> u64 {
+        self.live.next_event().min(self.sender.next_due_us())
+    }
+
+    fn step(
+        &mut self,
+        t: u64,
+        send: &mut dyn FnMut(Input<'_>),
+    ) -> Result<ControlFlow<()>, Self::Error> {
+        if self.live.advance(t).is_some() {
+            return Ok(ControlFlow::Break(()));
+        }
+        let (sink, frames) = (&mut *self.sink, &mut self.vehicle_frames);
+        self.sender
+            .poll(t, &self.live.signals(), |_| Tamper::default(), &mut |f| {
+                sink.can(t, &f);
+                *frames += 1;
+                send(Input::Can(&f));
+            });
+        if self.live.camera(t, &mut *self.observe).is_some() {
+            let shot = self.live.shot();
+            self.sink.camera(t, &shot);
+            // The frame is the runtime's own size: it cannot be refused.
+            send(Input::Camera {
+                rgb: &shot.frame.rgb,
+                seq: self.seq,
+            });
+            self.seq += 1;
+        }
+        Ok(ControlFlow::Continue(()))
+    }
+
+    fn receive(&mut self, t: u64, f: &CanFrame) {
+        self.sink.can(t, f);
+        if let FromRuntime::Drive { command: c, .. } = self.receiver.read(f) {
+            self.live.command(c);
+        }
+    }
+
+    fn tick(&mut self, t: u64, out: &TickOutput, _wall_us: u64) {
+        let g = out.guard;
+        let ep = self.live.episode();
+        let d = self.live.shadow();
+        let expert = [d.control.steer, d.control.throttle, d.control.brake].map(|v| v as f32);
+        let expert_stop =
+            [d.stop_traffic_lights, d.stop_pedestrian, d.stop_vehicle].map(|v| (1.0 - v) as f32);
+        let time = t as f64 / 1e6;
+        if let (Some(p), Mode::Engaged) = (out.policy, g.mode) {
+            self.shadow.add(
+                time,
+                [p.steer, p.throttle, p.brake],
+                p.stop,
+                expert,
+                expert_stop,
+            );
+        }
+        let s = out.state;
+        self.sink.tick(&TraceRow {
+            time,
+            speed: ep.ego.speed,
+            at: [ep.ego.pose.x, ep.ego.pose.y],
+            nav: ep.command(),
+            state: [s.speed, s.steer, s.throttle, s.brake],
+            expert,
+            expert_stop,
+            raw: out.policy.map(|p| [p.steer, p.throttle, p.brake]),
+            stop: out.policy.map(|p| p.stop),
+            ccm: out.ccm_next_speed,
+            guarded: [g.command.steer(), g.command.throttle(), g.command.brake()],
+            mode: g.mode.name(),
+            faults: g.faults.0,
+            interventions: g.interventions.0,
+            red_lights: ep.measurements.red_lights,
+        });
     }
 }
 

@@ -10,7 +10,10 @@
 //! the two towns, painted into a map); [`weather`] (CARLA's presets);
 //! [`render`] (RGB, segmentation and light state of a camera's view);
 //! [`vehicle`] (the ego car's kinematic bicycle model). Agents, the expert
-//! and the episode loop build on them.
+//! and the episode loop build on them; above them, the harness that puts
+//! the runtime in the world: [`drive`] (the closed loop), [`benchmark`],
+//! [`results`] and [`writer`] (the episode folders read and written),
+//! [`collect`] and [`survey`].
 //!
 //! Frames, everywhere in this module (all right-handed, metres, radians):
 //! - **world**: `x`, `y` on the ground, `z` up;
@@ -41,3 +44,4 @@ pub mod town;
 pub mod traffic;
 pub mod vehicle;
 pub mod weather;
+pub mod writer;

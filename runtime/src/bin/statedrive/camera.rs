@@ -37,7 +37,7 @@ pub struct ProbeArgs {
 
 pub fn run(cmd: CameraCmd) -> Result<()> {
     match cmd {
-        CameraCmd::Probe(a) => probe(&a),
+        CameraCmd::Probe(args) => probe(&args),
     }
 }
 
@@ -50,11 +50,11 @@ fn summary(v: &mut [f64]) -> serde_json::Value {
     json!({"median": v[v.len() / 2], "max": v[v.len() - 1], "n": v.len()})
 }
 
-fn probe(a: &ProbeArgs) -> Result<()> {
-    if !(0.1..=600.0).contains(&a.timeout) {
-        bail!("--timeout {}: between 0.1 and 600 seconds", a.timeout);
+fn probe(args: &ProbeArgs) -> Result<()> {
+    if !(0.1..=600.0).contains(&args.timeout) {
+        bail!("--timeout {}: between 0.1 and 600 seconds", args.timeout);
     }
-    let mut cam = camera::open(&a.camera)?;
+    let mut cam = camera::open(&args.camera)?;
     let (w, h) = cam.size();
     let opened = Instant::now();
     let (mut got, mut last_at, mut last_seq, mut first_seq) = (0u64, None::<Instant>, 0u64, None);
@@ -62,7 +62,7 @@ fn probe(a: &ProbeArgs) -> Result<()> {
     let mut bands = Vec::new();
     let mut waited = Instant::now();
     let mut first_ms = None;
-    while got < a.frames {
+    while got < args.frames {
         match cam.next_frame(Duration::from_millis(100)) {
             Ok(Some(f)) => {
                 let now = Instant::now();
@@ -78,15 +78,15 @@ fn probe(a: &ProbeArgs) -> Result<()> {
                 last_at = Some(now);
                 waited = now;
                 got += 1;
-                if got == a.frames {
+                if got == args.frames {
                     bands = colour_bands(f.rgb, w, h);
                 }
             }
-            Ok(None) if waited.elapsed().as_secs_f64() > a.timeout => {
+            Ok(None) if waited.elapsed().as_secs_f64() > args.timeout => {
                 bail!(
                     "camera {}: no frame for {} s after {got} frame(s)",
-                    a.camera,
-                    a.timeout
+                    args.camera,
+                    args.timeout
                 )
             }
             Ok(None) => {}
@@ -95,7 +95,7 @@ fn probe(a: &ProbeArgs) -> Result<()> {
         }
     }
     let report = json!({
-        "camera": a.camera,
+        "camera": args.camera,
         "width": w,
         "height": h,
         "frames": got,

@@ -27,27 +27,21 @@
 //! `OUT/report.md`. File I/O on every tick: a tool, not the vehicle's loop.
 
 use std::fmt::Write as _;
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{Context, Result, bail};
-use serde_json::json;
 
 use statedrive::files::OutputDir;
 use statedrive::model::policy::Policy;
 use statedrive::model::tract_policy::TractPolicy;
 use statedrive::world::benchmark::{EpisodeSpec, Scored, Suite, report};
-use statedrive::world::collect::Recorder;
-use statedrive::world::drive::{
-    CAMERA_HZ, Interface, Oracle, OracleKind, Scenario, Score, Shot, Sink, TraceRow, drive,
-};
+use statedrive::world::drive::{Interface, Oracle, OracleKind, Scenario, Score, Sink, drive};
 use statedrive::world::episode::Episode;
 use statedrive::world::render::{Solid, buildings};
 use statedrive::world::results::{RECORDED, RunKey, check_name, read_episode, visible_dirs};
 use statedrive::world::town::{Town, TownId};
-use statedrive_can::candump;
-use statedrive_can::frame::CanFrame;
+use statedrive::world::writer::{EpisodeWriter, recorded_meta, score_document};
 
 use crate::jobs::Bar;
 use crate::vehicle::VehicleArgs;
@@ -127,134 +121,16 @@ const OUTPUTS: [&str; 5] = [
     "sheet.png",
     RECORDED,
 ];
-/// µs added to the episode's clock in the CAN log.
-const LOG_EPOCH_US: u64 = 1_700_000_000_000_000;
-/// Contact sheet: tiles, columns, tile size.
-const SHEET: (usize, usize, u32, u32) = (12, 4, 200, 150);
-
-/// The episode's files as it runs.
-struct Files {
-    can: std::io::BufWriter<std::fs::File>,
-    trace: std::io::BufWriter<std::fs::File>,
-    line: String,
-    thumbs: Vec<image::RgbImage>,
-    frames: u64,
-    error: Option<std::io::Error>,
-    record: Option<Recorder>,
-    progress: Box<dyn FnMut() + Send>,
-}
-
-impl Files {
-    fn create(dir: &Path, record: bool, progress: Box<dyn FnMut() + Send>) -> Result<Files> {
-        let open = |name: &str| -> Result<std::io::BufWriter<std::fs::File>> {
-            let p = dir.join(name);
-            Ok(std::io::BufWriter::new(
-                std::fs::File::create(&p)
-                    .with_context(|| format!("{}: cannot create", p.display()))?,
-            ))
-        };
-        Ok(Files {
-            can: open("can.log")?,
-            trace: open("trace.jsonl")?,
-            line: String::with_capacity(128),
-            thumbs: Vec::new(),
-            frames: 0,
-            error: None,
-            record: if record {
-                Some(Recorder::create(&dir.join(RECORDED))?)
-            } else {
-                None
-            },
-            progress,
-        })
-    }
-
-    fn keep(&mut self, r: std::io::Result<()>) {
-        if let Err(e) = r {
-            self.error.get_or_insert(e);
-        }
-    }
-
-    fn finish(mut self, dir: &Path, meta: serde_json::Value) -> Result<()> {
-        let r = self.can.flush().and(self.trace.flush());
-        self.keep(r);
-        if let Some(e) = self.error {
-            bail!("{}: write failed: {e}", dir.display());
-        }
-        if let Some(r) = self.record.take() {
-            r.finish(meta)?;
-        }
-        let (tiles, cols, w, h) = SHEET;
-        let n = self.thumbs.len();
-        let rows = tiles.div_ceil(cols) as u32;
-        let mut sheet = image::RgbImage::new(w * cols as u32, h * rows);
-        for k in 0..tiles.min(n) {
-            // Evenly from the first to the last.
-            let i = if tiles.min(n) == 1 {
-                0
-            } else {
-                k * (n - 1) / (tiles.min(n) - 1)
-            };
-            let (x, y) = ((k % cols) as u32 * w, (k / cols) as u32 * h);
-            image::imageops::replace(&mut sheet, &self.thumbs[i], i64::from(x), i64::from(y));
-        }
-        let p = dir.join("sheet.png");
-        sheet
-            .save(&p)
-            .with_context(|| format!("{}: cannot write", p.display()))?;
-        Ok(())
-    }
-}
-
-impl Sink for Files {
-    fn can(&mut self, at_us: u64, f: &CanFrame) {
-        self.line.clear();
-        let _ = candump::write_frame(&mut self.line, f, LOG_EPOCH_US + at_us, "world0");
-        self.line.push('\n');
-        let r = self.can.write_all(self.line.as_bytes());
-        self.keep(r);
-    }
-
-    fn tick(&mut self, row: &TraceRow) {
-        let r = serde_json::to_writer(&mut self.trace, row)
-            .map_err(std::io::Error::other)
-            .and_then(|()| self.trace.write_all(b"\n"));
-        self.keep(r);
-    }
-
-    fn camera(&mut self, _at_us: u64, shot: &Shot<'_>) {
-        let frame = shot.frame;
-        // The recorded episode's errors are the episode's (`finish` names the first).
-        let recorded = match &mut self.record {
-            Some(r) if self.error.is_none() => r
-                .frame(shot.episode, shot.expert, &shot.applied, frame)
-                .map_err(std::io::Error::other),
-            _ => Ok(()),
-        };
-        self.keep(recorded);
-        // One thumbnail a second.
-        if self.frames.is_multiple_of(CAMERA_HZ as u64)
-            && let Some(img) =
-                image::RgbImage::from_raw(frame.width, frame.height, frame.rgb.clone())
-        {
-            self.thumbs
-                .push(image::imageops::thumbnail(&img, SHEET.2, SHEET.3));
-        }
-        self.frames += 1;
-        (self.progress)();
-    }
-}
-
 /// The agent: a bundle's policy or an oracle.
 enum Agent {
     Bundle(Box<TractPolicy>),
     Oracle(Oracle),
 }
 
-pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
-    let (cfg, db, map) = a.vehicle.load()?;
+pub fn benchmark(args: BenchmarkArgs) -> Result<()> {
+    let (cfg, db, map) = args.vehicle.load()?;
     let iface = Interface { cfg, db, map };
-    let name = match (&a.name, &a.bundle, a.oracle) {
+    let name = match (&args.name, &args.bundle, args.oracle) {
         (Some(n), _, _) => n.clone(),
         (None, Some(b), _) => b
             .canonicalize()
@@ -267,7 +143,7 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
     check_name(&name).map_err(|e| {
         anyhow::anyhow!(
             "the agent's name {e}{}",
-            if a.name.is_none() {
+            if args.name.is_none() {
                 "; give --name"
             } else {
                 ""
@@ -276,7 +152,7 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
     })?;
     // Refuse a bad bundle before any work.
     let size = (800, 600);
-    let bundle_sha256 = match &a.bundle {
+    let bundle_sha256 = match &args.bundle {
         Some(b) => {
             TractPolicy::load(b, size.0, size.1)?;
             Some(manifest_sha256(b)?)
@@ -286,46 +162,47 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
     let key = RunKey {
         agent: name.clone(),
         bundle_sha256,
-        oracle: a.oracle.map(|k| k.name().to_string()),
-        suite: a.suite.name().to_string(),
-        suite_seed: a.seed,
-        time_limit_s: a.time_limit,
-        recorded: a.record_data,
+        oracle: args.oracle.map(|k| k.name().to_string()),
+        suite: args.suite.name().to_string(),
+        suite_seed: args.seed,
+        time_limit_s: args.time_limit,
+        recorded: args.record_data,
     };
     let towns: Vec<(Town, Vec<Solid>)> = [TownId::Town01, TownId::Town02]
         .into_iter()
         .map(|id| {
-            let t = Town::build(id, a.seed)?;
+            let t = Town::build(id, args.seed)?;
             let s = buildings(&t);
             Ok((t, s))
         })
         .collect::<Result<_, statedrive::world::town::TownError>>()?;
     let town = |id: TownId| towns.iter().find(|(t, _)| t.id == id);
-    let routes = |id: TownId| town(id).map_or(Vec::new(), |(t, _)| a.suite.routes_of(t, a.seed));
-    let all = a.suite.episodes(a.seed, &routes);
-    let (si, sn) = a.shard.unwrap_or((0, 1));
+    let routes =
+        |id: TownId| town(id).map_or(Vec::new(), |(t, _)| args.suite.routes_of(t, args.seed));
+    let all = args.suite.episodes(args.seed, &routes);
+    let (si, sn) = args.shard.unwrap_or((0, 1));
     let mine: Vec<&EpisodeSpec> = all
         .iter()
         .enumerate()
         .filter(|(k, e)| {
             *k as u64 % sn == si
-                && (a.only.is_empty() || a.only.iter().any(|o| e.id.contains(o.as_str())))
+                && (args.only.is_empty() || args.only.iter().any(|o| e.id.contains(o.as_str())))
         })
         .map(|(_, e)| e)
         .collect();
     if mine.is_empty() {
         bail!(
             "no episode of {} matches{}",
-            a.suite.name(),
-            if a.only.is_empty() {
+            args.suite.name(),
+            if args.only.is_empty() {
                 String::new()
             } else {
-                format!(" --only {}", a.only.join(", "))
+                format!(" --only {}", args.only.join(", "))
             }
         );
     }
     let matched = mine.len();
-    let root = a.out.join(&name);
+    let root = args.out.join(&name);
     std::fs::create_dir_all(&root).with_context(|| format!("{}: cannot create", root.display()))?;
     let mut todo: Vec<&EpisodeSpec> = Vec::new();
     for e in mine {
@@ -359,8 +236,8 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
     let frames = std::sync::Arc::new(AtomicUsize::new(0));
     let bar = std::sync::Arc::new(Bar::new());
     let started = std::time::Instant::now();
-    crate::jobs::on_threads(a.jobs, total, |stopped| {
-                    let mut agent = match (&a.bundle, a.oracle) {
+    crate::jobs::on_threads(args.jobs, total, |stopped| {
+                    let mut agent = match (&args.bundle, args.oracle) {
                         (Some(b), _) => Agent::Bundle(Box::new(TractPolicy::load(b, size.0, size.1)?.1)),
                         (None, Some(k)) => Agent::Oracle(Oracle::new(k)),
                         (None, None) => bail!("give --bundle or --oracle"),
@@ -381,7 +258,7 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
                             shown.show(done, total, n);
                         });
                         let t0 = std::time::Instant::now();
-                        let score = episode(&root, spec, t, statics, &iface, &mut agent, &key, &a, progress)?;
+                        let score = episode(&root, spec, t, statics, &iface, &mut agent, &key, &args, progress)?;
                         bar.clear();
                         eprintln!(
                             "world benchmark: {name} {} ({}/{total}): {}{}{}, {:.0} s of {:.0}, {:.0} % of {:.0} m, {} red lights, {:.1} s wall",
@@ -407,7 +284,7 @@ pub fn benchmark(a: BenchmarkArgs) -> Result<()> {
         started.elapsed().as_secs_f64(),
         matched - total
     );
-    write_report(&a.out)
+    write_report(&args.out)
 }
 
 /// Drive one episode and write its folder.
@@ -425,7 +302,7 @@ fn episode(
 ) -> Result<Score> {
     let out = OutputDir::create(&root.join(&spec.id), &OUTPUTS)?;
     let dir = out.path().to_path_buf();
-    let mut files = Files::create(&dir, args.record_data, progress)?;
+    let mut writer = EpisodeWriter::create(&dir, args.record_data, progress)?;
     let scenario = Scenario {
         route: spec.route.clone(),
         weather: spec.weather,
@@ -442,49 +319,25 @@ fn episode(
             &mut **p,
             iface,
             &mut |_| {},
-            &mut files,
+            &mut writer,
         ),
         Agent::Oracle(o) => {
             let mut observe = o.observer();
-            run(town, statics, &scenario, o, iface, &mut observe, &mut files)
+            run(
+                town,
+                statics,
+                &scenario,
+                o,
+                iface,
+                &mut observe,
+                &mut writer,
+            )
         }
     };
     let wall = t0.elapsed().as_secs_f64();
-    files.finish(
-        &dir,
-        json!({
-            "source": "closed-loop",
-            "agent": key.agent,
-            "bundle_sha256": key.bundle_sha256,
-            "oracle": key.oracle,
-            "episode": spec.id,
-            "town": spec.condition.town.name(),
-            "weather": spec.weather.id,
-            "weather_name": spec.weather.name,
-            "density": spec.task.name(),
-            "seed": spec.seed,
-            "outcome": score.outcome.name(),
-            "route_length_m": score.route_m,
-            "actuation": "runtime",
-        }),
-    )?;
-    let mut doc = json!({
-        "bundle": args.bundle.as_ref().map(|b| b.display().to_string()),
-        "episode": spec.id,
-        "condition": spec.condition.name,
-        "task": spec.task.name(),
-        "town": spec.condition.town.name(),
-        "weather": spec.weather.id,
-        "weather_name": spec.weather.name,
-        "route_index": spec.route_index,
-        "seed": spec.seed,
-        "score": score,
-        "wall_s": wall,
-        "ticks_per_wall_s": score.ticks as f64 / wall.max(1e-9),
-    });
-    if let Some(m) = doc.as_object_mut() {
-        m.extend(key.to_json());
-    }
+    writer.finish(&dir, recorded_meta(spec, key, &score))?;
+    let bundle = args.bundle.as_ref().map(|b| b.display().to_string());
+    let doc = score_document(spec, key, &score, wall, bundle.as_deref());
     let p = dir.join("score.json");
     std::fs::write(&p, serde_json::to_string_pretty(&doc)? + "\n")
         .with_context(|| format!("{}: cannot write", p.display()))?;
@@ -565,6 +418,6 @@ fn write_report(out: &Path) -> Result<()> {
     Ok(())
 }
 
-pub fn report_cmd(a: ReportArgs) -> Result<()> {
-    write_report(&a.out)
+pub fn report_cmd(args: ReportArgs) -> Result<()> {
+    write_report(&args.out)
 }

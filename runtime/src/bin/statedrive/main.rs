@@ -341,15 +341,7 @@ fn check_bundle(dir: &Path, kernels: bool) -> Result<()> {
         let routines: Vec<String> = k.routines.iter().map(|(f, n)| format!("{f}={n}")).collect();
         println!("  routines (f32): {}", routines.join(" "));
         // Parts with the same kernels (the branches' stages) on one line.
-        let mut groups: Vec<(Vec<&str>, String)> = Vec::new();
-        for (part, mmm) in &k.matmul {
-            let list: Vec<String> = mmm.iter().map(|(n, c)| format!("{n}×{c}")).collect();
-            let list = list.join(" ");
-            match groups.iter_mut().find(|g| g.1 == list) {
-                Some(g) => g.0.push(part),
-                None => groups.push((vec![part], list)),
-            }
-        }
+        let groups = k.matmul_groups();
         for (parts, list) in groups {
             println!("  matmul {}: {list}", parts.join(", "));
         }
@@ -496,7 +488,6 @@ fn bench_profile(
     warmup: usize,
     top: Option<usize>,
 ) -> Result<()> {
-    use statedrive::model::tract_policy::OpKind;
     let (img, mut policy, command) = setup.load()?;
     let input = bench_input(&img, command);
     let mut out = PolicyOutput::default();
@@ -516,10 +507,7 @@ fn bench_profile(
     for part in policy.profiles() {
         let nodes = part.medians();
         let total: f64 = nodes.iter().map(|(_, t)| t).sum();
-        let mut by_kind = std::collections::BTreeMap::new();
-        for (n, t) in &nodes {
-            *by_kind.entry(OpKind::of(&n.op)).or_insert(0.0) += t;
-        }
+        let by_kind = part.by_kind();
         let shares: Vec<String> = by_kind
             .iter()
             .map(|(k, t)| {

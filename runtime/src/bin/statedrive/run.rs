@@ -26,12 +26,13 @@ use anyhow::{Context, Result, bail};
 use statedrive::Runtime;
 use statedrive::control::clock::{MonotonicClock, now_us};
 use statedrive::control::config::VehicleConfig;
-use statedrive::control::guard::{Faults, Mode};
+use statedrive::control::guard::Faults;
+use statedrive::driver::{CameraFailure, Driver, Engage};
 use statedrive::io::bus::{RawBus, RxThread, SocketCanBus};
 use statedrive::io::camera::{self, CameraError};
 use statedrive::io::rt;
 use statedrive::model::contract::Command;
-use statedrive::model::policy::{Policy, PolicyInput, PolicyOutput, ScriptedPolicy};
+use statedrive::model::policy::{Policy, branch_steer, scripted_by_branch};
 use statedrive::model::tract_policy::{Startup, TractPolicy};
 use statedrive_can::candump;
 use statedrive_can::database::Database;
@@ -128,31 +129,31 @@ fn report(step: rt::Step, failed: &mut Vec<String>) {
     }
 }
 
-pub fn run(a: RunArgs) -> Result<()> {
+pub fn run(args: RunArgs) -> Result<()> {
     let mut failed = Vec::new();
     report(rt::install_shutdown_signals(), &mut failed);
-    if a.mlock {
+    if args.mlock {
         report(rt::lock_memory(), &mut failed);
     }
-    if let Some(p) = a.fifo {
+    if let Some(p) = args.fifo {
         if !(1..=99).contains(&p) {
             bail!("--fifo {p}: a SCHED_FIFO priority is 1 to 99");
         }
         report(rt::fifo_priority(p), &mut failed);
     }
-    if let Some(cpu) = a.cpu {
+    if let Some(cpu) = args.cpu {
         report(rt::pin_to_cpu(cpu), &mut failed);
     }
-    if a.flush_denormals {
+    if args.flush_denormals {
         report(rt::flush_denormals(), &mut failed);
     }
-    if a.require_rt && !failed.is_empty() {
+    if args.require_rt && !failed.is_empty() {
         bail!(
             "--require-rt: {} (under systemd: LimitMEMLOCK=infinity for --mlock, LimitRTPRIO for --fifo)",
             failed.join("; ")
         );
     }
-    let (cfg, db, map) = a.vehicle.load()?;
+    let (cfg, db, map) = args.vehicle.load()?;
     if cfg.memory.heap_mb > 0 {
         let t = std::time::Instant::now();
         crate::HEAP.reserve(cfg.memory.heap_mb)?;
@@ -164,18 +165,18 @@ pub fn run(a: RunArgs) -> Result<()> {
     } else {
         log::info!("memory: system allocator ([memory] heap_mb = 0)");
     }
-    let cam = camera::open(&a.camera)?;
+    let cam = camera::open(&args.camera)?;
     let (w, h) = cam.size();
-    match a.policy.as_deref() {
+    match args.policy.as_deref() {
         None | Some("model") => {
-            crate::threads::configure(cfg.policy.threads, a.cpu)?;
-            let dir = a
+            crate::threads::configure(cfg.policy.threads, args.cpu)?;
+            let dir = args
                 .bundle
                 .as_deref()
                 .context("--bundle is needed to run the model")?;
             let (_bundle, policy) = TractPolicy::load(dir, w, h)?;
             log_startup(policy.startup());
-            drive(&a, cfg, db, map, cam, policy)
+            drive(&args, cfg, db, map, cam, policy)
         }
         Some(spec) => {
             let throttle: f32 = spec
@@ -186,20 +187,15 @@ pub fn run(a: RunArgs) -> Result<()> {
                     format!("--policy {spec:?}: expected model or scripted:THROTTLE (0 to 1)")
                 })?;
             log::info!(
-                "policy: scripted (go, throttle {throttle}, steer by branch: follow_lane 0, left -0.1, right 0.1, straight 0.05), no model"
+                "policy: scripted (go, throttle {throttle}, steer by branch: {}), no model",
+                Command::ALL
+                    .iter()
+                    .map(|&c| format!("{} {}", c.name(), branch_steer(c)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
-            let policy = ScriptedPolicy::new(move |input: &PolicyInput<'_>| PolicyOutput {
-                throttle,
-                // A steer per branch, so the branch that ran shows on the bus.
-                steer: match input.command {
-                    Command::FollowLane => 0.0,
-                    Command::Left => -0.1,
-                    Command::Right => 0.1,
-                    Command::Straight => 0.05,
-                },
-                ..PolicyOutput::default()
-            });
-            drive(&a, cfg, db, map, cam, policy)
+            let policy = scripted_by_branch(throttle);
+            drive(&args, cfg, db, map, cam, policy)
         }
     }
 }
@@ -244,7 +240,7 @@ fn since_start_ms() -> f64 {
 /// The live loop: the camera, the receive thread and the transmit socket
 /// (or the file backend) around one [`Runtime`] on the monotonic clock.
 fn drive<P: Policy>(
-    a: &RunArgs,
+    args: &RunArgs,
     cfg: VehicleConfig,
     db: Database,
     map: VehicleMapping,
@@ -253,10 +249,16 @@ fn drive<P: Policy>(
 ) -> Result<()> {
     let (w, h) = cam.size();
     let clock = MonotonicClock::new();
-    let mut rt = Runtime::new(policy, cfg, db, map, (w, h));
+    let engage = if args.engage {
+        Engage::Once
+    } else {
+        Engage::Never
+    };
+    let mut driver = Driver::new(Runtime::new(policy, cfg, db, map, (w, h)), engage);
+    let rt = driver.runtime();
     // Kernel filters for exactly the messages of the RX-check table.
     let filters: Vec<(u32, bool)> = rt.rx().table().iter().map(|r| (r.id, r.extended)).collect();
-    let (mut rx_thread, mut tx) = match &a.can {
+    let (mut rx_thread, mut tx) = match &args.can {
         Some(iface) => {
             let (db, map) = (rt.rx().database(), rt.rx().mapping());
             let rx_bus =
@@ -269,11 +271,11 @@ fn drive<P: Policy>(
             (Some(RxThread::spawn(rx_bus, clock)?), Tx::Can(tx_bus))
         }
         None => {
-            let f = std::fs::File::create(&a.can_log)
-                .with_context(|| format!("{}: cannot create", a.can_log.display()))?;
+            let f = std::fs::File::create(&args.can_log)
+                .with_context(|| format!("{}: cannot create", args.can_log.display()))?;
             log::info!(
                 "CAN: file backend, commands to {} (no input: the guard will not engage)",
-                a.can_log.display()
+                args.can_log.display()
             );
             (None, Tx::File(f))
         }
@@ -282,9 +284,9 @@ fn drive<P: Policy>(
     // failed camera, an error), the final safe command goes out.
     let mut frames = 0u64;
     let result = drive_loop(
-        a,
+        args,
         &cfg,
-        &mut rt,
+        &mut driver,
         &mut cam,
         rx_thread.as_mut(),
         &mut tx,
@@ -293,7 +295,8 @@ fn drive<P: Policy>(
     );
 
     // Final safe command: disengaged, zeros.
-    let (last, tr) = rt.shutdown();
+    let (last, tr) = driver.runtime_mut().shutdown();
+    let rt = driver.runtime();
     if let Some(tr) = tr {
         log::info!("guard: {} -> {} (shutdown)", tr.from.name(), tr.to.name());
     }
@@ -332,12 +335,13 @@ fn frame_time(captured: Option<std::time::Instant>, clock: &MonotonicClock) -> u
 
 /// The loop proper, until a signal, `--max-frames`, a failed camera once
 /// the guard has left control, or an error; counts camera frames in
-/// `frames`.
+/// `frames`. The fault and engage policies are the driver's; this loop
+/// waits on the camera, drains the receive thread, sends and logs.
 #[allow(clippy::too_many_arguments)]
 fn drive_loop<P: Policy>(
-    a: &RunArgs,
+    args: &RunArgs,
     cfg: &VehicleConfig,
-    rt: &mut Runtime<P>,
+    driver: &mut Driver<P>,
     cam: &mut Box<dyn camera::FrameSource>,
     mut rx_thread: Option<&mut RxThread>,
     tx: &mut Tx,
@@ -345,48 +349,50 @@ fn drive_loop<P: Policy>(
     frames: &mut u64,
 ) -> Result<()> {
     let (w, h) = cam.size();
-    let (drive_us, status_us) = rt.tx_periods_us();
+    let (drive_us, status_us) = driver.runtime().tx_periods_us();
     let camera_timeout = Duration::from_millis(u64::from(cfg.timeouts.camera_ms));
     log::info!(
         "loop: camera {w}x{h} from {}, drive every {} ms, status every {} ms",
-        a.camera,
+        args.camera,
         drive_us / 1000,
         status_us / 1000
     );
 
-    let mut camera_failure: Option<CameraError> = None;
-    let mut bus_trouble = 0u64;
-    let mut ever_engaged = false;
+    // The camera's own error, for the exit status.
+    let mut camera_error: Option<CameraError> = None;
     let mut rejected_logged = 0u64;
     let mut faults_logged = Faults::NONE;
 
     while !rt::shutdown_requested() {
-        if a.max_frames.is_some_and(|m| *frames >= m) {
+        if args.max_frames.is_some_and(|m| *frames >= m) {
             break;
         }
         // Wait for a camera frame until the runtime next needs to run.
-        let wait =
-            Duration::from_micros(rt.poll_at().saturating_sub(now_us(clock))).min(camera_timeout);
-        if camera_failure.is_none() {
+        let wait = Duration::from_micros(driver.poll_at().saturating_sub(now_us(clock)))
+            .min(camera_timeout);
+        if driver.camera_failure().is_none() {
             match cam.next_frame(wait) {
                 // A frame is as old as its capture where the source knows
                 // it (a V4L2 driver's timestamp), else its arrival.
-                Ok(Some(f)) => match rt.camera_frame(f.rgb, f.seq, frame_time(f.captured, clock)) {
-                    Ok(()) => *frames += 1,
-                    // Sources check their frame size; should one not, it is a
-                    // failed camera, and the guard leaves control.
-                    Err(e) => {
-                        log::error!("{e}: the guard leaves control");
-                        camera_failure = Some(CameraError::Source {
-                            source_name: a.camera.clone(),
-                            problem: e.to_string(),
-                        });
+                Ok(Some(f)) => {
+                    match driver.camera_frame(f.rgb, f.seq, frame_time(f.captured, clock)) {
+                        Ok(()) => *frames += 1,
+                        // Sources check their frame size; should one not, it
+                        // is a failed camera (the driver latches it).
+                        Err(e) => {
+                            log::error!("{e}: the guard leaves control");
+                            camera_error = Some(CameraError::Source {
+                                source_name: args.camera.clone(),
+                                problem: e.to_string(),
+                            });
+                        }
                     }
-                },
+                }
                 Ok(None) => {}
                 Err(e) => {
                     log::error!("{e}: the guard leaves control");
-                    camera_failure = Some(e);
+                    driver.camera_failed(CameraFailure::Source(e.to_string()));
+                    camera_error = Some(e);
                 }
             }
         } else {
@@ -394,8 +400,8 @@ fn drive_loop<P: Policy>(
         }
         if let Some(t) = rx_thread.as_deref_mut() {
             while let Some(r) = t.try_recv() {
-                if let Err(reason) = rt.receive(&r.frame, r.at_us) {
-                    let total = rt.rx().rejects.total();
+                if let Err(reason) = driver.receive(&r.frame, r.at_us) {
+                    let total = driver.runtime().rx().rejects.total();
                     if total >= rejected_logged * 2 || total == 1 {
                         log::warn!(
                             "CAN RX: rejected {:#x} ({}); {total} rejected so far",
@@ -406,29 +412,18 @@ fn drive_loop<P: Policy>(
                     }
                 }
             }
-            let trouble = t.stats.trouble();
-            if trouble > bus_trouble {
-                rt.report_faults(Faults::BUS_ERROR);
-                log::warn!(
-                    "CAN bus: {} error frame(s), bus-off or socket failure(s)",
-                    trouble - bus_trouble
-                );
+            let rise = driver.bus_trouble(t.stats.trouble());
+            if rise > 0 {
+                log::warn!("CAN bus: {rise} error frame(s), bus-off or socket failure(s)");
             }
-            bus_trouble = trouble;
         }
-        if camera_failure.is_some() {
-            rt.report_faults(Faults::CAMERA_ERROR);
-        }
-        if a.engage && !ever_engaged {
-            rt.request_engage();
-        }
-        let p = rt.poll(clock);
-        for f in &p.tx {
+        let step = driver.poll(clock);
+        for f in &step.poll.tx {
             if let Err(e) = tx.send(f) {
                 log::warn!("CAN TX {:#x}: {e}", f.id);
             }
         }
-        if p.warmed_up && crate::HEAP.overflows() > 0 {
+        if step.poll.warmed_up && crate::HEAP.overflows() > 0 {
             bail!(
                 "warm-up needed more than the {} MiB fixed heap ({} allocation(s) fell back to the system; \
                  peak {} MiB): raise [memory] heap_mb",
@@ -437,7 +432,7 @@ fn drive_loop<P: Policy>(
                 crate::HEAP.peak() >> 20
             );
         }
-        if let Some(tr) = p.tick.and_then(|t| t.guard.transition) {
+        if let Some(tr) = step.poll.tick.and_then(|t| t.guard.transition) {
             log::info!(
                 "guard: {} -> {} ({})",
                 tr.from.name(),
@@ -445,23 +440,23 @@ fn drive_loop<P: Policy>(
                 tr.reason
             );
         }
-        if rt.faults() != faults_logged {
-            let names: Vec<&str> = rt.faults().names().collect();
+        let faults = driver.runtime().faults();
+        if faults != faults_logged {
+            let names: Vec<&str> = faults.names().collect();
             if names.is_empty() {
                 log::info!("faults: none");
             } else {
                 log::warn!("faults: {}", names.join(", "));
             }
-            faults_logged = rt.faults();
+            faults_logged = faults;
         }
-        if !ever_engaged && rt.mode() == Mode::Engaged {
+        if step.first_engaged {
             log::info!(
                 "start-up: first engaged tick {:.0} ms after process start (the guard's warm-up and the engage request included)",
                 since_start_ms()
             );
-            ever_engaged = true;
         }
-        if camera_failure.is_some() && matches!(rt.mode(), Mode::Disengaged | Mode::Fault) {
+        if step.done {
             break;
         }
     }
@@ -469,8 +464,8 @@ fn drive_loop<P: Policy>(
     if rt::shutdown_requested() {
         log::info!("shutdown signal after {frames} camera frame(s)");
     }
-    match camera_failure {
-        Some(CameraError::Closed(_)) if a.max_frames.is_none() => bail!("camera ended"),
+    match camera_error {
+        Some(CameraError::Closed(_)) if args.max_frames.is_none() => bail!("camera ended"),
         Some(e @ CameraError::Source { .. }) => Err(e.into()),
         _ => Ok(()),
     }

@@ -107,72 +107,6 @@ pub struct SimArgs {
 }
 
 /// The world's ego car as the simulated vehicle (`--world`).
-#[cfg(feature = "world")]
-mod live {
-    use anyhow::{Context, Result};
-    use statedrive::world::benchmark::Suite;
-    use statedrive::world::camera::Camera;
-    use statedrive::world::drive::{Live, Scenario};
-    use statedrive::world::render::{Solid, buildings};
-    use statedrive::world::town::{Town, TownId};
-
-    /// The towns and the scenario of `id` in the nocrash suite.
-    pub struct World {
-        pub town: Town,
-        pub statics: Vec<Solid>,
-        pub scenario: Scenario,
-        pub id: String,
-    }
-
-    impl World {
-        pub fn load(id: &str, seed: u64) -> Result<World> {
-            let towns: Vec<Town> = [TownId::Town01, TownId::Town02]
-                .into_iter()
-                .map(|t| Town::build(t, seed))
-                .collect::<Result<_, _>>()?;
-            let routes = |t: TownId| {
-                towns
-                    .iter()
-                    .find(|x| x.id == t)
-                    .map_or(Vec::new(), |x| Suite::NoCrash.routes_of(x, seed))
-            };
-            let spec = Suite::NoCrash
-                .episodes(seed, &routes)
-                .into_iter()
-                .find(|e| e.id == id)
-                .with_context(|| {
-                    format!("--world {id:?}: not an episode of the nocrash suite (e.g. training-empty-r00-w1)")
-                })?;
-            let town = towns
-                .into_iter()
-                .find(|t| t.id == spec.condition.town)
-                .context("--world: the episode's town was not built")?;
-            let statics = buildings(&town);
-            Ok(World {
-                town,
-                statics,
-                scenario: Scenario {
-                    route: spec.route,
-                    weather: spec.weather,
-                    density: spec.task,
-                    seed: spec.seed,
-                    time_limit_s: None,
-                },
-                id: spec.id,
-            })
-        }
-
-        pub fn live(&self, width: usize, height: usize, fps: f64) -> Live<'_> {
-            let camera = Camera {
-                width: width as u32,
-                height: height as u32,
-                ..Camera::carla100_central()
-            };
-            Live::new(&self.town, &self.statics, &self.scenario, camera, fps)
-        }
-    }
-}
-
 /// A time in seconds on the command line: 0 to a day.
 fn seconds(text: &str, flag: &str, whole: &str) -> Result<u64> {
     let x = within(0.0, 86_400.0)(text).map_err(|e| anyhow::anyhow!("{flag} {whole:?}: {e}"))?;
@@ -218,26 +152,26 @@ fn frame_image(width: usize, height: usize, distance: f64, buf: &mut [u8]) {
     }
 }
 
-pub fn run(a: SimArgs) -> Result<()> {
-    let (cw, ch) = statedrive::io::frame::parse_size(&a.camera_size).with_context(|| {
+pub fn run(args: SimArgs) -> Result<()> {
+    let (cw, ch) = statedrive::io::frame::parse_size(&args.camera_size).with_context(|| {
         format!(
             "--camera-size {:?}: expected WxH, each side 1 to {} pixels",
-            a.camera_size,
+            args.camera_size,
             statedrive::io::frame::MAX_SIDE
         )
     })?;
     statedrive::io::frame::frame_bytes(cw, ch)
-        .map_err(|e| anyhow::anyhow!("--camera-size {:?}: {e}", a.camera_size))?;
-    let (_cfg, db, map) = a.vehicle.load()?;
-    let mut sim = VehicleSim::new(db.clone(), map.clone(), a.speed);
+        .map_err(|e| anyhow::anyhow!("--camera-size {:?}: {e}", args.camera_size))?;
+    let (_cfg, db, map) = args.vehicle.load()?;
+    let mut sim = VehicleSim::new(db.clone(), map.clone(), args.speed);
     for (flag, list, make) in [
         (
             "--drop",
-            &a.drop,
+            &args.drop,
             FaultKind::Drop as fn(Message) -> FaultKind,
         ),
-        ("--corrupt", &a.corrupt, FaultKind::CorruptChecksum),
-        ("--freeze", &a.freeze, FaultKind::FreezeCounter),
+        ("--corrupt", &args.corrupt, FaultKind::CorruptChecksum),
+        ("--freeze", &args.freeze, FaultKind::FreezeCounter),
     ] {
         for t in list {
             let (m, from_us, to_us) = message(t, flag)?;
@@ -249,10 +183,14 @@ pub fn run(a: SimArgs) -> Result<()> {
         }
     }
     for (flag, list, kind) in [
-        ("--silence", &a.silence, FaultKind::Silence),
-        ("--override", &a.driver_override, FaultKind::DriverOverride),
-        ("--press-engage", &a.press_engage, FaultKind::EngagePress),
-        ("--press-cancel", &a.press_cancel, FaultKind::CancelPress),
+        ("--silence", &args.silence, FaultKind::Silence),
+        (
+            "--override",
+            &args.driver_override,
+            FaultKind::DriverOverride,
+        ),
+        ("--press-engage", &args.press_engage, FaultKind::EngagePress),
+        ("--press-cancel", &args.press_cancel, FaultKind::CancelPress),
     ] {
         for t in list {
             let (from_us, to_us) = span(t, flag)?;
@@ -263,7 +201,7 @@ pub fn run(a: SimArgs) -> Result<()> {
             });
         }
     }
-    for t in &a.flood {
+    for t in &args.flood {
         let (n, rest) = t
             .split_once(':')
             .with_context(|| format!("--flood {t:?}: expected N:FROM-TO"))?;
@@ -279,7 +217,7 @@ pub fn run(a: SimArgs) -> Result<()> {
             to_us,
         });
     }
-    for t in &a.nav {
+    for t in &args.nav {
         let (at, code) = t
             .split_once(':')
             .with_context(|| format!("--nav {t:?}: expected T:CODE"))?;
@@ -291,17 +229,17 @@ pub fn run(a: SimArgs) -> Result<()> {
             .with_context(|| format!("--nav {t:?}: the code must be 2-5"))?;
         sim.change_nav(at_us, code);
     }
-    if let Some(w) = a.watch {
+    if let Some(w) = args.watch {
         sim.watch((w * 1e6) as u64);
     }
     let rx_ids: Vec<(u32, bool)> = [map.drive_message(), map.status_message()]
         .iter()
         .map(|&m| (db.messages()[m].id, db.messages()[m].extended))
         .collect();
-    let mut rx = crate::vehicle::open_bus(&db, &map, &a.can, &rx_ids, Duration::from_millis(5))?;
-    let mut tx = crate::vehicle::open_bus(&db, &map, &a.can, &[], Duration::from_millis(5))?;
+    let mut rx = crate::vehicle::open_bus(&db, &map, &args.can, &rx_ids, Duration::from_millis(5))?;
+    let mut tx = crate::vehicle::open_bus(&db, &map, &args.can, &[], Duration::from_millis(5))?;
 
-    let mut camera = match &a.camera_out {
+    let mut camera = match &args.camera_out {
         Some(p) => Some(
             std::fs::OpenOptions::new()
                 .write(true)
@@ -313,20 +251,27 @@ pub fn run(a: SimArgs) -> Result<()> {
         None => None,
     };
     #[cfg(feature = "world")]
-    let world = a
+    let world = args
         .world
         .as_deref()
-        .map(|id| live::World::load(id, a.world_seed))
+        .map(|id| {
+            statedrive::world::benchmark::Staged::load(
+                statedrive::world::benchmark::Suite::NoCrash,
+                id,
+                args.world_seed,
+            )
+            .map_err(|e| anyhow::anyhow!("--world {e}"))
+        })
         .transpose()?;
     #[cfg(feature = "world")]
-    let mut live = world.as_ref().map(|w| w.live(cw, ch, a.fps));
+    let mut live = world.as_ref().map(|w| w.live(cw, ch, args.fps));
     let mut image = vec![0u8; cw * ch * 3];
-    let frame_period = (1e6 / a.fps) as u64;
+    let frame_period = (1e6 / args.fps) as u64;
     let mut next_frame = 0u64;
     let mut distance = 0.0;
 
     let clock = MonotonicClock::new();
-    let end = (a.duration * 1e6) as u64;
+    let end = (args.duration * 1e6) as u64;
     let mut heartbeat_lost_at: Option<u64> = None;
     let mut tx_errors = 0u64;
     loop {
@@ -368,7 +313,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         }
         if let Some(last) = sim.view.last_status_us
             && heartbeat_lost_at.is_none()
-            && now.saturating_sub(last) > a.heartbeat_timeout_ms * 1000
+            && now.saturating_sub(last) > args.heartbeat_timeout_ms * 1000
         {
             heartbeat_lost_at = Some(now);
         }
@@ -407,14 +352,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         distance += sim.speed * dt;
         std::thread::sleep(Duration::from_micros(800));
     }
-    let times = &sim.view.drive_times_us;
-    let mut periods: Vec<f64> = times
-        .windows(2)
-        .map(|w| (w[1] - w[0]) as f64 / 1e3)
-        .collect();
-    periods.sort_by(f64::total_cmp);
-    let median = periods.get(periods.len() / 2).copied();
-    let worst = periods.last().copied();
+    let periods = sim.view.drive_periods();
     #[cfg(feature = "world")]
     let world_score = live
         .as_ref()
@@ -423,9 +361,9 @@ pub fn run(a: SimArgs) -> Result<()> {
     #[cfg(not(feature = "world"))]
     let world_score: Option<serde_json::Value> = None;
     let report = json!({
-        "duration_s": a.duration,
+        "duration_s": args.duration,
         "drive_frames": sim.view.drive_frames,
-        "drive_period_ms": {"median": median, "worst": worst, "best": periods.first(), "jitter": median.zip(worst).map(|(m, w)| w - m)},
+        "drive_period_ms": {"median": periods.median, "worst": periods.worst, "best": periods.best, "jitter": periods.jitter},
         "bad_checksums": sim.view.bad_checksums,
         "counter_errors": sim.view.counter_errors,
         "status_frames": sim.view.status_frames,
@@ -433,7 +371,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         "throttle_while_disengaged": sim.view.throttle_while_disengaged,
         "throttle_after_brake": sim.view.throttle_after_brake,
         "engaged_before_watch": sim.view.engaged_before_watch,
-        "watch_s": a.watch,
+        "watch_s": args.watch,
         "first_brake_after_s": sim.view.first_brake_after_us.map(|t| t as f64 / 1e6),
         "first_steer_change_after_s": sim.view.first_steer_change_after_us.map(|t| t as f64 / 1e6),
         "heartbeat_lost_at_s": heartbeat_lost_at.map(|t| t as f64 / 1e6),
@@ -445,7 +383,7 @@ pub fn run(a: SimArgs) -> Result<()> {
         "world": world_score,
     });
     println!("{report}");
-    if let Some(p) = &a.report {
+    if let Some(p) = &args.report {
         std::fs::write(p, format!("{report}\n"))
             .with_context(|| format!("{}: cannot write", p.display()))?;
     }
