@@ -81,7 +81,7 @@ fn collect_writes_the_same_episodes_on_one_thread_on_several_and_in_shards() {
     assert_eq!(tree(&one), tree(&sharded));
     for k in 0..3 {
         let ep =
-            statedrive::io::episode::Episode::open(one.join(format!("episode_{k:05}"))).unwrap();
+            statedrive::io::carla100::Episode::open(one.join(format!("episode_{k:05}"))).unwrap();
         assert_eq!(ep.frames.len(), 6);
     }
     // An episode already there is never overwritten.

@@ -24,9 +24,11 @@
 //!   its CAN log, telemetry and summary;
 //! - [`files`]: the one way a command reads a file it was given (regular
 //!   files only, the size checked first, never blocking on a FIFO);
-//! - [`world`] (feature `world`, not in the vehicle binary): the driving
-//!   world (towns, traffic, the renderer, the expert) and what drives the
-//!   runtime through it (the closed loop, the benchmark, data collection);
+//! - [`world`] (feature `world`, not in the vehicle binary): the
+//!   closed-loop harness, the runtime driving the world of the
+//!   `statedrive-world` crate (towns, traffic, the renderer, the expert:
+//!   below this crate, and re-exported here) through its real camera and
+//!   CAN paths (the closed loop, the benchmark, data collection);
 //! - [`sim`] (feature `sim`, not in the vehicle binary): the vehicle
 //!   simulator of the HIL tests and the test doubles.
 //!

@@ -31,7 +31,7 @@ use crate::control::TickOutput;
 use crate::control::guard::{Faults, GuardTally, Interventions};
 use crate::driver::{Driver, Engage, Input, Vehicle, lockstep};
 use crate::io::camera::{CameraError, RgbImage};
-use crate::io::episode::Episode;
+use crate::io::carla100::Episode;
 use crate::model::policy::Policy;
 
 /// µs added to the episode's clock in the CAN log (a fixed epoch, so the

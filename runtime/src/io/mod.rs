@@ -6,7 +6,7 @@
 //! queue); [`camera`] the frame sources, [`v4l2`] the V4L2 capture device
 //! under one of them and [`pixels`] the camera pixel formats' conversion to
 //! RGB24, [`frame`] the limits every frame shares (sides, bytes, rate);
-//! [`episode`] recorded CARLA100 drives for replay; [`rt`] the
+//! [`carla100`] recorded CARLA100 drives for replay; [`rt`] the
 //! real-time set-up and [`heap`] the fixed TLSF heap (with `v4l2`, the
 //! modules allowed `unsafe`).
 //!
@@ -18,7 +18,7 @@
 pub mod bus;
 pub mod camera;
 pub mod can;
-pub mod episode;
+pub mod carla100;
 pub mod frame;
 pub mod heap;
 pub mod pixels;

@@ -770,7 +770,7 @@ mod tests {
             assert!(names.contains(&want), "{want} in {names:?}");
         }
         // The runtime's reader takes it.
-        let read = crate::io::episode::Episode::open(a.join("episode_00003")).unwrap();
+        let read = crate::io::carla100::Episode::open(a.join("episode_00003")).unwrap();
         assert_eq!(read.frames.len(), 12);
         let m: Value = serde_json::from_slice(
             &fa.iter()

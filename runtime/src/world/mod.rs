@@ -1,47 +1,23 @@
-//! The driving world (feature `world`): what a car's cameras see from any
-//! pose, for data collection, the closed-loop benchmark and the HIL
-//! simulator's camera, one implementation for all three.
+//! The closed-loop harness (feature `world`): the runtime driving the
+//! world of the `statedrive-world` crate, whose modules are re-exported
+//! here under their own names (`world::town`, `world::render`, …) so that
+//! one path names each. The world knows nothing of the runtime; this
+//! module is where the two meet:
 //!
-//! The layers, in order: [`camera`] (CARLA100's camera rig on nalgebra's
-//! isometries: mount, field of view, projection and its inverse);
-//! [`classes`] (CARLA 0.8's segmentation tags); [`draw`] (seeded random
-//! streams); [`map`] (a town's ground as a top-down raster of surfaces);
-//! [`town`] (the road graph, lanes, junction connectors and buildings of
-//! the two towns, painted into a map); [`weather`] (CARLA's presets);
-//! [`render`] (RGB, segmentation and light state of a camera's view);
-//! [`vehicle`] (the ego car's kinematic bicycle model). Agents, the expert
-//! and the episode loop build on them; above them, the harness that puts
-//! the runtime in the world: [`drive`] (the closed loop), [`benchmark`],
-//! [`results`] and [`writer`] (the episode folders read and written),
-//! [`collect`] and [`survey`].
-//!
-//! Frames, everywhere in this module (all right-handed, metres, radians):
-//! - **world**: `x`, `y` on the ground, `z` up;
-//! - **car** (ISO 8855): origin on the ground under the car's reference
-//!   point (CARLA's actor location), `x` forward, `y` left, `z` up; a car's
-//!   pose is its position on the ground and its yaw, counter-clockwise from
-//!   the world's `x`;
-//! - **camera** (optical): `x` right, `y` down, `z` along the view.
-//!
-//! CARLA 0.8 is left-handed (`y` right) and gives angles in degrees, yaw
-//! positive to the right and pitch negative down: the conversions are made
-//! once, in [`camera::Mount::carla`]. Pure computation: no I/O, no clock,
-//! no allocation, never panics.
+//! - [`drive`]: one episode in lockstep through a [`crate::Runtime`] (the
+//!   camera, CAN both ways, the guard), the score, the oracle policies;
+//! - [`benchmark`]: the suites (NoCrash's form), their episodes and tables;
+//! - [`results`] and [`writer`]: an episode folder read and written;
+//! - [`collect`]: training data from the expert (CARLA100's form);
+//! - [`survey`]: the world's own statistics.
+
+pub use statedrive_world::{
+    camera, classes, draw, episode, expert, map, render, town, traffic, vehicle, weather,
+};
 
 pub mod benchmark;
-pub mod camera;
-pub mod classes;
 pub mod collect;
-pub mod draw;
 pub mod drive;
-pub mod episode;
-pub mod expert;
-pub mod map;
-pub mod render;
 pub mod results;
 pub mod survey;
-pub mod town;
-pub mod traffic;
-pub mod vehicle;
-pub mod weather;
 pub mod writer;

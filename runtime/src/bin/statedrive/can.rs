@@ -105,7 +105,7 @@ pub enum CanCmd {
 fn load_dbc(path: &Path) -> Result<Database> {
     let bytes = files::read(path, MAX_DBC_BYTES as u64)?;
     let db = Database::parse_bytes(&bytes).with_context(|| format!("{}", path.display()))?;
-    crate::vehicle::warn_skipped(&path.display().to_string(), &db);
+    crate::interface::warn_skipped(&path.display().to_string(), &db);
     Ok(db)
 }
 

@@ -43,8 +43,8 @@ use statedrive::world::results::{RECORDED, RunKey, check_name, read_episode, vis
 use statedrive::world::town::{Town, TownId};
 use statedrive::world::writer::{EpisodeWriter, recorded_meta, score_document};
 
+use crate::interface::VehicleArgs;
 use crate::jobs::Bar;
-use crate::vehicle::VehicleArgs;
 
 /// `statedrive world benchmark` arguments.
 #[derive(clap::Args)]

@@ -13,19 +13,19 @@
 #[global_allocator]
 static HEAP: statedrive::io::heap::FixedHeap = statedrive::io::heap::FixedHeap::new();
 
-mod camera;
 mod can;
 #[cfg(feature = "world")]
 mod closed_loop;
+mod interface;
 #[cfg(feature = "world")]
 mod jobs;
 mod logger;
+mod probe;
 mod replay;
 mod run;
 #[cfg(feature = "sim")]
 mod sim;
 mod threads;
-mod vehicle;
 #[cfg(feature = "world")]
 mod world;
 
@@ -139,7 +139,7 @@ enum Cmd {
     Sim(Box<sim::SimArgs>),
     /// Camera sources: take frames from one and report them.
     #[command(subcommand)]
-    Camera(camera::CameraCmd),
+    Camera(probe::CameraCmd),
     /// CAN codec: decode, encode, read candump logs with a DBC.
     #[command(subcommand)]
     Can(can::CanCmd),
@@ -234,7 +234,7 @@ fn run(cli: Cli) -> Result<()> {
                 bench(&setup, frames, warmup)
             }
         }
-        Cmd::Camera(cmd) => camera::run(cmd),
+        Cmd::Camera(cmd) => probe::run(cmd),
         Cmd::Can(cmd) => can::run(cmd),
         Cmd::Replay(args) => replay::run(args),
         Cmd::Run(args) => run::run(args),

@@ -15,11 +15,11 @@ use anyhow::{Context, Result};
 use statedrive::Runtime;
 use statedrive::files::OutputDir;
 use statedrive::io::camera::RgbImage;
-use statedrive::io::episode::Episode;
+use statedrive::io::carla100::Episode;
 use statedrive::model::tract_policy::TractPolicy;
 use statedrive::replay::replay;
 
-use crate::vehicle::VehicleArgs;
+use crate::interface::VehicleArgs;
 
 /// `statedrive replay` arguments.
 #[derive(clap::Args)]

@@ -39,7 +39,7 @@ use statedrive_can::database::Database;
 use statedrive_can::frame::CanFrame;
 use statedrive_can::mapping::VehicleMapping;
 
-use crate::vehicle::VehicleArgs;
+use crate::interface::VehicleArgs;
 
 /// `statedrive run` arguments.
 #[derive(clap::Args)]
@@ -262,8 +262,8 @@ fn drive<P: Policy>(
         Some(iface) => {
             let (db, map) = (rt.rx().database(), rt.rx().mapping());
             let rx_bus =
-                crate::vehicle::open_bus(db, map, iface, &filters, Duration::from_millis(5))?;
-            let tx_bus = crate::vehicle::open_bus(db, map, iface, &[], Duration::from_millis(5))?;
+                crate::interface::open_bus(db, map, iface, &filters, Duration::from_millis(5))?;
+            let tx_bus = crate::interface::open_bus(db, map, iface, &[], Duration::from_millis(5))?;
             log::info!(
                 "CAN: SocketCAN on {iface}, receiving {} message(s)",
                 filters.len()

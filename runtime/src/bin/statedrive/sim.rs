@@ -32,7 +32,7 @@ use statedrive::control::clock::{MonotonicClock, now_us};
 use statedrive::io::bus::{BusEvent, RawBus};
 use statedrive::sim::{Fault, FaultKind, Message, VehicleSim};
 
-use crate::vehicle::VehicleArgs;
+use crate::interface::VehicleArgs;
 use crate::within;
 
 /// `statedrive sim` arguments.
@@ -236,8 +236,9 @@ pub fn run(args: SimArgs) -> Result<()> {
         .iter()
         .map(|&m| (db.messages()[m].id, db.messages()[m].extended))
         .collect();
-    let mut rx = crate::vehicle::open_bus(&db, &map, &args.can, &rx_ids, Duration::from_millis(5))?;
-    let mut tx = crate::vehicle::open_bus(&db, &map, &args.can, &[], Duration::from_millis(5))?;
+    let mut rx =
+        crate::interface::open_bus(&db, &map, &args.can, &rx_ids, Duration::from_millis(5))?;
+    let mut tx = crate::interface::open_bus(&db, &map, &args.can, &[], Duration::from_millis(5))?;
 
     let mut camera = match &args.camera_out {
         Some(p) => Some(

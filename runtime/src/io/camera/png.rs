@@ -109,7 +109,7 @@ impl PngSequence {
 
     /// An episode's `CentralRGB_*.png` at the episode's rate.
     pub fn episode(dir: &Path) -> Result<PngSequence, CameraError> {
-        let ep = crate::io::episode::Episode::open(dir).map_err(|e| CameraError::Source {
+        let ep = crate::io::carla100::Episode::open(dir).map_err(|e| CameraError::Source {
             source_name: dir.display().to_string(),
             problem: e.to_string(),
         })?;

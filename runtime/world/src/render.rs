@@ -30,12 +30,12 @@
 //! [`Frame::new`] allocate (at start); [`Renderer::render`] allocates
 //! nothing, reads no clock, does no I/O and never panics.
 
-use crate::world::camera::{Camera, Pose};
-use crate::world::classes::{Class, LightState};
-use crate::world::draw::Draw;
-use crate::world::map::{Surface, tiled};
-use crate::world::town::{Town, TownId};
-use crate::world::weather::Weather;
+use crate::camera::{Camera, Pose};
+use crate::classes::{Class, LightState};
+use crate::draw::Draw;
+use crate::map::{Surface, tiled};
+use crate::town::{Town, TownId};
+use crate::weather::Weather;
 
 /// Solids farther than this are not drawn, m.
 pub const FAR: f64 = 250.0;
@@ -875,7 +875,7 @@ fn value_noise(x: f32, y: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::world::town::TownId;
+    use crate::town::TownId;
     use nalgebra::{Point3, Vector3};
 
     fn solid(centre: [f64; 2], yaw: f64, half: [f64; 2], z: [f64; 2], class: Class) -> Solid {

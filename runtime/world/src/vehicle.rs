@@ -35,7 +35,7 @@
 //! no allocation, no I/O, no clock; never panics (non-finite controls are
 //! taken as 0).
 
-use crate::world::camera::Pose;
+use crate::camera::Pose;
 
 /// The controls, in CARLA's ranges (values outside are clamped; NaN is 0).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -23,13 +23,13 @@
 //! that lane's light is red.
 //! [`Episode::new`] allocates; [`Episode::step`] allocates nothing.
 
-use crate::world::camera::Pose;
-use crate::world::classes::LightState;
-use crate::world::map::Surface;
-use crate::world::render::Solid;
-use crate::world::town::{Town, Turn};
-use crate::world::traffic::{Ego, On, PEDESTRIAN_SIZE, Traffic, VEHICLE_SIZE, locate, piece};
-use crate::world::vehicle::{Car, CarState, Control, Dynamics};
+use crate::camera::Pose;
+use crate::classes::LightState;
+use crate::map::Surface;
+use crate::render::Solid;
+use crate::town::{Town, Turn};
+use crate::traffic::{Ego, On, PEDESTRIAN_SIZE, Traffic, VEHICLE_SIZE, locate, piece};
+use crate::vehicle::{Car, CarState, Control, Dynamics};
 
 /// The ego car's mass, kg (CARLA's default vehicle's).
 pub const MASS: f64 = 1000.0;
@@ -150,11 +150,7 @@ pub fn plan(town: &Town, from: usize, s_from: f64, to: usize, s_to: f64) -> Opti
 /// A route of at least `min_length` metres between two lanes drawn from
 /// `draw` (starting 20–50 % along its first lane, ending 30–90 % along its
 /// last); `None` when 200 draws find none.
-pub fn draw_route(
-    town: &Town,
-    draw: &mut crate::world::draw::Draw,
-    min_length: f64,
-) -> Option<Route> {
+pub fn draw_route(town: &Town, draw: &mut crate::draw::Draw, min_length: f64) -> Option<Route> {
     for _ in 0..200 {
         let (a, b) = (draw.below(town.lanes.len()), draw.below(town.lanes.len()));
         let (la, lb) = (town.lanes[a].piece.length(), town.lanes[b].piece.length());
@@ -253,7 +249,7 @@ impl<'t> Episode<'t> {
                 .lights
                 .solids()
                 .iter()
-                .filter(|s| s.class == crate::world::classes::Class::Pole)
+                .filter(|s| s.class == crate::classes::Class::Pole)
                 .copied(),
         );
         Episode {
@@ -411,7 +407,7 @@ impl<'t> Episode<'t> {
             yaw: pose.yaw,
             half: [Car::LENGTH / 2.0, Car::WIDTH / 2.0],
             z: [0.0, Car::HEIGHT],
-            class: crate::world::classes::Class::Vehicle,
+            class: crate::classes::Class::Vehicle,
             colour: [0, 0, 0],
             light: LightState::NotALight,
             glow: false,
@@ -505,8 +501,8 @@ fn overlap(a: &Solid, centre: [f64; 2], yaw: f64, half: [f64; 2]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::world::render::buildings;
-    use crate::world::town::TownId;
+    use crate::render::buildings;
+    use crate::town::TownId;
 
     #[test]
     fn routes_are_connected_lanes_and_connectors_of_the_shortest_length() {
@@ -534,7 +530,7 @@ mod tests {
             yaw: 0.0,
             half: [2.3, 1.08],
             z: [0.0, 1.5],
-            class: crate::world::classes::Class::Vehicle,
+            class: crate::classes::Class::Vehicle,
             colour: [0, 0, 0],
             light: LightState::NotALight,
             glow: false,
@@ -562,7 +558,7 @@ mod tests {
         let statics = buildings(&town);
         let lane = (0..town.lanes.len())
             .find(|&i| {
-                town.nodes[town.lanes[i].to].kind == crate::world::town::NodeKind::Junction
+                town.nodes[town.lanes[i].to].kind == crate::town::NodeKind::Junction
                     && town.lanes[i].piece.length() > 40.0
             })
             .unwrap();

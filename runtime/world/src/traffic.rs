@@ -28,10 +28,10 @@
 //! [`Traffic::new`] allocates; [`Traffic::step`] allocates nothing, reads
 //! no clock (time is its argument) and never panics.
 
-use crate::world::classes::{Class, LightState};
-use crate::world::draw::{Draw, stream};
-use crate::world::render::Solid;
-use crate::world::town::{
+use crate::classes::{Class, LightState};
+use crate::draw::{Draw, stream};
+use crate::render::Solid;
+use crate::town::{
     CROSSING, NodeKind, Piece, ROAD_HALF, SIDEWALK_WIDTH, Town, TownId, VERGE, wrap,
 };
 
@@ -226,7 +226,7 @@ impl Lights {
 }
 
 /// Half a lane's width, m.
-const LANE_HALF: f64 = crate::world::town::LANE_WIDTH / 2.0;
+const LANE_HALF: f64 = crate::town::LANE_WIDTH / 2.0;
 
 /// Where something is on the lane graph.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -430,7 +430,7 @@ impl Traffic {
             // On the straight, clear of the bends at curves.
             let clear = |n: usize| match town.nodes[n].kind {
                 NodeKind::Junction => VERGE,
-                NodeKind::Curve => crate::world::town::CURVE_RADIUS,
+                NodeKind::Curve => crate::town::CURVE_RADIUS,
             };
             let u = pd.uniform(clear(r.a), r.length - clear(r.b));
             let dir = if pd.chance(0.5) { 1.0 } else { -1.0 };
@@ -529,7 +529,7 @@ impl Traffic {
             let (ta, tb) = (town.nodes[road.a].kind, town.nodes[road.b].kind);
             let near_end = |node_kind: NodeKind, dist: f64| match node_kind {
                 NodeKind::Junction => dist <= (CROSSING.0 + CROSSING.1) / 2.0,
-                NodeKind::Curve => dist <= crate::world::town::CURVE_RADIUS,
+                NodeKind::Curve => dist <= crate::town::CURVE_RADIUS,
             };
             let end = if ped.dir > 0.0 {
                 near_end(tb, road.length - u_next).then_some(tb)
@@ -576,8 +576,8 @@ impl Traffic {
             along.abs() < half[0] + m && across.abs() < half[1] + m
         };
         let car = [
-            crate::world::vehicle::Car::LENGTH / 2.0,
-            crate::world::vehicle::Car::WIDTH / 2.0,
+            crate::vehicle::Car::LENGTH / 2.0,
+            crate::vehicle::Car::WIDTH / 2.0,
         ];
         inside(ego.at, ego.yaw, car)
             || self.vehicles.iter().any(|v| {
@@ -652,7 +652,7 @@ impl Traffic {
         }
         if let Some(d) = on_path(ego.at, VEHICLE_REACH) {
             consider(
-                d - (VEHICLE_SIZE[0] + crate::world::vehicle::Car::LENGTH) / 2.0,
+                d - (VEHICLE_SIZE[0] + crate::vehicle::Car::LENGTH) / 2.0,
                 ego.speed,
             );
         }
@@ -997,7 +997,7 @@ mod tests {
                     assert!(
                         matches!(
                             on,
-                            crate::world::map::Surface::Pavement | crate::world::map::Surface::Kerb
+                            crate::map::Surface::Pavement | crate::map::Surface::Kerb
                         ),
                         "{p:?} walks on {on:?}"
                     );
@@ -1016,8 +1016,8 @@ mod tests {
         let mut blocked = None;
         let mut turned = false;
         let (half_l, half_w) = (
-            crate::world::vehicle::Car::LENGTH / 2.0,
-            crate::world::vehicle::Car::WIDTH / 2.0,
+            crate::vehicle::Car::LENGTH / 2.0,
+            crate::vehicle::Car::WIDTH / 2.0,
         );
         for k in 0..1200 {
             tr.step(&t, k as f64 * 0.1, 0.1, &ego);

@@ -50,12 +50,12 @@
 //! the simulation clock, so it is the same at any speed of simulation.
 //! Pure computation; never allocates; never panics.
 
-use crate::world::classes::LightState;
-use crate::world::draw::{Draw, stream};
-use crate::world::episode::Episode;
-use crate::world::town::{Turn, wrap};
-use crate::world::traffic::{On, VEHICLE_SIZE, piece};
-use crate::world::vehicle::{Car, Control};
+use crate::classes::LightState;
+use crate::draw::{Draw, stream};
+use crate::episode::Episode;
+use crate::town::{Turn, wrap};
+use crate::traffic::{On, VEHICLE_SIZE, piece};
+use crate::vehicle::{Car, Control};
 
 /// One tick's decision.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -91,7 +91,7 @@ const TARGET: (f64, f64, f64) = (36.0, 20.0, 15.0);
 /// How far to either side of the route a pedestrian on the road counts,
 /// m: the whole road (both lanes and a metre), about what the collector's
 /// angle thresholds cover (0.15 rad at 35 m, 0.5 rad at 12 m).
-const PEDESTRIAN_REACH: f64 = crate::world::town::ROAD_HALF + 2.0;
+const PEDESTRIAN_REACH: f64 = crate::town::ROAD_HALF + 2.0;
 /// Pure pursuit's look-ahead from the rear axle, m: `LOOK.0 + LOOK.1 · v`.
 const LOOK: (f64, f64) = (4.0, 0.3);
 /// The margin beside the car within which another vehicle's corner is in
@@ -180,7 +180,7 @@ impl Expert {
         for p in &ep.traffic.pedestrians {
             let on_road = matches!(
                 town.map.at(p.at[0], p.at[1]).class(),
-                crate::world::classes::Class::Road | crate::world::classes::Class::RoadLine
+                crate::classes::Class::Road | crate::classes::Class::RoadLine
             );
             if let (true, Some((d, lat))) = (on_road, along(p.at))
                 && lat.abs() < PEDESTRIAN_REACH
@@ -383,10 +383,10 @@ impl Noiser {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::world::episode::{Episode, plan};
-    use crate::world::render::buildings;
-    use crate::world::town::{NodeKind, Town, TownId};
-    use crate::world::traffic::{Pedestrian, Place, Vehicle};
+    use crate::episode::{Episode, plan};
+    use crate::render::buildings;
+    use crate::town::{NodeKind, Town, TownId};
+    use crate::traffic::{Pedestrian, Place, Vehicle};
 
     const DT: f64 = 0.1;
 

@@ -31,8 +31,8 @@
 
 use std::f64::consts::FRAC_PI_2;
 
-use crate::world::draw::{Draw, stream};
-use crate::world::map::{GroundMap, Surface};
+use crate::draw::{Draw, stream};
+use crate::map::{GroundMap, Surface};
 
 /// Width of a lane, m.
 pub const LANE_WIDTH: f64 = 4.0;

@@ -11,8 +11,8 @@
 //! Outside the map the ground is [`Surface::Void`]; so is the sky (vertical
 //! things are drawn by later passes). Never panics.
 
-use crate::world::camera::{GroundTable, Pose};
-use crate::world::classes::Class;
+use crate::camera::{GroundTable, Pose};
+use crate::classes::Class;
 
 /// What a cell of ground is made of. Surfaces that look different but mean
 /// the same to CARLA's segmentation share a [`Class`] (a kerb and the
@@ -222,7 +222,7 @@ pub fn render_ground(table: &GroundTable, map: &GroundMap, pose: &Pose, out: &mu
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::world::camera::Camera;
+    use crate::camera::Camera;
 
     /// A straight road along the world's x: 7 m of road (two 3.5 m lanes)
     /// with a 0.15 m centre line, 3 m sidewalks either side.
