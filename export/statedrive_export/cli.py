@@ -185,6 +185,21 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import_bundle(args: argparse.Namespace) -> int:
+    from . import checkpoint
+    from .weights import agent_from_bundle
+
+    _check_out(args.out, "--out", folder=False)
+    agent, bundle, diffs = agent_from_bundle(args.bundle)
+    manifest_sha = files.sha256(bundle.path("manifest.json"), files.MIB, CommandError)
+    checkpoint.save(
+        agent, args.out, {"imported_from_bundle": {"manifest_sha256": manifest_sha, "provenance": bundle.manifest["provenance"]}}
+    )
+    worst = max(diffs.values()) if diffs else 0.0
+    print(f"checkpoint {args.out}: the weights of bundle {args.bundle}, {len(diffs)} parts, torch vs onnxruntime at most {worst:.2g}")
+    return 0
+
+
 def cmd_train_ccm(args: argparse.Namespace) -> int:
     from .train import load_config, load_data, train_ccm
 
@@ -525,6 +540,11 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint", type=Path, required=True)
     s.add_argument("--out", type=Path, required=True)
     s.set_defaults(func=cmd_export)
+
+    s = command("import-bundle", "a bundle's weights back into a checkpoint (to fine-tune a model whose checkpoint is gone)")
+    s.add_argument("--bundle", type=Path, required=True)
+    s.add_argument("--out", type=Path, required=True, help="the checkpoint file to write")
+    s.set_defaults(func=cmd_import_bundle)
 
     def data_args(s: argparse.ArgumentParser) -> None:
         s.add_argument("--config", type=Path, help="a TOML training config (default: the paper's recipe)")
