@@ -12,7 +12,7 @@
 //! - [`survey`]: the world's own statistics.
 
 pub use statedrive_world::{
-    camera, classes, draw, episode, expert, map, render, town, traffic, vehicle, weather,
+    camera, classes, draw, episode, expert, lights, map, render, town, traffic, vehicle, weather,
 };
 
 pub mod benchmark;

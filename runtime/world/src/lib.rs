@@ -13,8 +13,8 @@
 //! [`town`] (the road graph, lanes, junction connectors and buildings of
 //! the two towns, painted into a map); [`weather`] (CARLA's presets);
 //! [`render`] (RGB, segmentation and light state of a camera's view);
-//! [`vehicle`] (the ego car's kinematic bicycle model); [`traffic`] (the
-//! lights, the other vehicles and the pedestrians); [`episode`] (one
+//! [`vehicle`] (the ego car's kinematic bicycle model); [`lights`] (the
+//! traffic lights); [`traffic`] (the other vehicles and the pedestrians); [`episode`] (one
 //! route driven through the traffic, step by step, and what it measures);
 //! [`expert`] (the labelling driver: controls and speed factors).
 //!
@@ -38,6 +38,7 @@ pub mod classes;
 pub mod draw;
 pub mod episode;
 pub mod expert;
+pub mod lights;
 pub mod map;
 pub mod render;
 pub mod town;

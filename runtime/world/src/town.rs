@@ -36,6 +36,8 @@ use crate::map::{GroundMap, Surface};
 
 /// Width of a lane, m.
 pub const LANE_WIDTH: f64 = 4.0;
+/// Half a lane's width, m.
+pub const LANE_HALF: f64 = LANE_WIDTH / 2.0;
 /// From the centre line to the kerb (two lanes), m.
 pub const ROAD_HALF: f64 = LANE_WIDTH;
 /// The kerb's width, m (part of the sidewalk).
