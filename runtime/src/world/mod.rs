@@ -9,7 +9,9 @@
 //! - [`benchmark`]: the suites (NoCrash's form), their episodes and tables;
 //! - [`results`] and [`writer`]: an episode folder read and written;
 //! - [`collect`]: training data from the expert (CARLA100's form);
-//! - [`survey`]: the world's own statistics.
+//! - [`survey`]: the world's own statistics;
+//! - [`pictures`]: the scene and gallery pictures of `world show` and
+//!   `world gallery`.
 
 pub use statedrive_world::{
     camera, classes, draw, episode, expert, lights, map, render, town, traffic, vehicle, weather,
@@ -18,6 +20,7 @@ pub use statedrive_world::{
 pub mod benchmark;
 pub mod collect;
 pub mod drive;
+pub mod pictures;
 pub mod results;
 pub mod survey;
 pub mod writer;
