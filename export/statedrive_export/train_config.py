@@ -31,7 +31,8 @@ Training" section, or our stated choice):
                 controls, each off (the paper's recipe) unless set
     [drive]     every 0 (epochs; 0 = never), episodes
                 "training-empty,training-regular", time_limit 60 (s),
-                suite_seed 1, jobs 2, select "val_mae" | "driving": the
+                suite_seed 3 (a tuning seed: never 1 or 2, the
+                benchmark's), jobs 2, select "val_mae" | "driving": the
                 closed-loop evaluation during training
     [compute]   autocast "none" | "bf16", channels_last false, compile false,
                 fused_optimizer false, threads 0 (all), interop_threads 0
@@ -150,8 +151,10 @@ class DriveConfig:
     episodes: str = field(default="training-empty,training-regular", metadata={"pattern": r"[a-z0-9-]+(,[a-z0-9-]+)*"})
     #: Each episode ends by this many simulated seconds, s.
     time_limit: float = field(default=60.0, metadata=_range(1.0, 3600.0))
-    #: The suite's seed (routes, towns, traffic).
-    suite_seed: int = field(default=1, metadata=_range(0, 2**32 - 1))
+    #: The suite's seed (routes, towns, traffic): a tuning seed, never the
+    #: benchmark's 1 or 2, so that checkpoints judged by driving are not
+    #: chosen on the routes they are then evaluated on.
+    suite_seed: int = field(default=3, metadata=_range(0, 2**32 - 1))
     #: Threads of the benchmark.
     jobs: int = field(default=2, metadata=_range(1, 64))
     #: What makes ``best.pt``: the lowest validation MAE, or the best driving
