@@ -217,3 +217,49 @@ fn infer_refuses_bad_commands_images_and_states() {
         assert!(!ok && err.contains(flag), "{flag}={value}: {err}");
     }
 }
+
+#[test]
+fn infer_explain_draws_both_stages_on_the_frame_and_refuses_a_name_that_is_not_png() {
+    let good = support::episode().join("CentralRGB_00003.png");
+    let frame = image::open(&good).unwrap().to_rgb8();
+    let state = [
+        "--speed",
+        "2",
+        "--steer",
+        "0",
+        "--throttle",
+        "0.1",
+        "--brake",
+        "0",
+    ];
+    let out = scratch().join("explain.png");
+    let _ = std::fs::remove_file(&out);
+    let mut v = vec![
+        "--image",
+        good.to_str().unwrap(),
+        "--command",
+        "left",
+        "--explain",
+        out.to_str().unwrap(),
+    ];
+    v.extend_from_slice(&state);
+    let (ok, err) = infer(&v);
+    assert!(ok, "{err}");
+    let pic = image::open(&out).unwrap().to_rgb8();
+    // Stage 1 beside stage 2, each at the camera's size.
+    assert_eq!(pic.dimensions(), (2 * frame.width(), frame.height()));
+    // Below the crop box (the car's bonnet) the frame is untouched in both.
+    let y = frame.height() - 2;
+    for x in [5, frame.width() / 2] {
+        assert_eq!(pic.get_pixel(x, y), frame.get_pixel(x, y));
+        assert_eq!(pic.get_pixel(frame.width() + x, y), frame.get_pixel(x, y));
+    }
+    // A name that is not .png is refused before any work.
+    let bad = scratch().join("explain.jpg");
+    let i = v.iter().position(|a| *a == "--explain").unwrap();
+    let bad_s = bad.to_str().unwrap().to_string();
+    v[i + 1] = &bad_s;
+    let (ok, err) = infer(&v);
+    assert!(!ok && err.contains("--explain") && err.contains("NAME.png"), "{err}");
+    assert!(!bad.exists());
+}

@@ -20,6 +20,8 @@
 //! - [`driver`]: the one outer loop around it: the fault policy (a failed
 //!   camera, a troubled bus to the guard's faults), the engage policy, the
 //!   guard's tally, and the lockstep loop replay and the closed loop run;
+//! - [`explain`]: the attention maps drawn on the camera frame (off the
+//!   tick, from a copy);
 //! - [`replay`]: a recorded episode as the lockstep loop's vehicle side,
 //!   its CAN log, telemetry and summary;
 //! - [`files`]: the one way a command reads a file it was given (regular
@@ -43,6 +45,7 @@
 
 pub mod control;
 pub mod driver;
+pub mod explain;
 pub mod files;
 pub mod io;
 pub mod model;

@@ -3,7 +3,8 @@
 //!
 //! Owns the few OS calls the live loop makes at start, each optional and
 //! each reported as a [`Step`] (done, or the OS's reason it was not), and
-//! the shutdown flag the loop polls (SIGINT, SIGTERM, SIGHUP, SIGQUIT). This is the one module with
+//! the shutdown flag the loop polls (SIGINT, SIGTERM, SIGHUP, SIGQUIT), and
+//! SIGPIPE's default for the report commands. This is the one module with
 //! `unsafe`: libc calls with checked return values, and the FPU control
 //! register (and the camera reader thread's wait on a FIFO,
 //! [`wait_then_block`]). Called at start only; nothing here runs on the tick except
@@ -24,6 +25,25 @@ pub struct Step {
 
 fn os_error() -> String {
     std::io::Error::last_os_error().to_string()
+}
+
+/// SIGPIPE back to its default action, for a command whose output is a
+/// report on stdout: a reader that goes away (`statedrive infer … | head`)
+/// ends the process as it ends any Unix tool, where Rust's ignored SIGPIPE
+/// makes `println!` panic. Not for the live loop (a closed stderr must not
+/// kill it before its final safe command) nor the simulator (a closed
+/// camera FIFO is an error it reports).
+pub fn default_sigpipe() -> Step {
+    // SAFETY: signal(2) with a valid signal number and SIG_DFL.
+    let r = unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    Step {
+        name: "SIGPIPE default",
+        result: if r == libc::SIG_ERR {
+            Err(os_error())
+        } else {
+            Ok("a closed stdout ends the process".into())
+        },
+    }
 }
 
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)`: no page of the process is swapped out.

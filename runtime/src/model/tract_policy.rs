@@ -508,6 +508,12 @@ impl TractPolicy {
         Ok(())
     }
 
+    /// The camera's crop box the model sees, `[left, top, right, bottom)`
+    /// in frame pixels (where the attention maps lie: `explain`).
+    pub fn crop_box(&self) -> [usize; 4] {
+        self.preprocessor.crop_box()
+    }
+
     /// What starting this policy took, part by part.
     pub fn startup(&self) -> &Startup {
         &self.startup

@@ -88,6 +88,10 @@ enum Cmd {
         /// Brake applied at the previous tick, [0, 1].
         #[arg(long, allow_negative_numbers = true)]
         brake: f32,
+        /// Also write the attention maps drawn on the image (stage 1 left,
+        /// stage 2 right, with the outputs written on them) to this PNG.
+        #[arg(long)]
+        explain: Option<PathBuf>,
     },
     /// Time preprocessing and each part per frame; JSON samples (µs) on stdout.
     Bench {
@@ -158,6 +162,14 @@ fn main() -> ExitCode {
     STARTED.get_or_init(Instant::now);
     let cli = Cli::parse();
     logger::init(cli.log_json);
+    // The report commands end quietly when their reader goes away; the
+    // live loop and the simulator handle a closed output themselves.
+    let live = matches!(cli.cmd, Cmd::Run(_));
+    #[cfg(feature = "sim")]
+    let live = live || matches!(cli.cmd, Cmd::Sim(_));
+    if !live && let Err(why) = statedrive::io::rt::default_sigpipe().result {
+        log::warn!("SIGPIPE: {why}");
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -196,6 +208,7 @@ fn run(cli: Cli) -> Result<()> {
             steer,
             throttle,
             brake,
+            explain,
         } => {
             let state = VehicleState {
                 speed,
@@ -203,7 +216,7 @@ fn run(cli: Cli) -> Result<()> {
                 throttle,
                 brake,
             };
-            infer(&bundle, &image, &command, state)
+            infer(&bundle, &image, &command, state, explain.as_deref())
         }
         Cmd::Bench {
             bundle,
@@ -349,9 +362,18 @@ fn check_bundle(dir: &Path, kernels: bool) -> Result<()> {
     Ok(())
 }
 
-fn infer(dir: &Path, image: &Path, command: &str, state: VehicleState) -> Result<()> {
+fn infer(
+    dir: &Path,
+    image: &Path,
+    command: &str,
+    state: VehicleState,
+    explain: Option<&Path>,
+) -> Result<()> {
     let command = parse_command(command)?;
     check_state(state)?;
+    if let Some(p) = explain {
+        check_png_name(p, "--explain")?;
+    }
     let img = RgbImage::load(image)?;
     let (bundle, mut policy) = TractPolicy::load(dir, img.width, img.height)?;
     if !policy.has_branch(command) {
@@ -422,7 +444,27 @@ fn infer(dir: &Path, image: &Path, command: &str, state: VehicleState) -> Result
             "total": us(out.timings.total()),
         },
     });
+    if let Some(p) = explain {
+        let (w, h) = (img.width, img.height);
+        let pic =
+            statedrive::explain::draw_both(&img.rgb, (w, h), policy.crop_box(), &out, command);
+        image::RgbImage::from_raw(2 * w as u32, h as u32, pic)
+            .context("the explanation's picture")?
+            .save(p)
+            .with_context(|| format!("--explain {}: cannot write", p.display()))?;
+    }
     println!("{report}");
+    Ok(())
+}
+
+/// Refuse an output picture not named `NAME.png` before any work.
+fn check_png_name(p: &Path, flag: &str) -> Result<()> {
+    if p.extension().and_then(|e| e.to_str()) != Some("png") {
+        bail!(
+            "{flag} {}: the picture is a PNG: name it NAME.png",
+            p.display()
+        );
+    }
     Ok(())
 }
 
