@@ -260,6 +260,9 @@ fn infer_explain_draws_both_stages_on_the_frame_and_refuses_a_name_that_is_not_p
     let bad_s = bad.to_str().unwrap().to_string();
     v[i + 1] = &bad_s;
     let (ok, err) = infer(&v);
-    assert!(!ok && err.contains("--explain") && err.contains("NAME.png"), "{err}");
+    assert!(
+        !ok && err.contains("--explain") && err.contains("NAME.png"),
+        "{err}"
+    );
     assert!(!bad.exists());
 }

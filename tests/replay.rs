@@ -205,3 +205,52 @@ fn bad_inputs_are_refused_before_the_loop() {
     );
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn explain_draws_every_nth_policy_tick_without_changing_the_can_log() {
+    let (bundle, episode) = inputs();
+    let out = scratch().join("replay-explain");
+    let pics = scratch().join("replay-explain-pictures");
+    let r = replay(
+        bundle,
+        episode,
+        &out,
+        &["--explain", pics.to_str().unwrap(), "--every", "8"],
+    );
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    // The bus is the golden one: drawing happens beside the loop, not in it.
+    assert_eq!(
+        std::fs::read_to_string(out.join("can.log")).unwrap(),
+        std::fs::read_to_string(GOLDEN).unwrap()
+    );
+    let mut names: Vec<String> = std::fs::read_dir(&pics)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    // 40 frames: the policy runs from the first tick on, one in 8 is drawn.
+    assert!((5..=6).contains(&names.len()), "{names:?}");
+    assert_eq!(names[0], "explain_00000.png");
+    let frame = image::open(episode.join("CentralRGB_00000.png")).unwrap();
+    let pic = image::open(pics.join(&names[1])).unwrap();
+    assert_eq!(
+        (pic.width(), pic.height()),
+        (2 * frame.width(), frame.height())
+    );
+    // A folder holding anything else is refused, and left as it was.
+    let foreign = scratch().join("replay-explain-foreign");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("notes.txt"), "mine").unwrap();
+    let r = replay(
+        bundle,
+        episode,
+        &scratch().join("replay-explain-2"),
+        &["--explain", foreign.to_str().unwrap()],
+    );
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && err.contains("notes.txt"), "{err}");
+    assert_eq!(
+        std::fs::read_to_string(foreign.join("notes.txt")).unwrap(),
+        "mine"
+    );
+}

@@ -179,6 +179,16 @@ impl OutputDir {
     /// `owned` (an earlier run's outputs): replacing it must never delete
     /// anything else, such as the input a mistyped `--out` names.
     pub fn create(target: &Path, owned: &[&str]) -> Result<OutputDir, FileError> {
+        OutputDir::create_owning(target, &|name| owned.contains(&name))
+    }
+
+    /// [`OutputDir::create`] for a folder whose files are named by a rule
+    /// (`explain_00042.png`): an existing `target` may hold only files
+    /// whose names `owns` accepts.
+    pub fn create_owning(
+        target: &Path,
+        owns: &dyn Fn(&str) -> bool,
+    ) -> Result<OutputDir, FileError> {
         let io = |source| FileError::Io {
             path: target.to_path_buf(),
             source,
@@ -192,7 +202,7 @@ impl OutputDir {
             }
             for entry in std::fs::read_dir(target).map_err(io)? {
                 let name = entry.map_err(io)?.file_name();
-                if !owned.iter().any(|o| name == std::ffi::OsStr::new(o)) {
+                if !name.to_str().is_some_and(owns) {
                     return Err(FileError::Foreign {
                         path: target.to_path_buf(),
                         name: name.to_string_lossy().into_owned(),

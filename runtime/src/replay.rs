@@ -11,7 +11,8 @@
 //! frame, both directions, goes in time order into the CAN log (candump
 //! format, a fixed epoch), which therefore depends only on the bundle and
 //! the episode. The poll's wall-clock duration goes to the telemetry and
-//! the summary, never into the CAN log.
+//! the summary, never into the CAN log. With [`Explain`], the attention
+//! maps of every N-th policy tick are drawn on the frame they ran on.
 //!
 //! Owns the episode's loop state and its statistics ([`ReplaySummary`],
 //! whose `Display` is `summary.txt`); reads each frame's PNG as it comes
@@ -58,8 +59,8 @@ pub enum ReplayError {
         /// The first frame's height.
         h: usize,
     },
-    /// The telemetry could not be written.
-    #[error("telemetry.jsonl: write failed: {0}")]
+    /// The telemetry or an explanation could not be written.
+    #[error("write failed: {0}")]
     Telemetry(std::io::Error),
     /// The vehicle side refused frames of the recording (a value its DBC
     /// cannot encode).
@@ -70,6 +71,18 @@ pub enum ReplayError {
         /// The last reason.
         reason: String,
     },
+}
+
+/// The attention maps of every `every`-th tick that ran the policy, drawn
+/// on the frame it ran on ([`crate::explain::draw_both`]) and handed to
+/// `sink` with the frame's number (the caller writes them).
+pub struct Explain<'a> {
+    /// Draw every this many policy ticks (1: all).
+    pub every: usize,
+    /// The crop box of the episode's frames (the policy's).
+    pub crop: [usize; 4],
+    /// Where each picture goes: `(frame, pixels of 2·width × height)`.
+    pub sink: &'a mut dyn FnMut(usize, &[u8]) -> std::io::Result<()>,
 }
 
 /// What a replay did: `summary.txt` is its `Display`.
@@ -218,6 +231,9 @@ struct Recording<'e, 'w> {
     predicted: u64,
     tx_frames: u64,
     write_error: Option<std::io::Error>,
+    explain: Option<Explain<'w>>,
+    /// The frame the last camera frame was, kept for the explanations.
+    last_rgb: Vec<u8>,
 }
 
 fn log_frame(out: &mut String, at_us: u64, f: &CanFrame) {
@@ -279,6 +295,9 @@ impl Vehicle for Recording<'_, '_> {
                 rgb: &img.rgb,
                 seq: i as u64,
             });
+            if self.explain.is_some() {
+                self.last_rgb = img.rgb;
+            }
             self.next_frame += 1;
         }
         Ok(ControlFlow::Continue(()))
@@ -304,6 +323,15 @@ impl Vehicle for Recording<'_, '_> {
                 tr.to.name(),
                 tr.reason
             ));
+        }
+        if let (Some(p), Some(ex)) = (&out.policy, self.explain.as_mut())
+            && self.predicted.is_multiple_of(ex.every.max(1) as u64)
+            && self.write_error.is_none()
+        {
+            let pic = crate::explain::draw_both(&self.last_rgb, self.size, ex.crop, p, out.command);
+            if let Err(e) = (ex.sink)(i, &pic) {
+                self.write_error = Some(e);
+            }
         }
         if let Some(p) = out.policy {
             self.predicted += 1;
@@ -342,15 +370,16 @@ impl Vehicle for Recording<'_, '_> {
 }
 
 /// Replay `episode` (frames of `size`) through `rt`: the CAN log into
-/// `can_log`, a telemetry line per tick into `telemetry`; `bundle` names
-/// the bundle in the summary.
-pub fn replay<P: Policy>(
+/// `can_log`, a telemetry line per tick into `telemetry`, with `explain`
+/// the attention pictures; `bundle` names the bundle in the summary.
+pub fn replay<'w, P: Policy>(
     rt: Runtime<P>,
     episode: &Episode,
     size: (usize, usize),
     bundle: &str,
-    can_log: &mut String,
-    telemetry: &mut dyn std::io::Write,
+    can_log: &'w mut String,
+    telemetry: &'w mut dyn std::io::Write,
+    explain: Option<Explain<'w>>,
 ) -> Result<ReplaySummary, ReplayError> {
     let deadline_ms = rt.config().timeouts.deadline_ms;
     let (db, map) = (rt.rx().database().clone(), rt.rx().mapping().clone());
@@ -374,6 +403,8 @@ pub fn replay<P: Policy>(
         predicted: 0,
         tx_frames: 0,
         write_error: None,
+        explain,
+        last_rgb: Vec::new(),
     };
     lockstep(&mut driver, &mut rec, n as u64 * dt_us)?;
     if let Some(e) = rec.write_error.take() {

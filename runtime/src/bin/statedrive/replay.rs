@@ -17,7 +17,7 @@ use statedrive::files::OutputDir;
 use statedrive::io::camera::RgbImage;
 use statedrive::io::carla100::Episode;
 use statedrive::model::tract_policy::TractPolicy;
-use statedrive::replay::replay;
+use statedrive::replay::{Explain, replay};
 
 use crate::interface::VehicleArgs;
 
@@ -33,6 +33,13 @@ pub struct ReplayArgs {
     /// Output folder: can.log, telemetry.jsonl, summary.txt.
     #[arg(long)]
     pub out: PathBuf,
+    /// Also draw the attention maps (both stages, the outputs written on
+    /// them) into this folder: explain_FRAME.png.
+    #[arg(long)]
+    pub explain: Option<PathBuf>,
+    /// With --explain: every this many ticks that ran the policy.
+    #[arg(long, default_value_t = 1, requires = "explain", value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    pub every: u64,
     /// The vehicle: config, DBC and mapping.
     #[command(flatten)]
     pub vehicle: VehicleArgs,
@@ -70,6 +77,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     // All or nothing: written in a temporary sibling, put in place at the end.
     let out = OutputDir::create(&args.out, &OUTPUTS)?;
     let dir = out.path().to_path_buf();
+    let policy_crop = policy.crop_box();
     let rt = Runtime::new(policy, cfg, db, map, (w, h));
     let telemetry_path = dir.join("telemetry.jsonl");
     let mut telemetry = std::io::BufWriter::new(
@@ -77,6 +85,23 @@ pub fn run(args: ReplayArgs) -> Result<()> {
             .with_context(|| format!("{}: cannot create", telemetry_path.display()))?,
     );
     let mut can_log = String::new();
+    // The explanations: their own folder, all or nothing too.
+    let explain_dir = args
+        .explain
+        .as_deref()
+        .map(|d| OutputDir::create_owning(d, &is_explanation))
+        .transpose()?;
+    let mut write_png = |frame: usize, pic: &[u8]| -> std::io::Result<()> {
+        let Some(d) = &explain_dir else { return Ok(()) };
+        let p = d.path().join(format!("explain_{frame:05}.png"));
+        image::save_buffer(&p, pic, 2 * w as u32, h as u32, image::ColorType::Rgb8)
+            .map_err(|e| std::io::Error::other(format!("{}: {e}", p.display())))
+    };
+    let explain = explain_dir.as_ref().map(|_| Explain {
+        every: args.every as usize,
+        crop: policy_crop,
+        sink: &mut write_png,
+    });
     let summary = replay(
         rt,
         &episode,
@@ -84,6 +109,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         &args.bundle.display().to_string(),
         &mut can_log,
         &mut telemetry,
+        explain,
     )?;
     telemetry.flush().context("telemetry.jsonl: write failed")?;
     let log_path = dir.join("can.log");
@@ -97,6 +123,16 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     std::fs::write(dir.join("summary.txt"), &s)
         .with_context(|| format!("{}: cannot write", dir.join("summary.txt").display()))?;
     out.commit()?;
+    if let Some(d) = explain_dir {
+        d.commit()?;
+    }
     print!("{s}");
     Ok(())
+}
+
+/// A file `--explain` writes: `explain_NNNNN.png`.
+fn is_explanation(name: &str) -> bool {
+    name.strip_prefix("explain_")
+        .and_then(|n| n.strip_suffix(".png"))
+        .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
 }
