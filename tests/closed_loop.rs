@@ -61,7 +61,7 @@ fn a_bundle_drives_a_route_the_same_byte_for_byte_twice() {
     ok(&a, &args);
     ok(&b, &args);
     let ep = "m/training-regular-r00-w1";
-    for f in ["can.log", "trace.jsonl", "sheet.png"] {
+    for f in ["can.log", "trace.jsonl", "sheet.png", "explain.png"] {
         let (x, y) = (
             std::fs::read(a.join(ep).join(f)).unwrap(),
             std::fs::read(b.join(ep).join(f)).unwrap(),
@@ -99,6 +99,9 @@ fn a_bundle_drives_a_route_the_same_byte_for_byte_twice() {
             .count() as f64;
         assert!((n - t * per_s).abs() <= 3.0, "{id}: {n} frames in {t} s");
     }
+    // The explanations: 8 tiles, stage 1 beside stage 2, 2 a row.
+    let explain = image::open(a.join(ep).join("explain.png")).unwrap();
+    assert_eq!((explain.width(), explain.height()), (1600, 1200));
     let trace = std::fs::read_to_string(a.join(ep).join("trace.jsonl")).unwrap();
     assert_eq!(trace.lines().count() as f64, ticks);
     let first: serde_json::Value = serde_json::from_str(trace.lines().nth(20).unwrap()).unwrap();
@@ -140,6 +143,8 @@ fn oracles_score_through_the_binary_and_shards_merge_into_the_tables() {
         let ep = format!("kerb/training-empty-r{r:02}-w{}", [1, 3, 6][r]);
         let s = score(&out.join(&ep));
         assert_eq!(s, score(&whole.join(&ep)), "{ep}: shards and one run agree");
+        // An oracle has no attention maps to draw.
+        assert!(!out.join(&ep).join("explain.png").exists(), "{ep}");
         assert_eq!(s["score"]["outcome"], "collision", "{s}");
         assert!(
             s["score"]["sidewalk_invasions"].as_u64().unwrap() >= 1,

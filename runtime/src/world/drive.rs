@@ -423,6 +423,9 @@ pub trait Sink {
     fn tick(&mut self, _row: &TraceRow) {}
     /// A camera frame, as the runtime was handed it, with the world it shows.
     fn camera(&mut self, _at_us: u64, _shot: &Shot<'_>) {}
+    /// A tick's policy output (its attention maps) and command, for the
+    /// explanations; after the camera frame it ran on.
+    fn explain(&mut self, _at_us: u64, _out: &PolicyOutput, _command: Command) {}
 }
 
 /// A camera frame and the world at the instant it was taken.
@@ -938,6 +941,9 @@ impl Vehicle for World<'_, '_> {
                 expert,
                 expert_stop,
             );
+        }
+        if let Some(p) = &out.policy {
+            self.sink.explain(t, p, out.command);
         }
         let s = out.state;
         self.sink.tick(&TraceRow {

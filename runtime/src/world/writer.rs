@@ -7,7 +7,10 @@
 //! the episode's clock from a fixed epoch, [`LOG_EPOCH_US`]),
 //! `trace.jsonl` (one [`TraceRow`] per tick), `sheet.png` ([`SHEET`]: 12
 //! camera frames, 200 × 150, evenly over the episode, row by row, from a
-//! thumbnail a second) and, when recording, `carla100/` (the drive as a
+//! thumbnail a second), for a policy with attention maps `explain.png`
+//! ([`EXPLAIN_SHEET`]: both stages' maps over a frame a second, evenly over
+//! the episode, drawn by [`crate::explain`]) and, when recording,
+//! `carla100/` (the drive as a
 //! compact CARLA100 episode with the shadow expert's labels: DAgger's
 //! data); and the two documents an episode ends with: `score.json`
 //! ([`score_document`]) and the recorded episode's metadata
@@ -22,6 +25,8 @@ use serde_json::json;
 use statedrive_can::candump;
 use statedrive_can::frame::CanFrame;
 
+use crate::model::contract::Command;
+use crate::model::policy::PolicyOutput;
 use crate::world::benchmark::EpisodeSpec;
 use crate::world::collect::{CollectError, Recorder};
 use crate::world::drive::{CAMERA_HZ, Score, Shot, Sink, TraceRow};
@@ -31,6 +36,9 @@ use crate::world::results::{RECORDED, RunKey};
 pub const LOG_EPOCH_US: u64 = 1_700_000_000_000_000;
 /// Contact sheet: tiles, columns, tile size.
 pub const SHEET: (usize, usize, u32, u32) = (12, 4, 200, 150);
+/// The explanations' sheet: tiles (stage 1 beside stage 2, 800 × 300
+/// each, text legible), columns, tile size.
+pub const EXPLAIN_SHEET: (usize, usize, u32, u32) = (8, 2, 800, 300);
 
 /// An episode folder that could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -59,6 +67,11 @@ pub struct EpisodeWriter {
     error: Option<std::io::Error>,
     record: Option<Recorder>,
     progress: Box<dyn FnMut() + Send>,
+    /// The policy's crop box, when the agent has attention maps to draw.
+    crop: Option<[usize; 4]>,
+    /// A camera frame waiting for its tick's explanation (one a second).
+    pending: Option<(Vec<u8>, usize, usize)>,
+    explained: Vec<image::RgbImage>,
 }
 
 impl EpisodeWriter {
@@ -69,6 +82,18 @@ impl EpisodeWriter {
         dir: &Path,
         record: bool,
         progress: Box<dyn FnMut() + Send>,
+    ) -> Result<EpisodeWriter, WriteError> {
+        EpisodeWriter::create_explained(dir, record, progress, None)
+    }
+
+    /// [`EpisodeWriter::create`], and with `crop` (the policy's crop box)
+    /// also `explain.png`: [`EXPLAIN_SHEET`], the attention of both stages
+    /// over a camera frame a second, evenly over the episode.
+    pub fn create_explained(
+        dir: &Path,
+        record: bool,
+        progress: Box<dyn FnMut() + Send>,
+        crop: Option<[usize; 4]>,
     ) -> Result<EpisodeWriter, WriteError> {
         let open = |name: &str| -> Result<std::io::BufWriter<std::fs::File>, WriteError> {
             let p = dir.join(name);
@@ -92,6 +117,9 @@ impl EpisodeWriter {
                 None
             },
             progress,
+            crop,
+            pending: None,
+            explained: Vec::new(),
         })
     }
 
@@ -116,25 +144,18 @@ impl EpisodeWriter {
         if let Some(r) = self.record.take() {
             r.finish(meta).map_err(WriteError::Record)?;
         }
-        let (tiles, cols, w, h) = SHEET;
-        let n = self.thumbs.len();
-        let rows = tiles.div_ceil(cols) as u32;
-        let mut sheet = image::RgbImage::new(w * cols as u32, h * rows);
-        for k in 0..tiles.min(n) {
-            // Evenly from the first to the last.
-            let i = if tiles.min(n) == 1 {
-                0
-            } else {
-                k * (n - 1) / (tiles.min(n) - 1)
-            };
-            let (x, y) = ((k % cols) as u32 * w, (k / cols) as u32 * h);
-            image::imageops::replace(&mut sheet, &self.thumbs[i], i64::from(x), i64::from(y));
+        let save = |sheet: image::RgbImage, name: &str| {
+            let p = dir.join(name);
+            sheet.save(&p).map_err(|e| WriteError::Io {
+                path: p.clone(),
+                problem: format!("cannot write: {e}"),
+            })
+        };
+        save(contact_sheet(&self.thumbs, SHEET), "sheet.png")?;
+        if self.crop.is_some() {
+            save(contact_sheet(&self.explained, EXPLAIN_SHEET), "explain.png")?;
         }
-        let p = dir.join("sheet.png");
-        sheet.save(&p).map_err(|e| WriteError::Io {
-            path: p.clone(),
-            problem: format!("cannot write: {e}"),
-        })
+        Ok(())
     }
 }
 
@@ -164,7 +185,14 @@ impl Sink for EpisodeWriter {
             _ => Ok(()),
         };
         self.keep(recorded);
-        // One thumbnail a second.
+        // One thumbnail a second, and with a policy's maps one explanation.
+        if self.crop.is_some() && self.frames.is_multiple_of(CAMERA_HZ as u64) {
+            self.pending = Some((
+                frame.rgb.clone(),
+                frame.width as usize,
+                frame.height as usize,
+            ));
+        }
         if self.frames.is_multiple_of(CAMERA_HZ as u64)
             && let Some(img) =
                 image::RgbImage::from_raw(frame.width, frame.height, frame.rgb.clone())
@@ -175,6 +203,39 @@ impl Sink for EpisodeWriter {
         self.frames += 1;
         (self.progress)();
     }
+
+    fn explain(&mut self, _at_us: u64, out: &PolicyOutput, command: Command) {
+        let (Some(crop), Some((rgb, w, h))) = (self.crop, self.pending.take()) else {
+            return;
+        };
+        let pic = crate::explain::draw_both(&rgb, (w, h), crop, out, command);
+        if let Some(img) = image::RgbImage::from_raw(2 * w as u32, h as u32, pic) {
+            let (_, _, tw, th) = EXPLAIN_SHEET;
+            self.explained
+                .push(image::imageops::thumbnail(&img, tw, th));
+        }
+    }
+}
+
+/// `tiles` of `thumbs` evenly from the first to the last, `cols` a row,
+/// each `w × h`, row by row (black where there are fewer).
+fn contact_sheet(
+    thumbs: &[image::RgbImage],
+    (tiles, cols, w, h): (usize, usize, u32, u32),
+) -> image::RgbImage {
+    let n = thumbs.len();
+    let rows = tiles.div_ceil(cols) as u32;
+    let mut sheet = image::RgbImage::new(w * cols as u32, h * rows);
+    for k in 0..tiles.min(n) {
+        let i = if tiles.min(n) == 1 {
+            0
+        } else {
+            k * (n - 1) / (tiles.min(n) - 1)
+        };
+        let (x, y) = ((k % cols) as u32 * w, (k / cols) as u32 * h);
+        image::imageops::replace(&mut sheet, &thumbs[i], i64::from(x), i64::from(y));
+    }
+    sheet
 }
 
 /// The recorded episode's metadata (`carla100/metadata.json`, beside what

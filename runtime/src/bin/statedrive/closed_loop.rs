@@ -13,7 +13,8 @@
 //! mode, faults and interventions), `can.log` (every frame on the bus,
 //! both ways, candump format, on the episode's clock from a fixed epoch)
 //! and `sheet.png` (12 camera frames, 200 × 150, evenly over the episode,
-//! row by row); with `--record-data`, also `carla100/`: the drive as a
+//! row by row); for a bundle `explain.png` (both stages' attention maps
+//! on 8 frames: `statedrive::world::writer`); with `--record-data`, also `carla100/`: the drive as a
 //! compact CARLA100 episode, every camera frame with the shadow expert's
 //! labels (`statedrive::world::collect::Recorder`), DAgger's data, which
 //! `statedrive-export train --data OUT/AGENT/*/carla100` reads. An episode already there and complete
@@ -114,11 +115,12 @@ fn suite(s: &str) -> Result<Suite, String> {
 }
 
 /// The files an episode folder holds.
-const OUTPUTS: [&str; 5] = [
+const OUTPUTS: [&str; 6] = [
     "score.json",
     "trace.jsonl",
     "can.log",
     "sheet.png",
+    "explain.png",
     RECORDED,
 ];
 /// The agent: a bundle's policy or an oracle.
@@ -302,7 +304,12 @@ fn episode(
 ) -> Result<Score> {
     let out = OutputDir::create(&root.join(&spec.id), &OUTPUTS)?;
     let dir = out.path().to_path_buf();
-    let mut writer = EpisodeWriter::create(&dir, args.record_data, progress)?;
+    // A bundle's attention maps go on explain.png; an oracle has none.
+    let crop = match agent {
+        Agent::Bundle(p) => Some(p.crop_box()),
+        Agent::Oracle(_) => None,
+    };
+    let mut writer = EpisodeWriter::create_explained(&dir, args.record_data, progress, crop)?;
     let scenario = Scenario {
         route: spec.route.clone(),
         weather: spec.weather,
