@@ -237,6 +237,21 @@ fn explain_draws_every_nth_policy_tick_without_changing_the_can_log() {
         (pic.width(), pic.height()),
         (2 * frame.width(), frame.height())
     );
+    // Inside --out, or --out itself: refused before any work.
+    for inside in [out.join("pictures"), out.clone()] {
+        let r = replay(
+            bundle,
+            episode,
+            &out,
+            &["--explain", inside.to_str().unwrap()],
+        );
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(
+            !r.status.success() && err.contains("apart from --out"),
+            "{err}"
+        );
+    }
+    assert!(out.join("can.log").exists(), "the earlier --out stays");
     // A folder holding anything else is refused, and left as it was.
     let foreign = scratch().join("replay-explain-foreign");
     std::fs::create_dir_all(&foreign).unwrap();

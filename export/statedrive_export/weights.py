@@ -115,8 +115,11 @@ def agent_from_bundle(root: Path) -> tuple[Agent, Bundle, dict[str, float]]:
                 p = params[pname]
                 if tuple(value.shape) != tuple(p.shape):
                     raise BundleError(f"{bundle.path(rel)}: {init!r} has shape {list(value.shape)}, the parameter {pname} {list(p.shape)}")
-                p.copy_(torch.from_numpy(np.array(value, dtype=np.float32, copy=True)))
                 full = names[pname]
+                new = torch.from_numpy(np.array(value, dtype=np.float32, copy=True))
+                if full in filled and not torch.equal(p.detach(), new):
+                    raise BundleError(f"{bundle.path(rel)}: {init!r} gives {full}, which another part holds with other values")
+                p.copy_(new)
                 filled[full] = filled.get(full, 0) + 1
     every = [n for n, _ in agent.named_parameters()]
     unfilled = [n for n in every if n not in filled]

@@ -79,8 +79,10 @@ pub enum ReplayError {
 pub struct Explain<'a> {
     /// Draw every this many policy ticks (1: all).
     pub every: usize,
-    /// The crop box of the episode's frames (the policy's).
-    pub crop: [usize; 4],
+    /// Where the model's input lies in the episode's frames (the policy's).
+    pub view: crate::explain::View,
+    /// The model has its stop/go stage (two maps).
+    pub two_stage: bool,
     /// Where each picture goes: `(frame, pixels of 2·width × height)`.
     pub sink: &'a mut dyn FnMut(usize, &[u8]) -> std::io::Result<()>,
 }
@@ -328,7 +330,14 @@ impl Vehicle for Recording<'_, '_> {
             && self.predicted.is_multiple_of(ex.every.max(1) as u64)
             && self.write_error.is_none()
         {
-            let pic = crate::explain::draw_both(&self.last_rgb, self.size, ex.crop, p, out.command);
+            let pic = crate::explain::draw_both(
+                &self.last_rgb,
+                self.size,
+                &ex.view,
+                p,
+                out.command,
+                ex.two_stage,
+            );
             if let Err(e) = (ex.sink)(i, &pic) {
                 self.write_error = Some(e);
             }

@@ -34,6 +34,70 @@ pub const FORMAT_VERSION: u32 = 1;
 /// The `format` field of a bundle manifest.
 pub const FORMAT: &str = "statedrive-bundle";
 
+/// Rows of the backbone's feature map (token `h * GRID_COLS + w`).
+pub const GRID_ROWS: usize = 4;
+/// Columns of the backbone's feature map.
+pub const GRID_COLS: usize = 18;
+const _: () = assert!(GRID_ROWS * GRID_COLS == TOKENS);
+
+/// Where the tokens lie in the model's input: an unpadded conv stack puts
+/// token `(h, w)`'s receptive field centre at `first + stride · (w, h)`
+/// pixels (continuous coordinates: pixel `i` spans `[i, i + 1)`), and its
+/// field spans `field` pixels. The paper's backbone (kernels 5, 5, 5, 3, 3,
+/// strides 2, 2, 2, 1, 1) gives 30.5, 8 and 61: the 4 × 18 centres run from
+/// 30.5 to 166.5 across and 30.5 to 54.5 down, not over the whole input.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TokenGrid {
+    /// Token (0, 0)'s centre, pixels from the input's left and top edges.
+    pub first: f64,
+    /// Pixels between neighbouring tokens' centres.
+    pub stride: f64,
+    /// Pixels one token sees, across.
+    pub field: f64,
+}
+
+impl TokenGrid {
+    /// The paper's backbone.
+    pub const PAPER: TokenGrid = TokenGrid {
+        first: 30.5,
+        stride: 8.0,
+        field: 61.0,
+    };
+
+    /// The grid of unpadded convolutions with these kernels and strides
+    /// (first layer first), or `None` when the two lists differ in length,
+    /// are empty or hold a zero.
+    pub fn of_convs(kernels: &[usize], strides: &[usize]) -> Option<TokenGrid> {
+        if kernels.is_empty()
+            || kernels.len() != strides.len()
+            || kernels.iter().chain(strides).any(|&v| v == 0)
+        {
+            return None;
+        }
+        let (mut jump, mut first, mut field) = (1.0, 0.5, 1.0);
+        for (&k, &s) in kernels.iter().zip(strides) {
+            let half = (k as f64 - 1.0) / 2.0;
+            first += half * jump;
+            field += (k as f64 - 1.0) * jump;
+            jump *= s as f64;
+        }
+        Some(TokenGrid {
+            first,
+            stride: jump,
+            field,
+        })
+    }
+
+    /// Token `token`'s centre in the model's input, `(x, y)` pixels.
+    pub fn centre(&self, token: usize) -> (f64, f64) {
+        let (h, w) = (token / GRID_COLS, token % GRID_COLS);
+        (
+            self.first + self.stride * w as f64,
+            self.first + self.stride * h as f64,
+        )
+    }
+}
+
 /// The state token's scalars, in input order (speed in m/s).
 pub const STATE_ORDER: [&str; STATE_LEN] = ["speed", "steer", "throttle", "brake"];
 /// The CCM's inputs, in order.
@@ -185,5 +249,35 @@ mod tests {
         assert_eq!(Command::Straight.code(), 5);
         assert_eq!(Command::from_code(0), None);
         assert_eq!(Command::from_name("u_turn"), None);
+    }
+}
+
+#[cfg(test)]
+mod grid_tests {
+    use super::*;
+
+    #[test]
+    fn the_papers_backbone_puts_its_tokens_centres_at_30_5_plus_8_per_token() {
+        let g = TokenGrid::of_convs(&[5, 5, 5, 3, 3], &[2, 2, 2, 1, 1]).unwrap();
+        assert_eq!(g, TokenGrid::PAPER);
+        assert_eq!(g.centre(0), (30.5, 30.5));
+        assert_eq!(g.centre(GRID_COLS - 1), (166.5, 30.5));
+        assert_eq!(g.centre(TOKENS - 1), (166.5, 54.5));
+        // The last centre plus half a field stays inside the input it saw:
+        // the output size of the stack is exactly 18 x 4.
+        assert!(g.centre(TOKENS - 1).0 + g.field / 2.0 <= IMAGE_WIDTH as f64);
+        assert!(g.centre(TOKENS - 1).1 + g.field / 2.0 <= IMAGE_HEIGHT as f64);
+        assert_eq!(TokenGrid::of_convs(&[5], &[2, 1]), None);
+        assert_eq!(TokenGrid::of_convs(&[], &[]), None);
+        assert_eq!(TokenGrid::of_convs(&[0], &[1]), None);
+        // One 1x1 layer: every pixel is its own token.
+        assert_eq!(
+            TokenGrid::of_convs(&[1], &[1]),
+            Some(TokenGrid {
+                first: 0.5,
+                stride: 1.0,
+                field: 1.0
+            })
+        );
     }
 }

@@ -79,10 +79,26 @@ pub struct ModelInfo {
     /// Bundles written before the field existed are two-stage.
     #[serde(default = "two_stages")]
     pub stages: usize,
+    /// The backbone's kernels, first layer first (where its tokens lie in
+    /// the input: [`crate::model::contract::TokenGrid`]); the paper's when
+    /// absent.
+    #[serde(default = "paper_kernels")]
+    pub conv_kernels: Vec<usize>,
+    /// The backbone's strides.
+    #[serde(default = "paper_strides")]
+    pub conv_strides: Vec<usize>,
 }
 
 const fn two_stages() -> usize {
     2
+}
+
+fn paper_kernels() -> Vec<usize> {
+    vec![5, 5, 5, 3, 3]
+}
+
+fn paper_strides() -> Vec<usize> {
+    vec![2, 2, 2, 1, 1]
 }
 
 impl ModelInfo {
@@ -90,6 +106,13 @@ impl ModelInfo {
     /// first attention map are the model's own).
     pub fn has_stop_stage(&self) -> bool {
         self.stages == 2
+    }
+
+    /// Where the backbone's tokens lie in the model's input (the paper's
+    /// grid when the kernels and strides do not describe one).
+    pub fn token_grid(&self) -> crate::model::contract::TokenGrid {
+        crate::model::contract::TokenGrid::of_convs(&self.conv_kernels, &self.conv_strides)
+            .unwrap_or(crate::model::contract::TokenGrid::PAPER)
     }
 }
 

@@ -21,7 +21,7 @@ use tract_onnx::prelude::*;
 
 use crate::model::bundle::{Bundle, BundleError, PlanTimes, PlannedPart, Plans};
 use crate::model::contract::{
-    CONTROL_LEN, Command, IMAGE_HEIGHT, IMAGE_WIDTH, Role, STOP_LEN, TOKENS, part_io,
+    CONTROL_LEN, Command, IMAGE_HEIGHT, IMAGE_WIDTH, Role, STOP_LEN, TOKENS, TokenGrid, part_io,
 };
 use crate::model::fast_ops::FastOps;
 use crate::model::manifest::PreprocessingSpec;
@@ -306,6 +306,8 @@ pub struct TractPolicy {
     ccm: Part,
     branches: [Option<Branch>; 4],
     preprocessor: Preprocessor,
+    /// Where the backbone's tokens lie in the model's input.
+    grid: TokenGrid,
     image: Input,
     state: Input,
     ccm_input: Input,
@@ -426,6 +428,7 @@ impl TractPolicy {
         let plans = bundle.plan_with(ops)?;
         let spec = preprocessing(&bundle.manifest().preprocessing);
         let mut policy = TractPolicy::new(&plans, &spec, camera_width, camera_height)?;
+        policy.grid = bundle.manifest().model.token_grid();
         policy.startup.open = open;
         policy.warm_up()?;
         Ok((bundle, policy))
@@ -459,6 +462,7 @@ impl TractPolicy {
             seq: None,
             hook: no_hook,
             startup: Startup::default(),
+            grid: TokenGrid::PAPER,
         };
         policy.startup.spawn = t.elapsed();
         policy.startup.parts = plans
@@ -509,9 +513,15 @@ impl TractPolicy {
     }
 
     /// The camera's crop box the model sees, `[left, top, right, bottom)`
-    /// in frame pixels (where the attention maps lie: `explain`).
+    /// in frame pixels.
     pub fn crop_box(&self) -> [usize; 4] {
         self.preprocessor.crop_box()
+    }
+
+    /// Where the tokens lie in the model's input (the manifest's backbone;
+    /// the paper's for a policy built by [`TractPolicy::new`]).
+    pub fn token_grid(&self) -> TokenGrid {
+        self.grid
     }
 
     /// What starting this policy took, part by part.

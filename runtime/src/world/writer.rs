@@ -67,11 +67,12 @@ pub struct EpisodeWriter {
     error: Option<std::io::Error>,
     record: Option<Recorder>,
     progress: Box<dyn FnMut() + Send>,
-    /// The policy's crop box, when the agent has attention maps to draw.
-    crop: Option<[usize; 4]>,
-    /// A camera frame waiting for its tick's explanation (one a second).
-    pending: Option<(Vec<u8>, usize, usize)>,
-    explained: Vec<image::RgbImage>,
+    /// Where the policy's input lies in the frame and whether it has its
+    /// stop/go stage, when the agent has attention maps to draw.
+    explain: Option<(crate::explain::View, bool)>,
+    /// A camera frame waiting for its tick's explanation, with its time.
+    pending: Option<(u64, Vec<u8>, usize, usize)>,
+    explained: Kept,
 }
 
 impl EpisodeWriter {
@@ -86,14 +87,15 @@ impl EpisodeWriter {
         EpisodeWriter::create_explained(dir, record, progress, None)
     }
 
-    /// [`EpisodeWriter::create`], and with `crop` (the policy's crop box)
-    /// also `explain.png`: [`EXPLAIN_SHEET`], the attention of both stages
-    /// over a camera frame a second, evenly over the episode.
+    /// [`EpisodeWriter::create`], and with `explain` (where the policy's
+    /// input lies in the frame, and whether the model has its stop/go
+    /// stage) also `explain.png`: [`EXPLAIN_SHEET`], the attention maps
+    /// over camera frames evenly over the episode.
     pub fn create_explained(
         dir: &Path,
         record: bool,
         progress: Box<dyn FnMut() + Send>,
-        crop: Option<[usize; 4]>,
+        explain: Option<(crate::explain::View, bool)>,
     ) -> Result<EpisodeWriter, WriteError> {
         let open = |name: &str| -> Result<std::io::BufWriter<std::fs::File>, WriteError> {
             let p = dir.join(name);
@@ -117,9 +119,9 @@ impl EpisodeWriter {
                 None
             },
             progress,
-            crop,
+            explain,
             pending: None,
-            explained: Vec::new(),
+            explained: Kept::new(),
         })
     }
 
@@ -152,8 +154,11 @@ impl EpisodeWriter {
             })
         };
         save(contact_sheet(&self.thumbs, SHEET), "sheet.png")?;
-        if self.crop.is_some() {
-            save(contact_sheet(&self.explained, EXPLAIN_SHEET), "explain.png")?;
+        if self.explain.is_some() {
+            save(
+                contact_sheet(&self.explained.tiles, EXPLAIN_SHEET),
+                "explain.png",
+            )?;
         }
         Ok(())
     }
@@ -175,7 +180,7 @@ impl Sink for EpisodeWriter {
         self.keep(r);
     }
 
-    fn camera(&mut self, _at_us: u64, shot: &Shot<'_>) {
+    fn camera(&mut self, at_us: u64, shot: &Shot<'_>) {
         let frame = shot.frame;
         // The recorded episode's errors are the episode's (`finish` names the first).
         let recorded = match &mut self.record {
@@ -185,9 +190,15 @@ impl Sink for EpisodeWriter {
             _ => Ok(()),
         };
         self.keep(recorded);
-        // One thumbnail a second, and with a policy's maps one explanation.
-        if self.crop.is_some() && self.frames.is_multiple_of(CAMERA_HZ as u64) {
+        // With a policy's maps, the frame its tick will explain (at the
+        // kept explanations' spacing, which doubles as they fill).
+        if self.explain.is_some()
+            && self
+                .frames
+                .is_multiple_of(CAMERA_HZ as u64 * self.explained.every)
+        {
             self.pending = Some((
+                at_us,
                 frame.rgb.clone(),
                 frame.width as usize,
                 frame.height as usize,
@@ -204,15 +215,51 @@ impl Sink for EpisodeWriter {
         (self.progress)();
     }
 
-    fn explain(&mut self, _at_us: u64, out: &PolicyOutput, command: Command) {
-        let (Some(crop), Some((rgb, w, h))) = (self.crop, self.pending.take()) else {
+    fn explain(&mut self, at_us: u64, out: &PolicyOutput, command: Command) {
+        // Only the tick that ran on the kept frame explains it.
+        let (Some((view, two_stage)), Some((t, rgb, w, h))) = (self.explain, self.pending.take())
+        else {
             return;
         };
-        let pic = crate::explain::draw_both(&rgb, (w, h), crop, out, command);
+        if t != at_us {
+            return;
+        }
+        let pic = crate::explain::draw_both(&rgb, (w, h), &view, out, command, two_stage);
         if let Some(img) = image::RgbImage::from_raw(2 * w as u32, h as u32, pic) {
             let (_, _, tw, th) = EXPLAIN_SHEET;
             self.explained
                 .push(image::imageops::thumbnail(&img, tw, th));
+        }
+    }
+}
+
+/// Tiles kept for a sheet, at most twice the sheet's: when full, every
+/// other one goes and the spacing between the frames kept doubles, so a
+/// long episode holds as little as a short one (and the sheet still spans
+/// it evenly).
+struct Kept {
+    tiles: Vec<image::RgbImage>,
+    /// Keep one tile every this many seconds.
+    every: u64,
+}
+
+impl Kept {
+    fn new() -> Kept {
+        Kept {
+            tiles: Vec::new(),
+            every: 1,
+        }
+    }
+
+    fn push(&mut self, tile: image::RgbImage) {
+        self.tiles.push(tile);
+        if self.tiles.len() >= 2 * EXPLAIN_SHEET.0 {
+            let mut k = 0;
+            self.tiles.retain(|_| {
+                k += 1;
+                k % 2 == 1
+            });
+            self.every *= 2;
         }
     }
 }

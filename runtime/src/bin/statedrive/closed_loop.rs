@@ -125,7 +125,8 @@ const OUTPUTS: [&str; 6] = [
 ];
 /// The agent: a bundle's policy or an oracle.
 enum Agent {
-    Bundle(Box<TractPolicy>),
+    /// The policy, and whether it has the stop/go stage.
+    Bundle(Box<TractPolicy>, bool),
     Oracle(Oracle),
 }
 
@@ -240,7 +241,10 @@ pub fn benchmark(args: BenchmarkArgs) -> Result<()> {
     let started = std::time::Instant::now();
     crate::jobs::on_threads(args.jobs, total, |stopped| {
                     let mut agent = match (&args.bundle, args.oracle) {
-                        (Some(b), _) => Agent::Bundle(Box::new(TractPolicy::load(b, size.0, size.1)?.1)),
+                        (Some(b), _) => {
+                            let (bundle, p) = TractPolicy::load(b, size.0, size.1)?;
+                            Agent::Bundle(Box::new(p), bundle.manifest().model.has_stop_stage())
+                        }
                         (None, Some(k)) => Agent::Oracle(Oracle::new(k)),
                         (None, None) => bail!("give --bundle or --oracle"),
                     };
@@ -305,11 +309,17 @@ fn episode(
     let out = OutputDir::create(&root.join(&spec.id), &OUTPUTS)?;
     let dir = out.path().to_path_buf();
     // A bundle's attention maps go on explain.png; an oracle has none.
-    let crop = match agent {
-        Agent::Bundle(p) => Some(p.crop_box()),
+    let explain = match agent {
+        Agent::Bundle(p, two_stage) => Some((
+            statedrive::explain::View {
+                crop: p.crop_box(),
+                grid: p.token_grid(),
+            },
+            *two_stage,
+        )),
         Agent::Oracle(_) => None,
     };
-    let mut writer = EpisodeWriter::create_explained(&dir, args.record_data, progress, crop)?;
+    let mut writer = EpisodeWriter::create_explained(&dir, args.record_data, progress, explain)?;
     let scenario = Scenario {
         route: spec.route.clone(),
         weather: spec.weather,
@@ -319,7 +329,7 @@ fn episode(
     };
     let t0 = std::time::Instant::now();
     let score = match agent {
-        Agent::Bundle(p) => run(
+        Agent::Bundle(p, _) => run(
             town,
             statics,
             &scenario,

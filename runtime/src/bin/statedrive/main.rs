@@ -446,8 +446,11 @@ fn infer(
     });
     if let Some(p) = explain {
         let (w, h) = (img.width, img.height);
-        let pic =
-            statedrive::explain::draw_both(&img.rgb, (w, h), policy.crop_box(), &out, command);
+        let view = statedrive::explain::View {
+            crop: policy.crop_box(),
+            grid: policy.token_grid(),
+        };
+        let pic = statedrive::explain::draw_both(&img.rgb, (w, h), &view, &out, command, two_stage);
         image::RgbImage::from_raw(2 * w as u32, h as u32, pic)
             .context("the explanation's picture")?
             .save(p)

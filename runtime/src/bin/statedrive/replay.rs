@@ -50,11 +50,26 @@ pub struct ReplayArgs {
 const OUTPUTS: [&str; 3] = ["can.log", "telemetry.jsonl", "summary.txt"];
 
 pub fn run(args: ReplayArgs) -> Result<()> {
+    // --explain apart from OUT (each replaces its folder whole: one inside the other, or
+    // the same, would lose the other's files).
+    if let Some(d) = &args.explain {
+        let abs = |p: &std::path::Path| {
+            std::path::absolute(p).with_context(|| format!("{}: no absolute path", p.display()))
+        };
+        let (o, e) = (abs(&args.out)?, abs(d)?);
+        if o.starts_with(&e) || e.starts_with(&o) {
+            anyhow::bail!(
+                "--explain {}: must be a folder apart from --out {} (neither inside the other)",
+                d.display(),
+                args.out.display()
+            );
+        }
+    }
     let (cfg, db, map) = args.vehicle.load()?;
     let episode = Episode::open(&args.episode)?;
     let first = RgbImage::load(&episode.frames[0].image)?;
     let (w, h) = (first.width, first.height);
-    let (_bundle, policy) = if episode.compact {
+    let (bundle, policy) = if episode.compact {
         // The compact form: frames already cropped and resized by the
         // bundle's preprocessing; cropping them again would feed the model
         // a strip of a strip.
@@ -77,7 +92,11 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     // All or nothing: written in a temporary sibling, put in place at the end.
     let out = OutputDir::create(&args.out, &OUTPUTS)?;
     let dir = out.path().to_path_buf();
-    let policy_crop = policy.crop_box();
+    let view = statedrive::explain::View {
+        crop: policy.crop_box(),
+        grid: policy.token_grid(),
+    };
+    let two_stage = bundle.manifest().model.has_stop_stage();
     let rt = Runtime::new(policy, cfg, db, map, (w, h));
     let telemetry_path = dir.join("telemetry.jsonl");
     let mut telemetry = std::io::BufWriter::new(
@@ -99,7 +118,8 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     };
     let explain = explain_dir.as_ref().map(|_| Explain {
         every: args.every as usize,
-        crop: policy_crop,
+        view,
+        two_stage,
         sink: &mut write_png,
     });
     let summary = replay(
