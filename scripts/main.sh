@@ -13,7 +13,7 @@
 #    log; prints the replay's summary.
 #
 # Outputs go to $OUT (default ./out): closed-loop/reference/EPISODE/
-# (score.json, trace.jsonl, can.log, sheet.png, plot.png), episode/,
+# (score.json, trace.jsonl, can.log, sheet.png, explain.png, plot.png), episode/,
 # replay/ (can.log, telemetry.jsonl, summary.txt). BUNDLE=DIR drives
 # another bundle.
 set -euo pipefail
@@ -42,7 +42,7 @@ echo "== the model drives one episode of the world through the runtime (statedri
 episode=$out/closed-loop/reference/$route
 statedrive-export world plot "$episode" > /dev/null
 statedrive-export world score "$episode"
-echo "   trace, CAN log, contact sheet, plot: $episode/{trace.jsonl,can.log,sheet.png,plot.png}"
+echo "   trace, CAN log, contact sheet, attention maps, plot: $episode/{trace.jsonl,can.log,sheet.png,explain.png,plot.png}"
 
 echo "== a generated drive (statedrive-export synth), replayed through the runtime (file CAN backend)"
 statedrive-export synth --out "$out/episode" --frames "$frames" --seed 0
