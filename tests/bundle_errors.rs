@@ -149,6 +149,18 @@ fn a_truncated_file_is_refused() {
     assert!(matches!(err, BundleError::Onnx { .. }), "{err:?}");
 }
 
+/// A valid vehicle state for `infer`.
+const STATE: [&str; 8] = [
+    "--speed",
+    "2",
+    "--steer",
+    "0",
+    "--throttle",
+    "0.1",
+    "--brake",
+    "0",
+];
+
 fn infer(args: &[&str]) -> (bool, String) {
     let out = support::statedrive()
         .args(["infer", "--bundle", bundle().to_str().unwrap()])
@@ -165,16 +177,7 @@ fn infer(args: &[&str]) -> (bool, String) {
 fn infer_refuses_bad_commands_images_and_states() {
     let good = support::episode().join("CentralRGB_00003.png");
     let good = good.to_str().unwrap();
-    let state = [
-        "--speed",
-        "2",
-        "--steer",
-        "0",
-        "--throttle",
-        "0.1",
-        "--brake",
-        "0",
-    ];
+    let state = STATE;
     let with = |image: &str, command: &str| {
         let mut v = vec!["--image", image, "--command", command];
         v.extend_from_slice(&state);
@@ -222,16 +225,7 @@ fn infer_refuses_bad_commands_images_and_states() {
 fn infer_explain_draws_both_stages_on_the_frame_and_refuses_a_name_that_is_not_png() {
     let good = support::episode().join("CentralRGB_00003.png");
     let frame = image::open(&good).unwrap().to_rgb8();
-    let state = [
-        "--speed",
-        "2",
-        "--steer",
-        "0",
-        "--throttle",
-        "0.1",
-        "--brake",
-        "0",
-    ];
+    let state = STATE;
     let out = scratch().join("explain.png");
     let _ = std::fs::remove_file(&out);
     let mut v = vec![
