@@ -1,25 +1,37 @@
 #!/usr/bin/env bash
 # The remedies for copying the previous controls, each measured in the
-# closed loop: export/configs/levers/*.toml (the paper's recipe, and one
-# change each) trained alike on a sixth of the reference data, each driven
-# at its last epoch on nocrash-small's training conditions, then one table.
-# The data lever (the expert's controls reaching the car as they are,
-# instead of shaped as the runtime shapes them) trains base.toml on the same
-# episodes collected with --actuation direct.
+# closed loop, as fine-tunes of the shipped model: export/configs/levers/
+# (the shipped recipe, and one change each) from BUNDLE's weights
+# (`import-bundle`, then `train --init`), trained alike on 8 episodes per
+# weather and density of the reference data, each exported and driven on
+# nocrash-small seeds 2 and 1 through the runtime beside BUNDLE itself,
+# then the tables: the offline and evaluation-drive figures per run
+# (`statedrive-export runs`) and the benchmark's per seed (one folder per
+# seed, one agent per lever).
 #
-#   DATA     the reference data (default $STATEDRIVE_CACHE/runs/v1/data:
+#   DATA     the reference data (default $STATEDRIVE_CACHE/runs/ref-data/data:
 #            scripts/train-reference.sh's COLLECT_ONLY=1)
+#   BUNDLE   the model the levers start from (default runtime/reference)
 #   OUT      runs (default $STATEDRIVE_CACHE/runs/levers)
-#   ONLY     only the configs whose name contains this
+#   ONLY     only the configs whose name contains this (no docs written)
+#   EPISODES episodes per data folder (default 8)
+#   SEEDS    the benchmark's suite seeds (default "2 1")
+#   JOBS     threads (default: the CPUs)
+#   TABLES   1: put the tables into docs/driving.md (blocks levers,
+#            levers-seedS)
 #
-# A rerun resumes every run where it stopped and skips the finished ones.
+# A rerun resumes every run where it stopped and skips what is done.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
 cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
-data=${DATA:-$cache/runs/v1/data}
+data=${DATA:-$cache/runs/ref-data/data}
+bundle=${BUNDLE:-$root/runtime/reference}
 out=${OUT:-$cache/runs/levers}
+episodes=${EPISODES:-8}
+read -r -a seeds <<< "${SEEDS:-2 1}"
+jobs=${JOBS:-$(nproc)}
 venv=$(scripts/setup-python.sh)
 export PATH=$venv/bin:$PATH
 if [ -z "${STATEDRIVE_BIN:-}" ]; then
@@ -27,45 +39,50 @@ if [ -z "${STATEDRIVE_BIN:-}" ]; then
   export STATEDRIVE_BIN=$CARGO_TARGET_DIR/release/statedrive
 fi
 mkdir -p "$out"
-subset() { for d in "$1"/w*; do ls -d "$d"/episode_0000[0-5]; done; }
+subset=()
+for d in "$data"/*/; do
+  mapfile -t -O "${#subset[@]}" subset < <(find "$d" -mindepth 1 -maxdepth 1 -type d -name 'episode_*' | sort | head -n "$episodes")
+done
+[ "${#subset[@]}" -gt 0 ] || { echo "levers: no episode_* folders under $data/*/" >&2; exit 1; }
+init=$out/init.pt
+[ -f "$init" ] || statedrive-export import-bundle --bundle "$bundle" --out "$init"
 
-train_one() { # NAME CONFIG DATA...
-  local name=$1 config=$2
-  shift 2
-  local run=$out/$name
-  local epochs
-  epochs=$(python -c "import sys; from statedrive_export.train_config import load; print(load(sys.argv[1]).optim.epochs)" "$config")
-  if [ -f "$run/metrics.jsonl" ] && [ "$(wc -l < "$run/metrics.jsonl")" -ge "$epochs" ]; then
-    echo "levers: $name done"
-    return
-  fi
-  local resume=()
-  [ -f "$run/last.pt" ] && resume=(--resume)
-  echo "levers: $name ($config)"
-  statedrive-export train --config "$config" --data "$@" --out "$run" "${resume[@]}" > "$out/$name.json"
+bench() { # NAME BUNDLE
+  for seed in "${seeds[@]}"; do
+    "$STATEDRIVE_BIN" world benchmark --bundle "$2" --name "$1" --suite nocrash-small --seed "$seed" \
+      --jobs "$jobs" --out "$out/bench-seed$seed" > /dev/null
+  done
 }
 
+bench shipped "$bundle"
 runs=()
 for config in export/configs/levers/*.toml; do
   name=$(basename "$config" .toml)
   [ -z "${ONLY:-}" ] || [[ $name == *"$ONLY"* ]] || continue
-  # shellcheck disable=SC2046
-  train_one "$name" "$config" $(subset "$data")
-  runs+=("$out/$name")
-done
-if [ -z "${ONLY:-}" ] || [[ direct-actuation == *"$ONLY"* ]]; then
-  direct=$out/data-direct
-  if [ ! -f "$direct/.complete" ]; then
-    OUT=$direct EPISODES=6 ACTUATION=direct COLLECT_ONLY=1 scripts/train-reference.sh
-    touch "$direct/.complete"
+  run=$out/$name
+  if [ ! -f "$run/bundle/manifest.json" ]; then
+    start=(--init "$init")
+    [ -f "$run/last.pt" ] && start=(--resume)
+    echo "levers: $name ($config, ${#subset[@]} episodes)"
+    statedrive-export train --config "$config" --data "${subset[@]}" --out "$run" "${start[@]}" > "$out/$name.json"
+    rm -rf "$run/bundle.tmp"
+    statedrive-export export --checkpoint "$run/best.pt" --out "$run/bundle.tmp"
+    "$STATEDRIVE_BIN" check-bundle "$run/bundle.tmp" > /dev/null
+    mv "$run/bundle.tmp" "$run/bundle"
   fi
-  # shellcheck disable=SC2046
-  train_one direct-actuation export/configs/levers/base.toml $(subset "$direct/data")
-  runs+=("$out/direct-actuation")
-fi
-note="\`scripts/levers.sh\`, $(date -u +%F), $(nproc) cores: each run trained alike (export/configs/levers/, 6 episodes per weather and density of the reference data), driven at its last epoch on nocrash-small's 9 training-condition episodes cut at 150 s."
-if [ -z "${ONLY:-}" ]; then
-  statedrive-export runs "${runs[@]}" --into docs/driving.md --block levers --note "$note" | tee "$out/levers.md"
-else
-  statedrive-export runs "${runs[@]}" | tee "$out/levers.md"
-fi
+  bench "$name" "$run/bundle"
+  runs+=("$run")
+done
+
+note="\`scripts/levers.sh\`, $(date -u +%F), $(nproc) cores: each a fine-tune of the shipped model (export/configs/levers/, one epoch on $episodes episodes per weather and density of the reference data, ${#subset[@]} in all)"
+block=()
+[ "${TABLES:-}" = 1 ] && [ -z "${ONLY:-}" ] && block=(--into docs/driving.md --block levers --note "$note; its evaluation drives (suite seed 3) after the epoch.")
+statedrive-export runs "${runs[@]}" "${block[@]}" | tee "$out/levers.md"
+for seed in "${seeds[@]}"; do
+  "$STATEDRIVE_BIN" world report --out "$out/bench-seed$seed" > /dev/null
+  if [ "${#block[@]}" -gt 0 ]; then
+    statedrive-export world tables "$out/bench-seed$seed" --into docs/driving.md --block "levers-seed$seed" \
+      --note "$note; nocrash-small, suite seed $seed, lockstep through the runtime; \`shipped\` is the model they start from."
+  fi
+done
+echo "levers: $out/levers.md, $out/bench-seed*/report.md" >&2
