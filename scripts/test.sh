@@ -2,7 +2,9 @@
 # Every test of statedrive, on a fresh machine or a warm one: the README's test command.
 #
 # Installs what the tests need (the Python environment, see setup-python.sh),
-# builds the runtime, then runs the training side's pytest suite and a tiny
+# builds the runtime, then runs the training side's pytest suite (with
+# Debian's chromium, installed with apt when missing, for the explanation
+# report's browser test) and a tiny
 # training run end to end (scripts/train-tiny.sh) and a tiny closed-loop
 # benchmark on its bundle (scripts/benchmark.sh), the
 # cross-checks of the CAN codec against cantools (tests/test_cantools.py)
@@ -36,6 +38,16 @@ cargo build --release --workspace --features "$features"
 mkdir -p "$cache/bin"
 cp "$CARGO_TARGET_DIR/release/statedrive" "$cache/bin/statedrive"
 export STATEDRIVE_BIN=$cache/bin/statedrive
+
+# The explanation report's test opens its page in a real browser: Debian's
+# chromium, installed with apt when missing (as root; else the test fails
+# with what to install).
+if ! command -v chromium > /dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+  echo "== installing Debian's chromium (the explanation report's browser test)"
+  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; } \
+    > "$cache/chromium-apt.log" 2>&1 || { tail -15 "$cache/chromium-apt.log" >&2; echo "test: apt-get could not install chromium" >&2; exit 1; }
+fi
+export STATEDRIVE_REQUIRE_BROWSER=1
 
 echo "== training side and cross-language checks: pytest (export/tests, tests/)"
 "$venv/bin/python" -m pytest -q export/tests tests

@@ -22,6 +22,11 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export reference --bundle DIR --requests FILE.jsonl
     statedrive-export bench --bundle DIR [--image PNG] [--frames N]
     statedrive-export synth --out DIR --frames N --seed S
+    statedrive-export explain build-index --data PATH... --bundle DIR --out INDEX [--every N] [--kind auto|flat|ivf|hnsw]
+    statedrive-export explain query --index INDEX --bundle DIR --image PNG --command C --state S,S,T,B
+        [--location I | --stage 1|2] [--k K] [--report OUT.html]
+    statedrive-export explain compare-index --index INDEX [--queries N] [--k K]
+    statedrive-export explain analyze --index INDEX --bundle DIR DRIVES... [--stage 1|2] [--k K]
     statedrive-export world collect --town T --weather W --density D --episodes N --seed S
         --format carla100|corl2017 --out DIR [--frames N] [--compact] [--noise [--noise-share P]] [--lateral] [--actuation direct|runtime]
         [--jobs N] [--shard I/N]
@@ -511,6 +516,64 @@ def cmd_world_tables(args: argparse.Namespace) -> int:
     return 0
 
 
+def _explain_setup(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """The bundle (hashes checked), its onnxruntime oracle and the index built for it."""
+    from .bundle import check_files, load_manifest
+    from .explain import load_index
+    from .oracle import Oracle
+
+    bundle = load_manifest(args.bundle)
+    check_files(bundle)
+    return bundle, Oracle(bundle), load_index(args.index, bundle)
+
+
+def cmd_explain_build_index(args: argparse.Namespace) -> int:
+    from .explain import build_index
+
+    _check_out(args.out, "--out")
+    m = build_index(args.data, args.bundle, args.out, every=args.every, kind=args.kind, progress=sys.stderr.isatty())
+    frames = len(m["frames"])
+    summary = {k: m[k] for k in ("kind", "vectors", "timing_s", "bytes")}
+    print(json.dumps({"index": str(args.out), "frames": frames, "episodes": len(m["episodes"]), **summary}))
+    return 0
+
+
+def cmd_explain_query(args: argparse.Namespace) -> int:
+    from .explain import query, write_report
+
+    bundle, oracle, index = _explain_setup(args)
+    names = [c["name"] for c in bundle.manifest["commands"]]
+    if args.command not in names:
+        raise CommandError(f"--command: unknown command {describe(args.command)}; this bundle has {names}")
+    if args.report is not None:
+        _check_out(args.report, "--report", folder=False)
+    r = query(index, bundle, oracle, args.image, args.command, args.state, location=args.location, stage=args.stage, k=args.k)
+    if args.report is not None:
+        write_report(r, index, bundle, args.report)
+        r["report"] = str(args.report)
+    print(json.dumps(r, allow_nan=False))
+    return 0
+
+
+def cmd_explain_compare_index(args: argparse.Namespace) -> int:
+    from .explain import compare_kinds, load_index
+
+    rows = compare_kinds(load_index(args.index), queries=args.queries, k=args.k)
+    print(f"| kind | vectors | build s | MB | query ms (median, 1 thread) | recall@{args.k} vs flat |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['kind']} | {r['vectors']} | {r['build_s']:.2f} | {r['bytes'] / 2**20:.1f} | {r['query_ms']:.3f} | {r['recall']:.3f} |")
+    return 0
+
+
+def cmd_explain_analyze(args: argparse.Namespace) -> int:
+    from .explain import analyze
+
+    bundle, oracle, index = _explain_setup(args)
+    print(json.dumps(analyze(index, bundle, oracle, args.drives, k=args.k, stage=args.stage), allow_nan=False))
+    return 0
+
+
 def cmd_world_show(args: argparse.Namespace) -> int:
     from .world import run_world
 
@@ -639,6 +702,48 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=_int_in(1, MAX_FRAMES), required=True, help=f"1..{MAX_FRAMES}")
     s.add_argument("--seed", type=seed, default=0, help=f"0..{MAX_SEED}")
     s.set_defaults(func=cmd_synth)
+
+    explain = command("explain", "the ex-post explanation: the k nearest training locations of a frame's most attended one")
+    esub = explain.add_subparsers(dest="explain_cmd", required=True)
+
+    def ecommand(name: str, help: str) -> argparse.ArgumentParser:
+        e = esub.add_parser(name, help=help)
+        e.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback on failure")
+        return e
+
+    e = ecommand("build-index", "the backbone's features at every location of the data's frames, labelled by their segmentation")
+    e.add_argument("--data", type=Path, nargs="+", required=True, help="CARLA100 episodes or folders of them, with SegCentral_*.png")
+    e.add_argument("--bundle", type=Path, required=True)
+    e.add_argument("--out", type=Path, required=True, help="the index folder (must not exist)")
+    e.add_argument("--every", type=_int_in(1, 1_000_000), default=1, help="index one frame in N of each episode (default 1)")
+    e.add_argument("--kind", choices=("auto", "flat", "ivf", "hnsw"), default="auto", help="auto: exact up to 2M vectors, IVF above")
+    e.set_defaults(func=cmd_explain_build_index)
+
+    def query_args(e: argparse.ArgumentParser) -> None:
+        e.add_argument("--index", type=Path, required=True)
+        e.add_argument("--bundle", type=Path, required=True, help="the bundle the index was built with")
+        e.add_argument("--k", type=_int_in(1, 1000), default=10, help="neighbours (default 10)")
+        e.add_argument("--stage", type=int, choices=(1, 2), default=1, help="whose attention picks the location (default 1)")
+
+    e = ecommand("query", "explain one frame: its most attended location's nearest training locations and their classes")
+    query_args(e)
+    e.add_argument("--image", type=Path, required=True, help="a camera frame (800x600) or a model input (200x88)")
+    e.add_argument("--command", required=True, help="the branch: follow_lane, left, right or straight")
+    e.add_argument("--state", type=_state, required=True, help="SPEED,STEER,THROTTLE,BRAKE (m/s and the previous controls)")
+    e.add_argument("--location", type=_int_in(0, 71), help="query this location (0..71) instead of the most attended")
+    e.add_argument("--report", type=Path, help="also write an HTML page: the frame, its heatmaps, the neighbours")
+    e.set_defaults(func=cmd_explain_query)
+
+    e = ecommand("compare-index", "build each index kind on a flat index's vectors: build time, size, query time, recall")
+    e.add_argument("--index", type=Path, required=True)
+    e.add_argument("--queries", type=_int_in(1, 100_000), default=500)
+    e.add_argument("--k", type=_int_in(1, 1000), default=10)
+    e.set_defaults(func=cmd_explain_compare_index)
+
+    e = ecommand("analyze", "the paper's Tab. 7: of the frames where a driven car stands, the share whose neighbours hold each cause")
+    query_args(e)
+    e.add_argument("drives", type=Path, nargs="+", help="folders of `statedrive world benchmark --record-data` drives")
+    e.set_defaults(func=cmd_explain_analyze)
 
     world = command("world", "the driving world (the statedrive binary's world feature): collect datasets, show frames")
     wsub = world.add_subparsers(dest="world_cmd", required=True)
