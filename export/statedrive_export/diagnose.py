@@ -280,6 +280,68 @@ def copycat(s: Samples, agent: Any, batch: int = 64) -> str:
     return "\n".join(lines)
 
 
+#: The speed a still frame is given in the stop probe (m/s; the state token's speed input).
+PROBE_SPEED = 5.0
+
+
+def _stop_of(s: Samples, agent: Any, rows: np.ndarray, speed: float | None, batch: int = 64) -> np.ndarray:
+    """The model's stop intentions on ``rows``, with the state token as
+    recorded (``speed`` None) or its speed replaced by ``speed``."""
+    import torch
+
+    names = list(agent.cfg.commands)
+    code = {c: names.index(n) for n, c in COMMANDS if n in names}
+    out = np.zeros((len(rows), 3), np.float64)
+    with torch.no_grad():
+        for i in range(0, len(rows), batch):
+            r = rows[i : i + batch]
+            image = torch.from_numpy(np.ascontiguousarray(s.images[r])).permute(0, 3, 1, 2).float().div_(255.0)
+            v = s.speed[r, None] if speed is None else np.full((len(r), 1), speed, np.float32)
+            state = torch.from_numpy(np.concatenate([v, s.previous[r]], axis=1).astype(np.float32))
+            index = torch.tensor([code[int(c)] for c in s.command[r]], dtype=torch.long)
+            out[i : i + len(r)] = agent(image, state, index)["stop"].double().numpy()
+    return out
+
+
+def stop_speed(s: Samples, agent: Any) -> str:
+    """The stop/go stage against the state token's speed: on the frames
+    where the car stands and the expert goes, and on the frames where it
+    moves (those the labels stop for, and the others), the share of each
+    stop intention above 0.5, as recorded and with the speed replaced
+    (still frames given `PROBE_SPEED`, moving ones 0). A stage that reads
+    the image changes little; one that reads "still" as "stop" follows the
+    speed."""
+    if s.stop is None:
+        return "(the data holds no stop labels)"
+    names = list(agent.cfg.commands)
+    known = np.isin(s.command, [c for n, c in COMMANDS if n in names])
+    label = s.stop > 0.5
+    still = (s.speed < STILL) & known
+    moving = (s.speed > MOVING) & known
+    regimes = [
+        ("still, the expert goes", np.flatnonzero(still & (s.controls[:, 1] > 0.0) & (s.controls[:, 2] < PEDAL_OFF)), PROBE_SPEED),
+        ("still, the expert brakes", np.flatnonzero(still & (s.controls[:, 2] > PEDAL_ON)), PROBE_SPEED),
+        ("moving, the labels stop for a light", np.flatnonzero(moving & label[:, 0]), 0.0),
+        ("moving, the labels stop for nothing", np.flatnonzero(moving & ~label.any(axis=1)), 0.0),
+    ]
+    lines = [
+        "| frames | n | labels say stop: light / pedestrian / vehicle % | model, as recorded % | model, the speed replaced % |",
+        "|---|---:|---|---|---|",
+    ]
+    for what, rows, speed in regimes:
+        if not len(rows):
+            lines.append(f"| {what} | 0 | – | – | – |")
+            continue
+        rows = rows[:: max(1, len(rows) // 2000)]
+
+        def pct(a: np.ndarray) -> str:
+            return " / ".join(f"{100 * v:.0f}" for v in a.mean(axis=0))
+
+        rec, swapped = _stop_of(s, agent, rows, None) > 0.5, _stop_of(s, agent, rows, speed) > 0.5
+        lines.append(f"| {what} (speed replaced by {speed:g} m/s) | {len(rows)} | {pct(label[rows])} | {pct(rec)} | {pct(swapped)} |")
+    return "\n".join(lines)
+
+
 def report(episodes: Sequence[Path], samples: Samples | None, ticks: int = 12, agent: Any = None) -> str:
     """Every table the inputs allow, as one Markdown text."""
     parts: list[str] = []
@@ -292,6 +354,7 @@ def report(episodes: Sequence[Path], samples: Samples | None, ticks: int = 12, a
         parts += ["## Still frames", "", stationary(samples), ""]
         if agent is not None:
             parts += ["## The model's pedals by what the state token tells it", "", copycat(samples, agent), ""]
+            parts += ["## The stop/go stage against the speed", "", stop_speed(samples, agent), ""]
     return "\n".join(parts)
 
 

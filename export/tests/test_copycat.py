@@ -282,6 +282,48 @@ def test_the_copycat_probe_shows_a_model_that_brakes_only_once_it_braked():
     assert f"| {names[5]} | 1 | |steer| | 0.600 | 0.500 | 0.100 |" in table, table
 
 
+class _StillMeansStop(torch.nn.Module):
+    """A stop/go stage that reads "still" as "stop for a light" and never looks at the image."""
+
+    class cfg:  # noqa: N801 - the attribute the probe reads, as on an Agent
+        commands = ("follow_lane", "left", "right", "straight")
+
+    def forward(self, image, state, command_index):
+        still = (state[:, 0] < 1.0).float()
+        return {"stop": torch.stack([still, torch.zeros_like(still), torch.zeros_like(still)], dim=1)}
+
+
+def test_the_stop_probe_shows_a_stop_stage_that_follows_the_speed():
+    from statedrive_export.data import Samples
+
+    # rows: 0-1 still, the expert goes (the light is green); 2 still, the expert
+    # brakes at a red light; 3 moving towards a red light; 4-5 moving, nothing.
+    speed = np.array([0.0, 0.0, 0.0, 8.0, 8.0, 6.0], np.float32)
+    controls = np.array([[0, 0.75, 0], [0, 0.75, 0], [0, 0, 1.0], [0, 0, 1.0], [0, 0.5, 0], [0, 0.5, 0]], np.float32)
+    stop = np.array([[0, 0, 0], [0, 0, 0], [1, 0, 0], [1, 0, 0], [0, 0, 0], [0, 0, 0]], np.float32)
+    n = len(speed)
+    s = Samples(
+        images=np.full((n, 88, 200, 3), 128, np.uint8),
+        speed=speed,
+        previous=np.zeros((n, 3), np.float32),
+        applied=np.zeros((n, 3), np.float32),
+        controls=controls,
+        stop=stop,
+        next_speed=speed,
+        has_next=np.ones(n, bool),
+        command=np.full(n, 2, np.int64),
+        episode=np.zeros(n, np.int64),
+    )
+    table = diagnose.stop_speed(s, _StillMeansStop())
+    # Still with the light green: it says stop as recorded, and not once the speed says moving.
+    assert "| still, the expert goes (speed replaced by 5 m/s) | 2 | 0 / 0 / 0 | 100 / 0 / 0 | 0 / 0 / 0 |" in table, table
+    assert "| still, the expert brakes (speed replaced by 5 m/s) | 1 | 100 / 0 / 0 | 100 / 0 / 0 | 0 / 0 / 0 |" in table, table
+    # Moving: it misses the red light ahead, and "sees" one once the speed says still.
+    assert "| moving, the labels stop for a light (speed replaced by 0 m/s) | 1 | 100 / 0 / 0 | 0 / 0 / 0 | 100 / 0 / 0 |" in table, table
+    assert "| moving, the labels stop for nothing (speed replaced by 0 m/s) | 2 | 0 / 0 / 0 | 0 / 0 / 0 | 100 / 0 / 0 |" in table, table
+    assert diagnose.stop_speed(Samples(**{**s.__dict__, "stop": None}), _StillMeansStop()).startswith("(the data holds no stop labels)")
+
+
 def test_the_diagnosis_reads_a_closed_loop_episode_and_its_shadow(tmp_path):
     ep = tmp_path / "model" / "training-empty-r00-w1"
     ep.mkdir(parents=True)
