@@ -26,7 +26,7 @@ JSON: a model output that is not finite is an error naming it.
     statedrive-export explain query --index INDEX --bundle DIR --image PNG --command C --state S,S,T,B
         [--location I | --stage 1|2] [--k K] [--report OUT.html]
     statedrive-export explain compare-index --index INDEX [--queries N] [--k K]
-    statedrive-export explain analyze --index INDEX --bundle DIR DRIVES... [--stage 1|2] [--k K]
+    statedrive-export explain analyze --index INDEX --bundle DIR DRIVES... [--stage 1|2] [--k K] [--markdown]
     statedrive-export world collect --town T --weather W --density D --episodes N --seed S
         --format carla100|corl2017 --out DIR [--frames N] [--compact] [--noise [--noise-share P]] [--lateral] [--actuation direct|runtime]
         [--jobs N] [--shard I/N]
@@ -570,7 +570,10 @@ def cmd_explain_analyze(args: argparse.Namespace) -> int:
     from .explain import analyze
 
     bundle, oracle, index = _explain_setup(args)
-    print(json.dumps(analyze(index, bundle, oracle, args.drives, k=args.k, stage=args.stage), allow_nan=False))
+    from .explain import analysis_table
+
+    result = analyze(index, bundle, oracle, args.drives, k=args.k, stage=args.stage)
+    print(analysis_table(result) if args.markdown else json.dumps(result, allow_nan=False), end="" if args.markdown else "\n")
     return 0
 
 
@@ -743,6 +746,7 @@ def parser() -> argparse.ArgumentParser:
     e = ecommand("analyze", "the paper's Tab. 7: of the frames where a driven car stands, the share whose neighbours hold each cause")
     query_args(e)
     e.add_argument("drives", type=Path, nargs="+", help="folders of `statedrive world benchmark --record-data` drives")
+    e.add_argument("--markdown", action="store_true", help="print the table instead of JSON")
     e.set_defaults(func=cmd_explain_analyze)
 
     world = command("world", "the driving world (the statedrive binary's world feature): collect datasets, show frames")

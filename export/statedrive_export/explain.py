@@ -21,9 +21,15 @@ Our choices where the paper is silent:
   effective receptive field is about Gaussian and much smaller than the
   theoretical one (Luo et al. 2016). A label is the weighed share of each
   of the 13 classes, and of light-head pixels in each light state.
-- **A class is present** at a location when its share is at least
-  `PRESENT` (1 %); a light head of 2 × 4 pixels at the centre weighs
-  about 1.3 %.
+- **A cause is present** at a location when its share reaches
+  `PRESENT`: 1 % for pedestrians and vehicles, 0.1 % for a red light
+  head. Light heads are a few pixels high in the top third of the input,
+  above every token's centre (the centres run from 30.5 to 54.5 down): on
+  the reference data no location holds more than 1.5 % of red light, and
+  these thresholds give each cause about the same base rate (9 % of the
+  index's entries hold a red light, 16 % a pedestrian, 16 % a vehicle),
+  which `analyze` reports beside its shares as the chance that ``k``
+  random entries hold each.
 - **Full-size frames** (800 × 600) are cropped and area-resized as the
   bundle says; their segmentation is sampled at the centre of the area each
   model pixel covers, as the world's ``--compact`` writes it, so compact
@@ -76,8 +82,10 @@ LIGHTS = ("green", "yellow", "red")
 LABELS = CLASSES + tuple(f"light_{s}" for s in LIGHTS)
 #: The classes the paper's analysis counts among the neighbours.
 CAUSES = {"red_light": "light_red", "pedestrian": "pedestrian", "vehicle": "vehicle"}
-#: A class is present at a location from this weighed share on.
-PRESENT = 0.01
+#: A cause is present at a location from this weighed share on.
+PRESENT = {"red_light": 0.001, "pedestrian": 0.01, "vehicle": 0.01}
+#: Shares shown on the report (the largest, from this on).
+SHOWN = 0.01
 #: The Gaussian's σ as a share of the receptive field.
 SIGMA_OF_FIELD = 1.0 / 6.0
 #: Exact search up to this many vectors (256 MB of float32 at 64 values).
@@ -446,13 +454,13 @@ def search(index: Index, vectors: np.ndarray, k: int) -> tuple[np.ndarray, np.nd
 
 def present(labels: np.ndarray) -> dict[str, bool]:
     """Which of the analysis's causes a label holds."""
-    return {cause: bool(labels[LABELS.index(col)] >= PRESENT) for cause, col in CAUSES.items()}
+    return {cause: bool(labels[LABELS.index(col)] >= PRESENT[cause]) for cause, col in CAUSES.items()}
 
 
 def _shares(labels: np.ndarray, top: int = 4) -> dict[str, float]:
-    """A label's largest shares, by name (at least `PRESENT`)."""
+    """A label's largest shares, by name (at least `SHOWN`)."""
     order = np.argsort(-labels.astype(np.float64), kind="stable")
-    return {LABELS[i]: round(float(labels[i]), 4) for i in order[:top] if labels[i] >= PRESENT}
+    return {LABELS[i]: round(float(labels[i]), 4) for i in order[:top] if labels[i] >= SHOWN}
 
 
 # --------------------------------------------------------------------------
@@ -542,12 +550,15 @@ def _model_picture(image: np.ndarray, scale: int = 3) -> Any:
 
 def _heat(picture: Any, attention: Sequence[float], grid: Grid, scale: int) -> Any:
     """The attention over the model's input, bilinearly upsampled from the
-    token centres, in matplotlib's inferno with alpha."""
+    token centres (constant beyond the outermost), in matplotlib's inferno
+    with alpha rising with the heat."""
     from matplotlib import colormaps
     from PIL import Image
 
     a = np.asarray(attention, np.float64).reshape(grid.rows, grid.cols)
-    a = a / max(a.max(), 1e-12)
+    # From the least weight to the largest, as the runtime draws it (the
+    # softmax's weights all sit near 1/72: what matters is where they are higher).
+    a = (a - a.min()) / max(float(a.max() - a.min()), 1e-12)
     ys = (np.arange(picture.height) + 0.5) / scale
     xs = (np.arange(picture.width) + 0.5) / scale
     fy = np.clip((ys - grid.first) / grid.stride, 0, grid.rows - 1)
@@ -569,6 +580,12 @@ def _boxed(picture: Any, box: Sequence[float], scale: int, colour: tuple[int, in
     x0, y0, x1, y1 = (v * scale for v in box)
     ImageDraw.Draw(im).rectangle([x0, y0, x1 - 1, y1 - 1], outline=colour, width=2)
     return im
+
+
+def _short(path: Any, parts: int = 3) -> str:
+    """A path's last ``parts`` names (the page shows where a frame is from, not the machine's folders)."""
+    names = Path(str(path)).parts
+    return ("…/" if len(names) > parts else "") + "/".join(names[-parts:])
 
 
 def _esc(text: Any) -> str:
@@ -601,19 +618,19 @@ def write_report(result: dict[str, Any], index: Index, bundle: Any, out: Path) -
         shares = ", ".join(f"{_esc(k)} {v:.0%}" for k, v in _shares(np.array([n["labels"][k] for k in LABELS], np.float32)).items())
         rows.append(
             f'<figure class="n"><img alt="neighbour {i}" src="{_png(pic)}"><figcaption>#{i} · distance {n["distance"]:.3f} · '
-            f"location {n['location']}<br>{marks}<br><small>{shares}</small><br><small>{_esc(n['image'])}</small></figcaption></figure>"
+            f"location {n['location']}<br>{marks}<br><small>{shares}</small><br><small>{_esc(_short(n['image']))}</small></figcaption></figure>"
         )
     with_ = ", ".join(f"{c.replace('_', ' ')} {v} of {result['k']}" for c, v in result["neighbours_with"].items())
     page = f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>statedrive explanation: {_esc(Path(result["image"]).name)}</title>
+<html lang="en"><head><meta charset="utf-8"><title>statedrive explanation: {_esc(_short(result["image"]))}</title>
 <style>body{{font:14px sans-serif;margin:16px;background:#fafafa}} figure{{display:inline-block;margin:6px;vertical-align:top}}
 figure.n{{width:410px}} .c{{background:#c33;color:#fff;padding:0 4px;border-radius:3px}} img{{border:1px solid #999}}</style></head>
 <body><h1>Why: {_esc(result["location_is"])} location {result["location"]}</h1>
-<p id="query">{_esc(result["image"])} · command {_esc(result["command"])} · state (speed, steer, throttle, brake) {_esc(result["state"])}</p>
+<p id="query">{_esc(_short(result["image"]))} · command {_esc(result["command"])} · state (speed, steer, throttle, brake) {_esc(result["state"])}</p>
 <p id="outputs">stop intentions: {_esc(stop)} · steer {o["steer"]:.3f}, throttle {o["throttle"]:.3f}, brake {o["brake"]:.3f}</p>
 {"".join(tiles)}
 <h2>The {result["k"]} nearest training locations</h2>
-<p id="summary">neighbours with {_esc(with_)} (a class counts from {PRESENT:.0%} of a region)</p>
+<p id="summary">neighbours with {_esc(with_)} (a cause counts from {", ".join(f"{v:.1%} {c.replace('_', ' ')}" for c, v in PRESENT.items())} of a region)</p>
 {"".join(rows)}
 </body></html>
 """
@@ -722,30 +739,123 @@ def _applied(m: Any) -> list[float]:
     return [float(m.raw.get(f"{c}_noise", getattr(m, c))) for c in ("steer", "throttle", "brake")]
 
 
+#: The speed (m/s) the analysis also gives each still frame's state token.
+PROBE_SPEED = 5.0
+#: The analysis's groups: where the car stands and why.
+GROUPS = ("stuck_at_light", "stuck_no_light", "stopped")
+
+
+def situation(ep: Path, n: int, group: str) -> str:
+    """The group of a still frame: ``stopped`` (the expert brakes too), else
+    ``stuck_at_light`` when the frame's own segmentation shows a light head
+    (the expert goes, so the car's own light is green, or it has none in
+    front of it), ``stuck_no_light`` when it shows none."""
+    if group == "stopped":
+        return group
+    from .episode import load_rgb
+
+    lights = load_rgb(ep / f"SegCentral_{n:05d}.png")[..., 1]
+    return "stuck_at_light" if (lights > 0).any() else "stuck_no_light"
+
+
+def dominant(with_: dict[str, int]) -> str | None:
+    """The cause most neighbours hold (ties in `CAUSES`' order), or None."""
+    best = max(CAUSES, key=lambda c: with_[c])
+    return best if with_[best] > 0 else None
+
+
 def analyze(index: Index, bundle: Any, oracle: Any, folders: Sequence[Path], k: int = K, stage: int = 1) -> dict[str, Any]:
-    """The share of stuck and of rightly stopped frames whose ``k`` nearest
+    """The paper's Tab. 7 on recorded drives: of the frames where a car
+    stands (`drive_frames`), by `GROUPS`, the share whose ``k`` nearest
     neighbours (of the stage's most attended location) hold a red light, a
-    pedestrian or a vehicle (the paper's Tab. 7)."""
+    pedestrian or a vehicle (``with``, not exclusive), and the share of each
+    dominant cause (``dominant``, exclusive, with their total: the paper's
+    layout); beside them, the share whose stop/go stage itself says stop
+    for each cause (its intention above 0.5: the built-in explanation), as
+    the car stands and with the state token's speed replaced by
+    `PROBE_SPEED` (the same frame, "moving")."""
     groups: dict[str, dict[str, Any]] = {
-        g: {"frames": 0, "episodes": set(), **{c: 0 for c in CAUSES}, "examples": []} for g in ("stuck", "stopped")
+        g: {
+            "frames": 0,
+            "episodes": set(),
+            "with": dict.fromkeys(CAUSES, 0),
+            "dominant": dict.fromkeys(CAUSES, 0),
+            "stop_says": dict.fromkeys(CAUSES, 0),
+            "stop_says_moving": dict.fromkeys(CAUSES, 0),
+            "examples": [],
+        }
+        for g in GROUPS
     }
     for folder in folders:
         for ep, n, group, state, command in drive_frames(folder):
             r = query(index, bundle, oracle, ep / f"CentralRGB_{n:05d}.png", command, state, stage=stage, k=k)
-            g = groups[group]
+            g = groups[situation(ep, n, group)]
             g["frames"] += 1
             g["episodes"].add(str(ep))
             for c in CAUSES:
-                g[c] += r["neighbours_with"][c] > 0
+                g["with"][c] += r["neighbours_with"][c] > 0
+            image = model_image(ep / f"CentralRGB_{n:05d}.png", bundle)
+            moving = oracle.run(image, [PROBE_SPEED, *state[1:]], command)["stop"]
+            for c, v, w in zip(CAUSES, r["outputs"]["stop"], moving):
+                g["stop_says"][c] += v > 0.5
+                g["stop_says_moving"][c] += w > 0.5
+            d = dominant(r["neighbours_with"])
+            if d is not None:
+                g["dominant"][d] += 1
             if len(g["examples"]) < 3:
                 g["examples"].append({"image": r["image"], "location": r["location"], "neighbours_with": r["neighbours_with"]})
-    out: dict[str, Any] = {"k": k, "stage": stage, "present": PRESENT, "groups": {}}
+    base = {c: float(np.mean(index.labels[:, LABELS.index(col)].astype(np.float32) >= PRESENT[c])) for c, col in CAUSES.items()}
+    chance = {c: round(1.0 - (1.0 - p) ** k, 4) for c, p in base.items()}
+    out: dict[str, Any] = {"k": k, "stage": stage, "present": PRESENT, "base_rate": {c: round(p, 4) for c, p in base.items()}}
+    out["chance"] = chance
+    out["probe_speed"] = PROBE_SPEED
+    out["groups"] = {}
     for name, g in groups.items():
         f = g["frames"]
+
+        def share(v: int, f: int = f) -> float | None:
+            return round(v / f, 4) if f else None
+
         out["groups"][name] = {
             "frames": f,
             "episodes": len(g["episodes"]),
-            **{f"{c}_share": (round(g[c] / f, 4) if f else None) for c in CAUSES},
+            "with": {c: share(v) for c, v in g["with"].items()},
+            "dominant": {c: share(v) for c, v in g["dominant"].items()},
+            "dominant_total": share(sum(g["dominant"].values())),
+            "stop_says": {c: share(v) for c, v in g["stop_says"].items()},
+            "stop_says_moving": {c: share(v) for c, v in g["stop_says_moving"].items()},
             "examples": g["examples"],
         }
     return out
+
+
+def analysis_table(result: dict[str, Any]) -> str:
+    """The analysis as Markdown: per group, the frames and episodes, the
+    share whose neighbours hold each cause (and, in brackets, the share
+    where it is the dominant one), the dominant causes' total, and the stop
+    stage's own verdict; the chance row is ``k`` random entries."""
+    names = {"red_light": "red light", "pedestrian": "pedestrian", "vehicle": "vehicle"}
+    titles = {
+        "stuck_at_light": "stuck, a light head in view (the expert goes)",
+        "stuck_no_light": "stuck, no light in view (the expert goes)",
+        "stopped": "stopped where the expert brakes too",
+    }
+
+    def pct(v: float | None) -> str:
+        return "–" if v is None else f"{100 * v:.0f}"
+
+    head = " | ".join(f"{n}: neighbours (dominant) %" for n in names.values())
+    stop = " / ".join(names.values())
+    lines = [
+        f"| frames of the car standing | frames (episodes) | {head} | dominant, total % | the stop stage says stop: {stop} % "
+        f"| the same at {result['probe_speed']:g} m/s % |",
+        "|---|---:|" + "---:|" * len(names) + "---:|---|---|",
+    ]
+    for g, v in result["groups"].items():
+        cells = " | ".join(f"{pct(v['with'][c])} ({pct(v['dominant'][c])})" for c in names)
+        says = " / ".join(pct(v["stop_says"][c]) for c in names)
+        moving = " / ".join(pct(v["stop_says_moving"][c]) for c in names)
+        lines.append(f"| {titles.get(g, g)} | {v['frames']} ({v['episodes']}) | {cells} | {pct(v['dominant_total'])} | {says} | {moving} |")
+    chance = " | ".join(f"{pct(result['chance'][c])}" for c in names)
+    lines.append(f"| chance: {result['k']} random entries of the index | – | {chance} | – | – | – |")
+    return "\n".join(lines) + "\n"

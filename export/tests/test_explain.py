@@ -70,7 +70,7 @@ def test_labels_agree_with_the_segmentation_of_a_scripted_scene(grid):
     for t in range(72):
         (cx, cy), (x, y) = grid.centre(t), grid.centre(car)
         if max(abs(cx - x), abs(cy - y)) >= 3 * grid.stride:
-            assert labels[t, col("vehicle")] < explain.PRESENT, t
+            assert labels[t, col("vehicle")] < explain.PRESENT["vehicle"], t
     # The red light: a red light head is a traffic sign in the red state.
     assert explain.present(labels[light])["red_light"]
     assert labels[light, col("light_red")] == pytest.approx(labels[light, col("traffic_sign")])
@@ -270,10 +270,28 @@ def test_the_analysis_counts_stuck_and_stopped_frames(tmp_path, index_dir, bundl
     done = run_cli("explain", "analyze", "--index", str(index_dir), "--bundle", str(bundle_dir), str(tmp_path / "drives"), "--k", "5")
     assert done.returncode == 0, done.stderr
     r = json.loads(done.stdout)
-    stuck, stopped = r["groups"]["stuck"], r["groups"]["stopped"]
     # Stretches from 15 frames in, one in 10: frames 15, 25, 35 go; 45 .. 75 brake.
-    assert (stuck["frames"], stopped["frames"]) == (3, 4)
-    assert stuck["episodes"] == stopped["episodes"] == 1
-    for g in (stuck, stopped):
-        for c in explain.CAUSES:
-            assert 0 <= g[f"{c}_share"] <= 1
+    groups = r["groups"]
+    assert set(groups) == set(explain.GROUPS)
+    assert sum(groups[g]["frames"] for g in explain.GROUPS if g.startswith("stuck")) == 3
+    assert groups["stopped"]["frames"] == 4 and groups["stopped"]["episodes"] == 1
+    for g in groups.values():
+        if g["frames"]:
+            assert all(0 <= v <= 1 for v in g["with"].values())
+            assert g["dominant_total"] == pytest.approx(sum(g["dominant"].values()))
+            assert all(g["dominant"][c] <= g["with"][c] for c in explain.CAUSES)
+            assert all(0 <= v <= 1 for v in g["stop_says"].values())
+            assert all(0 <= v <= 1 for v in g["stop_says_moving"].values())
+    table = run_cli(
+        "explain", "analyze", "--index", str(index_dir), "--bundle", str(bundle_dir), str(tmp_path / "drives"), "--k", "5", "--markdown"
+    )
+    assert table.returncode == 0, table.stderr
+    rows = table.stdout.splitlines()
+    assert len(rows) == 2 + len(explain.GROUPS) + 1 and rows[-1].startswith("| chance: 5 random entries")
+    assert "| stopped where the expert brakes too | 4 (1) |" in table.stdout
+
+
+def test_the_dominant_cause_is_the_one_most_neighbours_hold():
+    assert explain.dominant({"red_light": 2, "pedestrian": 5, "vehicle": 0}) == "pedestrian"
+    assert explain.dominant({"red_light": 3, "pedestrian": 3, "vehicle": 3}) == "red_light"
+    assert explain.dominant(dict.fromkeys(explain.CAUSES, 0)) is None
