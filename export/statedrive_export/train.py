@@ -426,6 +426,14 @@ def state_token(cfg: TrainConfig, d: RunData, rows: np.ndarray, epoch: int, trai
         return table[rows].to(device)
     s = d.samples
     state = torch.from_numpy(np.concatenate([s.speed[rows, None], s.previous[rows]], axis=1).astype(np.float32))
+    if training and cfg.copycat.speed_swap > 0.0:
+        # The swapped rows, as for the dropout below; each takes the speed of
+        # a sample drawn uniformly from the data (the donor's, before noise).
+        cut = float(torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(cfg.copycat.speed_swap).clamp(1e-12, 1 - 1e-12)))
+        swapped = (_table(cfg.seed, epoch, 4, n)[rows, 0] < cut).numpy()
+        g = np.random.default_rng([cfg.seed, max(epoch, 0), 5])
+        donors = g.integers(0, n, n)[rows]
+        state[swapped, 0] = torch.from_numpy(s.speed[donors[swapped]].astype(np.float32))
     if training and not cfg.ablation.no_noise:
         sigma = torch.tensor([cfg.noise.sigma_speed, *[cfg.noise.sigma_controls] * 3])
         state = state + _table(cfg.seed, epoch, 1, n)[rows] * sigma

@@ -27,8 +27,9 @@ Training" section, or our stated choice):
                 no_ccm: all false (the paper's table, one switch each)
     [ccm]       epochs 20, lr 1e-3, batch_size 256: the CCM's pretraining
     [copycat]   previous_dropout 0.0, keyframe_weight 0.0, stationary_keep
-                1.0, speed_head 0.0: remedies for copying the previous
-                controls, each off (the paper's recipe) unless set
+                1.0, speed_head 0.0, speed_swap 0.0: remedies for copying
+                the previous controls or the speed, each off (the paper's
+                recipe) unless set
     [drive]     every 0 (epochs; 0 = never), episodes
                 "training-empty,training-regular", time_limit 60 (s),
                 suite_seed 3 (a tuning seed: never 1 or 2, the
@@ -139,6 +140,12 @@ class CopycatConfig:
     #: Weight of CILRS's speed-prediction head (the speed from the backbone's
     #: features, L1, training only); 0 = no head.
     speed_head: float = field(default=0.0, metadata=_range(0.0, 100.0))
+    #: Share of training samples whose state-token speed is another
+    #: sample's, drawn at random from the data (per seed, epoch and row):
+    #: for them the speed says nothing, so what "still" means (a stop) must
+    #: come from the image. Aimed at a stop/go stage that copies the speed
+    #: (docs/driving.md, the stop probe).
+    speed_swap: float = field(default=0.0, metadata=_range(0.0, 1.0))
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ pytestmark = pytest.mark.usefixtures("train_cache")
 def test_every_remedy_is_off_by_default_and_the_drive_evaluation_never_runs():
     c = TrainConfig()
     assert (c.copycat.previous_dropout, c.copycat.keyframe_weight, c.copycat.stationary_keep, c.copycat.speed_head) == (0.0, 0.0, 1.0, 0.0)
+    assert c.copycat.speed_swap == 0.0
     assert c.drive.every == 0 and c.drive.select == "val_mae"
     assert (c.compute.autocast, c.compute.channels_last, c.compute.compile, c.compute.fused_optimizer) == ("none", False, False, False)
     assert train_config.from_dict(c.to_dict()) == c
@@ -58,6 +59,24 @@ def test_previous_dropout_zeroes_that_share_of_previous_controls_and_keeps_the_s
     kept = ~(got[:, 1:] == 0).all(dim=1)
     assert torch.equal(got[kept], clean[kept])
     # The same per (seed, epoch); another epoch draws anew; validation never drops.
+    assert torch.equal(got, train.state_token(cfg, d, rows, 0, True, torch.device("cpu")))
+    assert not torch.equal(got, train.state_token(cfg, d, rows, 1, True, torch.device("cpu")))
+    assert torch.equal(train.state_token(cfg, d, rows, 0, False, torch.device("cpu")), clean)
+
+
+def test_speed_swap_gives_that_share_of_samples_another_samples_speed(dataset):
+    cfg = tiny("[copycat]\nspeed_swap = 0.5\n[ablation]\nno_noise = true")
+    d = train.load_data(cfg, [dataset])
+    rows = d.train
+    clean = train.state_token(tiny("[ablation]\nno_noise = true"), d, rows, 0, True, torch.device("cpu"))
+    got = train.state_token(cfg, d, rows, 0, True, torch.device("cpu"))
+    # The previous controls stay; some speeds change, each to a speed the data holds.
+    assert torch.equal(got[:, 1:], clean[:, 1:])
+    changed = got[:, 0] != clean[:, 0]
+    assert 0.15 < float(changed.float().mean()) < 0.75
+    speeds = d.samples.speed.astype(np.float32)
+    assert all(np.abs(speeds - float(v)).min() < 1e-6 for v in got[changed, 0])
+    # The same per (seed, epoch); another epoch draws anew; validation never swaps.
     assert torch.equal(got, train.state_token(cfg, d, rows, 0, True, torch.device("cpu")))
     assert not torch.equal(got, train.state_token(cfg, d, rows, 1, True, torch.device("cpu")))
     assert torch.equal(train.state_token(cfg, d, rows, 0, False, torch.device("cpu")), clean)
