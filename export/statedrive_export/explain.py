@@ -251,6 +251,28 @@ def model_image(path: Path, bundle: Any) -> np.ndarray:
         raise ExplainError(f"{path}: {e}") from None
 
 
+def frame_box(box: Sequence[float], frame_size: tuple[int, int], bundle: Any) -> list[float]:
+    """A box of the model's input reprojected onto a frame of ``frame_size``
+    (width, height): through the resize and the crop, as the bundle's
+    preprocessing maps the frame; the same box for a frame already the
+    input's size."""
+    cfg = bundle.config
+    w, h = frame_size
+    if (w, h) == (cfg.image_width, cfg.image_height):
+        return [round(float(v), 2) for v in box]
+    left, top, right, bottom = bundle.preprocessing.crop_box(w, h)
+    sx, sy = (right - left) / cfg.image_width, (bottom - top) / cfg.image_height
+    x0, y0, x1, y1 = box
+    return [round(v, 2) for v in (left + x0 * sx, top + y0 * sy, left + x1 * sx, top + y1 * sy)]
+
+
+def _frame_size(path: Path) -> tuple[int, int]:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.size
+
+
 def features_of(oracle: Any, image: np.ndarray) -> np.ndarray:
     """The backbone's features of one model input: float32 [tokens, dim]."""
     from .oracle import _run
@@ -507,6 +529,7 @@ def query(
                 "distance": float(math.sqrt(max(0.0, float(d)))),
                 "image": str(index.image_path(f)),
                 "location": int(index.location[row]),
+                "box": frame_box(grid.box(int(index.location[row])), _frame_size(index.image_path(f)), bundle),
                 "present": present(lab),
                 "labels": {name: round(float(v), 4) for name, v in zip(LABELS, lab)},
             }
@@ -519,7 +542,7 @@ def query(
         "stage": stage,
         "location": location,
         "location_is": how,
-        "box": [round(v, 2) for v in grid.box(location)],
+        "box": frame_box(grid.box(location), _frame_size(Path(image_path)), bundle),
         "attention": float(attention[location]),
         "outputs": {key: out[key] for key in ("stop", "steer", "throttle", "brake")},
         "attention1": out["attention1"],
@@ -538,6 +561,21 @@ def _png(image: Any) -> str:
     buf = io.BytesIO()
     image.save(buf, format="PNG")
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _frame_picture(path: Path, box: Sequence[float], width: int, colour: tuple[int, int, int]) -> Any:
+    """A frame as it is (a camera frame or a compact one), ``width`` pixels
+    across, with ``box`` (the frame's own pixels) drawn on it."""
+    from PIL import Image, ImageDraw
+
+    from .episode import load_rgb
+
+    im = Image.fromarray(load_rgb(path))
+    k = width / im.width
+    im = im.resize((width, max(1, round(im.height * k))), Image.Resampling.BILINEAR)
+    x0, y0, x1, y1 = (v * k for v in box)
+    ImageDraw.Draw(im).rectangle([x0, y0, x1 - 1, y1 - 1], outline=colour, width=2)
+    return im
 
 
 def _model_picture(image: np.ndarray, scale: int = 3) -> Any:
@@ -605,7 +643,7 @@ def write_report(result: dict[str, Any], index: Index, bundle: Any, out: Path) -
     for stage in (1, 2):
         pic = _heat(query_pic, result[f"attention{stage}"], grid, scale)
         if stage == result["stage"]:
-            pic = _boxed(pic, result["box"], scale)
+            pic = _boxed(pic, grid.box(result["location"]), scale)
         tiles.append(
             f'<figure><img alt="stage {stage} attention" src="{_png(pic)}"><figcaption>stage {stage} attention</figcaption></figure>'
         )
@@ -613,7 +651,7 @@ def write_report(result: dict[str, Any], index: Index, bundle: Any, out: Path) -
     stop = ", ".join(f"{n} {v:.2f}" for n, v in zip(("traffic light", "pedestrian", "vehicle"), o["stop"]))
     rows = []
     for i, n in enumerate(result["neighbours"], 1):
-        pic = _boxed(_model_picture(model_image(Path(n["image"]), bundle), 2), grid.box(n["location"]), 2, (255, 64, 64))
+        pic = _frame_picture(Path(n["image"]), n["box"], 400, (255, 64, 64))
         marks = " ".join(f'<span class="c">{_esc(c)}</span>' for c, v in n["present"].items() if v) or "none of the causes"
         shares = ", ".join(f"{_esc(k)} {v:.0%}" for k, v in _shares(np.array([n["labels"][k] for k in LABELS], np.float32)).items())
         rows.append(

@@ -150,6 +150,21 @@ def test_a_training_frames_own_feature_is_its_nearest_neighbour(index_dir, bundl
     assert np.allclose(got, own, atol=1e-3)
 
 
+def test_a_region_is_reprojected_onto_the_frame_it_came_from(bundle_dir):
+    bundle = load_manifest(bundle_dir)
+    grid = Grid.of(bundle)
+    # The crop box of an 800 x 600 frame is (0, 90)-(800, 485): 4 px across and 395/88 down per input pixel.
+    box = grid.box(0)
+    assert box == (0.0, 0.0, 61.0, 61.0)
+    assert explain.frame_box(box, (800, 600), bundle) == [0.0, 90.0, 244.0, round(90 + 61 * 395 / 88, 2)]
+    # Another camera size: the crop box scales with it, rounded as the
+    # bundle says: (0, 45)-(400, 243), 2 px across and 198/88 down per input pixel.
+    assert bundle.preprocessing.crop_box(400, 300) == (0, 45, 400, 243)
+    assert explain.frame_box(grid.box(71), (400, 300), bundle) == [272.0, 45 + 24 * 2.25, 394.0, 45 + 85 * 2.25]
+    # A compact frame is the input: the box as it is.
+    assert explain.frame_box(box, (200, 88), bundle) == [0.0, 0.0, 61.0, 61.0]
+
+
 def test_query_is_deterministic_and_picks_the_most_attended_location(index_dir, bundle_dir, episode_dir):
     args = [
         "explain",
