@@ -179,6 +179,12 @@ def test_the_readme_names_only_real_statedrive_export_subcommands_and_flags():
     assert _check(README, _argparse_flags(), complete=False) == []
 
 
+def test_the_readme_is_a_map_of_at_most_150_lines():
+    # Everything else goes to docs/: the README says what it is, the two
+    # commands, the layers, the CLI in short, the headline figures, the limits.
+    assert len(README.read_text().splitlines()) <= 150
+
+
 def test_a_wrong_flag_in_a_doc_line_is_found(tmp_path):
     doc = tmp_path / "cli.md"
     doc.write_text("    statedrive-export verify DIR --no-such-flag\n    statedrive-export nope --x\n")
