@@ -165,18 +165,21 @@ def test_a_region_is_reprojected_onto_the_frame_it_came_from(bundle_dir):
     assert explain.frame_box(box, (200, 88), bundle) == [0.0, 0.0, 61.0, 61.0]
 
 
+def query_args(index: Path, bundle: Path, image: Path) -> list[str]:
+    """``explain query``'s command line up to the frame."""
+    return ["explain", "query", "--index", str(index), "--bundle", str(bundle), "--image", str(image)]
+
+
 def test_query_is_deterministic_and_picks_the_most_attended_location(index_dir, bundle_dir, episode_dir):
     args = [
-        "explain",
-        "query",
-        "--index",
-        str(index_dir),
-        "--bundle",
-        str(bundle_dir),
-        "--image",
-        str(episode_dir / "CentralRGB_00100.png"),
+        *query_args(index_dir, bundle_dir, episode_dir / "CentralRGB_00100.png"),
+        "--command",
+        "left",
+        "--state",
+        "4,0.1,0.3,0",
+        "--k",
+        "7",
     ]
-    args += ["--command", "left", "--state", "4,0.1,0.3,0", "--k", "7"]
     one, two = run_cli(*args), run_cli(*args)
     assert one.returncode == 0, one.stderr
     assert one.stdout == two.stdout
@@ -233,16 +236,7 @@ def browser() -> str | None:
 def test_the_report_page_renders_in_headless_chromium(tmp_path, index_dir, bundle_dir, episode_dir):
     exe = browser()
     page = tmp_path / "report.html"
-    args = [
-        "explain",
-        "query",
-        "--index",
-        str(index_dir),
-        "--bundle",
-        str(bundle_dir),
-        "--image",
-        str(episode_dir / "CentralRGB_00130.png"),
-    ]
+    args = query_args(index_dir, bundle_dir, episode_dir / "CentralRGB_00130.png")
     done = run_cli(*args, "--command", "follow_lane", "--state", "5,0,0.5,0", "--k", "4", "--report", str(page))
     assert done.returncode == 0, done.stderr
     html = page.read_text()
