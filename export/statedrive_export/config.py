@@ -109,6 +109,10 @@ RUNTIME_SIZES: dict[str, int] = {
 }
 
 
+#: Where the state token may enter the model (`ModelConfig.state_into`).
+STATE_INTO = ("stage1", "stage2")
+
+
 class ConfigError(ValueError):
     """A configuration that names an unknown field or an impossible value."""
 
@@ -151,6 +155,12 @@ class ModelConfig:
     #: graph (the runtime's state contract is the same) and are multiplied by
     #: zero before their lift, so a model cannot copy its previous pedals.
     previous_controls: bool = True
+    #: Where the state token enters: ``stage1`` (the paper: token 0 of the
+    #: stop/go stage, and through its output the command stage) or
+    #: ``stage2`` (the stop/go stage on a state-free token, the state added
+    #: to token 0 of its output: only the command stage reads the speed).
+    #: Same parameters and bundle contract; two stages only.
+    state_into: str = "stage1"
     commands: tuple[str, ...] = field(default=COMMAND_NAMES)
 
     def __post_init__(self) -> None:
@@ -175,6 +185,10 @@ class ModelConfig:
             raise ConfigError(f"model config: dropout is {describe(d)}, expected a number in [0, 1)")
         if not isinstance(self.previous_controls, bool):
             raise ConfigError(f"model config: previous_controls is {describe(self.previous_controls)}, expected true or false")
+        if self.state_into not in STATE_INTO:
+            raise ConfigError(f"model config: state_into is {describe(self.state_into)}; known: {list(STATE_INTO)}")
+        if self.state_into != "stage1" and self.stages != 2:
+            raise ConfigError(f"model config: state_into = {self.state_into!r} needs two stages (stages is {self.stages})")
         c = self.commands
         if not isinstance(c, tuple) or not all(isinstance(x, str) for x in c):
             raise ConfigError(f"model config: commands is {describe(c)}, expected a list of command names")

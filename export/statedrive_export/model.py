@@ -18,6 +18,16 @@ map is a distribution (the weight token 0 gives itself is dropped).
 
 Stage 2 does not add a second positional embedding: it consumes stage 1's
 output sequence as is, token 0 being the propagated state token.
+
+Where the state enters (``model.state_into``; our switch, not the paper's):
+``stage1``, the paper's, puts the lifted state in token 0 of stage 1, so the
+stop/go stage sees the speed, and stage 2 gets it through stage 1's output.
+``stage2``: stage 1's token 0 is the lift of a zero state (the lifts' biases:
+a learned constant token, a class token), so the stop/go stage decides from
+the image alone; the lifted state is added to token 0 of the sequence after
+stage 1's encoder and its stop head, and only the command stage reads it.
+The parameters and the bundle's contract (stage 1 takes the state, stage 2
+the sequence) are the same in both.
 """
 
 from __future__ import annotations
@@ -131,12 +141,16 @@ def _head(cfg: ModelConfig, outputs: int) -> nn.Sequential:
     )
 
 
-def _embed(stage: nn.Module, features: Tensor, state: Tensor) -> Tensor:
-    """The state token (each scalar lifted to D / 4) before the projected
-    visual tokens, plus the positional embedding: [B, N + 1, D]."""
-    tokens = stage.projection(features)
+def _lift(stage: nn.Module, state: Tensor) -> Tensor:
+    """The state token: each scalar (the masked ones zeroed) lifted to D / 4: [B, D]."""
     state = state * stage.state_mask
-    x_state = torch.cat([lift(state[:, i : i + 1]) for i, lift in enumerate(stage.state_lift)], dim=-1)
+    return torch.cat([lift(state[:, i : i + 1]) for i, lift in enumerate(stage.state_lift)], dim=-1)
+
+
+def _embed(stage: nn.Module, features: Tensor, x_state: Tensor) -> Tensor:
+    """The state token before the projected visual tokens, plus the
+    positional embedding: [B, N + 1, D]."""
+    tokens = stage.projection(features)
     return torch.cat([x_state.unsqueeze(1), tokens], dim=1) + stage.pos_embedding
 
 
@@ -165,10 +179,18 @@ class Stage1(nn.Module):
         self.encoder = Encoder(cfg)
         self.head = _head(cfg, len(STOP_ORDER))
         self.out_act = activation(cfg.stop_activation)
+        self.state_after = cfg.state_into == "stage2"
 
     def forward(self, features: Tensor, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        seq, attention = self.encoder(_embed(self, features, state))
+        if not self.state_after:
+            seq, attention = self.encoder(_embed(self, features, _lift(self, state)))
+            return seq, self.out_act(self.head(seq[:, 0])), attention
+        # The stop/go stage on a state-free token 0 (``state * 0``, not a
+        # constant: the graph keeps its input and a NaN in the state stays
+        # a NaN in every output); the state joins after its stop head.
+        seq, attention = self.encoder(_embed(self, features, _lift(self, state * 0.0)))
         stop = self.out_act(self.head(seq[:, 0]))
+        seq = torch.cat([(seq[:, 0] + _lift(self, state)).unsqueeze(1), seq[:, 1:]], dim=1)
         return seq, stop, attention
 
 
@@ -186,7 +208,7 @@ class SingleStage(nn.Module):
         self.pedal_act = activation(cfg.pedal_activation)
 
     def forward(self, features: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
-        out, attention = self.encoder(_embed(self, features, state))
+        out, attention = self.encoder(_embed(self, features, _lift(self, state)))
         return _controls(self, out[:, 0]), attention
 
 
@@ -202,7 +224,7 @@ class SingleStageEmbedding(nn.Module):
         self.register_buffer("state_mask", stage.state_mask, persistent=False)
 
     def forward(self, features: Tensor, state: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        seq = _embed(self, features, state)
+        seq = _embed(self, features, _lift(self, state))
         stop = features[:, 0, : len(STOP_ORDER)] * 0.0
         attention = features[:, :, 0] * 0.0 + 1.0 / features.shape[1]
         return seq, stop, attention

@@ -1032,6 +1032,11 @@ def selection(cfg: TrainConfig, metrics: dict[str, Any]) -> list[float] | None:
     return [1.0 - float(metrics["drive_completion"]), mae]
 
 
+#: Model fields a fine-tune (``--init``) may change: the same parameters
+#: under another wiring (`ModelConfig.state_into`).
+FINE_TUNE_SWITCHES = ("state_into",)
+
+
 def _init_agent(path: Path, model: ModelConfig) -> tuple[Any, dict[str, Any]]:
     """The agent of checkpoint ``path`` to start from, and how the run's
     provenance names it; refused if its model is not the config's."""
@@ -1040,12 +1045,18 @@ def _init_agent(path: Path, model: ModelConfig) -> tuple[Any, dict[str, Any]]:
     except CheckpointError as e:
         raise TrainError(f"--init: {e}") from None
     ours, theirs = model.to_dict(), agent.cfg.to_dict()
-    key = _config_diff(ours, theirs)
+    # Switches that leave every parameter where it was may change in a fine-tune.
+    same = {k: v for k, v in theirs.items() if k not in FINE_TUNE_SWITCHES}
+    key = _config_diff({k: v for k, v in ours.items() if k not in FINE_TUNE_SWITCHES}, same)
     if key is not None:
         raise TrainError(
             f"--init: {path} has model.{key} = {theirs.get(key)!r}, this config's is {ours.get(key)!r} (a fine-tune keeps the model)"
         )
-    return agent, {"checkpoint": Path(path).name, "sha256": files.sha256(Path(path), checkpoint.LIMIT, TrainError)}
+    report: dict[str, Any] = {"checkpoint": Path(path).name, "sha256": files.sha256(Path(path), checkpoint.LIMIT, TrainError)}
+    changed = {k: [theirs.get(k), ours.get(k)] for k in FINE_TUNE_SWITCHES if theirs.get(k) != ours.get(k)}
+    if changed:
+        report["model_changed"] = changed
+    return agent, report
 
 
 def _load_run(path: Path) -> dict[str, Any]:

@@ -105,7 +105,38 @@ def test_speed_only_state_ignores_the_previous_controls(stages):
     assert speed_only.state_dict().keys() == full.state_dict().keys()
 
 
+def test_state_into_stage2_keeps_the_state_from_the_stop_stage_and_gives_it_to_the_command_stage():
+    image = torch.rand(2, 3, 88, 200)
+    state = torch.tensor([[0.0, 0.4, 0.7, 0.0], [1.0, -0.5, 0.0, 1.0]])
+    faster = state.clone()
+    faster[:, 0] += 5.0
+    after = build(ModelConfig(state_into="stage2"), 0).eval()
+    before = build(ModelConfig(), 0).eval()
+    with torch.no_grad():
+        a, b = (after.forward_command(image, s, "left") for s in (state, faster))
+        # The stop/go stage's verdict and its map do not move with the speed ...
+        assert torch.equal(a["stop"], b["stop"]) and torch.equal(a["attention1"], b["attention1"])
+        # ... the command stage's controls do, and so does the paper's stop stage.
+        assert not torch.allclose(a["controls"], b["controls"])
+        c, d = (before.forward_command(image, s, "left") for s in (state, faster))
+        assert not torch.allclose(c["stop"], d["stop"])
+        # Only token 0 of the sequence carries the state.
+        assert torch.equal(a["seq"][:, 1:], b["seq"][:, 1:]) and not torch.allclose(a["seq"][:, 0], b["seq"][:, 0])
+        # A NaN in the state is a NaN in every output, as in the paper's wiring.
+        bad = state.clone()
+        bad[0, 0] = float("nan")
+        n = after.forward_command(image, bad, "left")
+        assert torch.isnan(n["stop"][0]).all() and torch.isnan(n["controls"][0]).all()
+        assert not torch.isnan(n["stop"][1]).any()
+    # Same parameters, same checkpoint keys: a fine-tune may change the wiring.
+    assert after.state_dict().keys() == before.state_dict().keys()
+
+
 def test_config_rejects_bad_values():
+    with pytest.raises(ConfigError, match="state_into"):
+        ModelConfig(state_into="stage3")
+    with pytest.raises(ConfigError, match="two stages"):
+        ModelConfig(state_into="stage2", stages=1)
     with pytest.raises(ConfigError, match="previous_controls"):
         ModelConfig(previous_controls=1)
     with pytest.raises(ConfigError, match="dim"):

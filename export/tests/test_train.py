@@ -255,6 +255,13 @@ def test_a_fine_tune_starts_from_the_checkpoints_weights_and_names_it(dataset, t
     assert init == {"checkpoint": "best.pt", "sha256": sha(base)}
     assert train.run_provenance(tmp_path / "ft" / "last.pt")["init"] == init
     assert not (tmp_path / "ft" / "ccm.pt").exists()  # the CCM came with the weights
+    # The state's wiring may change (the same parameters); the run says so and the model has it.
+    train.train(
+        tiny('[optim]\nepochs = 1\nlr = 1e-12\n[model]\nstate_into = "stage2"'), [dataset], tmp_path / "s2", init=base, log=lambda m: None
+    )
+    s2 = torch.load(tmp_path / "s2" / "last.pt", weights_only=True)["train"]
+    assert s2["init"]["model_changed"] == {"state_into": ["stage1", "stage2"]}
+    assert s2["config"]["model"]["state_into"] == "stage2"
     # Another model is refused naming the key; so are --resume beside it and a file that is not a checkpoint.
     with pytest.raises(
         TrainError, match=r"--init: .*best\.pt has model\.mlp_dim = 128, this config's is 64 \(a fine-tune keeps the model\)"

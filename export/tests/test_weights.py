@@ -26,6 +26,20 @@ def test_the_rebuilt_model_holds_every_weight_of_the_exported_one(bundle_dir, ag
     assert len(diffs) == 10 and max(diffs.values()) <= 1e-5
 
 
+def test_a_bundle_with_the_state_into_stage2_is_rebuilt_exactly(tmp_path):
+    from statedrive_export.bundle import write_bundle
+    from statedrive_export.config import ModelConfig
+    from statedrive_export.model import build
+
+    agent = build(ModelConfig(state_into="stage2"), 5)
+    write_bundle(agent, tmp_path / "b", {"source": "init", "seed": 5})
+    rebuilt, bundle, diffs = agent_from_bundle(tmp_path / "b")
+    assert bundle.config.state_into == "stage2" and rebuilt.cfg.state_into == "stage2"
+    for name, value in agent.state_dict().items():
+        assert torch.equal(rebuilt.state_dict()[name], value), name
+    assert max(diffs.values()) <= 1e-5
+
+
 def test_import_then_export_gives_the_same_parts_byte_for_byte(bundle_dir, tmp_path):
     ckpt = tmp_path / "imported.pt"
     cli = [sys.executable, "-m", "statedrive_export.cli"]
