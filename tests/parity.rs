@@ -277,6 +277,15 @@ fn the_kernel_report_names_the_isa_and_a_matmul_kernel_for_every_part() {
     for (part, mmm) in &k.matmul {
         assert!(!mmm.is_empty(), "{part}: no matmul kernel");
     }
+    // The backbone's convolutions are statedrive's own.
+    assert!(
+        k.matmul[0]
+            .1
+            .iter()
+            .any(|(name, n)| name.starts_with("statedrive_conv_") && *n == 1),
+        "{:?}",
+        k.matmul[0]
+    );
     let out = support::statedrive()
         .args(["check-bundle", "--kernels"])
         .arg(bundle())
@@ -328,9 +337,15 @@ fn profiling_times_every_node_and_changes_no_output() {
             medians.windows(2).all(|w| w[0].1 >= w[1].1),
             "slowest first"
         );
-        // Every part's products run in tract's optimised matmul.
+        // Every stage's products run in tract's optimised matmul, the
+        // backbone's convolutions in statedrive's.
+        let product = if part.path == "backbone.onnx" {
+            "StatedriveConv"
+        } else {
+            "OptMatMul"
+        };
         assert!(
-            medians.iter().any(|(n, t)| n.op == "OptMatMul" && *t > 0.0),
+            medians.iter().any(|(n, t)| n.op == product && *t > 0.0),
             "{}",
             part.path
         );

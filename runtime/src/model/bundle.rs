@@ -525,6 +525,9 @@ fn plan_part(
     // `into_optimized`, in its two steps, timed apart.
     let mut optimized = typed.into_decluttered().map_err(engine("decluttering"))?;
     let t2 = Instant::now();
+    // Our convolutions go in before tract lowers its own to matrix products.
+    ops.rewrite_decluttered(&mut optimized)
+        .map_err(engine("optimising"))?;
     optimized.optimize().map_err(engine("optimising"))?;
     ops.rewrite(&mut optimized).map_err(engine("optimising"))?;
     let t3 = Instant::now();
@@ -548,8 +551,9 @@ pub struct KernelReport {
     pub isa: String,
     /// Per element-wise or reduction function, the f32 kernel tract picks.
     pub routines: Vec<(String, String)>,
-    /// Per part, the matrix-multiply kernels of its `OptMatMul` nodes with
-    /// how many nodes use each, sorted by name.
+    /// Per part, the matrix-multiply kernels of its `OptMatMul` nodes (and
+    /// statedrive's convolution, `statedrive_conv_<isa>`) with how many
+    /// nodes use each, sorted by name.
     pub matmul: Vec<(String, Vec<(String, usize)>)>,
 }
 
@@ -609,6 +613,10 @@ impl Plans {
                         for mmm in &op.mmm {
                             *counts.entry(mmm.name().to_string()).or_default() += 1;
                         }
+                    }
+                    // statedrive's own convolution: its kernel by its ISA.
+                    if let Some(op) = node.op_as::<crate::model::fast_ops::ConvChainOp>() {
+                        *counts.entry(op.kernel_name()).or_default() += 1;
                     }
                 }
                 (part.path.clone(), counts.into_iter().collect())

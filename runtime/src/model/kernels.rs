@@ -95,7 +95,7 @@ const EXP_HI: f32 = 88.0;
 
 /// e^x, the same arithmetic as the SIMD paths.
 #[inline(always)]
-fn exp_scalar(x: f32) -> f32 {
+pub(crate) fn exp_scalar(x: f32) -> f32 {
     let x = x.clamp(EXP_LO, EXP_HI);
     let k = (x * LOG2E).round();
     let r = (-k).mul_add(LN2_LO, (-k).mul_add(LN2_HI, x));
@@ -112,7 +112,7 @@ fn exp_scalar(x: f32) -> f32 {
 
 /// `isa` if this machine runs it, else scalar: a caller cannot reach the
 /// unsafe SIMD paths on a machine without them.
-fn runnable(isa: Isa) -> Isa {
+pub(crate) fn runnable(isa: Isa) -> Isa {
     match isa {
         Isa::Scalar => Isa::Scalar,
         _ if isa == Isa::detect() => isa,
@@ -160,7 +160,7 @@ pub fn elu(isa: Isa, buf: &mut [f32], alpha: f32) {
 }
 
 #[inline(always)]
-fn elu_one(x: f32, alpha: f32) -> f32 {
+pub(crate) fn elu_one(x: f32, alpha: f32) -> f32 {
     if x > 0.0 {
         x
     } else {
@@ -188,12 +188,12 @@ fn softmax_row_scalar(row: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod x86 {
+pub(crate) mod x86 {
     use super::*;
     use std::arch::x86_64::*;
 
     #[inline(always)]
-    unsafe fn exp8(x: __m256) -> __m256 {
+    pub(crate) unsafe fn exp8(x: __m256) -> __m256 {
         unsafe {
             let x = _mm256_min_ps(
                 _mm256_max_ps(x, _mm256_set1_ps(EXP_LO)),
@@ -299,12 +299,12 @@ mod x86 {
 }
 
 #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-mod neon {
+pub(crate) mod neon {
     use super::*;
     use std::arch::aarch64::*;
 
     #[inline(always)]
-    unsafe fn exp4(x: float32x4_t) -> float32x4_t {
+    pub(crate) unsafe fn exp4(x: float32x4_t) -> float32x4_t {
         unsafe {
             let x = vminq_f32(vmaxq_f32(x, vdupq_n_f32(EXP_LO)), vdupq_n_f32(EXP_HI));
             let kf = vrndnq_f32(vmulq_f32(x, vdupq_n_f32(LOG2E)));

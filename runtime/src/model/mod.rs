@@ -7,7 +7,9 @@
 //! hashed, their ONNX I/O checked, tract plans made: start-up only),
 //! [`preprocess`] (camera frame → model input, allocation-free per frame),
 //! [`policy`] (the [`policy::Policy`] trait and its data types) and
-//! [`tract_policy`] (the tract backend).
+//! [`tract_policy`] (the tract backend); beside them, statedrive's own
+//! kernels ([`kernels`]: softmax rows, ELU; [`conv`]: the backbone's
+//! convolutions) and the tract ops that run them ([`fast_ops`]).
 //!
 //! This layer imports nothing else of the crate: the control core and the
 //! loop build on it, never the other way round. `bundle` and `tract_policy`
@@ -17,6 +19,7 @@
 #[cfg(feature = "tract")]
 pub mod bundle;
 pub mod contract;
+pub mod conv;
 #[cfg(feature = "tract")]
 pub mod fast_ops;
 pub mod kernels;
