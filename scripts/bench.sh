@@ -5,9 +5,11 @@
 #      optimisations) and under the runtime (tract), alternating in rounds,
 #      with p50, p99 and the ratio per part; then the runtime again with
 #      each of statedrive's own ops alone (`statedrive bench --ops`: none,
-#      elu, softmax, conv; the default plan has all), in the same rounds; then
+#      elu, softmax, conv, linear; the default plan has all), in the same rounds; then
 #      both engines at THREADS intra-op threads (tract's `--threads`, not
 #      pinned; onnxruntime's intra_op_num_threads), in the same rounds;
+#      Before the rounds, the core's peak (`statedrive bench --peak`), and
+#      after the table where each part sits against it (GFLOP/s);
 #   2. the profile: every part's slowest nodes of tract's optimised plan,
 #      with the shares of matmul, packing and the rest (`statedrive bench
 #      --profile`), then onnxruntime's (`statedrive-export bench --profile`);
@@ -17,7 +19,7 @@
 # `statedrive run` uses (256 MiB, `--heap-mb`).
 #
 # FRAMES (default 300) frames per engine per round, ROUNDS (default 3);
-# OPS (default "none elu softmax conv") the op variants, "" for none; THREADS
+# OPS (default "none elu softmax conv linear") the op variants, "" for none; THREADS
 # (default 2) the thread count compared with one, "" to skip.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -26,7 +28,7 @@ cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
 frames=${FRAMES:-300}
 rounds=${ROUNDS:-3}
-ops=${OPS-none elu softmax conv}
+ops=${OPS-none elu softmax conv linear}
 threads=${THREADS-2}
 
 venv=$(scripts/setup-python.sh)
@@ -43,6 +45,7 @@ trap 'rm -rf "$work"' EXIT
 "$STATEDRIVE_EXPORT" synth --out "$work/episode" --frames 2 --seed 0 >/dev/null
 image=$work/episode/CentralRGB_00001.png
 
+"$statedrive" bench --peak > "$work/peak.json"
 for r in $(seq 1 "$rounds"); do
   "$STATEDRIVE_EXPORT" bench --bundle "$work/bundle" --image "$image" --frames "$frames" > "$work/ort-$r.json"
   "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" > "$work/tract-$r.json"
@@ -58,7 +61,7 @@ done
 
 echo "== one command's pipeline, batch 1, one thread; $rounds rounds x $frames frames per engine, alternating"
 # shellcheck disable=SC2086 # one argument per variant
-"$venv/bin/python" -m statedrive_export.benchtable "$work" "$rounds" $ops ${ops:+all} ${threads:+--threads "$threads"}
+"$venv/bin/python" -m statedrive_export.benchtable "$work" "$rounds" $ops ${ops:+all} ${threads:+--threads "$threads"} --peak "$work/peak.json"
 
 echo "== where tract's time goes: statedrive bench --profile (median per node over $frames frames, the 8 slowest of each part)"
 "$statedrive" bench --bundle "$work/bundle" --image "$image" --frames "$frames" --profile --top 8

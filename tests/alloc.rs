@@ -37,6 +37,56 @@ fn steady_state_allocations() {
     );
 }
 
+/// statedrive's ops themselves allocate nothing per frame: every node of
+/// every part's plan evaluated under a counter, after a warm-up, through
+/// one session per part as the policy runs them.
+#[test]
+fn statedrive_ops_allocate_nothing_per_frame() {
+    use statedrive::model::bundle::Bundle;
+    use tract_onnx::prelude::*;
+    assert_installed();
+    let b = Bundle::open(bundle()).unwrap();
+    let plans = b.plan().unwrap();
+    let mut ours_seen = 0;
+    for part in plans.all() {
+        let mut state = TypedSimpleState::new(&part.plan).unwrap();
+        let inputs: TVec<TValue> = part
+            .plan
+            .model()
+            .input_outlets()
+            .unwrap()
+            .iter()
+            .map(|o| {
+                let fact = part.plan.model().outlet_fact(*o).unwrap();
+                let shape = fact.shape.as_concrete().unwrap().to_vec();
+                Tensor::zero::<f32>(&shape).unwrap().into_tvalue()
+            })
+            .collect();
+        for _ in 0..3 {
+            state.run(inputs.clone()).unwrap();
+        }
+        let mut per_op: Vec<(String, u64)> = vec![];
+        state
+            .run_plan_with_eval(inputs.clone(), |ctx, st, node, input| {
+                let before = counts();
+                let out = tract_onnx::tract_core::plan::eval(ctx, st, node, input);
+                let after = counts();
+                let n = (after.ours + after.engine) - (before.ours + before.engine);
+                per_op.push((node.op().name().to_string(), n));
+                out
+            })
+            .unwrap();
+        for (op, n) in &per_op {
+            if op.starts_with("Statedrive") {
+                ours_seen += 1;
+                assert_eq!(*n, 0, "{}: {op} allocated {n} times in a frame", part.path);
+            }
+        }
+    }
+    assert!(ours_seen > 0, "no statedrive op in the plans");
+    println!("statedrive's ops: {ours_seen} nodes over the parts, 0 allocations per frame");
+}
+
 /// Tract's allocations per frame, checked constant, with `ops`; asserts
 /// our code allocates nothing.
 fn per_frame(ops: FastOps) -> (u64, u64) {

@@ -380,7 +380,7 @@ fn profiling_times_every_node_and_changes_no_output() {
         assert!(text.contains(&format!("== {part}: ")), "{text}");
     }
     assert!(
-        text.contains("matmul ") && text.contains("OptMatMul"),
+        text.contains("matmul ") && text.contains("StatedriveConv"),
         "{text}"
     );
     assert!(String::from_utf8_lossy(&out.stderr).contains("fixed heap of 256 MiB"));

@@ -14,12 +14,17 @@ own ops) and prints a second table: per variant the p50 of each part, the
 pipeline's p99, and the pipeline's p50 against onnxruntime's and against
 the first variant's (``none``, tract's ops only, in ``scripts/bench.sh``).
 
+With ``--peak FILE`` (``statedrive bench --peak``'s JSON: the core's clock
+and its multiply-add peak) it also prints where each part sits against the
+peak: its FLOPs (`part_flops`, from the paper's model config), each
+engine's p50 as GFLOP/s and as a share of the peak.
+
 With ``--threads N`` it also reads ``WORK/ort-tN-R.json`` and
 ``WORK/tract-tN-R.json`` (both engines with N intra-op threads) and prints
 a third table: each engine at one thread and at N, p50 per part and the
 pipeline's p99.
 
-    python -m statedrive_export.benchtable WORK ROUNDS [OPS...] [--threads N]
+    python -m statedrive_export.benchtable WORK ROUNDS [OPS...] [--threads N] [--peak FILE]
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from . import files
+from .config import ModelConfig
 from .errors import ExportError, describe
 
 COMPARED = ("backbone", "stage1", "stage2", "pipeline")
@@ -91,6 +97,43 @@ def ops_table(ort: dict[str, np.ndarray], variants: list[tuple[str, dict[str, np
     return lines
 
 
+def part_flops(cfg: ModelConfig | None = None) -> dict[str, int]:
+    """FLOPs (2 per multiply-add) of each part at batch 1: the backbone's
+    convolutions; each stage's linear layers and attention products over
+    N + 1 tokens (stage 1 also projects the N visual tokens), its head on
+    token 0; element-wise work not counted."""
+    cfg = cfg or ModelConfig()
+    h, w, c_in = cfg.image_height, cfg.image_width, 3
+    backbone = 0
+    for c, k, s in zip(cfg.conv_channels, cfg.conv_kernels, cfg.conv_strides):
+        h, w = (h - k) // s + 1, (w - k) // s + 1
+        backbone += h * w * c * c_in * k * k
+        c_in = c
+    t, d, inner = cfg.num_tokens + 1, cfg.dim, cfg.inner_dim
+    layer = t * d * 3 * inner + 2 * cfg.heads * t * t * cfg.dim_head + t * inner * d + 2 * t * d * cfg.mlp_dim
+    head = d * cfg.head_hidden + cfg.head_hidden * 3
+    stage2 = cfg.depth * layer + head
+    stage1 = stage2 + cfg.num_tokens * cfg.feature_channels * d
+    macs = {"backbone": backbone, "stage1": stage1, "stage2": stage2}
+    macs["pipeline"] = sum(macs.values())
+    return {k: 2 * v for k, v in macs.items()}
+
+
+def peak_table(ort: dict[str, np.ndarray], tract: dict[str, np.ndarray], peak: dict) -> list[str]:
+    """Per part: MFLOP, and each engine's p50 as GFLOP/s and % of the peak."""
+    gf = float(peak["peak_gflops"])
+    lines = [f"{'part':<12} {'MFLOP':>7} {'ort GFLOP/s':>12} {'% peak':>7} {'tract GFLOP/s':>14} {'% peak':>7}"]
+    for part, flops in part_flops().items():
+        o = flops / np.percentile(ort[part], 50) / 1e3
+        t = flops / np.percentile(tract[part], 50) / 1e3
+        lines.append(f"{part:<12} {flops / 1e6:7.1f} {o:12.1f} {100 * o / gf:7.0f} {t:14.1f} {100 * t / gf:7.0f}")
+    lines.append(
+        f"(peak {gf:.1f} GFLOP/s: {peak['isa']}, {peak['flops_per_cycle']:.0f} FLOP a cycle at {peak['clock_ghz']} GHz, "
+        f"the clock from dependent FMAs; independent FMAs reached {peak['achieved_gflops']} GFLOP/s)"
+    )
+    return lines
+
+
 def threads_table(rows: list[tuple[str, dict[str, np.ndarray]]]) -> list[str]:
     """Per engine and thread count: each part's p50, the pipeline's p99 and
     its p99 / p50 (microseconds)."""
@@ -104,8 +147,18 @@ def threads_table(rows: list[tuple[str, dict[str, np.ndarray]]]) -> list[str]:
 
 
 def main(argv: list[str]) -> int:
-    usage = "usage: python -m statedrive_export.benchtable WORK ROUNDS [OPS...] [--threads N]"
+    usage = "usage: python -m statedrive_export.benchtable WORK ROUNDS [OPS...] [--threads N] [--peak FILE]"
     args = list(argv)
+    peak = None
+    if "--peak" in args:
+        i = args.index("--peak")
+        try:
+            peak = files.read_json(Path(args[i + 1]), files.MIB)
+            float(peak["peak_gflops"])
+        except (IndexError, ExportError, KeyError, TypeError, ValueError) as e:
+            print(f"error: --peak wants the JSON of statedrive bench --peak ({e})\n{usage}", file=sys.stderr)
+            return 2
+        del args[i : i + 2]
     threads = None
     if "--threads" in args:
         i = args.index("--threads")
@@ -132,6 +185,10 @@ def main(argv: list[str]) -> int:
     try:
         ort, tract = load(work, "ort", rounds), load(work, "tract", rounds)
         print("\n".join(table(ort, tract)))
+        if peak is not None:
+            print()
+            print("against the core's peak (statedrive bench --peak):")
+            print("\n".join(peak_table(ort, tract, peak)))
         if argv[3:]:
             variants = [(name, load(work, f"tract-ops-{name}", rounds)) for name in argv[3:]]
             print()

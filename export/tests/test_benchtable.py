@@ -68,3 +68,34 @@ def test_the_threads_table_reads_both_engines_at_n_threads(tmp_path, capsys):
     assert benchtable.main(["benchtable", str(tmp_path), "1", "--threads"]) == 2
     assert benchtable.main(["benchtable", str(tmp_path), "1", "--threads", "3"]) == 1
     assert "ort-t3-1.json" in capsys.readouterr().err
+
+
+def test_the_flops_are_the_models_products():
+    f = benchtable.part_flops()
+    # The backbone's five convolutions, multiply-adds counted by hand.
+    convs = 42 * 98 * 24 * 3 * 25 + 19 * 47 * 36 * 24 * 25 + 8 * 22 * 48 * 36 * 25 + 6 * 20 * 64 * 48 * 9 + 4 * 18 * 64 * 64 * 9
+    assert f["backbone"] == 2 * convs
+    # A stage: four layers of qkv, two attention products, output and MLP over 73 tokens, and the head.
+    layer = 73 * 64 * 576 + 2 * 3 * 73 * 73 * 64 + 73 * 192 * 64 + 2 * 73 * 64 * 128
+    assert f["stage2"] == 2 * (4 * layer + 64 * 64 + 64 * 3)
+    assert f["stage1"] == f["stage2"] + 2 * 72 * 64 * 64
+    assert f["pipeline"] == f["backbone"] + f["stage1"] + f["stage2"]
+
+
+def test_the_peak_table_puts_each_part_against_the_peak(tmp_path, capsys):
+    write(tmp_path, "ort", 1, 10.0)
+    write(tmp_path, "tract", 1, 15.0)
+    peak = {"isa": "avx2+fma", "clock_ghz": 2.5, "flops_per_cycle": 32.0, "peak_gflops": 80.0, "achieved_gflops": 79.0}
+    (tmp_path / "peak.json").write_text(json.dumps(peak))
+    lines = benchtable.peak_table(benchtable.load(tmp_path, "ort", 1), benchtable.load(tmp_path, "tract", 1), peak)
+    row = lines[1].split()
+    # backbone: 80.5 MFLOP over p50 505 µs (ort) and 757.5 µs (tract).
+    flops = benchtable.part_flops()["backbone"]
+    assert row[0] == "backbone" and float(row[2]) == pytest.approx(flops / 505 / 1e3, abs=0.05)
+    assert float(row[4]) == pytest.approx(flops / 757.5 / 1e3, abs=0.05)
+    assert row[5] == f"{100 * flops / 757.5 / 1e3 / 80:.0f}"
+    assert "80.0 GFLOP/s" in lines[-1]
+    assert benchtable.main(["benchtable", str(tmp_path), "1", "--peak", str(tmp_path / "peak.json")]) == 0
+    assert "against the core's peak" in capsys.readouterr().out
+    (tmp_path / "bad.json").write_text("{}")
+    assert benchtable.main(["benchtable", str(tmp_path), "1", "--peak", str(tmp_path / "bad.json")]) == 2

@@ -528,6 +528,10 @@ fn plan_part(
     // Our convolutions go in before tract lowers its own to matrix products.
     ops.rewrite_decluttered(&mut optimized)
         .map_err(engine("optimising"))?;
+    ops.rewrite_linear(&mut optimized)
+        .map_err(engine("optimising"))?;
+    ops.rewrite_attention(&mut optimized)
+        .map_err(engine("optimising"))?;
     optimized.optimize().map_err(engine("optimising"))?;
     ops.rewrite(&mut optimized).map_err(engine("optimising"))?;
     let t3 = Instant::now();

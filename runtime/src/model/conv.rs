@@ -298,6 +298,312 @@ impl ConvChain {
     }
 }
 
+impl ConvChain {
+    /// A linear layer `y[m] = x[m] · W (+ bias)` on `m` rows of `k`, as the
+    /// chain computes it: a 1 × 1 convolution over a one-row image of `m`
+    /// pixels with `k` channels, whose NHWC layouts are the row-major
+    /// `[m, k]` and `[m, n]`. `weight` is `[k, n]`, row-major.
+    pub fn linear(
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        m: usize,
+        k: usize,
+        n: usize,
+    ) -> Result<ConvChain, ConvError> {
+        if weight.len() != k * n || bias.is_some_and(|b| b.len() != n) {
+            return Err(ConvError::Shape(format!(
+                "a linear layer of {} weights for [{k}, {n}]",
+                weight.len()
+            )));
+        }
+        // OIHW [n, k, 1, 1] is W transposed.
+        let mut oihw = vec![0.0f32; k * n];
+        for (i, row) in weight.chunks_exact(n).enumerate() {
+            for (o, w) in row.iter().enumerate() {
+                if let Some(d) = oihw.get_mut(o * k + i) {
+                    *d = *w;
+                }
+            }
+        }
+        let spec = ConvSpec {
+            weight: oihw,
+            bias: bias.map_or_else(|| vec![0.0; n], <[f32]>::to_vec),
+            c_out: n,
+            c_in: k,
+            kh: 1,
+            kw: 1,
+            stride: 1,
+            elu: None,
+        };
+        ConvChain::new(&[spec], k, 1, m)
+    }
+
+    /// A one-layer, one-pass chain (a [`ConvChain::linear`]) on NHWC data as
+    /// it lies: `input` `[m, k]` → `output` `[m, n]`, plus `residual`
+    /// (`[m, n]`) when given. No scratch, no allocation.
+    pub fn run_rows(
+        &self,
+        isa: Isa,
+        input: &[f32],
+        residual: Option<&[f32]>,
+        output: &mut [f32],
+    ) -> Result<(), ConvError> {
+        let [l] = self.layers.as_slice() else {
+            return Err(ConvError::Shape("run_rows takes a one-layer chain".into()));
+        };
+        if l.rows_per_pass != l.kh {
+            return Err(ConvError::Shape("run_rows takes a one-pass layer".into()));
+        }
+        let n_in = l.in_h * l.in_w * l.c_in;
+        let n_out = l.out_h * l.out_w * l.c_out;
+        if input.len() != n_in
+            || output.len() != n_out
+            || residual.is_some_and(|r| r.len() != n_out)
+        {
+            return Err(ConvError::Buffer(format!(
+                "rows: input {} (expected {n_in}), output {} (expected {n_out})",
+                input.len(),
+                output.len()
+            )));
+        }
+        layer(isa, l, input, &mut [], output);
+        if let Some(r) = residual {
+            for (o, r) in output.iter_mut().zip(r) {
+                *o += *r;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One self-attention core on a `qkv` matrix: `tokens` rows of `3 · heads
+/// · dim` (q, k, v, each head by head, as the exporter's `qkv` product
+/// lays them), into `[tokens, heads, dim]`: per head `softmax(scale · q
+/// kᵀ) v`, rows of the softmax over the tokens. Its products run on the
+/// convolution's micro-kernel; kᵀ and v are packed per head into
+/// [`AttentionScratch`] (start-up: allocated once).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Attention {
+    /// Rows (tokens).
+    pub tokens: usize,
+    /// Heads.
+    pub heads: usize,
+    /// Width of a head.
+    pub dim: usize,
+    /// The scores' factor (`dim^-1/2` in the model).
+    pub scale: f32,
+}
+
+/// The packed operands and the scores of one head.
+#[derive(Debug, Clone, Default)]
+pub struct AttentionScratch {
+    kt: Vec<f32>,
+    v: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+/// Blocks of output columns for a product of `n` columns: (vectors a
+/// block, blocks).
+fn col_blocks(n: usize) -> (usize, usize) {
+    let vectors = n.div_ceil(8);
+    let v = if vectors <= MAX_V {
+        vectors
+    } else if !vectors.is_multiple_of(4) && vectors.is_multiple_of(5) {
+        5
+    } else {
+        4
+    };
+    let v = vectors.div_ceil(vectors.div_ceil(v));
+    (v, vectors.div_ceil(v))
+}
+
+impl Attention {
+    /// Buffers for this shape.
+    pub fn scratch(&self) -> AttentionScratch {
+        let (t, d) = (self.tokens, self.dim);
+        let (kv, kb) = col_blocks(t);
+        let (vv, vb) = col_blocks(d);
+        AttentionScratch {
+            kt: vec![0.0; kb * kv * 8 * d],
+            v: vec![0.0; vb * vv * 8 * t],
+            scores: vec![0.0; t * t],
+        }
+    }
+
+    /// `qkv` `[tokens, 3 · heads · dim]` → `out` `[tokens, heads · dim]`.
+    pub fn run(
+        &self,
+        isa: Isa,
+        scratch: &mut AttentionScratch,
+        qkv: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), ConvError> {
+        let (t, h, d) = (self.tokens, self.heads, self.dim);
+        let (kv, kb) = col_blocks(t);
+        let (vv, vb) = col_blocks(d);
+        if t == 0 || h == 0 || d == 0 {
+            return Err(ConvError::Shape("attention of an empty shape".into()));
+        }
+        if qkv.len() != t * 3 * h * d || out.len() != t * h * d {
+            return Err(ConvError::Buffer(format!(
+                "attention: qkv of {} values (expected {t}×{}), out of {} (expected {})",
+                qkv.len(),
+                3 * h * d,
+                out.len(),
+                t * h * d
+            )));
+        }
+        if scratch.kt.len() < kb * kv * 8 * d
+            || scratch.v.len() < vb * vv * 8 * t
+            || scratch.scores.len() < t * t
+        {
+            return Err(ConvError::Buffer(
+                "attention scratch not made for this shape".into(),
+            ));
+        }
+        let row = 3 * h * d;
+        for head in 0..h {
+            // kᵀ packed: [block][e][8·kv] (token columns, zero past the last).
+            let kc = kv * 8;
+            for (m, qkv_row) in qkv.chunks_exact(row).enumerate() {
+                let (blk, lane) = (m / kc, m % kc);
+                for (e, x) in qkv_row[(h + head) * d..(h + head + 1) * d]
+                    .iter()
+                    .enumerate()
+                {
+                    if let Some(p) = scratch.kt.get_mut((blk * d + e) * kc + lane) {
+                        *p = *x;
+                    }
+                }
+            }
+            // v packed: [block][m][8·vv].
+            let vc = vv * 8;
+            for (m, qkv_row) in qkv.chunks_exact(row).enumerate() {
+                for (c, x) in qkv_row[(2 * h + head) * d..(2 * h + head + 1) * d]
+                    .iter()
+                    .enumerate()
+                {
+                    let (blk, lane) = (c / vc, c % vc);
+                    if let Some(p) = scratch.v.get_mut((blk * t + m) * vc + lane) {
+                        *p = *x;
+                    }
+                }
+            }
+            let q = &qkv[head * d..];
+            let AttentionScratch { kt, v, scores } = scratch;
+            products(isa, q, row, d, t, kv, kb, kt, scores, t);
+            for r in scores.chunks_exact_mut(t) {
+                for x in r.iter_mut() {
+                    *x *= self.scale;
+                }
+            }
+            kernels::softmax_rows(isa, &mut scores[..t * t], t);
+            let dst = &mut out[head * d..];
+            products(isa, scores, t, t, d, vv, vb, v, dst, h * d);
+        }
+        Ok(())
+    }
+}
+
+/// `dst[r][c] = Σ_j a[r · a_stride + j] · B[j][c]` for `rows` rows of `k`
+/// terms and `n` columns, B packed as `[block][k][8·v]`, `dst` rows
+/// `dst_stride` apart. Sizes as [`Attention::run`] checked them.
+#[allow(clippy::too_many_arguments)]
+fn products(
+    isa: Isa,
+    a: &[f32],
+    a_stride: usize,
+    k: usize,
+    n: usize,
+    v: usize,
+    blocks: usize,
+    b: &[f32],
+    dst: &mut [f32],
+    dst_stride: usize,
+) {
+    let rows = a
+        .len()
+        .div_ceil(a_stride)
+        .min(dst.len().div_ceil(dst_stride));
+    match kernels::runnable(isa) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `runnable` gave Avx2Fma, so CPUID reports AVX2 and FMA;
+        // sizes as the caller checked.
+        Isa::Avx2Fma => unsafe {
+            x86::products(a, a_stride, k, n, v, blocks, b, dst, dst_stride, rows)
+        },
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        // SAFETY: NEON is baseline on this target; sizes as above.
+        Isa::Neon => unsafe {
+            neon::products(a, a_stride, k, n, v, blocks, b, dst, dst_stride, rows)
+        },
+        // SAFETY: sizes as above.
+        _ => unsafe {
+            products_with::<Plain>(a, a_stride, k, n, v, blocks, b, dst, dst_stride, rows)
+        },
+    }
+}
+
+/// Zeros for a tile's bias (at most `MAX_V` vectors).
+static ZEROS: [f32; MAX_V * 8] = [0.0; MAX_V * 8];
+
+/// # Safety
+/// `a` holds `rows` rows of `k` at `a_stride`; `b` `blocks · k · 8v`; `dst`
+/// `rows` rows of `n` at `dst_stride`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn products_with<S: Lanes8>(
+    a: &[f32],
+    a_stride: usize,
+    k: usize,
+    n: usize,
+    v: usize,
+    blocks: usize,
+    b: &[f32],
+    dst: &mut [f32],
+    dst_stride: usize,
+    rows: usize,
+) {
+    let cb = v * 8;
+    let r_max = (MAX_ACC / v).max(1);
+    let (a, dst) = (a.as_ptr(), dst.as_mut_ptr());
+    for blk in 0..blocks {
+        let lanes = n.saturating_sub(blk * cb).min(cb);
+        let Some(panel) = b.get(blk * k * cb..) else {
+            return;
+        };
+        let pass = Pass {
+            row_stride: 0,
+            rows: 1,
+            k,
+            pix: a_stride,
+            panel: panel.as_ptr(),
+            bias: ZEROS.as_ptr(),
+            first: true,
+            last: true,
+            lanes,
+            elu: None,
+        };
+        let mut r = 0;
+        while r < rows {
+            let m = r_max.min(rows - r);
+            // SAFETY: rows r..r + m of `a` and `dst`, this block's columns.
+            unsafe {
+                let out = dst.add(r * dst_stride + blk * cb);
+                let io = Io {
+                    x: a.add(r * a_stride),
+                    acc: out,
+                    acc_pix: dst_stride,
+                    dst: out,
+                    dst_pix: dst_stride,
+                };
+                tile_dispatch::<S>(v, m, &pass, &io);
+            }
+            r += m;
+        }
+    }
+}
+
 fn nchw_to_nhwc(src: &[f32], dst: &mut [f32], c: usize, pixels: usize) {
     // Pixel-major: every plane read in order, every pixel written whole.
     for (p, px) in dst.chunks_exact_mut(c).take(pixels).enumerate() {
@@ -313,13 +619,21 @@ fn nchw_to_nhwc(src: &[f32], dst: &mut [f32], c: usize, pixels: usize) {
 fn pack(s: &ConvSpec, in_h: usize, in_w: usize, out_h: usize, out_w: usize) -> Layer {
     let k = s.kw * s.c_in;
     let vectors = s.c_out.div_ceil(8);
-    // Fewest blocks of at most MAX_V vectors whose one-row panel fits PANEL_BYTES
-    // (or one vector wide, whatever its size).
-    let mut blocks = vectors.div_ceil(MAX_V);
-    while blocks < vectors && k * vectors.div_ceil(blocks) * 8 * 4 > PANEL_BYTES {
-        blocks += 1;
+    // One block when the channels fit a micro-kernel; else blocks of 4 (or
+    // 3) vectors, whose tiles (3 × 4 or 4 × 3) load the fewest values per
+    // multiply-add; narrower while a one-row panel exceeds PANEL_BYTES.
+    let mut v = if vectors <= MAX_V {
+        vectors
+    } else if !vectors.is_multiple_of(4) && vectors.is_multiple_of(3) {
+        3
+    } else {
+        4
+    };
+    while v > 1 && k * v * 8 * 4 > PANEL_BYTES {
+        v -= 1;
     }
-    let v = vectors.div_ceil(blocks);
+    // As many blocks, as even as they can be (6 vectors: 3 + 3, not 4 + 2).
+    let v = vectors.div_ceil(vectors.div_ceil(v));
     let blocks = vectors.div_ceil(v);
     let r = (MAX_ACC / v).clamp(1, out_w.max(1));
     let row_bytes = k * v * 8 * 4;
@@ -677,6 +991,25 @@ mod x86 {
     pub(super) unsafe fn layer(l: &Layer, src: &[f32], acc: &mut [f32], dst: &mut [f32]) {
         unsafe { layer_with::<Avx>(l, src, acc, dst) }
     }
+
+    /// # Safety
+    /// AVX2 and FMA present; sizes as [`products_with`] says.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn products(
+        a: &[f32],
+        a_stride: usize,
+        k: usize,
+        n: usize,
+        v: usize,
+        blocks: usize,
+        b: &[f32],
+        dst: &mut [f32],
+        dst_stride: usize,
+        rows: usize,
+    ) {
+        unsafe { products_with::<Avx>(a, a_stride, k, n, v, blocks, b, dst, dst_stride, rows) }
+    }
 }
 
 #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
@@ -725,6 +1058,24 @@ mod neon {
     /// Sizes as [`layer_with`] says (NEON is baseline on this target).
     pub(super) unsafe fn layer(l: &Layer, src: &[f32], acc: &mut [f32], dst: &mut [f32]) {
         unsafe { layer_with::<Neon>(l, src, acc, dst) }
+    }
+
+    /// # Safety
+    /// Sizes as [`products_with`] says (NEON is baseline on this target).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn products(
+        a: &[f32],
+        a_stride: usize,
+        k: usize,
+        n: usize,
+        v: usize,
+        blocks: usize,
+        b: &[f32],
+        dst: &mut [f32],
+        dst_stride: usize,
+        rows: usize,
+    ) {
+        unsafe { products_with::<Neon>(a, a_stride, k, n, v, blocks, b, dst, dst_stride, rows) }
     }
 }
 
@@ -849,6 +1200,126 @@ mod tests {
         );
         check(&[spec(8, 4, 5, 1, 12, true)], 4, 5, 5);
         check(&[spec(3, 1, 1, 1, 13, false)], 1, 1, 1);
+    }
+
+    #[test]
+    fn a_linear_layer_matches_the_definition() {
+        for (m, k, n) in [
+            (73, 64, 576),
+            (73, 192, 64),
+            (5, 3, 7),
+            (1, 128, 64),
+            (13, 9, 40),
+        ] {
+            let w: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.01)
+                .collect();
+            let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.01).collect();
+            let x: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 7919 % 1013) as f32 / 1013.0 - 0.5) * 2.0)
+                .collect();
+            let res: Vec<f32> = (0..m * n).map(|i| (i % 7) as f32 * 0.1).collect();
+            let chain = ConvChain::linear(&w, Some(&b), m, k, n).unwrap();
+            for isa in Isa::available() {
+                let mut y = vec![f32::NAN; m * n];
+                chain.run_rows(isa, &x, Some(&res), &mut y).unwrap();
+                for r in 0..m {
+                    for c in 0..n {
+                        let want: f64 = (0..k)
+                            .map(|i| f64::from(x[r * k + i]) * f64::from(w[i * n + c]))
+                            .sum::<f64>()
+                            + f64::from(b[c])
+                            + f64::from(res[r * n + c]);
+                        let got = f64::from(y[r * n + c]);
+                        assert!(
+                            (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                            "{isa:?} [{m},{k},{n}] ({r},{c}): {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+        assert!(ConvChain::linear(&[0.0; 5], None, 2, 2, 3).is_err());
+        let chain = ConvChain::linear(&[0.0; 6], None, 2, 2, 3).unwrap();
+        assert!(
+            chain
+                .run_rows(Isa::Scalar, &[0.0; 3], None, &mut [0.0; 6])
+                .is_err()
+        );
+        assert!(
+            chain
+                .run_rows(Isa::Scalar, &[0.0; 4], Some(&[0.0; 5]), &mut [0.0; 6])
+                .is_err()
+        );
+    }
+
+    #[test]
+    fn attention_matches_the_definition() {
+        for (t, h, d) in [(73, 3, 64), (5, 2, 3), (17, 1, 40), (1, 2, 8)] {
+            let att = Attention {
+                tokens: t,
+                heads: h,
+                dim: d,
+                scale: (d as f32).powf(-0.5),
+            };
+            let qkv: Vec<f32> = (0..t * 3 * h * d)
+                .map(|i| ((i * 7919 % 1013) as f32 / 1013.0 - 0.5) * 2.0)
+                .collect();
+            let at = |n: usize, which: usize, head: usize, e: usize| {
+                f64::from(qkv[n * 3 * h * d + (which * h + head) * d + e])
+            };
+            let mut want = vec![0.0f64; t * h * d];
+            for head in 0..h {
+                for n in 0..t {
+                    let s: Vec<f64> = (0..t)
+                        .map(|m| {
+                            (0..d)
+                                .map(|e| at(n, 0, head, e) * at(m, 1, head, e))
+                                .sum::<f64>()
+                                * f64::from(att.scale)
+                        })
+                        .collect();
+                    let max = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let z: f64 = s.iter().map(|x| (x - max).exp()).sum();
+                    for c in 0..d {
+                        want[(n * h + head) * d + c] = (0..t)
+                            .map(|m| (s[m] - max).exp() / z * at(m, 2, head, c))
+                            .sum();
+                    }
+                }
+            }
+            for isa in Isa::available() {
+                let mut scratch = att.scratch();
+                let mut out = vec![f32::NAN; t * h * d];
+                att.run(isa, &mut scratch, &qkv, &mut out).unwrap();
+                for (g, w) in out.iter().zip(&want) {
+                    assert!(
+                        (f64::from(*g) - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                        "{isa:?} [{t},{h},{d}]: {g} vs {w}"
+                    );
+                }
+            }
+        }
+        let att = Attention {
+            tokens: 4,
+            heads: 1,
+            dim: 2,
+            scale: 1.0,
+        };
+        let mut scratch = att.scratch();
+        assert!(
+            att.run(Isa::Scalar, &mut scratch, &[0.0; 5], &mut [0.0; 8])
+                .is_err()
+        );
+        assert!(
+            att.run(
+                Isa::Scalar,
+                &mut AttentionScratch::default(),
+                &[0.0; 24],
+                &mut [0.0; 8]
+            )
+            .is_err()
+        );
     }
 
     #[test]

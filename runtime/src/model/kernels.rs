@@ -120,6 +120,59 @@ pub(crate) fn runnable(isa: Isa) -> Isa {
     }
 }
 
+/// Independent chains [`fma_rounds`] keeps in flight: two FMA pipes × a
+/// latency of 4 cycles need 8; 12 leaves a margin.
+pub const FMA_CHAINS: usize = 12;
+
+/// `rounds` rounds of [`FMA_CHAINS`] independent fused multiply-adds of
+/// `isa`'s width (8 lanes for AVX2, 4 for NEON, 1 for scalar): the core's
+/// multiply-add throughput, for `statedrive bench --peak` to time. Returns
+/// the sum of the chains (so none is optimised away) and the FLOPs done.
+pub fn fma_rounds(isa: Isa, rounds: usize) -> (f32, u64) {
+    match runnable(isa) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `runnable` gave Avx2Fma, so CPUID reports AVX2 and FMA.
+        Isa::Avx2Fma => (
+            unsafe { x86::fma_rounds(rounds) },
+            (rounds * FMA_CHAINS * 8 * 2) as u64,
+        ),
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        // SAFETY: NEON is baseline on this target.
+        Isa::Neon => (
+            unsafe { neon::fma_rounds(rounds) },
+            (rounds * FMA_CHAINS * 4 * 2) as u64,
+        ),
+        _ => {
+            let mut acc = [1.0f32; FMA_CHAINS];
+            for _ in 0..rounds {
+                for a in &mut acc {
+                    *a = std::hint::black_box(*a).mul_add(0.999_999, 1e-7);
+                }
+            }
+            (acc.iter().sum(), (rounds * FMA_CHAINS * 2) as u64)
+        }
+    }
+}
+
+/// `n` dependent fused multiply-adds (one chain, each waiting for the
+/// last): their latency, for `statedrive bench --peak` to time and derive
+/// the clock from (4 cycles each on the x86 cores of Zen 2 to 4 and
+/// Skylake on, and on Cortex-A72's NEON).
+pub fn fma_chain(isa: Isa, n: usize) -> f32 {
+    match runnable(isa) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `runnable` gave Avx2Fma, so CPUID reports AVX2 and FMA.
+        Isa::Avx2Fma => unsafe { x86::fma_chain(n) },
+        _ => {
+            let mut x = 1.0f32;
+            for _ in 0..n {
+                x = std::hint::black_box(x).mul_add(0.999_999, 1e-7);
+            }
+            x
+        }
+    }
+}
+
 /// Softmax over each `row_len`-long row of `buf`, in place. A trailing
 /// part shorter than a row is left as it is (callers pass whole rows).
 pub fn softmax_rows(isa: Isa, buf: &mut [f32], row_len: usize) {
@@ -279,6 +332,35 @@ pub(crate) mod x86 {
     }
 
     #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn fma_rounds(rounds: usize) -> f32 {
+        let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+        let mut acc = [_mm256_set1_ps(1.0); FMA_CHAINS];
+        for _ in 0..rounds {
+            for x in &mut acc {
+                *x = _mm256_fmadd_ps(*x, a, b);
+            }
+        }
+        let mut lanes = [0.0f32; 8];
+        let mut sum = _mm256_setzero_ps();
+        for x in acc {
+            sum = _mm256_add_ps(sum, x);
+        }
+        // SAFETY: `lanes` holds 8 floats.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), sum) };
+        lanes.iter().sum()
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn fma_chain(n: usize) -> f32 {
+        let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+        let mut x = _mm256_set1_ps(1.0);
+        for _ in 0..n {
+            x = _mm256_fmadd_ps(x, a, b);
+        }
+        _mm256_cvtss_f32(x)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn elu(buf: &mut [f32], alpha: f32) {
         unsafe {
             let va = _mm256_set1_ps(alpha);
@@ -356,6 +438,19 @@ pub(crate) mod neon {
             for x in chunks.into_remainder() {
                 *x *= inv;
             }
+        }
+    }
+
+    pub(super) unsafe fn fma_rounds(rounds: usize) -> f32 {
+        unsafe {
+            let (a, b) = (vdupq_n_f32(0.999_999), vdupq_n_f32(1e-7));
+            let mut acc = [vdupq_n_f32(1.0); FMA_CHAINS];
+            for _ in 0..rounds {
+                for x in &mut acc {
+                    *x = vfmaq_f32(b, *x, a);
+                }
+            }
+            acc.iter().map(|x| vaddvq_f32(*x)).sum()
         }
     }
 

@@ -61,7 +61,8 @@ pub struct NodeInfo {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum OpKind {
     /// Matrix products: tract's `OptMatMul` (convolutions and linear layers
-    /// end up there), and any `MatMul`, `EinSum`, `Conv` or `Gemm` left.
+    /// end up there), any `MatMul`, `EinSum`, `Conv` or `Gemm` left, and
+    /// statedrive's `StatedriveConv` and `StatedriveLinear`.
     MatMul,
     /// Packing and im2col, which lay out a product's inputs.
     Packing,
@@ -74,7 +75,7 @@ impl OpKind {
     pub fn of(op: &str) -> OpKind {
         if op.contains("Pack") || op.contains("Im2col") {
             OpKind::Packing
-        } else if ["MatMul", "EinSum", "Conv", "Gemm"]
+        } else if ["MatMul", "EinSum", "Conv", "Gemm", "Linear"]
             .iter()
             .any(|k| op.contains(k))
         {

@@ -96,8 +96,13 @@ enum Cmd {
     /// Time preprocessing and each part per frame; JSON samples (µs) on stdout.
     Bench {
         /// The bundle folder.
-        #[arg(long)]
-        bundle: PathBuf,
+        #[arg(long, required_unless_present = "peak")]
+        bundle: Option<PathBuf>,
+        /// Instead, the core's multiply-add peak: its clock from a chain of
+        /// dependent FMAs (4 cycles each), the peak that clock and the ISA
+        /// give, and what independent chains reach; one JSON line.
+        #[arg(long, conflicts_with_all = ["profile", "bundle"])]
+        peak: bool,
         /// An RGB PNG (default: a mid-grey 800x600 frame).
         #[arg(long)]
         image: Option<PathBuf>,
@@ -125,7 +130,7 @@ enum Cmd {
         heap_mb: u64,
         /// statedrive's own ops in the plan, to measure each against
         /// tract's: `all`, `none` (tract's ops only), or a list of `elu`,
-        /// `softmax`, `conv`.
+        /// `softmax`, `conv`, `linear`.
         #[arg(long, default_value = "all", value_parser = FastOps::parse)]
         ops: FastOps,
         /// Threads for tract's matrix products (1 to 16), as `[policy]
@@ -220,6 +225,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Bench {
             bundle,
+            peak,
             image,
             command,
             frames,
@@ -230,6 +236,12 @@ fn run(cli: Cli) -> Result<()> {
             ops,
             threads,
         } => {
+            if peak {
+                return bench_peak();
+            }
+            let Some(bundle) = bundle else {
+                bail!("bench: --bundle DIR is required");
+            };
             reserve_heap(heap_mb as usize)?;
             threads::configure(threads as usize, None)?;
             let frames = frames as usize;
@@ -523,6 +535,53 @@ fn bench_input(img: &RgbImage, command: Command) -> PolicyInput<'_> {
         },
         command,
     }
+}
+
+/// `bench --peak`: the clock from the latency of dependent FMAs (4 cycles
+/// each on the cores this targets), the peak it gives with the ISA's FMA
+/// width and two FMA pipes, and the throughput independent chains reach;
+/// medians of 15 runs each.
+fn bench_peak() -> Result<()> {
+    use statedrive::model::kernels::{self, Isa};
+    let isa = Isa::detect();
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    const CHAIN: usize = 20_000_000;
+    const ROUNDS: usize = 2_000_000;
+    let mut sink = 0.0f32;
+    let mut clock = vec![];
+    let mut achieved = vec![];
+    for _ in 0..15 {
+        let t = std::time::Instant::now();
+        sink += kernels::fma_chain(isa, CHAIN);
+        clock.push(4.0 * CHAIN as f64 / t.elapsed().as_secs_f64() / 1e9);
+        let t = std::time::Instant::now();
+        let (s, flops) = kernels::fma_rounds(isa, ROUNDS);
+        sink += s;
+        achieved.push(flops as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    let ghz = median(clock);
+    // FLOPs a cycle: lanes × 2 (multiply and add) × 2 FMA pipes.
+    let lanes = match isa {
+        Isa::Avx2Fma => 8.0,
+        Isa::Neon => 4.0,
+        Isa::Scalar => 1.0,
+    };
+    let per_cycle = lanes * 2.0 * 2.0;
+    println!(
+        "{}",
+        serde_json::json!({
+            "isa": isa.name(),
+            "clock_ghz": (ghz * 100.0).round() / 100.0,
+            "flops_per_cycle": per_cycle,
+            "peak_gflops": (ghz * per_cycle * 10.0).round() / 10.0,
+            "achieved_gflops": (median(achieved) * 10.0).round() / 10.0,
+            "check": sink.is_finite(),
+        })
+    );
+    Ok(())
 }
 
 /// `bench --profile`: every node of each part that ran, its median time
