@@ -5,7 +5,7 @@
 #      optimisations) and under the runtime (tract), alternating in rounds,
 #      with p50, p99 and the ratio per part; then the runtime again with
 #      each of statedrive's own ops alone (`statedrive bench --ops`: none,
-#      elu, softmax, conv, linear; the default plan has all), in the same rounds; then
+#      elu, softmax, conv, linear, attention; the default plan has all), in the same rounds; then
 #      both engines at THREADS intra-op threads (tract's `--threads`, not
 #      pinned; onnxruntime's intra_op_num_threads), in the same rounds;
 #      Before the rounds, the core's peak (`statedrive bench --peak`), and
@@ -19,7 +19,7 @@
 # `statedrive run` uses (256 MiB, `--heap-mb`).
 #
 # FRAMES (default 300) frames per engine per round, ROUNDS (default 3);
-# OPS (default "none elu softmax conv linear") the op variants, "" for none; THREADS
+# OPS (default "none elu softmax conv linear attention") the op variants, "" for none; THREADS
 # (default 2) the thread count compared with one, "" to skip.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -28,7 +28,7 @@ cache=${STATEDRIVE_CACHE:-$HOME/.cache/statedrive}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$cache/target}
 frames=${FRAMES:-300}
 rounds=${ROUNDS:-3}
-ops=${OPS-none elu softmax conv linear}
+ops=${OPS-none elu softmax conv linear attention}
 threads=${THREADS-2}
 
 venv=$(scripts/setup-python.sh)

@@ -610,9 +610,12 @@ def losses(
         target = _f(s.stop[rows], device)
         if cfg.loss.stop_form == "bce":
             # Float32 here (outside the autocast); torch clamps the logs at -100.
-            stop = nn.functional.binary_cross_entropy(out["stop"], target, reduction="none").mean(dim=1).sum()
+            per = nn.functional.binary_cross_entropy(out["stop"], target, reduction="none")
         else:
-            stop = (out["stop"] - target).abs().mean(dim=1).sum()
+            per = (out["stop"] - target).abs()
+        if cfg.loss.stop_positive_weight != 1.0:
+            per = per * (1.0 + (cfg.loss.stop_positive_weight - 1.0) * (target >= 0.5))
+        stop = per.mean(dim=1).sum()
         n_stop = float(len(rows))
     ccm_sum, n_ccm = zero, 0.0
     if ccm is not None:

@@ -95,6 +95,12 @@ class LossConfig:
     #: with 15–25 % of frames stopping for a pedestrian or a vehicle the L1
     #: optimum is "go" until the image separates them).
     stop_form: str = field(default="l1", metadata=_choice("l1", "bce"))
+    #: L_SG's weight on the entries whose label says stop (1: the paper's,
+    #: every entry alike). The pedestrian and vehicle intentions stop on
+    #: 12-14 % of frames, and a stop/go stage that always says "go" is
+    #: where L1 leaves them (their validation accuracy equals the constant
+    #: baseline); about 6 weighs those stops as much as the goes.
+    stop_positive_weight: float = field(default=1.0, metadata=_range(1.0, 100.0))
 
 
 @dataclass(frozen=True)

@@ -155,6 +155,22 @@ def test_the_bce_stop_form_is_the_cross_entropy_and_keeps_its_gradient_where_l1_
         tiny('[loss]\nstop_form = "l2"')
 
 
+def test_the_stop_positive_weight_weighs_the_entries_that_say_stop(dataset):
+    cfg = tiny("[loss]\nstop_positive_weight = 6.0")
+    d = train.load_data(cfg, [dataset])
+    agent = train.build(cfg.model, 0)
+    rows = d.train[:16]
+    t, out = train.losses(cfg, agent, agent.ccm, d, rows, 0, False, torch.device("cpu"))
+    p, y = out["stop"].double(), torch.from_numpy(d.samples.stop[rows]).double()
+    assert bool((y >= 0.5).any()), "the synthetic data should hold stops"
+    want = ((p - y).abs() * (1 + 5 * (y >= 0.5))).mean(dim=1).sum()
+    np.testing.assert_allclose(float(t.stop), float(want), rtol=1e-5)
+    plain, _ = train.losses(tiny(), agent, agent.ccm, d, rows, 0, False, torch.device("cpu"))
+    assert float(t.stop) > float(plain.stop)
+    with pytest.raises(train_config.TrainConfigError, match=r"loss\.stop_positive_weight"):
+        tiny("[loss]\nstop_positive_weight = 0.5")
+
+
 def test_the_ccm_is_pretrained_against_the_constant_speed_baseline_and_frozen(dataset, tmp_path):
     cfg = tiny("[ccm]\nepochs = 30")
     d = train.load_data(cfg, [dataset])

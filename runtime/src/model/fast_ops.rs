@@ -68,16 +68,14 @@ impl Default for FastOps {
 }
 
 impl FastOps {
-    /// The default plan: every op of statedrive's that beats tract's on
-    /// this model (measured side by side, `scripts/bench.sh`). The fused
-    /// attention core does not yet (docs/performance.md) and is left out:
-    /// `all,attention` adds it.
+    /// Every op statedrive implements; each beats tract's own on this model
+    /// (measured side by side, `scripts/bench.sh`, docs/performance.md).
     pub const ALL: FastOps = FastOps {
         elu: true,
         softmax: true,
         conv: true,
         linear: true,
-        attention: false,
+        attention: true,
     };
     /// tract's own ops only (what the plan was before these existed).
     pub const NONE: FastOps = FastOps {
@@ -94,12 +92,7 @@ impl FastOps {
         let mut ops = FastOps::NONE;
         for word in s.split(',').map(str::trim).filter(|w| !w.is_empty()) {
             match word {
-                "all" => {
-                    ops = FastOps {
-                        attention: ops.attention,
-                        ..FastOps::ALL
-                    }
-                }
+                "all" => ops = FastOps::ALL,
                 "none" => {}
                 "elu" => ops.elu = true,
                 "softmax" => ops.softmax = true,
@@ -1354,8 +1347,10 @@ mod tests {
                 attention: false,
             })
         );
-        assert_eq!(FastOps::parse("elu, softmax,conv,linear"), Ok(FastOps::ALL));
-        assert!(FastOps::parse("attention,all").unwrap().attention);
+        assert_eq!(
+            FastOps::parse("elu, softmax,conv,linear,attention"),
+            Ok(FastOps::ALL)
+        );
         assert!(
             FastOps::parse("gelu")
                 .unwrap_err()

@@ -130,7 +130,7 @@ enum Cmd {
         heap_mb: u64,
         /// statedrive's own ops in the plan, to measure each against
         /// tract's: `all`, `none` (tract's ops only), or a list of `elu`,
-        /// `softmax`, `conv`, `linear`.
+        /// `softmax`, `conv`, `linear`, `attention`.
         #[arg(long, default_value = "all", value_parser = FastOps::parse)]
         ops: FastOps,
         /// Threads for tract's matrix products (1 to 16), as `[policy]
