@@ -463,40 +463,39 @@ impl Attention {
         }
         let row = 3 * h * d;
         for head in 0..h {
-            // kᵀ packed: [block][e][8·kv] (token columns, zero past the last).
+            // kᵀ packed, the scale folded in: [block][e][8·kv] (token
+            // columns, zero past the last).
             let kc = kv * 8;
             for (m, qkv_row) in qkv.chunks_exact(row).enumerate() {
                 let (blk, lane) = (m / kc, m % kc);
-                for (e, x) in qkv_row[(h + head) * d..(h + head + 1) * d]
-                    .iter()
-                    .enumerate()
-                {
-                    if let Some(p) = scratch.kt.get_mut((blk * d + e) * kc + lane) {
-                        *p = *x;
-                    }
+                let Some(k_row) = qkv_row.get((h + head) * d..(h + head + 1) * d) else {
+                    continue;
+                };
+                let Some(dst) = scratch.kt.get_mut(blk * d * kc + lane..) else {
+                    continue;
+                };
+                for (x, p) in k_row.iter().zip(dst.iter_mut().step_by(kc)) {
+                    *p = *x * self.scale;
                 }
             }
-            // v packed: [block][m][8·vv].
+            // v packed: [block][m][8·vv], a row's block at a time.
             let vc = vv * 8;
             for (m, qkv_row) in qkv.chunks_exact(row).enumerate() {
-                for (c, x) in qkv_row[(2 * h + head) * d..(2 * h + head + 1) * d]
-                    .iter()
-                    .enumerate()
-                {
-                    let (blk, lane) = (c / vc, c % vc);
-                    if let Some(p) = scratch.v.get_mut((blk * t + m) * vc + lane) {
-                        *p = *x;
+                let Some(v_row) = qkv_row.get((2 * h + head) * d..(2 * h + head + 1) * d) else {
+                    continue;
+                };
+                for (blk, chunk) in v_row.chunks(vc).enumerate() {
+                    if let Some(dst) = scratch
+                        .v
+                        .get_mut((blk * t + m) * vc..(blk * t + m) * vc + chunk.len())
+                    {
+                        dst.copy_from_slice(chunk);
                     }
                 }
             }
             let q = &qkv[head * d..];
             let AttentionScratch { kt, v, scores } = scratch;
             products(isa, q, row, d, t, kv, kb, kt, scores, t);
-            for r in scores.chunks_exact_mut(t) {
-                for x in r.iter_mut() {
-                    *x *= self.scale;
-                }
-            }
             kernels::softmax_rows(isa, &mut scores[..t * t], t);
             let dst = &mut out[head * d..];
             products(isa, scores, t, t, d, vv, vb, v, dst, h * d);
