@@ -286,6 +286,18 @@ fn the_kernel_report_names_the_isa_and_a_matmul_kernel_for_every_part() {
         "{:?}",
         k.matmul[0]
     );
+    // So are the stages' linear layers and attention cores.
+    let stage = k
+        .matmul
+        .iter()
+        .find(|(p, _)| p.ends_with("stage2.onnx"))
+        .unwrap();
+    for kernel in ["statedrive_linear_", "statedrive_attention_"] {
+        assert!(
+            stage.1.iter().any(|(name, _)| name.starts_with(kernel)),
+            "{stage:?}"
+        );
+    }
     let out = support::statedrive()
         .args(["check-bundle", "--kernels"])
         .arg(bundle())

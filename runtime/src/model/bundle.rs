@@ -556,8 +556,9 @@ pub struct KernelReport {
     /// Per element-wise or reduction function, the f32 kernel tract picks.
     pub routines: Vec<(String, String)>,
     /// Per part, the matrix-multiply kernels of its `OptMatMul` nodes (and
-    /// statedrive's convolution, `statedrive_conv_<isa>`) with how many
-    /// nodes use each, sorted by name.
+    /// statedrive's: `statedrive_conv_<isa>`, `statedrive_linear_<isa>`,
+    /// `statedrive_attention_<isa>`) with how many nodes use each, sorted
+    /// by name.
     pub matmul: Vec<(String, Vec<(String, usize)>)>,
 }
 
@@ -618,9 +619,15 @@ impl Plans {
                             *counts.entry(mmm.name().to_string()).or_default() += 1;
                         }
                     }
-                    // statedrive's own convolution: its kernel by its ISA.
-                    if let Some(op) = node.op_as::<crate::model::fast_ops::ConvChainOp>() {
-                        *counts.entry(op.kernel_name()).or_default() += 1;
+                    // statedrive's own products: their kernel by its ISA.
+                    use crate::model::fast_ops::{AttentionOp, ConvChainOp, LinearOp};
+                    let ours = node
+                        .op_as::<ConvChainOp>()
+                        .map(|o| o.kernel_name())
+                        .or_else(|| node.op_as::<LinearOp>().map(|o| o.kernel_name()))
+                        .or_else(|| node.op_as::<AttentionOp>().map(|o| o.kernel_name()));
+                    if let Some(name) = ours {
+                        *counts.entry(name).or_default() += 1;
                     }
                 }
                 (part.path.clone(), counts.into_iter().collect())

@@ -1012,6 +1012,11 @@ impl Op for AttentionOp {
 }
 
 impl AttentionOp {
+    /// Its kernel's name in the kernel report: `statedrive_attention_<isa>`.
+    pub fn kernel_name(&self) -> String {
+        format!("statedrive_attention_{}", self.isa.name().replace('+', "_"))
+    }
+
     fn shape(&self) -> [usize; 3] {
         [self.att.tokens, self.att.heads, self.att.dim]
     }
@@ -1129,6 +1134,11 @@ impl Op for LinearOp {
 }
 
 impl LinearOp {
+    /// Its kernel's name in the kernel report: `statedrive_linear_<isa>`.
+    pub fn kernel_name(&self) -> String {
+        format!("statedrive_linear_{}", self.isa.name().replace('+', "_"))
+    }
+
     fn compute(&self, inputs: &[TValue], out: &mut Tensor) -> TractResult<()> {
         let Some(x) = inputs.first() else {
             bail!("StatedriveLinear: no input");
