@@ -606,6 +606,31 @@ impl TypedOp for RowSoftmax {
     as_op!();
 }
 
+/// The kernel report's name of one of statedrive's products:
+/// `statedrive_<kind>_<isa>`.
+fn kernel_name(kind: &str, isa: Isa) -> String {
+    format!("statedrive_{kind}_{}", isa.name().replace('+', "_"))
+}
+
+/// `fill` into a session's kept output tensor of `shape`, handed to tract
+/// as a shared value: refilled in place once tract has let go of last
+/// frame's, a new one only while it has not. The ops with an output of
+/// their own (conv, linear, attention) all run through it.
+fn refill(
+    out: &mut Arc<Tensor>,
+    shape: &[usize],
+    fill: impl FnOnce(&mut Tensor) -> TractResult<()>,
+) -> TractResult<TVec<TValue>> {
+    if Arc::get_mut(out).is_none() {
+        *out = Arc::new(Tensor::zero::<f32>(shape)?);
+    }
+    let Some(t) = Arc::get_mut(out) else {
+        bail!("a statedrive op's output tensor is shared");
+    };
+    fill(t)?;
+    Ok(tvec!(TValue::from_const(out.clone())))
+}
+
 /// A fixed 4-D shape.
 fn concrete4(fact: &TypedFact) -> Option<[usize; 4]> {
     let d = fact.shape.as_concrete()?;
@@ -1014,7 +1039,7 @@ impl Op for AttentionOp {
 impl AttentionOp {
     /// Its kernel's name in the kernel report: `statedrive_attention_<isa>`.
     pub fn kernel_name(&self) -> String {
-        format!("statedrive_attention_{}", self.isa.name().replace('+', "_"))
+        kernel_name("attention", self.isa)
     }
 
     fn shape(&self) -> [usize; 3] {
@@ -1077,14 +1102,10 @@ impl OpState for AttentionState {
             bail!("StatedriveAttention state given another op: {}", op.name());
         };
         let input = args_1!(inputs);
-        if Arc::get_mut(&mut self.out).is_none() {
-            self.out = Arc::new(Tensor::zero::<f32>(&op.shape())?);
-        }
-        let Some(out) = Arc::get_mut(&mut self.out) else {
-            bail!("StatedriveAttention: its output tensor is shared");
-        };
-        op.compute(&mut self.scratch, &input, out)?;
-        Ok(tvec!(TValue::from_const(self.out.clone())))
+        let scratch = &mut self.scratch;
+        refill(&mut self.out, &op.shape(), |out| {
+            op.compute(scratch, &input, out)
+        })
     }
 
     fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
@@ -1136,7 +1157,7 @@ impl Op for LinearOp {
 impl LinearOp {
     /// Its kernel's name in the kernel report: `statedrive_linear_<isa>`.
     pub fn kernel_name(&self) -> String {
-        format!("statedrive_linear_{}", self.isa.name().replace('+', "_"))
+        kernel_name("linear", self.isa)
     }
 
     fn compute(&self, inputs: &[TValue], out: &mut Tensor) -> TractResult<()> {
@@ -1193,14 +1214,7 @@ impl OpState for LinearState {
         let Some(op) = op.downcast_ref::<LinearOp>() else {
             bail!("StatedriveLinear state given another op: {}", op.name());
         };
-        if Arc::get_mut(&mut self.out).is_none() {
-            self.out = Arc::new(Tensor::zero::<f32>(&op.shape)?);
-        }
-        let Some(out) = Arc::get_mut(&mut self.out) else {
-            bail!("StatedriveLinear: its output tensor is shared");
-        };
-        op.compute(&inputs, out)?;
-        Ok(tvec!(TValue::from_const(self.out.clone())))
+        refill(&mut self.out, &op.shape, |out| op.compute(&inputs, out))
     }
 
     fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
@@ -1254,7 +1268,7 @@ impl Op for ConvChainOp {
 impl ConvChainOp {
     /// Its kernel's name in the kernel report: `statedrive_conv_<isa>`.
     pub fn kernel_name(&self) -> String {
-        format!("statedrive_conv_{}", self.isa.name().replace('+', "_"))
+        kernel_name("conv", self.isa)
     }
 
     fn compute(
@@ -1316,14 +1330,10 @@ impl OpState for ConvChainState {
             bail!("StatedriveConv state given another op: {}", op.name());
         };
         let input = args_1!(inputs);
-        if Arc::get_mut(&mut self.out).is_none() {
-            self.out = Arc::new(Tensor::zero::<f32>(&op.shape)?);
-        }
-        let Some(out) = Arc::get_mut(&mut self.out) else {
-            bail!("StatedriveConv: its output tensor is shared");
-        };
-        op.compute(&mut self.scratch, &input, out)?;
-        Ok(tvec!(TValue::from_const(self.out.clone())))
+        let scratch = &mut self.scratch;
+        refill(&mut self.out, &op.shape, |out| {
+            op.compute(scratch, &input, out)
+        })
     }
 
     fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
